@@ -1,0 +1,131 @@
+//! A 2-D convolution with batch norm folded in at load time, TF-style asymmetric padding, and
+//! an optional fused activation.
+
+use crate::error::Result;
+use crate::weights::Vb;
+use candle_core::{DType, Tensor, D};
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Act {
+    None,
+    Relu,
+    LeakyRelu(f32),
+    Swish,
+}
+
+/// Zero padding (top, bottom, left, right).
+pub type Pad = [usize; 4];
+
+#[derive(Debug, Clone)]
+pub struct Conv {
+    /// (out, in/groups, kh, kw), or (in, out, kh, kw) when `transpose`.
+    pub weight: Tensor,
+    pub bias: Option<Tensor>,
+    pub stride: usize,
+    pub pad: Pad,
+    pub groups: usize,
+    pub transpose: bool,
+    pub act: Act,
+}
+
+/// Batch norm parameters as upstream stores them, read and folded into a scale and shift.
+pub fn bn_scale_shift(vb: &Vb, c: usize, eps: f64) -> Result<(Tensor, Tensor)> {
+    let w = vb.get(&[c], "weight")?.to_dtype(DType::F64)?;
+    let b = vb.get(&[c], "bias")?.to_dtype(DType::F64)?;
+    let m = vb.get(&[c], "running_mean")?.to_dtype(DType::F64)?;
+    let v = vb.get(&[c], "running_var")?.to_dtype(DType::F64)?;
+    let scale = w.broadcast_div(&(v + eps)?.sqrt()?)?;
+    let shift = (b - m.mul(&scale)?)?;
+    Ok((scale, shift))
+}
+
+impl Conv {
+    /// A conv (weight `w` of shape (out, in/groups, k, k)) followed by the batch norm at `bn`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn with_bn(
+        w: Tensor,
+        bn: &Vb,
+        eps: f64,
+        stride: usize,
+        pad: Pad,
+        groups: usize,
+        transpose: bool,
+        act: Act,
+    ) -> Result<Conv> {
+        let out_dim = if transpose { 1 } else { 0 };
+        let c = w.dim(out_dim)?;
+        let (scale, shift) = bn_scale_shift(bn, c, eps)?;
+        let shape = if transpose { (1, c, 1, 1) } else { (c, 1, 1, 1) };
+        let weight = w
+            .to_dtype(DType::F64)?
+            .broadcast_mul(&scale.reshape(shape)?)?
+            .to_dtype(DType::F32)?;
+        Ok(Conv {
+            weight,
+            bias: Some(shift.to_dtype(DType::F32)?),
+            stride,
+            pad,
+            groups,
+            transpose,
+            act,
+        })
+    }
+
+    pub fn plain(w: Tensor, bias: Option<Tensor>, stride: usize, pad: Pad, act: Act) -> Conv {
+        Conv {
+            weight: w,
+            bias,
+            stride,
+            pad,
+            groups: 1,
+            transpose: false,
+            act,
+        }
+    }
+
+    pub fn out_channels(&self) -> Result<usize> {
+        Ok(self.weight.dim(if self.transpose { 1 } else { 0 })?)
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let [t, b, l, r] = self.pad;
+        let y = if self.transpose {
+            // Residual upsampling: kernel 3, stride 2, padding 1, output_padding 1.
+            x.conv_transpose2d(&self.weight, t, 1, self.stride, 1)?
+        } else if self.groups > 1 && self.groups == x.dim(1)? && self.weight.dim(1)? == 1 {
+            super::depthwise::depthwise_conv2d(x, &self.weight, self.stride, self.pad)?
+        } else if t == b && l == r && t == l {
+            x.conv2d(&self.weight, t, self.stride, 1, self.groups)?
+        } else {
+            let xp = x.pad_with_zeros(2, t, b)?.pad_with_zeros(3, l, r)?;
+            xp.conv2d(&self.weight, 0, self.stride, 1, self.groups)?
+        };
+        let y = match &self.bias {
+            Some(bias) => y.broadcast_add(&bias.reshape((1, bias.dim(0)?, 1, 1))?)?,
+            None => y,
+        };
+        apply_act(&y, self.act)
+    }
+}
+
+pub fn apply_act(y: &Tensor, act: Act) -> Result<Tensor> {
+    Ok(match act {
+        Act::None => y.clone(),
+        Act::Relu => y.relu()?,
+        Act::LeakyRelu(s) => y.maximum(&(y * s as f64)?)?,
+        Act::Swish => y.silu()?,
+    })
+}
+
+/// Softmax over `dim` computed as torch does (subtract the max, exponentiate, normalise).
+pub fn softmax(x: &Tensor, dim: usize) -> Result<Tensor> {
+    let max = x.max_keepdim(dim)?;
+    let e = x.broadcast_sub(&max)?.exp()?;
+    let s = e.sum_keepdim(dim)?;
+    Ok(e.broadcast_div(&s)?)
+}
+
+/// Mean over the spatial dims, keeping them: (N, C, H, W) -> (N, C, 1, 1).
+pub fn global_avg_pool(x: &Tensor) -> Result<Tensor> {
+    Ok(x.mean_keepdim(D::Minus1)?.mean_keepdim(D::Minus2)?)
+}

@@ -1,0 +1,154 @@
+//! Depthwise 2-D convolution (groups == channels). Candle runs a grouped conv as one conv per
+//! group; this kernel runs each (image, channel) plane directly, in parallel.
+
+use super::conv::Pad;
+use super::f32_slice;
+use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor};
+use rayon::prelude::*;
+
+struct Depthwise {
+    stride: usize,
+    pad: Pad,
+}
+
+pub fn depthwise_conv2d(
+    x: &Tensor,
+    w: &Tensor,
+    stride: usize,
+    pad: Pad,
+) -> candle_core::Result<Tensor> {
+    let x = x.contiguous()?;
+    let w = w.contiguous()?;
+    x.apply_op2_no_bwd(&w, &Depthwise { stride, pad })
+}
+
+/// Plain reference loop (the test oracle for the fast path).
+pub fn depthwise_reference(
+    x: &[f32],
+    (n, c, h, w): (usize, usize, usize, usize),
+    k: &[f32],
+    (kh, kw): (usize, usize),
+    stride: usize,
+    [pt, pb, pl, pr]: Pad,
+) -> (Vec<f32>, usize, usize) {
+    let oh = (h + pt + pb - kh) / stride + 1;
+    let ow = (w + pl + pr - kw) / stride + 1;
+    let mut out = vec![0f32; n * c * oh * ow];
+    for i in 0..n * c {
+        let ch = i % c;
+        for oy in 0..oh {
+            for ox in 0..ow {
+                let mut s = 0f32;
+                for ky in 0..kh {
+                    for kx in 0..kw {
+                        let iy = (oy * stride + ky) as isize - pt as isize;
+                        let ix = (ox * stride + kx) as isize - pl as isize;
+                        if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
+                            s += x[i * h * w + iy as usize * w + ix as usize]
+                                * k[ch * kh * kw + ky * kw + kx];
+                        }
+                    }
+                }
+                out[i * oh * ow + oy * ow + ox] = s;
+            }
+        }
+    }
+    (out, oh, ow)
+}
+
+impl CustomOp2 for Depthwise {
+    fn name(&self) -> &'static str {
+        "depthwise-conv2d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = f32_slice(self.name(), s1, l1)?;
+        let k = f32_slice(self.name(), s2, l2)?;
+        let (n, c, h, w) = l1.shape().dims4()?;
+        let (kc, _, kh, kw) = l2.shape().dims4()?;
+        if kc != c {
+            candle_core::bail!("depthwise-conv2d: {c} channels but {kc} kernels");
+        }
+        let [pt, pb, pl, pr] = self.pad;
+        let s = self.stride;
+        if h + pt + pb < kh || w + pl + pr < kw {
+            candle_core::bail!("depthwise-conv2d: input {h}x{w} smaller than the kernel");
+        }
+        let oh = (h + pt + pb - kh) / s + 1;
+        let ow = (w + pl + pr - kw) / s + 1;
+        let mut out = vec![0f32; n * c * oh * ow];
+        out.par_chunks_mut(oh * ow).enumerate().for_each(|(i, o)| {
+            let ch = i % c;
+            let plane = &x[i * h * w..(i + 1) * h * w];
+            let ker = &k[ch * kh * kw..(ch + 1) * kh * kw];
+            for oy in 0..oh {
+                let orow = &mut o[oy * ow..(oy + 1) * ow];
+                for ky in 0..kh {
+                    let iy = (oy * s + ky) as isize - pt as isize;
+                    if iy < 0 || iy as usize >= h {
+                        continue;
+                    }
+                    let irow = &plane[iy as usize * w..(iy as usize + 1) * w];
+                    for kx in 0..kw {
+                        let wv = ker[ky * kw + kx];
+                        // Valid output columns: 0 <= ox*s + kx - pl < w.
+                        let lo = if kx >= pl { 0 } else { (pl - kx).div_ceil(s) };
+                        let hi_num = (w + pl).saturating_sub(kx); // ox*s < hi_num
+                        let hi = hi_num.div_ceil(s).min(ow);
+                        if lo >= hi {
+                            continue;
+                        }
+                        if s == 1 {
+                            let off = lo + kx - pl;
+                            let src = &irow[off..off + (hi - lo)];
+                            for (ov, iv) in orow[lo..hi].iter_mut().zip(src) {
+                                *ov += wv * iv;
+                            }
+                        } else {
+                            for ox in lo..hi {
+                                orow[ox] += wv * irow[ox * s + kx - pl];
+                            }
+                        }
+                    }
+                }
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((n, c, oh, ow))))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn matches_reference_loop() {
+        let dev = Device::Cpu;
+        for &(h, w, k, s, pad) in &[
+            (9usize, 7usize, 3usize, 1usize, [1usize, 1, 1, 1]),
+            (10, 11, 5, 2, [1, 2, 1, 2]),
+            (8, 8, 3, 2, [0, 1, 0, 1]),
+            (7, 6, 5, 1, [2, 2, 2, 2]),
+        ] {
+            let (n, c) = (2, 3);
+            let xs: Vec<f32> = (0..n * c * h * w).map(|i| ((i * 37 % 101) as f32) / 50.0 - 1.0).collect();
+            let ks: Vec<f32> = (0..c * k * k).map(|i| ((i * 13 % 17) as f32) / 8.0 - 1.0).collect();
+            let x = Tensor::from_vec(xs.clone(), (n, c, h, w), &dev).unwrap();
+            let kt = Tensor::from_vec(ks.clone(), (c, 1, k, k), &dev).unwrap();
+            let y = depthwise_conv2d(&x, &kt, s, pad).unwrap();
+            let (r, oh, ow) = depthwise_reference(&xs, (n, c, h, w), &ks, (k, k), s, pad);
+            assert_eq!(y.dims(), &[n, c, oh, ow]);
+            let got: Vec<f32> = y.flatten_all().unwrap().to_vec1().unwrap();
+            for (a, b) in got.iter().zip(&r) {
+                assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+            }
+        }
+    }
+}

@@ -1,0 +1,284 @@
+//! Parity against upstream golden cases: network cases (every intermediate), post-processing
+//! cases, the metrics case. Used by `powerbev parity` and the tests.
+
+use crate::engine::{Engine, Inputs};
+use crate::error::{Error, Result};
+use crate::metrics::{IouMetric, PanopticMetric};
+use crate::model::powerbev::Intermediates;
+use crate::postprocess::{self, PostParams};
+use crate::tensors::TensorFile;
+use candle_core::{DType, Tensor};
+use serde_json::{json, Value};
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+/// Tolerances (relative L2) of the core issue.
+pub const GEOMETRY_TOL: f64 = 1e-5;
+pub const TENSOR_TOL: f64 = 1e-4;
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Stat {
+    pub rel_l2: f64,
+    pub max_abs: f64,
+    pub max_ref: f64,
+}
+
+pub fn compare(ours: &Tensor, reference: &Tensor) -> Result<Stat> {
+    if ours.dims() != reference.dims() {
+        return Err(Error::input(
+            "parity",
+            format!("shape {:?} vs reference {:?}", ours.dims(), reference.dims()),
+        ));
+    }
+    let a: Vec<f32> = ours.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+    let b: Vec<f32> = reference.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+    let (mut num, mut den, mut max_abs, mut max_ref) = (0f64, 0f64, 0f64, 0f64);
+    for (&x, &y) in a.iter().zip(&b) {
+        let d = (x as f64 - y as f64).abs();
+        num += d * d;
+        den += (y as f64) * (y as f64);
+        max_abs = max_abs.max(d);
+        max_ref = max_ref.max((y as f64).abs());
+    }
+    let rel_l2 = if den > 0.0 { num.sqrt() / den.sqrt() } else { num.sqrt() };
+    Ok(Stat {
+        rel_l2: if a.iter().any(|v| !v.is_finite()) { f64::INFINITY } else { rel_l2 },
+        max_abs,
+        max_ref,
+    })
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct InstanceMatch {
+    pub match_fraction: f64,
+    pub mismatched_cells: usize,
+}
+
+pub fn compare_instance(ours: &[i64], reference: &[i64]) -> InstanceMatch {
+    let mism = ours.iter().zip(reference).filter(|(a, b)| a != b).count()
+        + ours.len().abs_diff(reference.len());
+    let n = reference.len().max(1);
+    InstanceMatch {
+        match_fraction: 1.0 - mism as f64 / n as f64,
+        mismatched_cells: mism,
+    }
+}
+
+/// What kind of case a file holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CaseKind {
+    Network,
+    Post,
+    Metrics,
+    Preprocess,
+}
+
+pub fn case_kind(f: &TensorFile) -> Result<CaseKind> {
+    if f.has("pred_instance_0") {
+        Ok(CaseKind::Metrics)
+    } else if f.has("intrinsics_original") {
+        Ok(CaseKind::Preprocess)
+    } else if f.has("image") && f.has("extrinsics") {
+        Ok(CaseKind::Network)
+    } else if f.has("segmentation") && f.has("instance_flow") {
+        Ok(CaseKind::Post)
+    } else {
+        Err(Error::input(
+            f.path.clone(),
+            "not a parity case (no network, post-processing, metrics or preprocess tensors)",
+        ))
+    }
+}
+
+pub fn case_inputs(f: &TensorFile) -> Result<Inputs> {
+    Ok(Inputs {
+        image: f.f32("image")?,
+        intrinsics: f.f32("intrinsics")?,
+        extrinsics: f.f32("extrinsics")?,
+        future_egomotion: f.f32("future_egomotion")?,
+    })
+}
+
+/// Runs the engine on a network case; compares every tensor the case holds.
+pub fn network_case(engine: &Engine, f: &TensorFile) -> Result<Value> {
+    let inputs = case_inputs(f)?;
+    let mut keep = Intermediates::default();
+    let t0 = Instant::now();
+    let (seg, flow, times) = engine.forward(&inputs, Some(&mut keep))?;
+    let forward_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let (b, s) = (inputs.image.dim(0)?, engine.config().time_receptive_field);
+    // Per-timestep (B*N, ...) intermediates -> upstream's (B*S, N, ...).
+    let regroup = |v: &[Tensor]| -> Result<Tensor> {
+        let st = Tensor::stack(v, 0)?; // (S, B*N, ...)
+        let dims = st.dims().to_vec();
+        let n = dims[1] / b;
+        let mut shape = vec![s, b, n];
+        shape.extend_from_slice(&dims[2..]);
+        let st = st.reshape(shape.clone())?;
+        let mut perm: Vec<usize> = (0..shape.len()).collect();
+        perm.swap(0, 1);
+        let st = st.permute(perm)?.contiguous()?;
+        let mut out = vec![b * s, n];
+        out.extend_from_slice(&dims[2..]);
+        Ok(st.reshape(out)?)
+    };
+    let mut ours: BTreeMap<&str, Tensor> = BTreeMap::new();
+    ours.insert("geometry", regroup(&keep.geometry)?);
+    ours.insert("encoder_features", regroup(&keep.encoder_features)?);
+    if let Some(t) = keep.bev_features.take() {
+        ours.insert("bev_features", t);
+    }
+    if let Some(t) = keep.bev_warped.take() {
+        ours.insert("bev_warped", t);
+    }
+    ours.insert("segmentation", seg.clone());
+    ours.insert("instance_flow", flow.clone());
+    let mut tensors = serde_json::Map::new();
+    let mut pass = true;
+    for (name, t) in &ours {
+        if !f.has(name) {
+            continue;
+        }
+        let st = compare(t, &f.f32(name)?)?;
+        let tol = if *name == "geometry" { GEOMETRY_TOL } else { TENSOR_TOL };
+        pass &= st.rel_l2 <= tol;
+        tensors.insert(name.to_string(), serde_json::to_value(&st).unwrap_or(Value::Null));
+    }
+    let mut out = json!({ "tensors": tensors });
+    if f.has("instance") {
+        // The association itself, fed the reference network outputs: must be identical.
+        let reference: Vec<i64> = f.get("instance")?.flatten_all()?.to_vec1()?;
+        let post = engine.post_params();
+        let from_ref = postprocess::predict_instance_tensor(
+            &f.f32("segmentation")?,
+            &f.f32("instance_flow")?,
+            post,
+        )?;
+        let m = compare_instance(&from_ref.flatten_all()?.to_vec1()?, &reference);
+        pass &= m.mismatched_cells == 0;
+        // End to end (our own network outputs), reported only: logits within tolerance can still
+        // flip an argmax at a boundary.
+        let e2e = postprocess::predict_instance_tensor(&seg, &flow, post)?;
+        let m2 = compare_instance(&e2e.flatten_all()?.to_vec1()?, &reference);
+        out["instance"] = serde_json::to_value(&m).unwrap_or(Value::Null);
+        out["instance_end_to_end"] = serde_json::to_value(&m2).unwrap_or(Value::Null);
+    }
+    out["forward_ms"] = json!(forward_ms);
+    out["stages_ms"] = serde_json::to_value(&times).unwrap_or(Value::Null);
+    if let Some(up) = f.meta("forward_seconds").and_then(|s| s.parse::<f64>().ok()) {
+        out["upstream_forward_ms"] = json!(up * 1e3);
+    }
+    out["pass"] = json!(pass);
+    Ok(out)
+}
+
+/// Parameters of a post-processing case: its metadata's spatial extent.
+pub fn post_params_for_case(f: &TensorFile) -> Result<PostParams> {
+    let ext: Vec<f64> = f
+        .meta("spatial_extent")
+        .and_then(|s| serde_json::from_str(s).ok())
+        .ok_or_else(|| Error::input(f.path.clone(), "metadata spatial_extent missing"))?;
+    let x = ext.first().copied().ok_or_else(|| Error::input(f.path.clone(), "empty spatial_extent"))?;
+    Ok(PostParams::for_extent(x))
+}
+
+pub fn post_case(f: &TensorFile) -> Result<Value> {
+    let p = post_params_for_case(f)?;
+    let seg = f.f32("segmentation")?;
+    let flow = f.f32("instance_flow")?;
+    let (_, t, _, h, w) = seg.dims5()?;
+    let t0 = Instant::now();
+    let inst = postprocess::predict_instance_tensor(&seg, &flow, &p)?;
+    let ms = t0.elapsed().as_secs_f64() * 1e3;
+    let ours: Vec<i64> = inst.flatten_all()?.to_vec1()?;
+    let reference: Vec<i64> = f.get("instance")?.flatten_all()?.to_vec1()?;
+    let m = compare_instance(&ours, &reference);
+    let mut pass = m.mismatched_cells == 0;
+    let mut traj = json!({});
+    if f.has("trajectories") && f.has("trajectory_ids") {
+        let ids: Vec<i64> = f.get("trajectory_ids")?.to_vec1()?;
+        let rt = f.f32("trajectories")?; // (K, T, 2)
+        let k = ids.len();
+        let rv: Vec<f32> = if k > 0 { rt.flatten_all()?.to_vec1()? } else { vec![] };
+        let tr = postprocess::trajectories(&ours[..t * h * w], (t, h, w), None);
+        let mut max_abs = 0f64;
+        let mut ok = tr.len() == k;
+        for (i, id) in ids.iter().enumerate() {
+            let Some(ti) = tr.iter().find(|x| x.id == *id) else {
+                ok = false;
+                continue;
+            };
+            for fr in 0..t {
+                let (rc, rr) = (rv[(i * t + fr) * 2], rv[(i * t + fr) * 2 + 1]);
+                match ti.cells[fr] {
+                    None => ok &= rc.is_nan() && rr.is_nan(),
+                    Some([c, r]) => {
+                        if rc.is_nan() || rr.is_nan() {
+                            ok = false;
+                        } else {
+                            max_abs = max_abs.max((c - rc as f64).abs()).max((r - rr as f64).abs());
+                        }
+                    }
+                }
+            }
+        }
+        pass &= ok && max_abs <= 1e-4;
+        traj = json!({ "max_abs": max_abs, "ids_match": ok, "count": tr.len() });
+    }
+    Ok(json!({
+        "instance": m,
+        "trajectories": traj,
+        "nms_kernel": p.effective_kernel(),
+        "postprocess_ms": ms,
+        "pass": pass,
+    }))
+}
+
+pub fn metrics_case(f: &TensorFile) -> Result<Value> {
+    let batches: usize = f.meta("batches").and_then(|s| s.parse().ok()).unwrap_or(0);
+    let mut iou = IouMetric::new(2);
+    let mut pan = PanopticMetric::new(2);
+    for i in 0..batches.max(1) {
+        let p = f.get(&format!("pred_instance_{i}"))?;
+        let g = f.get(&format!("gt_instance_{i}"))?;
+        let (b, t, h, w) = p.dims4()?;
+        let pv: Vec<i64> = p.flatten_all()?.to_vec1()?;
+        let gv: Vec<i64> = g.flatten_all()?.to_vec1()?;
+        let hw = h * w;
+        let pc: Vec<i64> = pv.iter().map(|&v| (v > 0) as i64).collect();
+        let gc: Vec<i64> = gv.iter().map(|&v| (v > 0) as i64).collect();
+        iou.update(&pc, &gc);
+        for bi in 0..b {
+            let frames = |v: &[i64]| -> Vec<Vec<i64>> {
+                (0..t).map(|ti| v[(bi * t + ti) * hw..(bi * t + ti + 1) * hw].to_vec()).collect()
+            };
+            pan.update_sequence(&frames(&pv), &frames(&gv));
+        }
+    }
+    let scores = pan.compute();
+    let ious = iou.compute();
+    let mut pass = true;
+    if let Some(exp) = f.meta("expected").and_then(|s| serde_json::from_str::<Value>(s).ok()) {
+        let check = |key: &str, ours: &[f64]| -> bool {
+            exp.get(key)
+                .and_then(|v| v.as_array())
+                .map(|a| {
+                    a.len() == ours.len()
+                        && a.iter().zip(ours).all(|(e, o)| (e.as_f64().unwrap_or(f64::NAN) - o).abs() <= 1e-6)
+                })
+                .unwrap_or(false)
+        };
+        pass &= check("iou", &ious);
+        pass &= check("pq", &scores.pq);
+        pass &= check("sq", &scores.sq);
+        pass &= check("rq", &scores.rq);
+        pass &= check("denominator", &scores.denominator);
+    }
+    Ok(json!({
+        "metrics": {
+            "iou": ious, "pq": scores.pq, "sq": scores.sq, "rq": scores.rq,
+            "denominator": scores.denominator,
+        },
+        "pass": pass,
+    }))
+}
