@@ -156,52 +156,19 @@ impl Engine {
             ("extrinsics", &x.extrinsics),
             ("future_egomotion", &x.future_egomotion),
         ] {
-            let bad: f32 = t
-                .to_dtype(DType::F32)?
-                .flatten_all()?
-                .to_vec1::<f32>()?
-                .iter()
-                .filter(|v| !v.is_finite())
-                .count() as f32;
-            if bad > 0.0 {
-                return Err(Error::input(name, format!("{bad} NaN or infinite values")));
-            }
+            check_finite(name, t)?;
         }
         Ok(b)
     }
 
     /// Per-timestep calibration (first S frames) as plain matrices.
     fn calibration(&self, x: &Inputs) -> Result<Vec<Calib>> {
-        let s = self.cfg.time_receptive_field;
         let k: Vec<f32> = x.intrinsics.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
         let e: Vec<f32> = x.extrinsics.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
         let d = x.intrinsics.dims();
-        let (b, sf, n) = (d[0], d[1], d[2]);
-        let mut out = Vec::with_capacity(s);
-        for t in 0..s {
-            let mut cal = Calib {
-                intrinsics: Vec::with_capacity(b * n),
-                extrinsics: Vec::with_capacity(b * n),
-            };
-            for bi in 0..b {
-                for ni in 0..n {
-                    let idx = (bi * sf + t) * n + ni;
-                    let kk = &k[idx * 9..idx * 9 + 9];
-                    let ee = &e[idx * 16..idx * 16 + 16];
-                    let km: [[f32; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| kk[i * 3 + j]));
-                    let em: [[f32; 4]; 4] = std::array::from_fn(|i| std::array::from_fn(|j| ee[i * 4 + j]));
-                    crate::model::lift_splat::check_intrinsics(&km).map_err(|msg| Error::Calibration {
-                        item: format!(
-                            "intrinsics of camera {} (batch {bi}, frame {t})",
-                            self.cfg.image.names.get(ni).map_or("?", |s| s.as_str())
-                        ),
-                        msg,
-                    })?;
-                    cal.intrinsics.push(km);
-                    cal.extrinsics.push(em);
-                }
-            }
-            out.push(cal);
+        let mut out = Vec::new();
+        for t in 0..self.cfg.time_receptive_field {
+            out.extend(calib_at(&self.cfg, &k, &e, d[0], d[1], t)?);
         }
         Ok(out)
     }
@@ -247,4 +214,203 @@ pub fn schema(cfg: &Config) -> Result<Vec<crate::weights::TensorSpec>> {
     let store = WeightStore::schema(&Device::Cpu);
     PowerBev::load(&store.root(), cfg)?;
     Ok(store.requested())
+}
+
+/// One timestep of one vehicle for streaming: the six images and their calibration.
+#[derive(Debug, Clone)]
+pub struct FrameInput {
+    /// (N, 3, H, W) normalised images.
+    pub image: Tensor,
+    /// (N, 3, 3)
+    pub intrinsics: Tensor,
+    /// (N, 4, 4) camera-to-ego.
+    pub extrinsics: Tensor,
+    /// Ego motion from the previous frame to this one (the previous frame's
+    /// `future_egomotion`); None for the first frame of a stream.
+    pub egomotion_from_previous: Option<[f32; 6]>,
+}
+
+/// Streaming state of one vehicle: the BEV features of the last frames (before the ego-motion
+/// warp, which is applied per prediction) and the motion between them. Keep one per stream;
+/// the `Engine` itself stays shared and immutable.
+#[derive(Default)]
+pub struct StreamState {
+    bev: std::collections::VecDeque<Tensor>,
+    /// Motion from frame i to frame i+1 (the last entry is a placeholder for the present).
+    ego: std::collections::VecDeque<[f32; 6]>,
+    /// Fixed-rig cache: the calibration bits and the splat index built from them.
+    rig: Option<(Vec<u32>, crate::ops::splat::SplatIndex)>,
+}
+
+impl StreamState {
+    pub fn new() -> Self {
+        Self::default()
+    }
+    /// Frames held (at most the receptive field).
+    pub fn len(&self) -> usize {
+        self.bev.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.bev.is_empty()
+    }
+    pub fn reset(&mut self) {
+        *self = Self::default();
+    }
+}
+
+impl Engine {
+    /// Streaming: encodes only the new frame's images, keeps the previous frames' BEV features,
+    /// and predicts once the receptive field is full. Identical to `predict` on the same frames.
+    pub fn push_frame(&self, state: &mut StreamState, frame: &FrameInput) -> Result<Option<Prediction>> {
+        let t0 = Instant::now();
+        let cfg = &self.cfg;
+        let s = cfg.time_receptive_field;
+        self.validate_frame(frame)?;
+        let k: Vec<f32> = frame.intrinsics.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+        let e: Vec<f32> = frame.extrinsics.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+        let key: Vec<u32> = k.iter().chain(&e).map(|v| v.to_bits()).collect();
+        let reuse = matches!(&state.rig, Some((bits, _)) if *bits == key);
+        if !reuse {
+            let calib = calib_at(cfg, &k, &e, 1, 1, 0)?;
+            let index = self.model.splat_index(&calib[0], 1)?;
+            state.rig = Some((key, index));
+        }
+        let index = match &state.rig {
+            Some((_, ix)) => ix.clone(),
+            None => return Err(Error::Internal("rig cache empty".into())),
+        };
+        let mut stages = StageTimes::default();
+        let image = frame.image.to_dtype(DType::F32)?.to_device(&self.device)?;
+        let bev = self.model.bev_frame_indexed(&image, &index, &mut stages)?;
+        if let (Some(m), Some(last)) = (frame.egomotion_from_previous, state.ego.back_mut()) {
+            *last = m;
+        }
+        state.bev.push_back(bev);
+        state.ego.push_back([0.0; 6]);
+        while state.bev.len() > s {
+            state.bev.pop_front();
+            state.ego.pop_front();
+        }
+        if state.bev.len() < s {
+            return Ok(None);
+        }
+        let frames: Vec<Tensor> = state.bev.iter().cloned().collect();
+        let bev = Tensor::stack(&frames, 1)?; // (1, S, C, X, Y)
+        let ego: Vec<f32> = state.ego.iter().flat_map(|v| v.iter().copied()).collect();
+        let ego = Tensor::from_vec(ego, (1, s, 6), &self.device)?;
+        let (segmentation, instance_flow) = self.model.predict_from_bev(&bev, &ego, None, &mut stages)?;
+        let t1 = Instant::now();
+        let instance = postprocess::predict_instance_tensor(&segmentation, &instance_flow, &self.post)?;
+        Ok(Some(Prediction {
+            segmentation,
+            instance_flow,
+            instance,
+            times: Timings {
+                stages,
+                postprocess_ms: t1.elapsed().as_secs_f64() * 1e3,
+                total_ms: t0.elapsed().as_secs_f64() * 1e3,
+            },
+        }))
+    }
+
+    fn validate_frame(&self, f: &FrameInput) -> Result<()> {
+        let (h, w) = self.cfg.image.final_dim;
+        let n = self.cfg.n_cameras();
+        for (name, t, want) in [
+            ("image", &f.image, vec![n, 3, h, w]),
+            ("intrinsics", &f.intrinsics, vec![n, 3, 3]),
+            ("extrinsics", &f.extrinsics, vec![n, 4, 4]),
+        ] {
+            if t.dims() != want.as_slice() {
+                return Err(Error::input(name, format!("shape {:?}, expected {want:?}", t.dims())));
+            }
+            check_finite(name, t)?;
+        }
+        if let Some(m) = f.egomotion_from_previous {
+            if m.iter().any(|v| !v.is_finite()) {
+                return Err(Error::input("egomotion_from_previous", "NaN or infinite values"));
+            }
+        }
+        Ok(())
+    }
+
+    /// Median time of one streaming step (encode 6 images + predict + associate), in ms.
+    pub fn streaming_frame_ms(&self, x: &Inputs, runs: usize) -> Result<f64> {
+        let frames = split_frames(x)?;
+        let mut st = StreamState::new();
+        for f in &frames {
+            self.push_frame(&mut st, f)?;
+        }
+        let mut v = Vec::new();
+        for i in 0..runs {
+            let f = &frames[i % frames.len()];
+            let t0 = Instant::now();
+            self.push_frame(&mut st, f)?;
+            v.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+        v.sort_by(|a, b| a.total_cmp(b));
+        Ok(v[v.len() / 2])
+    }
+}
+
+/// Batch item 0 of `x` as a sequence of streaming frames.
+pub fn split_frames(x: &Inputs) -> Result<Vec<FrameInput>> {
+    let s = x.image.dim(1)?;
+    let ego: Vec<Vec<f32>> = x.future_egomotion.to_dtype(DType::F32)?.get(0)?.to_vec2()?;
+    (0..s)
+        .map(|t| {
+            Ok(FrameInput {
+                image: x.image.get(0)?.get(t)?,
+                intrinsics: x.intrinsics.get(0)?.get(t)?,
+                extrinsics: x.extrinsics.get(0)?.get(t)?,
+                egomotion_from_previous: if t == 0 {
+                    None
+                } else {
+                    Some(std::array::from_fn(|i| ego[t - 1][i]))
+                },
+            })
+        })
+        .collect()
+}
+
+fn check_finite(name: &str, t: &Tensor) -> Result<()> {
+    let bad = t
+        .to_dtype(DType::F32)?
+        .flatten_all()?
+        .to_vec1::<f32>()?
+        .iter()
+        .filter(|v| !v.is_finite())
+        .count();
+    if bad > 0 {
+        return Err(Error::input(name, format!("{bad} NaN or infinite values")));
+    }
+    Ok(())
+}
+
+/// Calibration of timestep `t` from flattened (B, SF, N, 3, 3) / (B, SF, N, 4, 4) arrays.
+fn calib_at(cfg: &Config, k: &[f32], e: &[f32], b: usize, sf: usize, t: usize) -> Result<Vec<Calib>> {
+    let n = cfg.n_cameras();
+    let mut cal = Calib {
+        intrinsics: Vec::with_capacity(b * n),
+        extrinsics: Vec::with_capacity(b * n),
+    };
+    for bi in 0..b {
+        for ni in 0..n {
+            let idx = (bi * sf + t) * n + ni;
+            let kk = &k[idx * 9..idx * 9 + 9];
+            let ee = &e[idx * 16..idx * 16 + 16];
+            let km: [[f32; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| kk[i * 3 + j]));
+            let em: [[f32; 4]; 4] = std::array::from_fn(|i| std::array::from_fn(|j| ee[i * 4 + j]));
+            crate::model::lift_splat::check_intrinsics(&km).map_err(|msg| Error::Calibration {
+                item: format!(
+                    "intrinsics of camera {} (batch {bi}, frame {t})",
+                    cfg.image.names.get(ni).map_or("?", |s| s.as_str())
+                ),
+                msg,
+            })?;
+            cal.intrinsics.push(km);
+            cal.extrinsics.push(em);
+        }
+    }
+    Ok(vec![cal])
 }

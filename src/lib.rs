@@ -5,6 +5,7 @@
 //! (association). [`engine::Engine`] ties them together.
 #![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used))]
 
+pub mod bench;
 pub mod config;
 pub mod engine;
 pub mod error;

@@ -32,6 +32,25 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Time the forward pass, its stages, post-processing and streaming.
+    Bench {
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        /// Deterministic random weights of a preset (no checkpoint needed).
+        #[arg(long)]
+        random_weights: bool,
+        #[arg(long, default_value = "long")]
+        preset: String,
+        /// Inputs from a network case (default: synthetic inputs of the config's size).
+        #[arg(long)]
+        case: Option<PathBuf>,
+        #[arg(long, default_value_t = 5)]
+        runs: usize,
+        #[arg(long, default_value_t = 1)]
+        warmup: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// Print the list of tensors the engine expects (name, shape, dtype) as JSON.
     Schema {
         #[arg(long, default_value = "long")]
@@ -72,6 +91,31 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> Result<u8> {
     match cli.cmd {
         Cmd::Parity { case, weights, json } => cmd_parity(&case, weights.as_deref(), json),
+        Cmd::Bench { weights, random_weights, preset, case, runs, warmup, json } => {
+            let engine = match (&weights, random_weights) {
+                (Some(w), false) => {
+                    let cfg = if w.to_string_lossy().ends_with(".ckpt") { None } else { None };
+                    Engine::from_file(w, cfg, &Device::Cpu)?
+                }
+                (None, true) => {
+                    let cfg = Config::preset(&preset)?;
+                    let store = powerbev::weights::WeightStore::random(7, &Device::Cpu);
+                    Engine::from_store(store, Some(cfg))?
+                }
+                _ => return Err(Error::input("bench", "give --weights W or --random-weights").into()),
+            };
+            let inputs = match case {
+                Some(c) => parity::case_inputs(&TensorFile::read(&c)?)?,
+                None => powerbev::bench::synthetic_inputs(engine.config(), 1, 1)?,
+            };
+            let report = powerbev::bench::run(&engine, &inputs, runs, warmup)?;
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            }
+            Ok(0)
+        }
         Cmd::Schema { preset, encoder, out } => {
             let mut cfg = Config::preset(&preset)?;
             if let Some(e) = encoder {

@@ -5,7 +5,7 @@ use crate::error::{Error, Result};
 use crate::model::lift_splat::{self, Encoder};
 use crate::model::stconv::MultiBranchSTconv;
 use crate::model::warp;
-use crate::ops::splat::splat;
+use crate::ops::splat::{splat, SplatIndex};
 use crate::weights::Vb;
 use candle_core::{Device, Tensor};
 use std::time::Instant;
@@ -82,6 +82,28 @@ impl PowerBev {
                 .push(lift_splat::geometry_tensor(geo, m, &self.cfg, images.device())?);
             k.encoder_features.push(lift_splat::outer_product(&lifted)?);
         }
+        Ok(bev)
+    }
+
+    /// The splat index of a rig (reusable while intrinsics and extrinsics are unchanged).
+    pub fn splat_index(&self, calib: &Calib, samples: usize) -> Result<SplatIndex> {
+        let geo = lift_splat::geometry(&self.cfg, &calib.intrinsics, &calib.extrinsics)?;
+        Ok(lift_splat::splat_index(&self.cfg, &geo, samples, self.cfg.n_cameras()))
+    }
+
+    /// Lift + splat with a precomputed index.
+    pub fn bev_frame_indexed(
+        &self,
+        images: &Tensor,
+        index: &SplatIndex,
+        times: &mut StageTimes,
+    ) -> Result<Tensor> {
+        let t0 = Instant::now();
+        let lifted = self.encoder.forward(images)?;
+        let t1 = Instant::now();
+        times.encoder_ms += (t1 - t0).as_secs_f64() * 1e3;
+        let bev = splat(&lifted.depth, &lifted.context, index)?;
+        times.splat_ms += t1.elapsed().as_secs_f64() * 1e3;
         Ok(bev)
     }
 

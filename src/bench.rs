@@ -1,0 +1,114 @@
+//! `powerbev bench`: warm-up, then timed runs; per-stage medians, post-processing, streaming
+//! per-frame time and peak RSS.
+
+use crate::engine::{Engine, Inputs};
+use crate::error::Result;
+use crate::postprocess;
+use candle_core::{DType, Device, Tensor};
+use serde_json::{json, Value};
+use std::time::Instant;
+
+/// Synthetic but plausible inputs for `cfg`: random images, a six-camera ring of pinhole
+/// cameras looking outwards, gentle forward ego motion.
+pub fn synthetic_inputs(cfg: &crate::Config, batch: usize, seed: u64) -> Result<Inputs> {
+    let (h, w) = cfg.image.final_dim;
+    let n = cfg.n_cameras();
+    let s = cfg.time_receptive_field;
+    let mut st = seed | 1;
+    let mut rnd = || {
+        st ^= st << 13;
+        st ^= st >> 7;
+        st ^= st << 17;
+        (st >> 11) as f32 / (1u64 << 53) as f32
+    };
+    let img: Vec<f32> = (0..batch * s * n * 3 * h * w).map(|_| rnd() * 4.0 - 2.0).collect();
+    let image = Tensor::from_vec(img, (batch, s, n, 3, h, w), &Device::Cpu)?;
+    let f = w as f32 * 0.8;
+    let mut k = Vec::new();
+    let mut e = Vec::new();
+    for _ in 0..batch * s {
+        for c in 0..n {
+            k.extend_from_slice(&[f, 0.0, w as f32 / 2.0, 0.0, f, h as f32 / 2.0, 0.0, 0.0, 1.0]);
+            // Camera looking along yaw; camera axes: x right, y down, z forward.
+            let yaw = c as f32 * std::f32::consts::TAU / n as f32;
+            let (cy, sy) = (yaw.cos(), yaw.sin());
+            // ego <- camera rotation: columns are camera axes in ego coordinates.
+            let zf = [cy, sy, 0.0];
+            let xr = [sy, -cy, 0.0];
+            let yd = [0.0, 0.0, -1.0];
+            e.extend_from_slice(&[
+                xr[0], yd[0], zf[0], 1.0 * cy,
+                xr[1], yd[1], zf[1], 1.0 * sy,
+                xr[2], yd[2], zf[2], 1.5,
+                0.0, 0.0, 0.0, 1.0,
+            ]);
+        }
+    }
+    let intrinsics = Tensor::from_vec(k, (batch, s, n, 3, 3), &Device::Cpu)?;
+    let extrinsics = Tensor::from_vec(e, (batch, s, n, 4, 4), &Device::Cpu)?;
+    let ego: Vec<f32> = (0..batch * s).flat_map(|_| [2.0f32, 0.05, 0.0, 0.0, 0.0, 0.01]).collect();
+    let future_egomotion = Tensor::from_vec(ego, (batch, s, 6), &Device::Cpu)?;
+    Ok(Inputs {
+        image,
+        intrinsics,
+        extrinsics,
+        future_egomotion,
+    })
+}
+
+fn stats(v: &mut [f64]) -> Value {
+    v.sort_by(|a, b| a.total_cmp(b));
+    let med = if v.is_empty() { 0.0 } else { v[v.len() / 2] };
+    json!({ "median": med, "min": v.first().copied().unwrap_or(0.0), "max": v.last().copied().unwrap_or(0.0) })
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    if v.is_empty() {
+        0.0
+    } else {
+        v[v.len() / 2]
+    }
+}
+
+/// Peak resident set size of this process in MB (Linux), if known.
+pub fn peak_rss_mb() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+pub fn run(engine: &Engine, inputs: &Inputs, runs: usize, warmup: usize) -> Result<Value> {
+    for _ in 0..warmup {
+        engine.forward(inputs, None)?;
+    }
+    let mut total = Vec::new();
+    let (mut enc, mut spl, mut wrp, mut stc, mut post) = (vec![], vec![], vec![], vec![], vec![]);
+    for _ in 0..runs.max(1) {
+        let t0 = Instant::now();
+        let (seg, flow, st) = engine.forward(inputs, None)?;
+        total.push(t0.elapsed().as_secs_f64() * 1e3);
+        enc.push(st.encoder_ms);
+        spl.push(st.splat_ms);
+        wrp.push(st.warp_ms);
+        stc.push(st.stconv_ms);
+        let t1 = Instant::now();
+        let _ = postprocess::predict_instance_tensor(&seg, &flow, engine.post_params())?;
+        post.push(t1.elapsed().as_secs_f64() * 1e3);
+    }
+    let streaming = engine.streaming_frame_ms(inputs, runs.max(1))?;
+    let _ = DType::F32;
+    Ok(json!({
+        "forward_ms": stats(&mut total),
+        "stages_ms": {
+            "encoder": median(enc), "lift_splat": median(spl), "warp": median(wrp),
+            "stconv_and_heads": median(stc),
+        },
+        "postprocess_ms": median(post),
+        "streaming_frame_ms": streaming,
+        "peak_rss_mb": peak_rss_mb(),
+        "threads": rayon::current_num_threads(),
+        "runs": runs.max(1),
+    }))
+}
