@@ -21,14 +21,26 @@ pub fn synthetic_inputs(cfg: &crate::Config, batch: usize, seed: u64) -> Result<
         st ^= st << 17;
         (st >> 11) as f32 / (1u64 << 53) as f32
     };
-    let img: Vec<f32> = (0..batch * s * n * 3 * h * w).map(|_| rnd() * 4.0 - 2.0).collect();
+    let img: Vec<f32> = (0..batch * s * n * 3 * h * w)
+        .map(|_| rnd() * 4.0 - 2.0)
+        .collect();
     let image = Tensor::from_vec(img, (batch, s, n, 3, h, w), &Device::Cpu)?;
     let f = w as f32 * 0.8;
     let mut k = Vec::new();
     let mut e = Vec::new();
     for _ in 0..batch * s {
         for c in 0..n {
-            k.extend_from_slice(&[f, 0.0, w as f32 / 2.0, 0.0, f, h as f32 / 2.0, 0.0, 0.0, 1.0]);
+            k.extend_from_slice(&[
+                f,
+                0.0,
+                w as f32 / 2.0,
+                0.0,
+                f,
+                h as f32 / 2.0,
+                0.0,
+                0.0,
+                1.0,
+            ]);
             // Camera looking along yaw; camera axes: x right, y down, z forward.
             let yaw = c as f32 * std::f32::consts::TAU / n as f32;
             let (cy, sy) = (yaw.cos(), yaw.sin());
@@ -37,16 +49,30 @@ pub fn synthetic_inputs(cfg: &crate::Config, batch: usize, seed: u64) -> Result<
             let xr = [sy, -cy, 0.0];
             let yd = [0.0, 0.0, -1.0];
             e.extend_from_slice(&[
-                xr[0], yd[0], zf[0], 1.0 * cy,
-                xr[1], yd[1], zf[1], 1.0 * sy,
-                xr[2], yd[2], zf[2], 1.5,
-                0.0, 0.0, 0.0, 1.0,
+                xr[0],
+                yd[0],
+                zf[0],
+                1.0 * cy,
+                xr[1],
+                yd[1],
+                zf[1],
+                1.0 * sy,
+                xr[2],
+                yd[2],
+                zf[2],
+                1.5,
+                0.0,
+                0.0,
+                0.0,
+                1.0,
             ]);
         }
     }
     let intrinsics = Tensor::from_vec(k, (batch, s, n, 3, 3), &Device::Cpu)?;
     let extrinsics = Tensor::from_vec(e, (batch, s, n, 4, 4), &Device::Cpu)?;
-    let ego: Vec<f32> = (0..batch * s).flat_map(|_| [2.0f32, 0.05, 0.0, 0.0, 0.0, 0.01]).collect();
+    let ego: Vec<f32> = (0..batch * s)
+        .flat_map(|_| [2.0f32, 0.05, 0.0, 0.0, 0.0, 0.01])
+        .collect();
     let future_egomotion = Tensor::from_vec(ego, (batch, s, 6), &Device::Cpu)?;
     Ok(Inputs {
         image,

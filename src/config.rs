@@ -360,7 +360,11 @@ impl Config {
                 0
             }
         };
-        (f(self.lift.x_bound), f(self.lift.y_bound), f(self.lift.z_bound))
+        (
+            f(self.lift.x_bound),
+            f(self.lift.y_bound),
+            f(self.lift.z_bound),
+        )
     }
 
     /// Number of depth bins: `len(torch.arange(*D_BOUND))`.
@@ -460,9 +464,7 @@ impl Reader<'_> {
             .transpose()
     }
     fn usize(&self, key: &str) -> Result<Option<usize>> {
-        self.get(key)
-            .map(|v| as_usize(key, v))
-            .transpose()
+        self.get(key).map(|v| as_usize(key, v)).transpose()
     }
     fn bool(&self, key: &str) -> Result<Option<bool>> {
         self.get(key)
@@ -563,8 +565,8 @@ mod tests {
         assert_eq!(c, Config::long());
         let e = Config::from_json_str(r#"{"LIFT": {"X_BOUND": [-50, 50, -0.5]}}"#).unwrap_err();
         assert!(e.to_string().contains("positive"), "{e}");
-        let e = Config::from_json_str(r#"{"LIFT": {"X_BOUND": [-50000, 50000, 0.001]}}"#)
-            .unwrap_err();
+        let e =
+            Config::from_json_str(r#"{"LIFT": {"X_BOUND": [-50000, 50000, 0.001]}}"#).unwrap_err();
         assert!(e.to_string().contains("too large"), "{e}");
     }
 }

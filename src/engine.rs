@@ -111,25 +111,38 @@ impl Engine {
         let s = c.time_receptive_field;
         let dims = x.image.dims();
         if dims.len() != 6 {
-            return Err(Error::input("image", format!("expected (B, S, N, 3, H, W), found {dims:?}")));
+            return Err(Error::input(
+                "image",
+                format!("expected (B, S, N, 3, H, W), found {dims:?}"),
+            ));
         }
         let b = dims[0];
         if b == 0 {
             return Err(Error::input("image", "empty batch"));
         }
         if dims[1] < s {
-            return Err(Error::input("image", format!("{} frames, the model needs {s}", dims[1])));
+            return Err(Error::input(
+                "image",
+                format!("{} frames, the model needs {s}", dims[1]),
+            ));
         }
         if dims[2] != n {
             return Err(Error::input(
                 "image",
-                format!("{} cameras, expected {n} ({})", dims[2], c.image.names.join(", ")),
+                format!(
+                    "{} cameras, expected {n} ({})",
+                    dims[2],
+                    c.image.names.join(", ")
+                ),
             ));
         }
         if dims[3] != 3 || dims[4] != h || dims[5] != w {
             return Err(Error::input(
                 "image",
-                format!("image size {}x{}x{}, expected 3x{h}x{w}", dims[3], dims[4], dims[5]),
+                format!(
+                    "image size {}x{}x{}, expected 3x{h}x{w}",
+                    dims[3], dims[4], dims[5]
+                ),
             ));
         }
         let sf = dims[1];
@@ -140,7 +153,10 @@ impl Engine {
             let mut want = vec![b, sf, n];
             want.extend(tail);
             if t.dims() != want.as_slice() {
-                return Err(Error::input(name, format!("shape {:?}, expected {want:?}", t.dims())));
+                return Err(Error::input(
+                    name,
+                    format!("shape {:?}, expected {want:?}", t.dims()),
+                ));
             }
         }
         let e = x.future_egomotion.dims();
@@ -163,8 +179,16 @@ impl Engine {
 
     /// Per-timestep calibration (first S frames) as plain matrices.
     fn calibration(&self, x: &Inputs) -> Result<Vec<Calib>> {
-        let k: Vec<f32> = x.intrinsics.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
-        let e: Vec<f32> = x.extrinsics.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+        let k: Vec<f32> = x
+            .intrinsics
+            .to_dtype(DType::F32)?
+            .flatten_all()?
+            .to_vec1()?;
+        let e: Vec<f32> = x
+            .extrinsics
+            .to_dtype(DType::F32)?
+            .flatten_all()?
+            .to_vec1()?;
         let d = x.intrinsics.dims();
         let mut out = Vec::new();
         for t in 0..self.cfg.time_receptive_field {
@@ -182,8 +206,16 @@ impl Engine {
         self.validate(x)?;
         let s = self.cfg.time_receptive_field;
         let calib = self.calibration(x)?;
-        let image = x.image.to_dtype(DType::F32)?.narrow(1, 0, s)?.to_device(&self.device)?;
-        let ego = x.future_egomotion.to_dtype(DType::F32)?.narrow(1, 0, s)?.to_device(&self.device)?;
+        let image = x
+            .image
+            .to_dtype(DType::F32)?
+            .narrow(1, 0, s)?
+            .to_device(&self.device)?;
+        let ego = x
+            .future_egomotion
+            .to_dtype(DType::F32)?
+            .narrow(1, 0, s)?
+            .to_device(&self.device)?;
         let mut times = StageTimes::default();
         let (seg, flow) = self.model.forward(&image, &calib, &ego, keep, &mut times)?;
         Ok((seg, flow, times))
@@ -194,7 +226,8 @@ impl Engine {
         let t0 = Instant::now();
         let (segmentation, instance_flow, stages) = self.forward(x, None)?;
         let t1 = Instant::now();
-        let instance = postprocess::predict_instance_tensor(&segmentation, &instance_flow, &self.post)?;
+        let instance =
+            postprocess::predict_instance_tensor(&segmentation, &instance_flow, &self.post)?;
         let postprocess_ms = t1.elapsed().as_secs_f64() * 1e3;
         Ok(Prediction {
             segmentation,
@@ -261,13 +294,25 @@ impl StreamState {
 impl Engine {
     /// Streaming: encodes only the new frame's images, keeps the previous frames' BEV features,
     /// and predicts once the receptive field is full. Identical to `predict` on the same frames.
-    pub fn push_frame(&self, state: &mut StreamState, frame: &FrameInput) -> Result<Option<Prediction>> {
+    pub fn push_frame(
+        &self,
+        state: &mut StreamState,
+        frame: &FrameInput,
+    ) -> Result<Option<Prediction>> {
         let t0 = Instant::now();
         let cfg = &self.cfg;
         let s = cfg.time_receptive_field;
         self.validate_frame(frame)?;
-        let k: Vec<f32> = frame.intrinsics.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
-        let e: Vec<f32> = frame.extrinsics.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+        let k: Vec<f32> = frame
+            .intrinsics
+            .to_dtype(DType::F32)?
+            .flatten_all()?
+            .to_vec1()?;
+        let e: Vec<f32> = frame
+            .extrinsics
+            .to_dtype(DType::F32)?
+            .flatten_all()?
+            .to_vec1()?;
         let key: Vec<u32> = k.iter().chain(&e).map(|v| v.to_bits()).collect();
         let reuse = matches!(&state.rig, Some((bits, _)) if *bits == key);
         if !reuse {
@@ -298,9 +343,11 @@ impl Engine {
         let bev = Tensor::stack(&frames, 1)?; // (1, S, C, X, Y)
         let ego: Vec<f32> = state.ego.iter().flat_map(|v| v.iter().copied()).collect();
         let ego = Tensor::from_vec(ego, (1, s, 6), &self.device)?;
-        let (segmentation, instance_flow) = self.model.predict_from_bev(&bev, &ego, None, &mut stages)?;
+        let (segmentation, instance_flow) =
+            self.model.predict_from_bev(&bev, &ego, None, &mut stages)?;
         let t1 = Instant::now();
-        let instance = postprocess::predict_instance_tensor(&segmentation, &instance_flow, &self.post)?;
+        let instance =
+            postprocess::predict_instance_tensor(&segmentation, &instance_flow, &self.post)?;
         Ok(Some(Prediction {
             segmentation,
             instance_flow,
@@ -322,13 +369,19 @@ impl Engine {
             ("extrinsics", &f.extrinsics, vec![n, 4, 4]),
         ] {
             if t.dims() != want.as_slice() {
-                return Err(Error::input(name, format!("shape {:?}, expected {want:?}", t.dims())));
+                return Err(Error::input(
+                    name,
+                    format!("shape {:?}, expected {want:?}", t.dims()),
+                ));
             }
             check_finite(name, t)?;
         }
         if let Some(m) = f.egomotion_from_previous {
             if m.iter().any(|v| !v.is_finite()) {
-                return Err(Error::input("egomotion_from_previous", "NaN or infinite values"));
+                return Err(Error::input(
+                    "egomotion_from_previous",
+                    "NaN or infinite values",
+                ));
             }
         }
         Ok(())
@@ -388,7 +441,14 @@ fn check_finite(name: &str, t: &Tensor) -> Result<()> {
 }
 
 /// Calibration of timestep `t` from flattened (B, SF, N, 3, 3) / (B, SF, N, 4, 4) arrays.
-fn calib_at(cfg: &Config, k: &[f32], e: &[f32], b: usize, sf: usize, t: usize) -> Result<Vec<Calib>> {
+fn calib_at(
+    cfg: &Config,
+    k: &[f32],
+    e: &[f32],
+    b: usize,
+    sf: usize,
+    t: usize,
+) -> Result<Vec<Calib>> {
     let n = cfg.n_cameras();
     let mut cal = Calib {
         intrinsics: Vec::with_capacity(b * n),

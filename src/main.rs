@@ -11,7 +11,11 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "powerbev", version, about = "PowerBEV inference engine (camera-only BEV instance prediction)")]
+#[command(
+    name = "powerbev",
+    version,
+    about = "PowerBEV inference engine (camera-only BEV instance prediction)"
+)]
 struct Cli {
     /// Worker threads (default: all cores; RAYON_NUM_THREADS is honoured too).
     #[arg(long, global = true)]
@@ -73,7 +77,9 @@ fn main() -> ExitCode {
         }
     };
     if let Some(n) = cli.threads {
-        let _ = rayon::ThreadPoolBuilder::new().num_threads(n.max(1)).build_global();
+        let _ = rayon::ThreadPoolBuilder::new()
+            .num_threads(n.max(1))
+            .build_global();
     }
     match run(cli) {
         Ok(code) => ExitCode::from(code),
@@ -90,19 +96,32 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<u8> {
     match cli.cmd {
-        Cmd::Parity { case, weights, json } => cmd_parity(&case, weights.as_deref(), json),
-        Cmd::Bench { weights, random_weights, preset, case, runs, warmup, json } => {
+        Cmd::Parity {
+            case,
+            weights,
+            json,
+        } => cmd_parity(&case, weights.as_deref(), json),
+        Cmd::Bench {
+            weights,
+            random_weights,
+            preset,
+            case,
+            runs,
+            warmup,
+            json,
+        } => {
             let engine = match (&weights, random_weights) {
-                (Some(w), false) => {
-                    let cfg = if w.to_string_lossy().ends_with(".ckpt") { None } else { None };
-                    Engine::from_file(w, cfg, &Device::Cpu)?
-                }
+                (Some(w), false) => Engine::from_file(w, None, &Device::Cpu)?,
                 (None, true) => {
                     let cfg = Config::preset(&preset)?;
                     let store = powerbev::weights::WeightStore::random(7, &Device::Cpu);
                     Engine::from_store(store, Some(cfg))?
                 }
-                _ => return Err(Error::input("bench", "give --weights W or --random-weights").into()),
+                _ => {
+                    return Err(
+                        Error::input("bench", "give --weights W or --random-weights").into(),
+                    )
+                }
             };
             let inputs = match case {
                 Some(c) => parity::case_inputs(&TensorFile::read(&c)?)?,
@@ -116,7 +135,11 @@ fn run(cli: Cli) -> Result<u8> {
             }
             Ok(0)
         }
-        Cmd::Schema { preset, encoder, out } => {
+        Cmd::Schema {
+            preset,
+            encoder,
+            out,
+        } => {
             let mut cfg = Config::preset(&preset)?;
             if let Some(e) = encoder {
                 cfg.encoder.name = powerbev::config::EncoderName::parse(&e)?;
@@ -133,7 +156,10 @@ fn run(cli: Cli) -> Result<u8> {
 }
 
 fn default_weights(case: &Path) -> PathBuf {
-    let name = case.file_name().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
+    let name = case
+        .file_name()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or_default();
     let stem = name.strip_suffix(".case.safetensors").unwrap_or(&name);
     case.with_file_name(format!("{stem}.weights.safetensors"))
 }
@@ -142,7 +168,9 @@ fn cmd_parity(case: &Path, weights: Option<&Path>, json: bool) -> Result<u8> {
     let f = TensorFile::read(case)?;
     let report = match parity::case_kind(&f)? {
         CaseKind::Network => {
-            let w = weights.map(Path::to_path_buf).unwrap_or_else(|| default_weights(case));
+            let w = weights
+                .map(Path::to_path_buf)
+                .unwrap_or_else(|| default_weights(case));
             let cfg = f.meta("config").map(Config::from_json_str).transpose()?;
             let engine = Engine::from_file(&w, cfg, &Device::Cpu)?;
             parity::network_case(&engine, &f)?
@@ -150,7 +178,11 @@ fn cmd_parity(case: &Path, weights: Option<&Path>, json: bool) -> Result<u8> {
         CaseKind::Post => parity::post_case(&f)?,
         CaseKind::Metrics => parity::metrics_case(&f)?,
         CaseKind::Preprocess => {
-            return Err(Error::input(case.display().to_string(), "preprocess cases are not supported yet").into())
+            return Err(Error::input(
+                case.display().to_string(),
+                "preprocess cases are not supported yet",
+            )
+            .into())
         }
     };
     let pass = report["pass"].as_bool().unwrap_or(false);

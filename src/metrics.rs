@@ -97,7 +97,12 @@ impl PanopticMetric {
         }
     }
 
-    fn update_frame(&mut self, pred_inst: &[i64], gt_inst: &[i64], mapping: &mut HashMap<i64, i64>) {
+    fn update_frame(
+        &mut self,
+        pred_inst: &[i64],
+        gt_inst: &[i64],
+        mapping: &mut HashMap<i64, i64>,
+    ) {
         let nc = self.n_classes as i64;
         // Combined ids after dropping void: stuff class c -> c, instance k -> k - 1 + nc.
         let combine = |inst: i64| -> (i64, i64) {
@@ -130,7 +135,8 @@ impl PanopticMetric {
             *tgt_sum.entry(ti).or_insert(0) += 1;
         }
         let iou_of = |t: i64, p: i64, c: u64| -> f32 {
-            let union = pred_sum.get(&p).copied().unwrap_or(0) + tgt_sum.get(&t).copied().unwrap_or(0) - c;
+            let union =
+                pred_sum.get(&p).copied().unwrap_or(0) + tgt_sum.get(&t).copied().unwrap_or(0) - c;
             if union > 0 {
                 (c as f32 + 1e-9) / (union as f32 + 1e-9)
             } else {
@@ -182,11 +188,19 @@ impl PanopticMetric {
 
     pub fn compute(&self) -> PanopticScores {
         let n = self.n_classes;
-        let den: Vec<f32> = (0..n).map(|c| self.tp[c] + self.fp[c] / 2.0 + self.fn_[c] / 2.0).collect();
+        let den: Vec<f32> = (0..n)
+            .map(|c| self.tp[c] + self.fp[c] / 2.0 + self.fn_[c] / 2.0)
+            .collect();
         PanopticScores {
-            pq: (0..n).map(|c| (self.iou[c] / den[c].max(1.0)) as f64).collect(),
-            sq: (0..n).map(|c| (self.iou[c] / self.tp[c].max(1.0)) as f64).collect(),
-            rq: (0..n).map(|c| (self.tp[c] / den[c].max(1.0)) as f64).collect(),
+            pq: (0..n)
+                .map(|c| (self.iou[c] / den[c].max(1.0)) as f64)
+                .collect(),
+            sq: (0..n)
+                .map(|c| (self.iou[c] / self.tp[c].max(1.0)) as f64)
+                .collect(),
+            rq: (0..n)
+                .map(|c| (self.tp[c] / den[c].max(1.0)) as f64)
+                .collect(),
             denominator: den.iter().map(|&d| d as f64).collect(),
         }
     }

@@ -27,7 +27,11 @@ pub fn compare(ours: &Tensor, reference: &Tensor) -> Result<Stat> {
     if ours.dims() != reference.dims() {
         return Err(Error::input(
             "parity",
-            format!("shape {:?} vs reference {:?}", ours.dims(), reference.dims()),
+            format!(
+                "shape {:?} vs reference {:?}",
+                ours.dims(),
+                reference.dims()
+            ),
         ));
     }
     let a: Vec<f32> = ours.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
@@ -40,9 +44,17 @@ pub fn compare(ours: &Tensor, reference: &Tensor) -> Result<Stat> {
         max_abs = max_abs.max(d);
         max_ref = max_ref.max((y as f64).abs());
     }
-    let rel_l2 = if den > 0.0 { num.sqrt() / den.sqrt() } else { num.sqrt() };
+    let rel_l2 = if den > 0.0 {
+        num.sqrt() / den.sqrt()
+    } else {
+        num.sqrt()
+    };
     Ok(Stat {
-        rel_l2: if a.iter().any(|v| !v.is_finite()) { f64::INFINITY } else { rel_l2 },
+        rel_l2: if a.iter().any(|v| !v.is_finite()) {
+            f64::INFINITY
+        } else {
+            rel_l2
+        },
         max_abs,
         max_ref,
     })
@@ -140,9 +152,16 @@ pub fn network_case(engine: &Engine, f: &TensorFile) -> Result<Value> {
             continue;
         }
         let st = compare(t, &f.f32(name)?)?;
-        let tol = if *name == "geometry" { GEOMETRY_TOL } else { TENSOR_TOL };
+        let tol = if *name == "geometry" {
+            GEOMETRY_TOL
+        } else {
+            TENSOR_TOL
+        };
         pass &= st.rel_l2 <= tol;
-        tensors.insert(name.to_string(), serde_json::to_value(&st).unwrap_or(Value::Null));
+        tensors.insert(
+            name.to_string(),
+            serde_json::to_value(&st).unwrap_or(Value::Null),
+        );
     }
     let mut out = json!({ "tensors": tensors });
     if f.has("instance") {
@@ -165,7 +184,10 @@ pub fn network_case(engine: &Engine, f: &TensorFile) -> Result<Value> {
     }
     out["forward_ms"] = json!(forward_ms);
     out["stages_ms"] = serde_json::to_value(&times).unwrap_or(Value::Null);
-    if let Some(up) = f.meta("forward_seconds").and_then(|s| s.parse::<f64>().ok()) {
+    if let Some(up) = f
+        .meta("forward_seconds")
+        .and_then(|s| s.parse::<f64>().ok())
+    {
         out["upstream_forward_ms"] = json!(up * 1e3);
     }
     out["pass"] = json!(pass);
@@ -178,7 +200,10 @@ pub fn post_params_for_case(f: &TensorFile) -> Result<PostParams> {
         .meta("spatial_extent")
         .and_then(|s| serde_json::from_str(s).ok())
         .ok_or_else(|| Error::input(f.path.clone(), "metadata spatial_extent missing"))?;
-    let x = ext.first().copied().ok_or_else(|| Error::input(f.path.clone(), "empty spatial_extent"))?;
+    let x = ext
+        .first()
+        .copied()
+        .ok_or_else(|| Error::input(f.path.clone(), "empty spatial_extent"))?;
     Ok(PostParams::for_extent(x))
 }
 
@@ -199,7 +224,11 @@ pub fn post_case(f: &TensorFile) -> Result<Value> {
         let ids: Vec<i64> = f.get("trajectory_ids")?.to_vec1()?;
         let rt = f.f32("trajectories")?; // (K, T, 2)
         let k = ids.len();
-        let rv: Vec<f32> = if k > 0 { rt.flatten_all()?.to_vec1()? } else { vec![] };
+        let rv: Vec<f32> = if k > 0 {
+            rt.flatten_all()?.to_vec1()?
+        } else {
+            vec![]
+        };
         let tr = postprocess::trajectories(&ours[..t * h * w], (t, h, w), None);
         let mut max_abs = 0f64;
         let mut ok = tr.len() == k;
@@ -216,7 +245,9 @@ pub fn post_case(f: &TensorFile) -> Result<Value> {
                         if rc.is_nan() || rr.is_nan() {
                             ok = false;
                         } else {
-                            max_abs = max_abs.max((c - rc as f64).abs()).max((r - rr as f64).abs());
+                            max_abs = max_abs
+                                .max((c - rc as f64).abs())
+                                .max((r - rr as f64).abs());
                         }
                     }
                 }
@@ -250,7 +281,9 @@ pub fn metrics_case(f: &TensorFile) -> Result<Value> {
         iou.update(&pc, &gc);
         for bi in 0..b {
             let frames = |v: &[i64]| -> Vec<Vec<i64>> {
-                (0..t).map(|ti| v[(bi * t + ti) * hw..(bi * t + ti + 1) * hw].to_vec()).collect()
+                (0..t)
+                    .map(|ti| v[(bi * t + ti) * hw..(bi * t + ti + 1) * hw].to_vec())
+                    .collect()
             };
             pan.update_sequence(&frames(&pv), &frames(&gv));
         }
@@ -258,13 +291,18 @@ pub fn metrics_case(f: &TensorFile) -> Result<Value> {
     let scores = pan.compute();
     let ious = iou.compute();
     let mut pass = true;
-    if let Some(exp) = f.meta("expected").and_then(|s| serde_json::from_str::<Value>(s).ok()) {
+    if let Some(exp) = f
+        .meta("expected")
+        .and_then(|s| serde_json::from_str::<Value>(s).ok())
+    {
         let check = |key: &str, ours: &[f64]| -> bool {
             exp.get(key)
                 .and_then(|v| v.as_array())
                 .map(|a| {
                     a.len() == ours.len()
-                        && a.iter().zip(ours).all(|(e, o)| (e.as_f64().unwrap_or(f64::NAN) - o).abs() <= 1e-6)
+                        && a.iter()
+                            .zip(ours)
+                            .all(|(e, o)| (e.as_f64().unwrap_or(f64::NAN) - o).abs() <= 1e-6)
                 })
                 .unwrap_or(false)
         };

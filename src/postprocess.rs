@@ -29,7 +29,11 @@ impl PostParams {
     /// Upstream defaults: kernel round(350 / X_BOUND[1]) with Python's rounding (half to even).
     pub fn for_extent(x_extent: f64) -> Self {
         let k = (350.0 / x_extent).round_ties_even();
-        let k = if k.is_finite() && k >= 1.0 { (k as usize).min(1001) } else { 1 };
+        let k = if k.is_finite() && k >= 1.0 {
+            (k as usize).min(1001)
+        } else {
+            1
+        };
         PostParams {
             threshold: 0.1,
             nms_kernel: k,
@@ -45,7 +49,7 @@ impl PostParams {
     /// The kernel actually used: odd.
     pub fn effective_kernel(&self) -> usize {
         let k = self.nms_kernel.max(1);
-        if k % 2 == 0 {
+        if k.is_multiple_of(2) {
             k + 1
         } else {
             k
@@ -63,13 +67,22 @@ pub fn predict_instance(
 ) -> Result<Vec<i64>> {
     let hw = h * w;
     if seg.len() != t * nc * hw || flow.len() != t * 2 * hw {
-        return Err(Error::input("segmentation", "sizes of segmentation and flow differ"));
+        return Err(Error::input(
+            "segmentation",
+            "sizes of segmentation and flow differ",
+        ));
     }
     if t < 2 {
-        return Err(Error::input("segmentation", "need at least 2 frames (t-1 and t=0)"));
+        return Err(Error::input(
+            "segmentation",
+            "need at least 2 frames (t-1 and t=0)",
+        ));
     }
     if p.vehicle_id >= nc {
-        return Err(Error::input("vehicle_id", format!("{} >= {nc} classes", p.vehicle_id)));
+        return Err(Error::input(
+            "vehicle_id",
+            format!("{} >= {nc} classes", p.vehicle_id),
+        ));
     }
     // argmax over classes (first max wins, as torch).
     let mut cls = vec![0u8; t * hw];
@@ -91,7 +104,9 @@ pub fn predict_instance(
     // 1. Centres from the t-1 vehicle probability.
     let prob: Vec<f32> = (0..hw)
         .map(|i| {
-            let m = (0..nc).map(|c| seg[c * hw + i]).fold(f32::NEG_INFINITY, f32::max);
+            let m = (0..nc)
+                .map(|c| seg[c * hw + i])
+                .fold(f32::NEG_INFINITY, f32::max);
             let s: f32 = (0..nc).map(|c| (seg[c * hw + i] - m).exp()).sum();
             (seg[p.vehicle_id * hw + i] - m).exp() / s
         })
@@ -137,8 +152,8 @@ pub fn predict_instance(
         let prev = &prev[(ti - 1) * hw..];
         let cur = &mut cur[..hw];
         let fl = &flow[ti * 2 * hw..(ti + 1) * 2 * hw];
-        for r in 0..h {
-            for c in 0..w {
+        for (r, &yr) in ys.iter().enumerate() {
+            for (c, &xc) in xs.iter().enumerate() {
                 let i = r * w + c;
                 let k = cls[ti * hw + i] as i64;
                 if k == 0 {
@@ -153,11 +168,17 @@ pub fn predict_instance(
                 if fy == 255.0 {
                     fy = 0.0;
                 }
-                let gx = xs[c] + 2.0 * fx / (w as f32 - 1.0);
-                let gy = ys[r] + 2.0 * fy / (h as f32 - 1.0);
+                let gx = xc + 2.0 * fx / (w as f32 - 1.0);
+                let gy = yr + 2.0 * fy / (h as f32 - 1.0);
                 let ix = ((gx + 1.0) * sx).round_ties_even();
                 let iy = ((gy + 1.0) * sy).round_ties_even();
-                if ix >= 0.0 && iy >= 0.0 && (ix as usize) < w && (iy as usize) < h && ix.is_finite() && iy.is_finite() {
+                if ix >= 0.0
+                    && iy >= 0.0
+                    && (ix as usize) < w
+                    && (iy as usize) < h
+                    && ix.is_finite()
+                    && iy.is_finite()
+                {
                     cur[i] = prev[iy as usize * w + ix as usize] * k;
                 }
             }
@@ -187,7 +208,10 @@ fn linspace_neg1_1(n: usize) -> Vec<f32> {
 pub fn find_centres(prob: &[f32], h: usize, w: usize, p: &PostParams) -> Vec<(usize, usize)> {
     let k = p.effective_kernel();
     let pad = (k - 1) / 2;
-    let v: Vec<f32> = prob.iter().map(|&x| if x > p.threshold { x } else { -1.0 }).collect();
+    let v: Vec<f32> = prob
+        .iter()
+        .map(|&x| if x > p.threshold { x } else { -1.0 })
+        .collect();
     // Separable max-pool: rows then columns.
     let mut rowmax = vec![f32::NEG_INFINITY; h * w];
     for r in 0..h {
@@ -276,7 +300,11 @@ pub struct Trajectory {
 }
 
 /// Trajectories of the ids present at t=0 (frame 1), as upstream `compute_matched_centers`.
-pub fn trajectories(inst: &[i64], (t, h, w): (usize, usize, usize), cfg_bounds: Option<([f64; 3], [f64; 3])>) -> Vec<Trajectory> {
+pub fn trajectories(
+    inst: &[i64],
+    (t, h, w): (usize, usize, usize),
+    cfg_bounds: Option<([f64; 3], [f64; 3])>,
+) -> Vec<Trajectory> {
     let hw = h * w;
     if t < 2 || inst.len() != t * hw {
         return Vec::new();
@@ -320,7 +348,10 @@ pub fn trajectories(inst: &[i64], (t, h, w): (usize, usize, usize), cfg_bounds: 
                     let (col, row) = (s[0] / s[2], s[1] / s[2]);
                     cells.push(Some([col, row]));
                     metres.push(cfg_bounds.map(|(xb, yb)| {
-                        [xb[0] + xb[2] / 2.0 + row * xb[2], yb[0] + yb[2] / 2.0 + col * yb[2]]
+                        [
+                            xb[0] + xb[2] / 2.0 + row * xb[2],
+                            yb[0] + yb[2] / 2.0 + col * yb[2],
+                        ]
                     }));
                     continue;
                 }

@@ -34,7 +34,10 @@ impl TensorFile {
                 safetensors::Dtype::U8 => DType::U8,
                 safetensors::Dtype::U32 => DType::U32,
                 other => {
-                    return Err(Error::format(name, format!("tensor {k}: unsupported dtype {other:?}")))
+                    return Err(Error::format(
+                        name,
+                        format!("tensor {k}: unsupported dtype {other:?}"),
+                    ))
                 }
             };
             let t = Tensor::from_raw_buffer(v.data(), dt, v.shape(), &Device::Cpu)
@@ -102,16 +105,25 @@ fn tensor_bytes(t: &Tensor) -> Result<(safetensors::Dtype, Vec<u8>)> {
     Ok(match t.dtype() {
         DType::F32 => {
             let v: Vec<f32> = t.flatten_all()?.to_vec1()?;
-            (safetensors::Dtype::F32, v.iter().flat_map(|x| x.to_le_bytes()).collect())
+            (
+                safetensors::Dtype::F32,
+                v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            )
         }
         DType::I64 => {
             let v: Vec<i64> = t.flatten_all()?.to_vec1()?;
-            (safetensors::Dtype::I64, v.iter().flat_map(|x| x.to_le_bytes()).collect())
+            (
+                safetensors::Dtype::I64,
+                v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            )
         }
         other => {
             let v: Vec<f32> = t.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
             let _ = other;
-            (safetensors::Dtype::F32, v.iter().flat_map(|x| x.to_le_bytes()).collect())
+            (
+                safetensors::Dtype::F32,
+                v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            )
         }
     })
 }
@@ -119,8 +131,14 @@ fn tensor_bytes(t: &Tensor) -> Result<(safetensors::Dtype, Vec<u8>)> {
 /// Writes bytes to `path` via a temporary file in the same directory and a rename, so no
 /// partial file is ever left under the final name.
 pub fn write_atomic(path: &Path, data: &[u8]) -> Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let fname = path.file_name().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let fname = path
+        .file_name()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or_default();
     let tmp = dir.join(format!(".{fname}.tmp{}", std::process::id()));
     std::fs::write(&tmp, data).map_err(|e| Error::io(&tmp, e))?;
     std::fs::rename(&tmp, path).map_err(|e| {

@@ -21,7 +21,9 @@ fn is_extra(name: &str) -> bool {
         "segmentation_weight",
         "flow_weight",
     ];
-    EXTRAS.contains(&name) || name.ends_with("num_batches_tracked") || name.starts_with("losses_fn.")
+    EXTRAS.contains(&name)
+        || name.ends_with("num_batches_tracked")
+        || name.starts_with("losses_fn.")
 }
 
 enum Mode {
@@ -119,15 +121,21 @@ impl WeightStore {
             let shape = view.shape().to_vec();
             let data = view.data();
             let t = match view.dtype() {
-                safetensors::Dtype::F32 => Tensor::from_raw_buffer(data, DType::F32, &shape, device),
-                safetensors::Dtype::F16 => Tensor::from_raw_buffer(data, DType::F16, &shape, device)
-                    .and_then(|t| t.to_dtype(DType::F32)),
+                safetensors::Dtype::F32 => {
+                    Tensor::from_raw_buffer(data, DType::F32, &shape, device)
+                }
+                safetensors::Dtype::F16 => {
+                    Tensor::from_raw_buffer(data, DType::F16, &shape, device)
+                        .and_then(|t| t.to_dtype(DType::F32))
+                }
                 safetensors::Dtype::BF16 => {
                     Tensor::from_raw_buffer(data, DType::BF16, &shape, device)
                         .and_then(|t| t.to_dtype(DType::F32))
                 }
-                safetensors::Dtype::F64 => Tensor::from_raw_buffer(data, DType::F64, &shape, device)
-                    .and_then(|t| t.to_dtype(DType::F32)),
+                safetensors::Dtype::F64 => {
+                    Tensor::from_raw_buffer(data, DType::F64, &shape, device)
+                        .and_then(|t| t.to_dtype(DType::F32))
+                }
                 other => {
                     store.bad_dtype.insert(name, format!("{other:?}"));
                     continue;
@@ -145,7 +153,11 @@ impl WeightStore {
             Error::format(path, format!("not a readable PyTorch checkpoint: {e}"))
         };
         let (config_json, has_state_dict) = read_ckpt_header(path)?;
-        let key = if has_state_dict { Some("state_dict") } else { None };
+        let key = if has_state_dict {
+            Some("state_dict")
+        } else {
+            None
+        };
         let pth = candle_core::pickle::PthTensors::new(path, key).map_err(fmt)?;
         let mut store = WeightStore::new(source, device, Mode::Strict);
         store.config_json = config_json;

@@ -113,14 +113,32 @@ impl MbConv {
         let oup = a.input_filters * a.expand;
         let expand = if a.expand != 1 {
             let w = vb.get(&[oup, a.input_filters, 1, 1], "_expand_conv.weight")?;
-            Some(Conv::with_bn(w, &vb.pp("_bn0"), BN_EPS, 1, [0; 4], 1, false, Act::Swish)?)
+            Some(Conv::with_bn(
+                w,
+                &vb.pp("_bn0"),
+                BN_EPS,
+                1,
+                [0; 4],
+                1,
+                false,
+                Act::Swish,
+            )?)
         } else {
             None
         };
         let k = a.kernel;
         let w = vb.get(&[oup, 1, k, k], "_depthwise_conv.weight")?;
         let pad = same_pad(a.image_size, k, a.stride);
-        let depthwise = Conv::with_bn(w, &vb.pp("_bn1"), BN_EPS, a.stride, pad, oup, false, Act::Swish)?;
+        let depthwise = Conv::with_bn(
+            w,
+            &vb.pp("_bn1"),
+            BN_EPS,
+            a.stride,
+            pad,
+            oup,
+            false,
+            Act::Swish,
+        )?;
         let sq = 1usize.max((a.input_filters as f64 * SE_RATIO) as usize);
         let reduce = Conv::plain(
             vb.get(&[sq, oup, 1, 1], "_se_reduce.weight")?,
@@ -176,7 +194,16 @@ impl EfficientNet {
         let (width, _, img) = coefficients(name);
         let stem_out = round_filters(32, width);
         let w = vb.get(&[stem_out, 3, 3, 3], "_conv_stem.weight")?;
-        let stem = Conv::with_bn(w, &vb.pp("_bn0"), BN_EPS, 2, same_pad(img, 3, 2), 1, false, Act::Swish)?;
+        let stem = Conv::with_bn(
+            w,
+            &vb.pp("_bn0"),
+            BN_EPS,
+            2,
+            same_pad(img, 3, 2),
+            1,
+            false,
+            Act::Swish,
+        )?;
         let args = block_args(name);
         let blocks = args[..=last]
             .iter()

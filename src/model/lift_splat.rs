@@ -74,7 +74,10 @@ impl Encoder {
         // chans[k]: channels of endpoint k (upstream `reduction_{k+1}`).
         let (deep, shallow) = if ds == 16 { (4, 3) } else { (3, 2) };
         if chans.len() <= deep {
-            return Err(Error::config("MODEL.ENCODER.DOWNSAMPLE", "encoder too shallow"));
+            return Err(Error::config(
+                "MODEL.ENCODER.DOWNSAMPLE",
+                "encoder too shallow",
+            ));
         }
         let cin = chans[deep] + chans[shallow];
         let cout = if ds == 16 { 512 } else { 128 };
@@ -255,7 +258,10 @@ pub fn splat_index(cfg: &Config, geometry: &[f32], samples: usize, cameras: usiz
 /// The depth-weighted features (M, D, h, w, C), channels last, as upstream's encoder output
 /// (for parity checks only; the engine splats without materialising this).
 pub fn outer_product(l: &Lifted) -> Result<Tensor> {
-    let x = l.depth.unsqueeze(1)?.broadcast_mul(&l.context.unsqueeze(2)?)?;
+    let x = l
+        .depth
+        .unsqueeze(1)?
+        .broadcast_mul(&l.context.unsqueeze(2)?)?;
     Ok(x.permute((0, 2, 3, 4, 1))?.contiguous()?)
 }
 
@@ -266,5 +272,7 @@ pub fn geometry_tensor(g: Vec<f32>, m: usize, cfg: &Config, dev: &Device) -> Res
 
 /// Rejects intrinsics that cannot be inverted (or hold NaN), with a reason.
 pub fn check_intrinsics(k: &[[f32; 3]; 3]) -> std::result::Result<(), String> {
-    invert3(k).map(|_| ()).ok_or_else(|| "singular or non-finite intrinsic matrix".to_string())
+    invert3(k)
+        .map(|_| ())
+        .ok_or_else(|| "singular or non-finite intrinsic matrix".to_string())
 }

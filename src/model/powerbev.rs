@@ -78,8 +78,12 @@ impl PowerBev {
         times.splat_ms += t1.elapsed().as_secs_f64() * 1e3;
         if let Some(k) = keep {
             let m = samples * cams;
-            k.geometry
-                .push(lift_splat::geometry_tensor(geo, m, &self.cfg, images.device())?);
+            k.geometry.push(lift_splat::geometry_tensor(
+                geo,
+                m,
+                &self.cfg,
+                images.device(),
+            )?);
             k.encoder_features.push(lift_splat::outer_product(&lifted)?);
         }
         Ok(bev)
@@ -88,7 +92,12 @@ impl PowerBev {
     /// The splat index of a rig (reusable while intrinsics and extrinsics are unchanged).
     pub fn splat_index(&self, calib: &Calib, samples: usize) -> Result<SplatIndex> {
         let geo = lift_splat::geometry(&self.cfg, &calib.intrinsics, &calib.extrinsics)?;
-        Ok(lift_splat::splat_index(&self.cfg, &geo, samples, self.cfg.n_cameras()))
+        Ok(lift_splat::splat_index(
+            &self.cfg,
+            &geo,
+            samples,
+            self.cfg.n_cameras(),
+        ))
     }
 
     /// Lift + splat with a precomputed index.
@@ -147,7 +156,10 @@ impl PowerBev {
     ) -> Result<(Tensor, Tensor)> {
         let d = image.dims();
         if d.len() != 6 {
-            return Err(Error::input("image", format!("expected 6 dims, found {d:?}")));
+            return Err(Error::input(
+                "image",
+                format!("expected 6 dims, found {d:?}"),
+            ));
         }
         let (b, s, n, c, h, w) = (d[0], d[1], d[2], d[3], d[4], d[5]);
         if calib.len() != s {

@@ -47,7 +47,16 @@ impl Residual {
         } else {
             let p = vb.pp("projection");
             let w = p.get(&[cout, cin, 1, 1], "conv_skip_proj.weight")?;
-            Some(Conv::with_bn(w, &p.pp("bn_skip_proj"), BN_EPS, 1, [0; 4], 1, false, Act::None)?)
+            Some(Conv::with_bn(
+                w,
+                &p.pp("bn_skip_proj"),
+                BN_EPS,
+                1,
+                [0; 4],
+                1,
+                false,
+                Act::None,
+            )?)
         };
         Ok(Residual {
             conv,
@@ -107,7 +116,9 @@ impl STconv {
         let t_in = cfg.time_receptive_field;
         let t_out = cfg.output_frames();
 
-        let enc_f: Vec<usize> = std::iter::once(in_channels).chain(nf.iter().copied()).collect();
+        let enc_f: Vec<usize> = std::iter::once(in_channels)
+            .chain(nf.iter().copied())
+            .collect();
         let mut encoder = Vec::new();
         for i in 1..enc_f.len() {
             let stage = vb.pp("BEV_encoder.conv").pp(i - 1);

@@ -55,7 +55,11 @@ impl Conv {
         let out_dim = if transpose { 1 } else { 0 };
         let c = w.dim(out_dim)?;
         let (scale, shift) = bn_scale_shift(bn, c, eps)?;
-        let shape = if transpose { (1, c, 1, 1) } else { (c, 1, 1, 1) };
+        let shape = if transpose {
+            (1, c, 1, 1)
+        } else {
+            (c, 1, 1, 1)
+        };
         let weight = w
             .to_dtype(DType::F64)?
             .broadcast_mul(&scale.reshape(shape)?)?

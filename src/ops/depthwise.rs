@@ -138,8 +138,12 @@ mod tests {
             (7, 6, 5, 1, [2, 2, 2, 2]),
         ] {
             let (n, c) = (2, 3);
-            let xs: Vec<f32> = (0..n * c * h * w).map(|i| ((i * 37 % 101) as f32) / 50.0 - 1.0).collect();
-            let ks: Vec<f32> = (0..c * k * k).map(|i| ((i * 13 % 17) as f32) / 8.0 - 1.0).collect();
+            let xs: Vec<f32> = (0..n * c * h * w)
+                .map(|i| ((i * 37 % 101) as f32) / 50.0 - 1.0)
+                .collect();
+            let ks: Vec<f32> = (0..c * k * k)
+                .map(|i| ((i * 13 % 17) as f32) / 8.0 - 1.0)
+                .collect();
             let x = Tensor::from_vec(xs.clone(), (n, c, h, w), &dev).unwrap();
             let kt = Tensor::from_vec(ks.clone(), (c, 1, k, k), &dev).unwrap();
             let y = depthwise_conv2d(&x, &kt, s, pad).unwrap();

@@ -88,9 +88,6 @@ impl CustomOp2 for Splat {
                     }
                 }
             });
-        Ok((
-            CpuStorage::F32(out),
-            Shape::from((ix.samples, c, gx, gy)),
-        ))
+        Ok((CpuStorage::F32(out), Shape::from((ix.samples, c, gx, gy))))
     }
 }

@@ -1,0 +1,152 @@
+//! The engine against the upstream golden network cases, stage by stage.
+
+mod common;
+use candle_core::Device;
+use common::case;
+use powerbev::parity::{self, GEOMETRY_TOL, TENSOR_TOL};
+use powerbev::tensors::TensorFile;
+use powerbev::{Config, Engine};
+
+fn check_case(case_file: &str, weights: &str, expect: &[&str]) {
+    let f = TensorFile::read(&case(case_file)).unwrap();
+    let cfg = Config::from_json_str(f.meta("config").unwrap()).unwrap();
+    let engine = Engine::from_file(&case(weights), Some(cfg), &Device::Cpu).unwrap();
+    let report = parity::network_case(&engine, &f).unwrap();
+    eprintln!("{case_file}: {report}");
+    for name in expect {
+        let st = &report["tensors"][name];
+        let rel = st["rel_l2"]
+            .as_f64()
+            .unwrap_or_else(|| panic!("{name} not compared"));
+        let tol = if *name == "geometry" {
+            GEOMETRY_TOL
+        } else {
+            TENSOR_TOL
+        };
+        assert!(rel <= tol, "{case_file} {name}: rel_l2 {rel} > {tol}");
+    }
+    assert_eq!(
+        report["instance"]["mismatched_cells"], 0,
+        "{case_file}: instance differs"
+    );
+    assert_eq!(report["pass"], true);
+}
+
+const ALL: [&str; 6] = [
+    "geometry",
+    "encoder_features",
+    "bev_features",
+    "bev_warped",
+    "segmentation",
+    "instance_flow",
+];
+
+#[test]
+fn small_b0_every_stage() {
+    check_case(
+        "small_b0.case.safetensors",
+        "small_b0.weights.safetensors",
+        &ALL,
+    );
+}
+
+#[test]
+fn small_b4_batch2_every_stage() {
+    check_case(
+        "small_b4.case.safetensors",
+        "small_b4.weights.safetensors",
+        &ALL,
+    );
+}
+
+#[test]
+fn nuscenes_full_image_size() {
+    check_case(
+        "nusc/nuscenes.case.safetensors",
+        "nusc/nuscenes.weights.safetensors",
+        &["segmentation", "instance_flow"],
+    );
+}
+
+#[test]
+fn ckpt_matches_safetensors_and_carries_config() {
+    let f = TensorFile::read(&case("small_b0.case.safetensors")).unwrap();
+    let inputs = parity::case_inputs(&f).unwrap();
+    // The checkpoint's own hyper_parameters supply the config.
+    let a = Engine::from_file(&case("small_b0.ckpt"), None, &Device::Cpu).unwrap();
+    let b = Engine::from_file(&case("small_b0.weights.safetensors"), None, &Device::Cpu).unwrap();
+    assert_eq!(a.config(), b.config());
+    let want = Config::from_json_str(f.meta("config").unwrap()).unwrap();
+    assert_eq!(a.config(), &want);
+    let (sa, fa, _) = a.forward(&inputs, None).unwrap();
+    let (sb, fb, _) = b.forward(&inputs, None).unwrap();
+    let va: Vec<f32> = sa.flatten_all().unwrap().to_vec1().unwrap();
+    let vb: Vec<f32> = sb.flatten_all().unwrap().to_vec1().unwrap();
+    assert_eq!(va, vb, "segmentation differs between ckpt and safetensors");
+    let va: Vec<f32> = fa.flatten_all().unwrap().to_vec1().unwrap();
+    let vb: Vec<f32> = fb.flatten_all().unwrap().to_vec1().unwrap();
+    assert_eq!(va, vb, "flow differs between ckpt and safetensors");
+}
+
+#[test]
+fn streaming_equals_batch() {
+    let f = TensorFile::read(&case("small_b0.case.safetensors")).unwrap();
+    let inputs = parity::case_inputs(&f).unwrap();
+    let engine =
+        Engine::from_file(&case("small_b0.weights.safetensors"), None, &Device::Cpu).unwrap();
+    let batch = engine.predict(&inputs).unwrap();
+    let frames = powerbev::engine::split_frames(&inputs).unwrap();
+    let mut st = powerbev::engine::StreamState::new();
+    let mut last = None;
+    for (i, fr) in frames.iter().enumerate() {
+        let out = engine.push_frame(&mut st, fr).unwrap();
+        assert_eq!(
+            out.is_some(),
+            i + 1 >= 3,
+            "prediction only once 3 frames are in"
+        );
+        last = out;
+    }
+    let s = last.unwrap();
+    let v = |t: &candle_core::Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+    assert_eq!(v(&s.segmentation), v(&batch.segmentation));
+    assert_eq!(v(&s.instance_flow), v(&batch.instance_flow));
+    let i = |t: &candle_core::Tensor| -> Vec<i64> { t.flatten_all().unwrap().to_vec1().unwrap() };
+    assert_eq!(i(&s.instance), i(&batch.instance));
+    // A fourth frame slides the window: the oldest frame drops out.
+    let out = engine.push_frame(&mut st, &frames[0]).unwrap();
+    assert!(out.is_some());
+    assert_eq!(st.len(), 3);
+}
+
+#[test]
+fn deterministic_and_thread_safe() {
+    let f = TensorFile::read(&case("small_b0.case.safetensors")).unwrap();
+    let inputs = parity::case_inputs(&f).unwrap();
+    let engine =
+        Engine::from_file(&case("small_b0.weights.safetensors"), None, &Device::Cpu).unwrap();
+    let v = |p: &powerbev::Prediction| -> (Vec<f32>, Vec<f32>, Vec<i64>) {
+        (
+            p.segmentation.flatten_all().unwrap().to_vec1().unwrap(),
+            p.instance_flow.flatten_all().unwrap().to_vec1().unwrap(),
+            p.instance.flatten_all().unwrap().to_vec1().unwrap(),
+        )
+    };
+    let first = v(&engine.predict(&inputs).unwrap());
+    let second = v(&engine.predict(&inputs).unwrap());
+    assert!(first == second, "two runs differ");
+    let results: Vec<_> = std::thread::scope(|s| {
+        let hs: Vec<_> = (0..4)
+            .map(|_| s.spawn(|| v(&engine.predict(&inputs).unwrap())))
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    for r in results {
+        assert!(
+            r == first,
+            "a concurrent prediction differs from the sequential one"
+        );
+    }
+    fn assert_send_sync<T: Send + Sync>() {}
+    assert_send_sync::<Engine>();
+}
