@@ -10,6 +10,11 @@ use powerbev::{Config, Engine, Error};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+// Large tensors are allocated and freed every layer; mimalloc keeps the pages mapped instead of
+// returning them to the kernel (page faults and TLB shootdowns were ~20% of the profile).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Parser)]
 #[command(
     name = "powerbev",

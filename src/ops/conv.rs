@@ -92,6 +92,25 @@ impl Conv {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if self.groups > 1 {
+            return self.forward_reference(x);
+        }
+        let bias = match &self.bias {
+            Some(b) => Some(std::sync::Arc::new(b.to_vec1::<f32>()?)),
+            None => None,
+        };
+        let op = super::gemm_conv::ConvOp {
+            stride: self.stride,
+            pad: self.pad,
+            bias,
+            act: self.act,
+            transpose: if self.transpose { Some(1) } else { None },
+        };
+        Ok(super::gemm_conv::conv(x, &self.weight, &op)?)
+    }
+
+    /// Candle's stock ops (and the depthwise kernel): the plain path, kept as the oracle.
+    pub fn forward_reference(&self, x: &Tensor) -> Result<Tensor> {
         let [t, b, l, r] = self.pad;
         let y = if self.transpose {
             // Residual upsampling: kernel 3, stride 2, padding 1, output_padding 1.

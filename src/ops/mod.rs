@@ -3,6 +3,7 @@
 
 pub mod conv;
 pub mod depthwise;
+pub mod gemm_conv;
 pub mod grid_sample;
 pub mod splat;
 

@@ -1,0 +1,54 @@
+//! Micro-benchmark of the conv kernels against candle's stock ops (medians of 5 runs).
+use candle_core::{Device, Tensor};
+use powerbev::ops::conv::Act;
+use powerbev::ops::gemm_conv::{conv, ConvOp};
+use std::time::Instant;
+
+fn med(mut f: impl FnMut()) -> f64 {
+    f();
+    let mut v: Vec<f64> = (0..5)
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[2]
+}
+
+fn main() {
+    let d = Device::Cpu;
+    for &(n, cin, cout, h, w, k, s) in &[
+        (
+            6usize, 144usize, 24usize, 112usize, 240usize, 1usize, 1usize,
+        ),
+        (6, 24, 144, 112, 240, 1, 1),
+        (6, 192, 32, 56, 120, 1, 1),
+        (1, 210, 48, 200, 200, 3, 1),
+        (1, 96, 96, 200, 200, 3, 1),
+        (1, 48, 48, 100, 100, 3, 1),
+    ] {
+        let x = Tensor::randn(0f32, 1.0, (n, cin, h, w), &d).unwrap();
+        let wt = Tensor::randn(0f32, 0.1, (cout, cin, k, k), &d).unwrap();
+        let p = k / 2;
+        let op = ConvOp {
+            stride: s,
+            pad: [p; 4],
+            bias: None,
+            act: Act::None,
+            transpose: None,
+        };
+        let ours = med(|| {
+            conv(&x, &wt, &op).unwrap();
+        });
+        let stock = med(|| {
+            x.conv2d(&wt, p, s, 1, 1).unwrap();
+        });
+        let gflop = 2.0 * (n * cin * cout * h * w * k * k) as f64 / 1e9;
+        println!(
+            "conv n{n} {cin}->{cout} {h}x{w} k{k}: ours {ours:.1} ms ({:.0} GFLOP/s), candle {stock:.1} ms",
+            gflop / ours * 1e3
+        );
+    }
+}

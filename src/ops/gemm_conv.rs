@@ -1,0 +1,404 @@
+//! Convolutions as matrix products on the NCHW layout, with bias and activation fused into the
+//! epilogue. 1x1 convolutions multiply straight from the input (no copy); k x k convolutions
+//! unfold (im2col) a band of output rows at a time, so the scratch stays small; transposed
+//! convolutions multiply first and scatter (col2im) after.
+//!
+//! Candle's stock conv (kept as the test oracle) copies and transposes around its matmul.
+
+use super::conv::{Act, Pad};
+use super::f32_slice;
+use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor};
+use rayon::prelude::*;
+use std::sync::Arc;
+
+/// Scratch budget for one im2col band, in floats.
+const BAND_FLOATS: usize = 1 << 21;
+
+#[derive(Clone)]
+pub struct ConvOp {
+    pub stride: usize,
+    pub pad: Pad,
+    pub bias: Option<Arc<Vec<f32>>>,
+    pub act: Act,
+    /// Transposed (stride 2, output_padding as given) with weights (in, out, kh, kw).
+    pub transpose: Option<usize>,
+}
+
+pub fn conv(x: &Tensor, w: &Tensor, op: &ConvOp) -> candle_core::Result<Tensor> {
+    let x = x.contiguous()?;
+    let w = w.contiguous()?;
+    x.apply_op2_no_bwd(&w, op)
+}
+
+/// dst (m x n, row stride dst_rs) = lhs (m x k, row-major) * rhs (k x n, row stride rhs_rs).
+#[allow(clippy::too_many_arguments)]
+fn matmul(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    dst_rs: usize,
+    lhs: &[f32],
+    lhs_rs: usize,
+    lhs_cs: usize,
+    rhs: &[f32],
+    rhs_rs: usize,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    // Bounds the raw-pointer call below relies on.
+    assert!(dst.len() >= (m - 1) * dst_rs + n);
+    assert!(rhs.len() >= (k.max(1) - 1) * rhs_rs + n || k == 0);
+    assert!(lhs.len() > (m - 1) * lhs_rs + (k.max(1) - 1) * lhs_cs || k == 0);
+    let threads = rayon::current_num_threads();
+    let par = if m * n * k > 1 << 15 && threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: the asserts above keep every index the product touches inside the slices.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_rs as isize,
+            false,
+            lhs.as_ptr(),
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            1,
+            rhs_rs as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        );
+    }
+}
+
+#[inline]
+fn activate(v: f32, act: Act) -> f32 {
+    match act {
+        Act::None => v,
+        Act::Relu => v.max(0.0),
+        Act::LeakyRelu(s) => {
+            if v >= 0.0 {
+                v
+            } else {
+                v * s
+            }
+        }
+        Act::Swish => v / (1.0 + (-v).exp()),
+    }
+}
+
+fn epilogue(out: &mut [f32], plane: usize, cout: usize, bias: Option<&[f32]>, act: Act) {
+    if bias.is_none() && act == Act::None {
+        return;
+    }
+    out.par_chunks_mut(plane).enumerate().for_each(|(i, p)| {
+        let b = bias.map_or(0.0, |b| b[i % cout]);
+        for v in p.iter_mut() {
+            *v = activate(*v + b, act);
+        }
+    });
+}
+
+impl CustomOp2 for ConvOp {
+    fn name(&self) -> &'static str {
+        "gemm-conv2d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = f32_slice(self.name(), s1, l1)?;
+        let w = f32_slice(self.name(), s2, l2)?;
+        let (n, cin, h, wd) = l1.shape().dims4()?;
+        if let Some(out_pad) = self.transpose {
+            return self.transposed(x, w, (n, cin, h, wd), l2.shape().dims4()?, out_pad);
+        }
+        let (cout, wcin, kh, kw) = l2.shape().dims4()?;
+        if wcin != cin {
+            candle_core::bail!("gemm-conv2d: input has {cin} channels, kernel expects {wcin}");
+        }
+        let [pt, pb, pl, pr] = self.pad;
+        let s = self.stride;
+        if h + pt + pb < kh || wd + pl + pr < kw {
+            candle_core::bail!("gemm-conv2d: input {h}x{wd} smaller than the kernel");
+        }
+        let oh = (h + pt + pb - kh) / s + 1;
+        let ow = (wd + pl + pr - kw) / s + 1;
+        let p = oh * ow;
+        let k = cin * kh * kw;
+        let mut out = vec![0f32; n * cout * p];
+        let direct = kh == 1 && kw == 1 && s == 1 && self.pad == [0; 4];
+        if direct && h * wd == 1 {
+            // (N, Cin) x (Cin, Cout): all images in one product.
+            let mut tmp = vec![0f32; n * cout];
+            matmul(
+                n,
+                cout,
+                cin,
+                &mut tmp,
+                cout,
+                x,
+                cin,
+                1,
+                &transpose(w, cout, cin),
+                cout,
+            );
+            out.copy_from_slice(&tmp);
+        } else {
+            let band_rows = (BAND_FLOATS / (k * ow).max(1)).clamp(1, oh);
+            let mut col = if direct {
+                Vec::new()
+            } else {
+                vec![0f32; k * band_rows * ow]
+            };
+            for img in 0..n {
+                let xi = &x[img * cin * h * wd..(img + 1) * cin * h * wd];
+                let oi = &mut out[img * cout * p..(img + 1) * cout * p];
+                if direct {
+                    matmul(cout, p, cin, oi, p, w, cin, 1, xi, h * wd);
+                    continue;
+                }
+                let mut r0 = 0;
+                while r0 < oh {
+                    let rows = band_rows.min(oh - r0);
+                    let bw = rows * ow;
+                    let colb = &mut col[..k * bw];
+                    colb.par_chunks_mut(bw).enumerate().for_each(|(ri, dst)| {
+                        let ci = ri / (kh * kw);
+                        let ky = (ri / kw) % kh;
+                        let kx = ri % kw;
+                        let src = &xi[ci * h * wd..(ci + 1) * h * wd];
+                        for (j, orow) in dst.chunks_mut(ow).enumerate() {
+                            let iy = ((r0 + j) * s + ky) as isize - pt as isize;
+                            if iy < 0 || iy as usize >= h {
+                                orow.fill(0.0);
+                                continue;
+                            }
+                            let srow = &src[iy as usize * wd..(iy as usize + 1) * wd];
+                            // Valid ox: 0 <= ox*s + kx - pl < wd.
+                            let lo = if kx >= pl { 0 } else { (pl - kx).div_ceil(s) }.min(ow);
+                            let hi = (wd + pl).saturating_sub(kx).div_ceil(s).clamp(lo, ow);
+                            orow[..lo].fill(0.0);
+                            orow[hi..].fill(0.0);
+                            if s == 1 {
+                                let off = lo + kx - pl;
+                                orow[lo..hi].copy_from_slice(&srow[off..off + (hi - lo)]);
+                            } else {
+                                for (ox, o) in orow[lo..hi].iter_mut().enumerate() {
+                                    *o = srow[(ox + lo) * s + kx - pl];
+                                }
+                            }
+                        }
+                    });
+                    matmul(cout, bw, k, &mut oi[r0 * ow..], p, w, k, 1, colb, bw);
+                    r0 += rows;
+                }
+            }
+        }
+        epilogue(
+            &mut out,
+            p,
+            cout,
+            self.bias.as_deref().map(|v| v.as_slice()),
+            self.act,
+        );
+        Ok((CpuStorage::F32(out), Shape::from((n, cout, oh, ow))))
+    }
+}
+
+fn transpose(w: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    let mut t = vec![0f32; rows * cols];
+    for r in 0..rows {
+        for c in 0..cols {
+            t[c * rows + r] = w[r * cols + c];
+        }
+    }
+    t
+}
+
+impl ConvOp {
+    /// Transposed conv: cols (Cout*kh*kw x HW) = W^T x, then scatter-add into the output.
+    fn transposed(
+        &self,
+        x: &[f32],
+        w: &[f32],
+        (n, cin, h, wd): (usize, usize, usize, usize),
+        (wcin, cout, kh, kw): (usize, usize, usize, usize),
+        out_pad: usize,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        if wcin != cin {
+            candle_core::bail!(
+                "gemm-conv2d (transposed): input has {cin} channels, kernel expects {wcin}"
+            );
+        }
+        let s = self.stride;
+        let pt = self.pad[0];
+        let pl = self.pad[2];
+        let oh = ((h - 1) * s + kh + out_pad).saturating_sub(2 * pt);
+        let ow = ((wd - 1) * s + kw + out_pad).saturating_sub(2 * pl);
+        let hw = h * wd;
+        let m = cout * kh * kw;
+        let mut cols = vec![0f32; m * hw];
+        let mut out = vec![0f32; n * cout * oh * ow];
+        for img in 0..n {
+            let xi = &x[img * cin * hw..(img + 1) * cin * hw];
+            // lhs (m x cin): element (r, c) = w[c * m + r].
+            matmul(m, hw, cin, &mut cols, hw, w, 1, m, xi, hw);
+            let oi = &mut out[img * cout * oh * ow..(img + 1) * cout * oh * ow];
+            oi.par_chunks_mut(oh * ow)
+                .enumerate()
+                .for_each(|(co, plane)| {
+                    for ky in 0..kh {
+                        for kx in 0..kw {
+                            let src = &cols[((co * kh + ky) * kw + kx) * hw..][..hw];
+                            for iy in 0..h {
+                                let oy = (iy * s + ky) as isize - pt as isize;
+                                if oy < 0 || oy as usize >= oh {
+                                    continue;
+                                }
+                                let prow = &mut plane[oy as usize * ow..(oy as usize + 1) * ow];
+                                let srow = &src[iy * wd..(iy + 1) * wd];
+                                for (ix, &v) in srow.iter().enumerate() {
+                                    let ox = (ix * s + kx) as isize - pl as isize;
+                                    if ox >= 0 && (ox as usize) < ow {
+                                        prow[ox as usize] += v;
+                                    }
+                                }
+                            }
+                        }
+                    }
+                });
+        }
+        epilogue(
+            &mut out,
+            oh * ow,
+            cout,
+            self.bias.as_deref().map(|v| v.as_slice()),
+            self.act,
+        );
+        Ok((CpuStorage::F32(out), Shape::from((n, cout, oh, ow))))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    fn rnd(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed | 1;
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                ((s >> 11) as f64 / (1u64 << 53) as f64) as f32 * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar()
+            .unwrap()
+    }
+
+    /// Against candle's stock conv2d / conv_transpose2d (the oracle).
+    #[test]
+    fn matches_candle_conv() {
+        let d = Device::Cpu;
+        for &(n, cin, cout, h, w, k, s, p) in &[
+            (
+                2usize, 5usize, 7usize, 9usize, 11usize, 3usize, 1usize, 1usize,
+            ),
+            (1, 4, 6, 10, 7, 3, 2, 1),
+            (3, 8, 5, 6, 6, 1, 1, 0),
+            (4, 8, 5, 1, 1, 1, 1, 0),
+            (1, 3, 4, 13, 12, 5, 2, 2),
+        ] {
+            let x = Tensor::from_vec(rnd(n * cin * h * w, 1), (n, cin, h, w), &d).unwrap();
+            let wt = Tensor::from_vec(rnd(cout * cin * k * k, 2), (cout, cin, k, k), &d).unwrap();
+            let want = x.conv2d(&wt, p, s, 1, 1).unwrap();
+            let op = ConvOp {
+                stride: s,
+                pad: [p; 4],
+                bias: None,
+                act: Act::None,
+                transpose: None,
+            };
+            let got = conv(&x, &wt, &op).unwrap();
+            assert_eq!(got.dims(), want.dims());
+            assert!(
+                max_diff(&got, &want) < 1e-4,
+                "{:?}",
+                (n, cin, cout, h, w, k, s, p)
+            );
+        }
+        // Transposed: stride 2, padding 1, output_padding 1.
+        let x = Tensor::from_vec(rnd(2 * 6 * 5 * 4, 3), (2, 6, 5, 4), &d).unwrap();
+        let wt = Tensor::from_vec(rnd(6 * 3 * 9, 4), (6, 3, 3, 3), &d).unwrap();
+        let want = x.conv_transpose2d(&wt, 1, 1, 2, 1).unwrap();
+        let op = ConvOp {
+            stride: 2,
+            pad: [1; 4],
+            bias: None,
+            act: Act::None,
+            transpose: Some(1),
+        };
+        let got = conv(&x, &wt, &op).unwrap();
+        assert_eq!(got.dims(), want.dims());
+        assert!(max_diff(&got, &want) < 1e-4);
+    }
+
+    #[test]
+    fn asymmetric_padding_and_fused_epilogue() {
+        let d = Device::Cpu;
+        let x = Tensor::from_vec(rnd(2 * 3 * 8 * 8, 5), (2, 3, 8, 8), &d).unwrap();
+        let wt = Tensor::from_vec(rnd(4 * 3 * 9, 6), (4, 3, 3, 3), &d).unwrap();
+        let bias = vec![0.1f32, -0.2, 0.3, 0.0];
+        let xp = x
+            .pad_with_zeros(2, 0, 1)
+            .unwrap()
+            .pad_with_zeros(3, 0, 1)
+            .unwrap();
+        let want = xp
+            .conv2d(&wt, 0, 2, 1, 1)
+            .unwrap()
+            .broadcast_add(&Tensor::from_vec(bias.clone(), (1, 4, 1, 1), &d).unwrap())
+            .unwrap()
+            .silu()
+            .unwrap();
+        let op = ConvOp {
+            stride: 2,
+            pad: [0, 1, 0, 1],
+            bias: Some(Arc::new(bias)),
+            act: Act::Swish,
+            transpose: None,
+        };
+        let got = conv(&x, &wt, &op).unwrap();
+        assert!(max_diff(&got, &want) < 1e-5);
+    }
+}
