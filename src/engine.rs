@@ -91,6 +91,11 @@ impl Engine {
         &self.cfg
     }
 
+    /// The network itself, for stage-level use (benchmarks, custom pipelines).
+    pub fn model(&self) -> &PowerBev {
+        &self.model
+    }
+
     pub fn device(&self) -> &Device {
         &self.device
     }

@@ -10,11 +10,6 @@ use powerbev::{Config, Engine, Error};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-// Large tensors are allocated and freed every layer; mimalloc keeps the pages mapped instead of
-// returning them to the kernel (page faults and TLB shootdowns were ~20% of the profile).
-#[global_allocator]
-static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
-
 #[derive(Parser)]
 #[command(
     name = "powerbev",
@@ -81,6 +76,7 @@ fn main() -> ExitCode {
             return ExitCode::from(code);
         }
     };
+    keep_freed_memory();
     if let Some(n) = cli.threads {
         let _ = rayon::ThreadPoolBuilder::new()
             .num_threads(n.max(1))
@@ -96,6 +92,18 @@ fn main() -> ExitCode {
             eprintln!("error: {e:#}");
             ExitCode::from(code)
         }
+    }
+}
+
+/// Layer outputs (tens of MB) are allocated and freed every few milliseconds. By default glibc
+/// serves them with mmap and unmaps them on free, so every layer faults its pages in again (page
+/// faults and TLB shootdowns were ~20% of the profile). Keep them in the heap instead.
+fn keep_freed_memory() {
+    // SAFETY: mallopt only adjusts allocator tunables.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_ARENA_MAX, 2);
     }
 }
 

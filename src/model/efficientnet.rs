@@ -175,11 +175,11 @@ impl MbConv {
             let s = expand.forward(&reduce.forward(&global_avg_pool(&x)?)?)?;
             x = x.broadcast_mul(&candle_nn::ops::sigmoid(&s)?)?;
         }
-        x = self.project.forward(&x)?;
         if self.skip {
-            x = (x + inputs)?;
+            self.project.forward_residual(&x, inputs)
+        } else {
+            self.project.forward(&x)
         }
-        Ok(x)
     }
 }
 

@@ -89,6 +89,12 @@ impl PowerBev {
         Ok(bev)
     }
 
+    /// The camera encoder alone (profiling): images (M, 3, H, W) -> (depth, context).
+    pub fn encoder_only(&self, images: &Tensor) -> Result<(Tensor, Tensor)> {
+        let l = self.encoder.forward(images)?;
+        Ok((l.depth, l.context))
+    }
+
     /// The splat index of a rig (reusable while intrinsics and extrinsics are unchanged).
     pub fn splat_index(&self, calib: &Calib, samples: usize) -> Result<SplatIndex> {
         let geo = lift_splat::geometry(&self.cfg, &calib.intrinsics, &calib.extrinsics)?;

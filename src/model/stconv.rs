@@ -66,9 +66,8 @@ impl Residual {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let res = self.conv.forward(x)?;
         let Some(proj) = &self.projection else {
-            return Ok((res + x)?);
+            return self.conv.forward_residual(x, x);
         };
         let skip = match self.kind {
             Kind::Down => {
@@ -79,7 +78,7 @@ impl Residual {
             Kind::Up => x.upsample_bilinear2d_with_scale(2.0, 2.0, false)?,
             Kind::Same => x.clone(),
         };
-        Ok((res + proj.forward(&skip)?)?)
+        self.conv.forward_residual(x, &proj.forward(&skip)?)
     }
 }
 

@@ -91,22 +91,38 @@ impl Conv {
         Ok(self.weight.dim(if self.transpose { 1 } else { 0 })?)
     }
 
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if self.groups > 1 {
-            return self.forward_reference(x);
-        }
+    fn op(&self) -> Result<super::gemm_conv::ConvOp> {
         let bias = match &self.bias {
             Some(b) => Some(std::sync::Arc::new(b.to_vec1::<f32>()?)),
             None => None,
         };
-        let op = super::gemm_conv::ConvOp {
+        Ok(super::gemm_conv::ConvOp {
             stride: self.stride,
             pad: self.pad,
             bias,
             act: self.act,
             transpose: if self.transpose { Some(1) } else { None },
-        };
-        Ok(super::gemm_conv::conv(x, &self.weight, &op)?)
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if self.groups > 1 {
+            return self.forward_reference(x);
+        }
+        Ok(super::gemm_conv::conv(x, &self.weight, &self.op()?)?)
+    }
+
+    /// act(conv(x) + b) + residual, fused (the residual has the output's shape).
+    pub fn forward_residual(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
+        if self.groups > 1 {
+            return Ok((self.forward_reference(x)? + residual)?);
+        }
+        Ok(super::gemm_conv::conv_residual(
+            x,
+            &self.weight,
+            residual,
+            &self.op()?,
+        )?)
     }
 
     /// Candle's stock ops (and the depthwise kernel): the plain path, kept as the oracle.

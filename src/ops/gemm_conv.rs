@@ -7,7 +7,7 @@
 
 use super::conv::{Act, Pad};
 use super::f32_slice;
-use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor};
 use rayon::prelude::*;
 use std::sync::Arc;
 
@@ -44,6 +44,23 @@ fn matmul(
     rhs: &[f32],
     rhs_rs: usize,
 ) {
+    matmul_with(m, n, k, dst, dst_rs, lhs, lhs_rs, lhs_cs, rhs, rhs_rs, true)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn matmul_with(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    dst_rs: usize,
+    lhs: &[f32],
+    lhs_rs: usize,
+    lhs_cs: usize,
+    rhs: &[f32],
+    rhs_rs: usize,
+    parallel: bool,
+) {
     if m == 0 || n == 0 {
         return;
     }
@@ -52,7 +69,7 @@ fn matmul(
     assert!(rhs.len() >= (k.max(1) - 1) * rhs_rs + n || k == 0);
     assert!(lhs.len() > (m - 1) * lhs_rs + (k.max(1) - 1) * lhs_cs || k == 0);
     let threads = rayon::current_num_threads();
-    let par = if m * n * k > 1 << 15 && threads > 1 {
+    let par = if parallel && m * n * k > 1 << 15 && threads > 1 {
         gemm::Parallelism::Rayon(threads)
     } else {
         gemm::Parallelism::None
@@ -83,6 +100,25 @@ fn matmul(
     }
 }
 
+/// `matmul` on the calling thread only (the caller parallelises).
+#[allow(clippy::too_many_arguments)]
+fn matmul1(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    dst_rs: usize,
+    lhs: &[f32],
+    lhs_rs: usize,
+    lhs_cs: usize,
+    rhs: &[f32],
+    rhs_rs: usize,
+) {
+    matmul_with(
+        m, n, k, dst, dst_rs, lhs, lhs_rs, lhs_cs, rhs, rhs_rs, false,
+    )
+}
+
 #[inline]
 fn activate(v: f32, act: Act) -> f32 {
     match act {
@@ -99,16 +135,52 @@ fn activate(v: f32, act: Act) -> f32 {
     }
 }
 
-fn epilogue(out: &mut [f32], plane: usize, cout: usize, bias: Option<&[f32]>, act: Act) {
-    if bias.is_none() && act == Act::None {
+/// out = act(out + bias) (+ residual), one pass.
+fn epilogue(
+    out: &mut [f32],
+    plane: usize,
+    cout: usize,
+    bias: Option<&[f32]>,
+    act: Act,
+    residual: Option<&[f32]>,
+) {
+    if bias.is_none() && act == Act::None && residual.is_none() {
         return;
     }
     out.par_chunks_mut(plane).enumerate().for_each(|(i, p)| {
         let b = bias.map_or(0.0, |b| b[i % cout]);
-        for v in p.iter_mut() {
-            *v = activate(*v + b, act);
+        match residual {
+            Some(r) => {
+                let r = &r[i * plane..(i + 1) * plane];
+                for (v, &rv) in p.iter_mut().zip(r) {
+                    *v = activate(*v + b, act) + rv;
+                }
+            }
+            None => {
+                for v in p.iter_mut() {
+                    *v = activate(*v + b, act);
+                }
+            }
         }
     });
+}
+
+/// A buffer every element of which the caller writes before reading.
+fn alloc_out(n: usize) -> Vec<f32> {
+    let mut v = Vec::with_capacity(n);
+    // SAFETY: f32 has no invalid bit patterns and every caller overwrites all `n` elements
+    // (gemm with read_dst = false, or full copies) before any read; this skips a memset of
+    // tens of MB per layer.
+    #[allow(clippy::uninit_vec)]
+    unsafe {
+        v.set_len(n)
+    };
+    v
+}
+
+thread_local! {
+    /// Per-thread im2col scratch, grown on demand and reused across layers.
+    static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 impl CustomOp2 for ConvOp {
@@ -125,11 +197,67 @@ impl CustomOp2 for ConvOp {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let x = f32_slice(self.name(), s1, l1)?;
         let w = f32_slice(self.name(), s2, l2)?;
-        let (n, cin, h, wd) = l1.shape().dims4()?;
+        self.run(x, l1.shape().dims4()?, w, l2.shape().dims4()?, None)
+    }
+}
+
+/// A conv whose output gets a residual added after the activation: act(conv(x) + b) + r.
+struct ConvResidual<'a>(&'a ConvOp);
+
+impl CustomOp3 for ConvResidual<'_> {
+    fn name(&self) -> &'static str {
+        "gemm-conv2d-residual"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = f32_slice(self.name(), s1, l1)?;
+        let w = f32_slice(self.name(), s2, l2)?;
+        let r = f32_slice(self.name(), s3, l3)?;
+        let (st, shape) = self.0.run(
+            x,
+            l1.shape().dims4()?,
+            w,
+            l2.shape().dims4()?,
+            Some((r, l3.shape())),
+        )?;
+        Ok((st, shape))
+    }
+}
+
+/// act(conv(x) + bias) + residual, the residual of the output's shape.
+pub fn conv_residual(
+    x: &Tensor,
+    w: &Tensor,
+    residual: &Tensor,
+    op: &ConvOp,
+) -> candle_core::Result<Tensor> {
+    let x = x.contiguous()?;
+    let w = w.contiguous()?;
+    let r = residual.contiguous()?;
+    x.apply_op3_no_bwd(&w, &r, &ConvResidual(op))
+}
+
+impl ConvOp {
+    fn run(
+        &self,
+        x: &[f32],
+        (n, cin, h, wd): (usize, usize, usize, usize),
+        w: &[f32],
+        wdims: (usize, usize, usize, usize),
+        residual: Option<(&[f32], &Shape)>,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
         if let Some(out_pad) = self.transpose {
-            return self.transposed(x, w, (n, cin, h, wd), l2.shape().dims4()?, out_pad);
+            return self.transposed(x, w, (n, cin, h, wd), wdims, out_pad, residual);
         }
-        let (cout, wcin, kh, kw) = l2.shape().dims4()?;
+        let (cout, wcin, kh, kw) = wdims;
         if wcin != cin {
             candle_core::bail!("gemm-conv2d: input has {cin} channels, kernel expects {wcin}");
         }
@@ -142,16 +270,16 @@ impl CustomOp2 for ConvOp {
         let ow = (wd + pl + pr - kw) / s + 1;
         let p = oh * ow;
         let k = cin * kh * kw;
-        let mut out = vec![0f32; n * cout * p];
         let direct = kh == 1 && kw == 1 && s == 1 && self.pad == [0; 4];
+        let residual = check_residual(residual, (n, cout, oh, ow))?;
+        let mut out = alloc_out(n * cout * p);
         if direct && h * wd == 1 {
             // (N, Cin) x (Cin, Cout): all images in one product.
-            let mut tmp = vec![0f32; n * cout];
             matmul(
                 n,
                 cout,
                 cin,
-                &mut tmp,
+                &mut out,
                 cout,
                 x,
                 cin,
@@ -159,32 +287,40 @@ impl CustomOp2 for ConvOp {
                 &transpose(w, cout, cin),
                 cout,
             );
-            out.copy_from_slice(&tmp);
         } else {
-            let band_rows = (BAND_FLOATS / (k * ow).max(1)).clamp(1, oh);
-            let mut col = if direct {
-                Vec::new()
-            } else {
-                vec![0f32; k * band_rows * ow]
-            };
-            for img in 0..n {
+            // Work items: bands of output rows of one image, each unfolded and multiplied on one
+            // thread (gemm's own threading barely scales on small bands).
+            let threads = rayon::current_num_threads().max(1);
+            let per_image = (2 * threads).div_ceil(n).max(1);
+            let budget_rows = (BAND_FLOATS / (k * ow).max(1)).max(1);
+            let band_rows = oh.div_ceil(per_image).min(budget_rows).max(1);
+            let bands: Vec<(usize, usize, usize)> = (0..n)
+                .flat_map(|img| {
+                    (0..oh)
+                        .step_by(band_rows)
+                        .map(move |r0| (img, r0, band_rows.min(oh - r0)))
+                })
+                .collect();
+            // One band: unfold (unless 1x1) and multiply into `dst` (row stride `drs`).
+            let band = |img: usize, r0: usize, rows: usize, dst: &mut [f32], drs: usize| {
                 let xi = &x[img * cin * h * wd..(img + 1) * cin * h * wd];
-                let oi = &mut out[img * cout * p..(img + 1) * cout * p];
+                let bw = rows * ow;
                 if direct {
-                    matmul(cout, p, cin, oi, p, w, cin, 1, xi, h * wd);
-                    continue;
+                    matmul1(cout, bw, cin, dst, drs, w, cin, 1, &xi[r0 * ow..], h * wd);
+                    return;
                 }
-                let mut r0 = 0;
-                while r0 < oh {
-                    let rows = band_rows.min(oh - r0);
-                    let bw = rows * ow;
-                    let colb = &mut col[..k * bw];
-                    colb.par_chunks_mut(bw).enumerate().for_each(|(ri, dst)| {
+                SCRATCH.with(|scratch| {
+                    let mut scratch = scratch.borrow_mut();
+                    if scratch.len() < k * bw {
+                        scratch.resize(k * bw, 0.0);
+                    }
+                    let col = &mut scratch[..k * bw];
+                    for (ri, dstc) in col.chunks_mut(bw).enumerate() {
                         let ci = ri / (kh * kw);
                         let ky = (ri / kw) % kh;
                         let kx = ri % kw;
                         let src = &xi[ci * h * wd..(ci + 1) * h * wd];
-                        for (j, orow) in dst.chunks_mut(ow).enumerate() {
+                        for (j, orow) in dstc.chunks_mut(ow).enumerate() {
                             let iy = ((r0 + j) * s + ky) as isize - pt as isize;
                             if iy < 0 || iy as usize >= h {
                                 orow.fill(0.0);
@@ -205,9 +341,31 @@ impl CustomOp2 for ConvOp {
                                 }
                             }
                         }
-                    });
-                    matmul(cout, bw, k, &mut oi[r0 * ow..], p, w, k, 1, colb, bw);
-                    r0 += rows;
+                    }
+                    matmul1(cout, bw, k, dst, drs, w, k, 1, col, bw);
+                });
+            };
+            if band_rows == oh {
+                // Whole images per task: write in place.
+                out.par_chunks_mut(cout * p)
+                    .enumerate()
+                    .for_each(|(img, oi)| band(img, 0, oh, oi, p));
+            } else {
+                let results: Vec<Vec<f32>> = bands
+                    .par_iter()
+                    .map(|&(img, r0, rows)| {
+                        let mut dst = alloc_out(cout * rows * ow);
+                        band(img, r0, rows, &mut dst, rows * ow);
+                        dst
+                    })
+                    .collect();
+                for (&(img, r0, rows), res) in bands.iter().zip(&results) {
+                    let bw = rows * ow;
+                    let oi = &mut out[img * cout * p..(img + 1) * cout * p];
+                    for co in 0..cout {
+                        oi[co * p + r0 * ow..co * p + r0 * ow + bw]
+                            .copy_from_slice(&res[co * bw..(co + 1) * bw]);
+                    }
                 }
             }
         }
@@ -217,8 +375,27 @@ impl CustomOp2 for ConvOp {
             cout,
             self.bias.as_deref().map(|v| v.as_slice()),
             self.act,
+            residual,
         );
         Ok((CpuStorage::F32(out), Shape::from((n, cout, oh, ow))))
+    }
+}
+
+fn check_residual<'a>(
+    r: Option<(&'a [f32], &Shape)>,
+    want: (usize, usize, usize, usize),
+) -> candle_core::Result<Option<&'a [f32]>> {
+    match r {
+        None => Ok(None),
+        Some((v, shape)) => {
+            if shape.dims4()? != want {
+                candle_core::bail!(
+                    "gemm-conv2d: residual {:?} does not match output {want:?}",
+                    shape.dims()
+                );
+            }
+            Ok(Some(v))
+        }
     }
 }
 
@@ -241,6 +418,7 @@ impl ConvOp {
         (n, cin, h, wd): (usize, usize, usize, usize),
         (wcin, cout, kh, kw): (usize, usize, usize, usize),
         out_pad: usize,
+        residual: Option<(&[f32], &Shape)>,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         if wcin != cin {
             candle_core::bail!(
@@ -254,7 +432,8 @@ impl ConvOp {
         let ow = ((wd - 1) * s + kw + out_pad).saturating_sub(2 * pl);
         let hw = h * wd;
         let m = cout * kh * kw;
-        let mut cols = vec![0f32; m * hw];
+        let residual = check_residual(residual, (n, cout, oh, ow))?;
+        let mut cols = alloc_out(m * hw);
         let mut out = vec![0f32; n * cout * oh * ow];
         for img in 0..n {
             let xi = &x[img * cin * hw..(img + 1) * cin * hw];
@@ -291,6 +470,7 @@ impl ConvOp {
             cout,
             self.bias.as_deref().map(|v| v.as_slice()),
             self.act,
+            residual,
         );
         Ok((CpuStorage::F32(out), Shape::from((n, cout, oh, ow))))
     }
@@ -338,6 +518,8 @@ mod tests {
             (3, 8, 5, 6, 6, 1, 1, 0),
             (4, 8, 5, 1, 1, 1, 1, 0),
             (1, 3, 4, 13, 12, 5, 2, 2),
+            (5, 6, 4, 7, 9, 3, 1, 1),
+            (8, 6, 4, 7, 9, 1, 1, 0),
         ] {
             let x = Tensor::from_vec(rnd(n * cin * h * w, 1), (n, cin, h, w), &d).unwrap();
             let wt = Tensor::from_vec(rnd(cout * cin * k * k, 2), (cout, cin, k, k), &d).unwrap();
@@ -400,5 +582,12 @@ mod tests {
         };
         let got = conv(&x, &wt, &op).unwrap();
         assert!(max_diff(&got, &want) < 1e-5);
+        // Residual fused after the activation.
+        let r = Tensor::from_vec(rnd(2 * 4 * 4 * 4, 7), (2, 4, 4, 4), &d).unwrap();
+        let got = conv_residual(&x, &wt, &r, &op).unwrap();
+        assert!(max_diff(&got, &(want + &r).unwrap()) < 1e-5);
+        // A residual of the wrong shape is an error, not a panic.
+        let bad = Tensor::zeros((2, 4, 3, 4), candle_core::DType::F32, &d).unwrap();
+        assert!(conv_residual(&x, &wt, &bad, &op).is_err());
     }
 }
