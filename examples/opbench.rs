@@ -38,6 +38,7 @@ fn main() {
             bias: None,
             act: Act::None,
             transpose: None,
+            in_scale: None,
         };
         let ours = med(|| {
             conv(&x, &wt, &op).unwrap();

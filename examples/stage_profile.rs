@@ -4,6 +4,7 @@ use powerbev::model::powerbev::StageTimes;
 use powerbev::{weights::WeightStore, Config, Engine};
 
 fn main() {
+    powerbev::keep_freed_memory();
     let stage = std::env::args().nth(1).unwrap_or_else(|| "stconv".into());
     let cfg = Config::long();
     let engine =

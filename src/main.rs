@@ -36,6 +36,49 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Predict instances from a nuScenes sample/scene, a rig file, or preprocessed tensors.
+    Predict {
+        /// Weights (.safetensors or Lightning .ckpt).
+        #[arg(long)]
+        weights: PathBuf,
+        /// Config when the weights carry none: a JSON file, `long` or `short`.
+        #[arg(long)]
+        config: Option<String>,
+        #[arg(long)]
+        out: PathBuf,
+        /// nuScenes dataroot (with VERSION/ tables and samples/).
+        #[arg(long)]
+        nuscenes: Option<PathBuf>,
+        #[arg(long, default_value = "v1.0-mini")]
+        version: String,
+        #[arg(long)]
+        sample: Option<String>,
+        /// Every valid sample of a scene.
+        #[arg(long)]
+        scene: Option<String>,
+        /// A rig file (six frames per timestep + calibration; see README).
+        #[arg(long)]
+        rig: Option<PathBuf>,
+        /// Preprocessed tensors (image, intrinsics, extrinsics, future_egomotion).
+        #[arg(long)]
+        tensors: Option<PathBuf>,
+        /// Also write inputs.safetensors, the exact network inputs.
+        #[arg(long)]
+        save_inputs: bool,
+        #[arg(long)]
+        quiet: bool,
+        /// Print a machine-readable summary on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Evaluate predicted vs ground-truth instance sequences (IoU, VPQ).
+    Evaluate {
+        /// Safetensors with `pred_instance[_i]` and `gt_instance[_i]` (B, T, H, W) int64 tensors.
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
     /// Time the forward pass, its stages, post-processing and streaming.
     Bench {
         #[arg(long)]
@@ -76,7 +119,7 @@ fn main() -> ExitCode {
             return ExitCode::from(code);
         }
     };
-    keep_freed_memory();
+    powerbev::keep_freed_memory();
     if let Some(n) = cli.threads {
         let _ = rayon::ThreadPoolBuilder::new()
             .num_threads(n.max(1))
@@ -95,18 +138,6 @@ fn main() -> ExitCode {
     }
 }
 
-/// Layer outputs (tens of MB) are allocated and freed every few milliseconds. By default glibc
-/// serves them with mmap and unmaps them on free, so every layer faults its pages in again (page
-/// faults and TLB shootdowns were ~20% of the profile). Keep them in the heap instead.
-fn keep_freed_memory() {
-    // SAFETY: mallopt only adjusts allocator tunables.
-    unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
-        libc::mallopt(libc::M_ARENA_MAX, 2);
-    }
-}
-
 fn run(cli: Cli) -> Result<u8> {
     match cli.cmd {
         Cmd::Parity {
@@ -114,6 +145,44 @@ fn run(cli: Cli) -> Result<u8> {
             weights,
             json,
         } => cmd_parity(&case, weights.as_deref(), json),
+        Cmd::Predict {
+            weights,
+            config,
+            out,
+            nuscenes,
+            version,
+            sample,
+            scene,
+            rig,
+            tensors,
+            save_inputs,
+            quiet,
+            json,
+        } => cmd_predict(PredictArgs {
+            weights,
+            config,
+            out,
+            nuscenes,
+            version,
+            sample,
+            scene,
+            rig,
+            tensors,
+            save_inputs,
+            quiet,
+            json,
+        }),
+        Cmd::Evaluate { input, json } => {
+            let f = TensorFile::read(&input)?;
+            let r = powerbev::parity::metrics_case(&f)?;
+            let m = &r["metrics"];
+            if json {
+                println!("{}", serde_json::to_string(m)?);
+            } else {
+                println!("{}", serde_json::to_string_pretty(m)?);
+            }
+            Ok(0)
+        }
         Cmd::Bench {
             weights,
             random_weights,
@@ -190,13 +259,7 @@ fn cmd_parity(case: &Path, weights: Option<&Path>, json: bool) -> Result<u8> {
         }
         CaseKind::Post => parity::post_case(&f)?,
         CaseKind::Metrics => parity::metrics_case(&f)?,
-        CaseKind::Preprocess => {
-            return Err(Error::input(
-                case.display().to_string(),
-                "preprocess cases are not supported yet",
-            )
-            .into())
-        }
+        CaseKind::Preprocess => parity::preprocess_case(&f, case)?,
     };
     let pass = report["pass"].as_bool().unwrap_or(false);
     if json {
@@ -206,4 +269,147 @@ fn cmd_parity(case: &Path, weights: Option<&Path>, json: bool) -> Result<u8> {
         println!("{}", if pass { "PASS" } else { "FAIL" });
     }
     Ok(if pass { 0 } else { 1 })
+}
+
+struct PredictArgs {
+    weights: PathBuf,
+    config: Option<String>,
+    out: PathBuf,
+    nuscenes: Option<PathBuf>,
+    version: String,
+    sample: Option<String>,
+    scene: Option<String>,
+    rig: Option<PathBuf>,
+    tensors: Option<PathBuf>,
+    save_inputs: bool,
+    quiet: bool,
+    json: bool,
+}
+
+fn load_config(c: &str) -> Result<Config> {
+    Ok(match c {
+        "long" | "short" => Config::preset(c)?,
+        path => {
+            let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+            Config::from_json_str(&text)?
+        }
+    })
+}
+
+fn cmd_predict(a: PredictArgs) -> Result<u8> {
+    use powerbev::io::{nuscenes::NuScenes, output, rig::Rig};
+    let sources = [a.nuscenes.is_some(), a.rig.is_some(), a.tensors.is_some()];
+    if sources.iter().filter(|&&x| x).count() != 1 {
+        return Err(Error::input(
+            "predict",
+            "give exactly one of --nuscenes, --rig, --tensors",
+        )
+        .into());
+    }
+    let cfg = a.config.as_deref().map(load_config).transpose()?;
+    // Weights' own config wins when present; --config fills in when they carry none.
+    let store = powerbev::weights::WeightStore::from_file(&a.weights, &Device::Cpu)?;
+    let cfg = if store.config_json.is_some() {
+        None
+    } else {
+        cfg
+    };
+    let engine = Engine::from_store(store, cfg)?;
+    let cfg = engine.config().clone();
+    // (output folder, inputs, description)
+    let mut jobs: Vec<(PathBuf, powerbev::Inputs, serde_json::Value)> = Vec::new();
+    if let Some(root) = &a.nuscenes {
+        let nusc = NuScenes::open(root, &a.version)?;
+        let tokens = match (&a.sample, &a.scene) {
+            (Some(t), None) => vec![t.clone()],
+            (None, Some(sc)) => nusc.valid_samples(Some(sc), cfg.time_receptive_field)?,
+            _ => {
+                return Err(Error::input(
+                    "predict",
+                    "with --nuscenes give --sample TOKEN or --scene NAME",
+                )
+                .into())
+            }
+        };
+        if tokens.is_empty() {
+            return Err(Error::input("scene", "has no sample with enough previous frames").into());
+        }
+        let many = tokens.len() > 1;
+        for t in tokens {
+            let (inputs, _) = nusc.inputs(&cfg, &t)?;
+            let dir = if many { a.out.join(&t) } else { a.out.clone() };
+            jobs.push((
+                dir,
+                inputs,
+                serde_json::json!({"source": "nuscenes", "sample": t}),
+            ));
+        }
+    } else if let Some(r) = &a.rig {
+        let (rig, dir) = Rig::read(r)?;
+        let inputs = rig.inputs(&cfg, &dir)?;
+        jobs.push((
+            a.out.clone(),
+            inputs,
+            serde_json::json!({"source": "rig", "file": r}),
+        ));
+    } else if let Some(t) = &a.tensors {
+        let f = TensorFile::read(t)?;
+        let inputs = parity::case_inputs(&f)?;
+        jobs.push((
+            a.out.clone(),
+            inputs,
+            serde_json::json!({"source": "tensors", "file": t}),
+        ));
+    }
+    let n = jobs.len();
+    let mut summaries = Vec::new();
+    for (i, (dir, inputs, meta)) in jobs.into_iter().enumerate() {
+        let pred = engine.predict(&inputs)?;
+        let b = inputs.image.dim(0)?;
+        for bi in 0..b {
+            let d = if b > 1 {
+                dir.join(format!("batch{bi}"))
+            } else {
+                dir.clone()
+            };
+            let (img, intr, extr, ego);
+            let mut extra: Vec<(&str, &candle_core::Tensor)> = Vec::new();
+            if a.save_inputs {
+                img = inputs.image.get(bi)?.unsqueeze(0)?;
+                intr = inputs.intrinsics.get(bi)?.unsqueeze(0)?;
+                extr = inputs.extrinsics.get(bi)?.unsqueeze(0)?;
+                ego = inputs.future_egomotion.get(bi)?.unsqueeze(0)?;
+                extra = vec![
+                    ("image", &img),
+                    ("intrinsics", &intr),
+                    ("extrinsics", &extr),
+                    ("future_egomotion", &ego),
+                ];
+            }
+            let (files, summary) =
+                output::write_prediction(&cfg, &pred, bi, &d, &[], meta.clone())?;
+            if a.save_inputs {
+                let p = d.join("inputs.safetensors");
+                powerbev::tensors::write_safetensors(&p, &extra, None)?;
+            }
+            if !a.quiet && !a.json {
+                eprintln!(
+                    "[{}/{n}] {}: {} instances, forward {:.0} ms, post {:.1} ms -> {}",
+                    i + 1,
+                    meta,
+                    summary["instances"].as_array().map_or(0, |v| v.len()),
+                    pred.times.total_ms - pred.times.postprocess_ms,
+                    pred.times.postprocess_ms,
+                    files
+                        .first()
+                        .map_or(String::new(), |p| p.display().to_string())
+                );
+            }
+            summaries.push(serde_json::json!({"out": d, "instances": summary["instances"].as_array().map_or(0, |v| v.len()), "meta": meta, "timings_ms": pred.times}));
+        }
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&summaries)?);
+    }
+    Ok(0)
 }

@@ -320,3 +320,46 @@ pub fn metrics_case(f: &TensorFile) -> Result<Value> {
         "pass": pass,
     }))
 }
+
+/// The preprocessing case: the frame named in its `frame` metadata (beside the case file)
+/// resized, cropped and normalised, and its intrinsics updated.
+pub fn preprocess_case(f: &TensorFile, case_path: &std::path::Path) -> Result<Value> {
+    use crate::io::images;
+    let frame = f
+        .meta("frame")
+        .ok_or_else(|| Error::input(f.path.clone(), "metadata frame missing"))?;
+    let p = case_path.with_file_name(frame);
+    let img = images::load_rgb(&p)?;
+    let cfg = crate::Config::long();
+    let rc = images::ResizeCrop::for_frame(&cfg, img.width, img.height)?;
+    let ours = images::preprocess(&img, &rc);
+    let reference: Vec<f32> = f.f32("image")?.flatten_all()?.to_vec1()?;
+    if ours.len() != reference.len() {
+        return Err(Error::input(
+            "image",
+            format!("{} values, reference has {}", ours.len(), reference.len()),
+        ));
+    }
+    let (mut max_abs, mut sum) = (0f64, 0f64);
+    for (a, b) in ours.iter().zip(&reference) {
+        let d = (*a as f64 - *b as f64).abs();
+        max_abs = max_abs.max(d);
+        sum += d;
+    }
+    let mean_abs = sum / ours.len().max(1) as f64;
+    let k0: Vec<f32> = f.f32("intrinsics_original")?.flatten_all()?.to_vec1()?;
+    let kref: Vec<f32> = f.f32("intrinsics")?.flatten_all()?.to_vec1()?;
+    let k: [[f32; 3]; 3] = std::array::from_fn(|r| std::array::from_fn(|c| k0[r * 3 + c]));
+    let kn = images::update_intrinsics(&k, &rc);
+    let kmax = kn
+        .iter()
+        .flatten()
+        .zip(&kref)
+        .map(|(a, b)| (*a as f64 - *b as f64).abs())
+        .fold(0f64, f64::max);
+    let pass = max_abs <= 0.02 && mean_abs <= 0.002 && kmax <= 1e-4;
+    Ok(json!({
+        "preprocess": {"max_abs": max_abs, "mean_abs": mean_abs, "intrinsics_max_abs": kmax},
+        "pass": pass,
+    }))
+}

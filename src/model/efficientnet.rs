@@ -171,14 +171,19 @@ impl MbConv {
             None => inputs.clone(),
         };
         x = self.depthwise.forward(&x)?;
-        if let Some((reduce, expand)) = &self.se {
-            let s = expand.forward(&reduce.forward(&global_avg_pool(&x)?)?)?;
-            x = x.broadcast_mul(&candle_nn::ops::sigmoid(&s)?)?;
-        }
-        if self.skip {
-            self.project.forward_residual(&x, inputs)
-        } else {
-            self.project.forward(&x)
+        let residual = if self.skip { Some(inputs) } else { None };
+        match &self.se {
+            // Squeeze-excitation: x * sigmoid(s) feeds only the 1x1 projection, so the scale is
+            // folded into per-image projection weights instead of rewriting x.
+            Some((reduce, expand)) => {
+                let s = expand.forward(&reduce.forward(&global_avg_pool(&x)?)?)?;
+                self.project
+                    .forward_scaled(&x, &candle_nn::ops::sigmoid(&s)?, residual)
+            }
+            None => match residual {
+                Some(r) => self.project.forward_residual(&x, r),
+                None => self.project.forward(&x),
+            },
         }
     }
 }

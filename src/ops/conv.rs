@@ -91,6 +91,20 @@ impl Conv {
         Ok(self.weight.dim(if self.transpose { 1 } else { 0 })?)
     }
 
+    fn bias_vec(&self) -> Result<Option<std::sync::Arc<Vec<f32>>>> {
+        Ok(match &self.bias {
+            Some(b) => Some(std::sync::Arc::new(b.to_vec1::<f32>()?)),
+            None => None,
+        })
+    }
+
+    fn is_depthwise(&self, x: &Tensor) -> Result<bool> {
+        Ok(self.groups > 1
+            && self.groups == x.dim(1)?
+            && self.weight.dim(1)? == 1
+            && !self.transpose)
+    }
+
     fn op(&self) -> Result<super::gemm_conv::ConvOp> {
         let bias = match &self.bias {
             Some(b) => Some(std::sync::Arc::new(b.to_vec1::<f32>()?)),
@@ -102,14 +116,44 @@ impl Conv {
             bias,
             act: self.act,
             transpose: if self.transpose { Some(1) } else { None },
+            in_scale: None,
         })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if self.is_depthwise(x)? {
+            return Ok(super::depthwise::depthwise_conv2d_fused(
+                x,
+                &self.weight,
+                self.stride,
+                self.pad,
+                self.bias_vec()?,
+                self.act,
+            )?);
+        }
         if self.groups > 1 {
             return self.forward_reference(x);
         }
         Ok(super::gemm_conv::conv(x, &self.weight, &self.op()?)?)
+    }
+
+    /// A 1x1 conv of `x` scaled per image and input channel by `scale` (N, Cin, 1, 1): the
+    /// squeeze-excitation product folded into the weights, plus an optional residual.
+    pub fn forward_scaled(
+        &self,
+        x: &Tensor,
+        scale: &Tensor,
+        residual: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let (n, c, _, _) = x.dims4()?;
+        let mut op = self.op()?;
+        op.in_scale = Some(std::sync::Arc::new(
+            scale.reshape((n * c,))?.to_vec1::<f32>()?,
+        ));
+        Ok(match residual {
+            Some(r) => super::gemm_conv::conv_residual(x, &self.weight, r, &op)?,
+            None => super::gemm_conv::conv(x, &self.weight, &op)?,
+        })
     }
 
     /// act(conv(x) + b) + residual, fused (the residual has the output's shape).

@@ -1,14 +1,18 @@
 //! Depthwise 2-D convolution (groups == channels). Candle runs a grouped conv as one conv per
 //! group; this kernel runs each (image, channel) plane directly, in parallel.
 
-use super::conv::Pad;
+use super::conv::{Act, Pad};
 use super::f32_slice;
+use super::gemm_conv::activate_plane;
 use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor};
 use rayon::prelude::*;
+use std::sync::Arc;
 
 struct Depthwise {
     stride: usize,
     pad: Pad,
+    bias: Option<Arc<Vec<f32>>>,
+    act: Act,
 }
 
 pub fn depthwise_conv2d(
@@ -17,9 +21,29 @@ pub fn depthwise_conv2d(
     stride: usize,
     pad: Pad,
 ) -> candle_core::Result<Tensor> {
+    depthwise_conv2d_fused(x, w, stride, pad, None, Act::None)
+}
+
+/// Depthwise conv with the bias and activation applied as each plane is finished.
+pub fn depthwise_conv2d_fused(
+    x: &Tensor,
+    w: &Tensor,
+    stride: usize,
+    pad: Pad,
+    bias: Option<Arc<Vec<f32>>>,
+    act: Act,
+) -> candle_core::Result<Tensor> {
     let x = x.contiguous()?;
     let w = w.contiguous()?;
-    x.apply_op2_no_bwd(&w, &Depthwise { stride, pad })
+    x.apply_op2_no_bwd(
+        &w,
+        &Depthwise {
+            stride,
+            pad,
+            bias,
+            act,
+        },
+    )
 }
 
 /// Plain reference loop (the test oracle for the fast path).
@@ -75,6 +99,9 @@ impl CustomOp2 for Depthwise {
         if kc != c {
             candle_core::bail!("depthwise-conv2d: {c} channels but {kc} kernels");
         }
+        if self.bias.as_ref().is_some_and(|b| b.len() != c) {
+            candle_core::bail!("depthwise-conv2d: bias length differs from {c} channels");
+        }
         let [pt, pb, pl, pr] = self.pad;
         let s = self.stride;
         if h + pt + pb < kh || w + pl + pr < kw {
@@ -117,6 +144,10 @@ impl CustomOp2 for Depthwise {
                         }
                     }
                 }
+            }
+            if self.bias.is_some() || self.act != Act::None {
+                let b = self.bias.as_ref().map_or(0.0, |b| b[ch]);
+                activate_plane(o, b, self.act, None);
             }
         });
         Ok((CpuStorage::F32(out), Shape::from((n, c, oh, ow))))

@@ -22,6 +22,9 @@ pub struct ConvOp {
     pub act: Act,
     /// Transposed (stride 2, output_padding as given) with weights (in, out, kh, kw).
     pub transpose: Option<usize>,
+    /// 1x1 only: per image and input channel (N x Cin) factors applied to the input, folded
+    /// into a per-image copy of the weights.
+    pub in_scale: Option<Arc<Vec<f32>>>,
 }
 
 pub fn conv(x: &Tensor, w: &Tensor, op: &ConvOp) -> candle_core::Result<Tensor> {
@@ -119,19 +122,30 @@ fn matmul1(
     )
 }
 
-#[inline]
-fn activate(v: f32, act: Act) -> f32 {
-    match act {
-        Act::None => v,
-        Act::Relu => v.max(0.0),
-        Act::LeakyRelu(s) => {
-            if v >= 0.0 {
-                v
-            } else {
-                v * s
+/// p = f(p + b) (+ r): one monomorphised, vectorisable loop per activation.
+#[inline(always)]
+fn map_plane<F: Fn(f32) -> f32>(p: &mut [f32], b: f32, r: Option<&[f32]>, f: F) {
+    match r {
+        Some(r) => {
+            for (v, &rv) in p.iter_mut().zip(r) {
+                *v = f(*v + b) + rv;
             }
         }
-        Act::Swish => v / (1.0 + (-v).exp()),
+        None => {
+            for v in p.iter_mut() {
+                *v = f(*v + b);
+            }
+        }
+    }
+}
+
+/// act(p + b) (+ r) over one plane, the activation chosen outside the loop.
+pub(crate) fn activate_plane(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>) {
+    match act {
+        Act::None => map_plane(p, b, r, |v| v),
+        Act::Relu => map_plane(p, b, r, |v| v.max(0.0)),
+        Act::LeakyRelu(s) => map_plane(p, b, r, |v| if v >= 0.0 { v } else { v * s }),
+        Act::Swish => map_plane(p, b, r, |v| v / (1.0 + super::exp_f32(-v))),
     }
 }
 
@@ -149,19 +163,7 @@ fn epilogue(
     }
     out.par_chunks_mut(plane).enumerate().for_each(|(i, p)| {
         let b = bias.map_or(0.0, |b| b[i % cout]);
-        match residual {
-            Some(r) => {
-                let r = &r[i * plane..(i + 1) * plane];
-                for (v, &rv) in p.iter_mut().zip(r) {
-                    *v = activate(*v + b, act) + rv;
-                }
-            }
-            None => {
-                for v in p.iter_mut() {
-                    *v = activate(*v + b, act);
-                }
-            }
-        }
+        activate_plane(p, b, act, residual.map(|r| &r[i * plane..(i + 1) * plane]));
     });
 }
 
@@ -272,6 +274,13 @@ impl ConvOp {
         let k = cin * kh * kw;
         let direct = kh == 1 && kw == 1 && s == 1 && self.pad == [0; 4];
         let residual = check_residual(residual, (n, cout, oh, ow))?;
+        if let Some(sc) = &self.in_scale {
+            if !direct || sc.len() != n * cin || h * wd == 1 {
+                candle_core::bail!(
+                    "gemm-conv2d: input scaling needs a 1x1 conv and N x Cin factors"
+                );
+            }
+        }
         let mut out = alloc_out(n * cout * p);
         if direct && h * wd == 1 {
             // (N, Cin) x (Cin, Cout): all images in one product.
@@ -306,7 +315,16 @@ impl ConvOp {
                 let xi = &x[img * cin * h * wd..(img + 1) * cin * h * wd];
                 let bw = rows * ow;
                 if direct {
-                    matmul1(cout, bw, cin, dst, drs, w, cin, 1, &xi[r0 * ow..], h * wd);
+                    if let Some(sc) = &self.in_scale {
+                        let sc = &sc[img * cin..(img + 1) * cin];
+                        let ws: Vec<f32> = w
+                            .chunks_exact(cin)
+                            .flat_map(|row| row.iter().zip(sc).map(|(a, b)| a * b))
+                            .collect();
+                        matmul1(cout, bw, cin, dst, drs, &ws, cin, 1, &xi[r0 * ow..], h * wd);
+                    } else {
+                        matmul1(cout, bw, cin, dst, drs, w, cin, 1, &xi[r0 * ow..], h * wd);
+                    }
                     return;
                 }
                 SCRATCH.with(|scratch| {
@@ -530,6 +548,7 @@ mod tests {
                 bias: None,
                 act: Act::None,
                 transpose: None,
+                in_scale: None,
             };
             let got = conv(&x, &wt, &op).unwrap();
             assert_eq!(got.dims(), want.dims());
@@ -549,6 +568,7 @@ mod tests {
             bias: None,
             act: Act::None,
             transpose: Some(1),
+            in_scale: None,
         };
         let got = conv(&x, &wt, &op).unwrap();
         assert_eq!(got.dims(), want.dims());
@@ -579,6 +599,7 @@ mod tests {
             bias: Some(Arc::new(bias)),
             act: Act::Swish,
             transpose: None,
+            in_scale: None,
         };
         let got = conv(&x, &wt, &op).unwrap();
         assert!(max_diff(&got, &want) < 1e-5);

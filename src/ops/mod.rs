@@ -9,6 +9,41 @@ pub mod splat;
 
 use candle_core::{CpuStorage, Layout};
 
+/// exp(x) in float32 without a libm call, so loops over it vectorise: range reduction by ln 2
+/// and a degree-6 Taylor polynomial on |r| <= ln2/2 (relative error about 2e-7, ~1-2 ulp).
+#[inline(always)]
+pub fn exp_f32(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    const SHIFTER: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * LOG2E + SHIFTER) - SHIFTER;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    f32::from_bits(((n as i32 + 127) << 23) as u32) * p
+}
+
+#[cfg(test)]
+mod exp_tests {
+    #[test]
+    fn exp_f32_is_accurate() {
+        let mut worst = 0f64;
+        let mut x = -80.0f32;
+        while x < 80.0 {
+            let want = (x as f64).exp();
+            let got = super::exp_f32(x) as f64;
+            worst = worst.max(((got - want) / want).abs());
+            x += 0.0137;
+        }
+        assert!(worst < 5e-7, "worst relative error {worst}");
+        assert!(super::exp_f32(-200.0) < 1e-37 && super::exp_f32(200.0) > 1e38);
+    }
+}
+
 /// The contiguous f32 slice behind a CPU storage, or an error naming the op.
 pub(crate) fn f32_slice<'a>(
     op: &str,

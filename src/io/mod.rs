@@ -1,0 +1,6 @@
+//! Inputs from the outside world: images, nuScenes tables, rig files; outputs to files.
+
+pub mod images;
+pub mod nuscenes;
+pub mod output;
+pub mod rig;

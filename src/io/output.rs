@@ -1,0 +1,278 @@
+//! Outputs of `powerbev predict`: the BEV picture(s), prediction.json, prediction.safetensors.
+//! Everything is written into a staging folder and moved into place only when complete.
+
+use crate::config::Config;
+use crate::engine::Prediction;
+use crate::error::{Error, Result};
+use crate::postprocess::{self, Trajectory};
+use candle_core::Tensor;
+use serde_json::json;
+use std::path::{Path, PathBuf};
+
+/// A fixed palette (tab20-like), cycled by instance id.
+const PALETTE: [[u8; 3]; 12] = [
+    [31, 119, 180],
+    [255, 127, 14],
+    [44, 160, 44],
+    [214, 39, 40],
+    [148, 103, 189],
+    [140, 86, 75],
+    [227, 119, 194],
+    [188, 189, 34],
+    [23, 190, 207],
+    [174, 199, 232],
+    [255, 187, 120],
+    [152, 223, 138],
+];
+const BACKGROUND: [u8; 3] = [24, 24, 28];
+const EGO: [u8; 3] = [240, 240, 240];
+
+pub fn colour(id: i64) -> [u8; 3] {
+    PALETTE[(id.unsigned_abs() as usize + PALETTE.len() - 1) % PALETTE.len()]
+}
+
+/// Pixels per BEV cell in the pictures.
+fn cell_px(x: usize, y: usize) -> usize {
+    (800 / x.max(y)).clamp(1, 8)
+}
+
+/// BEV (X forward, Y left) to image: forward up, left on the left.
+fn to_px(row_x: f64, col_y: f64, nx: usize, ny: usize, s: usize) -> (f64, f64) {
+    (
+        ((ny as f64 - 1.0 - col_y) + 0.5) * s as f64,
+        ((nx as f64 - 1.0 - row_x) + 0.5) * s as f64,
+    )
+}
+
+/// Renders one frame of instance ids (X*Y, row-major over (x, y)), with trajectories.
+pub fn render(
+    cfg: &Config,
+    ids: &[i64],
+    trajs: &[Trajectory],
+    upto: Option<usize>,
+) -> image::RgbImage {
+    let (nx, ny, _) = cfg.bev_dimension();
+    let s = cell_px(nx, ny);
+    let mut img =
+        image::RgbImage::from_pixel((ny * s) as u32, (nx * s) as u32, image::Rgb(BACKGROUND));
+    for x in 0..nx {
+        for y in 0..ny {
+            let id = ids[x * ny + y];
+            if id == 0 {
+                continue;
+            }
+            let c = colour(id);
+            for dy in 0..s {
+                for dx in 0..s {
+                    let px = ((ny - 1 - y) * s + dx) as u32;
+                    let py = ((nx - 1 - x) * s + dy) as u32;
+                    img.put_pixel(px, py, image::Rgb(c));
+                }
+            }
+        }
+    }
+    // Trajectories: centroids from t=0 through the future frames.
+    for t in trajs {
+        let c = colour(t.id);
+        let pts: Vec<(f64, f64)> = t
+            .cells
+            .iter()
+            .enumerate()
+            .skip(1)
+            .take_while(|(i, _)| upto.is_none_or(|u| *i <= u))
+            .filter_map(|(_, p)| p.map(|[col, row]| to_px(row, col, nx, ny, s)))
+            .collect();
+        let bright = [
+            c[0].saturating_add(60),
+            c[1].saturating_add(60),
+            c[2].saturating_add(60),
+        ];
+        for w in pts.windows(2) {
+            line(&mut img, w[0], w[1], bright);
+        }
+        for p in &pts {
+            dot(&mut img, *p, (s as i64 / 2).max(1), [255, 255, 255]);
+        }
+    }
+    // The ego vehicle: a 4.5 m x 2 m box at the centre, forward up.
+    let (xr, yr) = (cfg.lift.x_bound[2], cfg.lift.y_bound[2]);
+    let (cx, cy) = (
+        (-cfg.lift.x_bound[0] / xr) as f64,
+        (-cfg.lift.y_bound[0] / yr) as f64,
+    );
+    let (hl, hw) = (2.25 / xr, 1.0 / yr);
+    let (x0, y0) = to_px(cx + hl, cy + hw, nx, ny, s);
+    let (x1, y1) = to_px(cx - hl, cy - hw, nx, ny, s);
+    rect(
+        &mut img,
+        (x0.min(x1), y0.min(y1)),
+        (x0.max(x1), y0.max(y1)),
+        EGO,
+    );
+    img
+}
+
+fn put(img: &mut image::RgbImage, x: i64, y: i64, c: [u8; 3]) {
+    if x >= 0 && y >= 0 && (x as u32) < img.width() && (y as u32) < img.height() {
+        img.put_pixel(x as u32, y as u32, image::Rgb(c));
+    }
+}
+
+fn line(img: &mut image::RgbImage, a: (f64, f64), b: (f64, f64), c: [u8; 3]) {
+    let n = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).max(1);
+    for i in 0..=n {
+        let t = i as f64 / n as f64;
+        let (x, y) = (a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t);
+        for (dx, dy) in [(0, 0), (1, 0), (0, 1)] {
+            put(img, x as i64 + dx, y as i64 + dy, c);
+        }
+    }
+}
+
+fn dot(img: &mut image::RgbImage, p: (f64, f64), r: i64, c: [u8; 3]) {
+    for dy in -r..=r {
+        for dx in -r..=r {
+            if dx * dx + dy * dy <= r * r {
+                put(img, p.0 as i64 + dx, p.1 as i64 + dy, c);
+            }
+        }
+    }
+}
+
+fn rect(img: &mut image::RgbImage, a: (f64, f64), b: (f64, f64), c: [u8; 3]) {
+    for y in a.1 as i64..=b.1 as i64 {
+        for x in a.0 as i64..=b.0 as i64 {
+            let edge = y == a.1 as i64 || y == b.1 as i64 || x == a.0 as i64 || x == b.0 as i64;
+            put(img, x, y, if edge { c } else { [90, 90, 90] });
+        }
+    }
+}
+
+/// A folder filled atomically: files go to a hidden staging folder inside `out`, and are renamed
+/// into `out` by [`Staging::commit`]; dropped without commit, the staging folder is removed.
+pub struct Staging {
+    out: PathBuf,
+    dir: PathBuf,
+    files: Vec<String>,
+    done: bool,
+}
+
+impl Staging {
+    pub fn new(out: &Path) -> Result<Self> {
+        std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+        let dir = out.join(format!(".powerbev-partial-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+        Ok(Staging {
+            out: out.to_path_buf(),
+            dir,
+            files: Vec::new(),
+            done: false,
+        })
+    }
+
+    pub fn path(&mut self, name: &str) -> PathBuf {
+        self.files.push(name.to_string());
+        self.dir.join(name)
+    }
+
+    pub fn commit(mut self) -> Result<Vec<PathBuf>> {
+        let mut out = Vec::new();
+        for f in &self.files {
+            let to = self.out.join(f);
+            std::fs::rename(self.dir.join(f), &to).map_err(|e| Error::io(&to, e))?;
+            out.push(to);
+        }
+        self.done = true;
+        let _ = std::fs::remove_dir_all(&self.dir);
+        Ok(out)
+    }
+}
+
+impl Drop for Staging {
+    fn drop(&mut self) {
+        if !self.done {
+            let _ = std::fs::remove_dir_all(&self.dir);
+        }
+    }
+}
+
+fn save_png(img: &image::RgbImage, p: &Path) -> Result<()> {
+    img.save_with_format(p, image::ImageFormat::Png)
+        .map_err(|e| Error::format(p, format!("cannot write PNG: {e}")))
+}
+
+/// Everything `predict` writes for batch item `b`, into `out`. Returns the written paths and
+/// the JSON summary.
+pub fn write_prediction(
+    cfg: &Config,
+    pred: &Prediction,
+    b: usize,
+    out: &Path,
+    extra_tensors: &[(&str, &Tensor)],
+    meta: serde_json::Value,
+) -> Result<(Vec<PathBuf>, serde_json::Value)> {
+    let (_, t, nx, ny) = pred.instance.dims4()?;
+    let inst: Vec<i64> = pred.instance.get(b)?.flatten_all()?.to_vec1()?;
+    let hw = nx * ny;
+    let trajs = postprocess::trajectories(
+        &inst,
+        (t, nx, ny),
+        Some((cfg.lift.x_bound, cfg.lift.y_bound)),
+    );
+    let mut st = Staging::new(out)?;
+    // The present frame with the whole predicted trajectories, then one picture per future frame.
+    save_png(
+        &render(cfg, &inst[hw..2 * hw], &trajs, None),
+        &st.path("instances.png"),
+    )?;
+    for ti in 2..t {
+        let name = format!("instances_t+{}.png", ti - 1);
+        save_png(
+            &render(cfg, &inst[ti * hw..(ti + 1) * hw], &trajs, Some(ti)),
+            &st.path(&name),
+        )?;
+    }
+    let seg = pred.segmentation.get(b)?.unsqueeze(0)?;
+    let flow = pred.instance_flow.get(b)?.unsqueeze(0)?;
+    let ins = pred.instance.get(b)?.unsqueeze(0)?;
+    let mut tensors: Vec<(&str, &Tensor)> = vec![
+        ("segmentation", &seg),
+        ("instance_flow", &flow),
+        ("instance", &ins),
+    ];
+    tensors.extend_from_slice(extra_tensors);
+    let p = st.path("prediction.safetensors");
+    crate::tensors::write_safetensors(&p, &tensors, None)?;
+    let instances: Vec<serde_json::Value> = trajs
+        .iter()
+        .map(|tr| {
+            json!({
+                "id": tr.id,
+                "cells": tr.counts.get(1).copied().unwrap_or(0),
+                "cells_per_frame": tr.counts,
+                "centroid_cells": tr.cells,
+                "centroid_m": tr.metres,
+                "trajectory_m": tr.metres.iter().skip(1).flatten().collect::<Vec<_>>(),
+            })
+        })
+        .collect();
+    let (gx, gy, _) = cfg.bev_dimension();
+    let summary = json!({
+        "meta": meta,
+        "config": {
+            "encoder": cfg.encoder.name.as_str(),
+            "image": [cfg.image.final_dim.0, cfg.image.final_dim.1],
+            "bev_grid": [gx, gy],
+            "x_bound": cfg.lift.x_bound, "y_bound": cfg.lift.y_bound,
+            "frames": {"input": cfg.time_receptive_field, "output": t, "index_0": "t-1", "index_1": "t=0"},
+        },
+        "instances": instances,
+        "timings_ms": pred.times,
+    });
+    let p = st.path("prediction.json");
+    let text =
+        serde_json::to_string_pretty(&summary).map_err(|e| Error::Internal(e.to_string()))?;
+    std::fs::write(&p, text).map_err(|e| Error::io(&p, e))?;
+    Ok((st.commit()?, summary))
+}
