@@ -71,6 +71,17 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Write deterministic random weights (with the config embedded) for a config: a model to
+    /// try the pipeline with when no trained checkpoint is at hand.
+    InitWeights {
+        /// A JSON config file, `long` or `short`.
+        #[arg(long)]
+        config: String,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+    },
     /// Evaluate predicted vs ground-truth instance sequences (IoU, VPQ).
     Evaluate {
         /// Safetensors with `pred_instance[_i]` and `gt_instance[_i]` (B, T, H, W) int64 tensors.
@@ -172,6 +183,12 @@ fn run(cli: Cli) -> Result<u8> {
             quiet,
             json,
         }),
+        Cmd::InitWeights { config, out, seed } => {
+            let cfg = load_config(&config)?;
+            let bytes = powerbev::weights::random_safetensors(&cfg, seed)?;
+            powerbev::tensors::write_atomic(&out, &bytes)?;
+            Ok(0)
+        }
         Cmd::Evaluate { input, json } => {
             let f = TensorFile::read(&input)?;
             let r = powerbev::parity::metrics_case(&f)?;

@@ -425,3 +425,31 @@ fn object_to_json(o: &candle_core::pickle::Object) -> serde_json::Value {
         _ => Value::Null,
     }
 }
+
+/// A safetensors file of deterministic random weights for `cfg`, the config in its metadata.
+pub fn random_safetensors(cfg: &crate::Config, seed: u64) -> Result<Vec<u8>> {
+    let specs = crate::engine::schema(cfg)?;
+    let store = WeightStore::random(seed, &Device::Cpu);
+    let root = store.root();
+    let mut owned = Vec::with_capacity(specs.len());
+    for s in &specs {
+        let t = root.get(&s.shape, &s.name)?;
+        let v: Vec<f32> = t.flatten_all()?.to_vec1()?;
+        owned.push((
+            s.name.clone(),
+            s.shape.clone(),
+            v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>(),
+        ));
+    }
+    let mut views = std::collections::BTreeMap::new();
+    for (n, shape, bytes) in &owned {
+        let v = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), bytes)
+            .map_err(|e| Error::Internal(format!("tensor {n}: {e}")))?;
+        views.insert(n.clone(), v);
+    }
+    let meta: std::collections::HashMap<String, String> =
+        [("config".to_string(), cfg.to_json().to_string())]
+            .into_iter()
+            .collect();
+    safetensors::serialize(&views, Some(meta)).map_err(|e| Error::Internal(e.to_string()))
+}

@@ -21,7 +21,10 @@ def stub_missing():
     import importlib.util
 
     def stub(name, **attrs):
-        if importlib.util.find_spec(name.split(".")[0]) is not None:
+        top = name.split(".")[0]
+        if top not in sys.modules and importlib.util.find_spec(top) is not None:
+            return
+        if name in sys.modules:
             return
         m = types.ModuleType(name)
         for k, v in attrs.items():

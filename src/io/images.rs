@@ -20,6 +20,17 @@ pub struct Rgb8 {
 /// Decodes a JPEG or PNG file (any size) to RGB8, naming the file on failure.
 pub fn load_rgb(path: &Path) -> Result<Rgb8> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    // The JPEG decoder fills a truncated file with grey instead of failing (PIL refuses it):
+    // require the end-of-image marker near the end.
+    if bytes.starts_with(&[0xFF, 0xD8]) {
+        let tail = &bytes[bytes.len().saturating_sub(64)..];
+        if !tail.windows(2).any(|w| w == [0xFF, 0xD9]) {
+            return Err(Error::format(
+                path,
+                "truncated JPEG (no end-of-image marker)",
+            ));
+        }
+    }
     let img = image::load_from_memory(&bytes)
         .map_err(|e| Error::format(path, format!("unreadable image: {e}")))?;
     let rgb = img.to_rgb8();

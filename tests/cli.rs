@@ -1,0 +1,684 @@
+//! The CLI and data pipeline end to end, on the shipped fixture (fixtures/, made by
+//! tools/make_fixtures.py), plus the bad-input battery: exit code 2, one line naming the item,
+//! no output left behind.
+
+mod common;
+use candle_core::Device;
+use common::{case, tmpdir};
+use nalgebra::{Matrix4, Quaternion, UnitQuaternion, Vector3};
+use powerbev::io::{nuscenes::NuScenes, rig::Rig};
+use powerbev::tensors::TensorFile;
+use powerbev::Config;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures")
+}
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_powerbev"))
+}
+
+fn tiny_cfg() -> Config {
+    Config::from_json_str(&std::fs::read_to_string(fixtures().join("tiny_config.json")).unwrap())
+        .unwrap()
+}
+
+/// Sample tokens of the fixture scene in time order.
+fn tokens() -> Vec<String> {
+    let v: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(fixtures().join("nuscenes/v1.0-mini/sample.json")).unwrap(),
+    )
+    .unwrap();
+    let mut s: Vec<(i64, String)> = v
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| {
+            (
+                r["timestamp"].as_i64().unwrap(),
+                r["token"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect();
+    s.sort();
+    s.into_iter().map(|x| x.1).collect()
+}
+
+fn weights(dir: &Path) -> PathBuf {
+    let w = dir.join("tiny.safetensors");
+    let st = bin()
+        .args(["init-weights", "--config"])
+        .arg(fixtures().join("tiny_config.json"))
+        .arg("--out")
+        .arg(&w)
+        .status()
+        .unwrap();
+    assert!(st.success());
+    w
+}
+
+#[test]
+fn nuscenes_fixture_inputs_match_hand_computed_values() {
+    let cfg = tiny_cfg();
+    let nusc = NuScenes::open(&fixtures().join("nuscenes"), "v1.0-mini").unwrap();
+    let toks = tokens();
+    let (x, files) = nusc.inputs(&cfg, &toks[2]).unwrap();
+    assert_eq!(x.image.dims(), &[1, 3, 6, 3, 64, 128]);
+    assert_eq!(
+        files[0][1].file_name().unwrap(),
+        "CAM_FRONT_0.jpg",
+        "frames 0..=2, cameras in config order"
+    );
+    // Intrinsics: fx = fy = 150, cx = 107, cy = 60 at 214x120; x0.6 then cy - 8 (top crop),
+    // cx - 0 (resized width 128 = final width).
+    let k: Vec<f32> = x.intrinsics.flatten_all().unwrap().to_vec1().unwrap();
+    let want = [90.0f32, 0.0, 64.2, 0.0, 90.0, 28.0, 0.0, 0.0, 1.0];
+    for (a, b) in k[..9].iter().zip(want) {
+        assert!((a - b).abs() < 1e-4, "{:?}", &k[..9]);
+    }
+    // Extrinsics: every camera shares the lidar's (yaw-only) ego pose, so camera-to-flat-ego is
+    // the calibrated camera-to-ego pose itself.
+    let calib: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(fixtures().join("nuscenes/v1.0-mini/calibrated_sensor.json"))
+            .unwrap(),
+    )
+    .unwrap();
+    let e: Vec<f32> = x.extrinsics.flatten_all().unwrap().to_vec1().unwrap();
+    for cam in 0..6 {
+        let c = &calib[cam];
+        let q: Vec<f64> = c["rotation"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        let t: Vec<f64> = c["translation"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        let r = UnitQuaternion::from_quaternion(Quaternion::new(q[0], q[1], q[2], q[3]))
+            .to_rotation_matrix();
+        let mut m = Matrix4::<f64>::identity();
+        m.fixed_view_mut::<3, 3>(0, 0).copy_from(r.matrix());
+        m.fixed_view_mut::<3, 1>(0, 3)
+            .copy_from(&Vector3::new(t[0], t[1], t[2]));
+        for frame in 0..3 {
+            let got = &e[(frame * 6 + cam) * 16..(frame * 6 + cam + 1) * 16];
+            for i in 0..4 {
+                for j in 0..4 {
+                    assert!(
+                        (got[i * 4 + j] as f64 - m[(i, j)]).abs() < 1e-4,
+                        "camera {cam} frame {frame}"
+                    );
+                }
+            }
+        }
+    }
+    // Ego motion: 2 m forward then a 0.05 rad left turn per sample. Seen from frame t+1 the old
+    // pose is at (-2 cos 0.05, 2 sin 0.05) and turned by -0.05.
+    let ego: Vec<f32> = x.future_egomotion.flatten_all().unwrap().to_vec1().unwrap();
+    let want = [
+        -2.0 * 0.05f32.cos(),
+        2.0 * 0.05f32.sin(),
+        0.0,
+        0.0,
+        0.0,
+        -0.05,
+    ];
+    for t in 0..3 {
+        for (a, b) in ego[t * 6..t * 6 + 6].iter().zip(want) {
+            assert!(
+                (a - b).abs() < 2e-4,
+                "frame {t}: {:?}",
+                &ego[t * 6..t * 6 + 6]
+            );
+        }
+    }
+    // The last sample has no next one: its (unused) motion is the identity.
+    let (x4, _) = nusc.inputs(&cfg, &toks[4]).unwrap();
+    let ego4: Vec<f32> = x4
+        .future_egomotion
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    assert!(ego4[12..].iter().all(|v| *v == 0.0));
+    // Too few previous samples is an error naming the sample.
+    let e = nusc.inputs(&cfg, &toks[1]).err().unwrap().to_string();
+    assert!(
+        e.contains(&toks[1]) && e.contains("previous samples"),
+        "{e}"
+    );
+    assert_eq!(
+        nusc.valid_samples(Some("scene-0001"), 3).unwrap(),
+        toks[2..].to_vec()
+    );
+}
+
+#[test]
+fn nuscenes_reader_matches_upstream_pipeline_case() {
+    let f = TensorFile::read(&case("nusc/nuscenes.case.safetensors")).unwrap();
+    let cfg = Config::from_json_str(f.meta("config").unwrap()).unwrap();
+    let nusc = NuScenes::open(&case("nusc/nuscenes"), f.meta("version").unwrap()).unwrap();
+    let (x, _) = nusc.inputs(&cfg, f.meta("sample").unwrap()).unwrap();
+    let cmp = |name: &str, t: &candle_core::Tensor| -> (f32, f32) {
+        let a: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        let b: Vec<f32> = f
+            .f32(name)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(a.len(), b.len(), "{name}");
+        let d: Vec<f32> = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).collect();
+        (
+            d.iter().cloned().fold(0.0, f32::max),
+            d.iter().sum::<f32>() / d.len() as f32,
+        )
+    };
+    let (kmax, _) = cmp("intrinsics", &x.intrinsics);
+    assert!(kmax <= 1e-4, "intrinsics {kmax}");
+    let (emax, _) = cmp("extrinsics", &x.extrinsics);
+    assert!(emax <= 1e-4, "extrinsics {emax}");
+    // Ego motion: upstream composes world poses (hundreds of metres) in float32.
+    let (gmax, _) = cmp("future_egomotion", &x.future_egomotion);
+    assert!(gmax <= 2e-4, "egomotion {gmax}");
+    // Images: JPEG decoders differ by a level here and there (PIL uses libjpeg).
+    let (imax, imean) = cmp("image", &x.image);
+    assert!(
+        imax <= 0.05 && imean <= 0.002,
+        "image max {imax} mean {imean}"
+    );
+}
+
+#[test]
+fn preprocess_case_is_exact() {
+    let p = case("preprocess.case.safetensors");
+    let f = TensorFile::read(&p).unwrap();
+    let r = powerbev::parity::preprocess_case(&f, &p).unwrap();
+    eprintln!("{r}");
+    assert!(r["preprocess"]["max_abs"].as_f64().unwrap() <= 0.02);
+    assert!(r["preprocess"]["mean_abs"].as_f64().unwrap() <= 0.002);
+    assert!(r["preprocess"]["intrinsics_max_abs"].as_f64().unwrap() <= 1e-4);
+    // And through the CLI, with its JSON contract and exit code.
+    let o = bin()
+        .args(["parity", "--json", "--case"])
+        .arg(&p)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["pass"], true);
+}
+
+#[test]
+fn rig_and_tensor_paths_agree_with_nuscenes() {
+    let cfg = tiny_cfg();
+    let nusc = NuScenes::open(&fixtures().join("nuscenes"), "v1.0-mini").unwrap();
+    let (a, _) = nusc.inputs(&cfg, &tokens()[4]).unwrap();
+    let (rig, dir) = Rig::read(&fixtures().join("rig.json")).unwrap();
+    let b = rig.inputs(&cfg, &dir).unwrap();
+    let v = |t: &candle_core::Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+    assert_eq!(v(&a.image), v(&b.image));
+    assert_eq!(v(&a.intrinsics), v(&b.intrinsics));
+    let (ea, eb) = (v(&a.extrinsics), v(&b.extrinsics));
+    assert!(ea.iter().zip(&eb).all(|(x, y)| (x - y).abs() < 1e-5));
+    assert_eq!(v(&a.future_egomotion), v(&b.future_egomotion));
+
+    // CLI: nuScenes run with --save-inputs, then the saved tensors as input give the same result.
+    let d = tmpdir("paths");
+    let w = weights(&d);
+    let out1 = d.join("nusc");
+    let st = bin()
+        .args(["predict", "--quiet", "--save-inputs", "--weights"])
+        .arg(&w)
+        .arg("--nuscenes")
+        .arg(fixtures().join("nuscenes"))
+        .args(["--sample", &tokens()[4], "--out"])
+        .arg(&out1)
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let out2 = d.join("tensors");
+    let st = bin()
+        .args(["predict", "--quiet", "--weights"])
+        .arg(&w)
+        .arg("--tensors")
+        .arg(out1.join("inputs.safetensors"))
+        .arg("--out")
+        .arg(&out2)
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let out3 = d.join("rig");
+    let st = bin()
+        .args(["predict", "--quiet", "--weights"])
+        .arg(&w)
+        .arg("--rig")
+        .arg(fixtures().join("rig.json"))
+        .arg("--out")
+        .arg(&out3)
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let p1 = TensorFile::read(&out1.join("prediction.safetensors")).unwrap();
+    let p2 = TensorFile::read(&out2.join("prediction.safetensors")).unwrap();
+    let p3 = TensorFile::read(&out3.join("prediction.safetensors")).unwrap();
+    for name in ["segmentation", "instance_flow"] {
+        assert_eq!(v(p1.get(name).unwrap()), v(p2.get(name).unwrap()), "{name}");
+        let (x, y) = (v(p1.get(name).unwrap()), v(p3.get(name).unwrap()));
+        assert!(
+            x.iter().zip(&y).all(|(a, b)| (a - b).abs() < 1e-3),
+            "{name} rig vs nuscenes"
+        );
+    }
+}
+
+#[test]
+fn end_to_end_writes_the_three_outputs() {
+    let d = tmpdir("e2e");
+    let w = weights(&d);
+    let out = d.join("out");
+    let o = bin()
+        .args(["predict", "--json", "--weights"])
+        .arg(&w)
+        .arg("--nuscenes")
+        .arg(fixtures().join("nuscenes"))
+        .args(["--sample", &tokens()[3], "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(summary[0]["meta"]["sample"], tokens()[3]);
+    for f in [
+        "instances.png",
+        "prediction.json",
+        "prediction.safetensors",
+        "instances_t+4.png",
+    ] {
+        assert!(out.join(f).exists(), "{f} missing");
+    }
+    assert!(!std::fs::read_dir(&out).unwrap().any(|e| e
+        .unwrap()
+        .file_name()
+        .to_string_lossy()
+        .starts_with('.')));
+    let pred = TensorFile::read(&out.join("prediction.safetensors")).unwrap();
+    assert_eq!(pred.get("segmentation").unwrap().dims(), &[1, 6, 2, 40, 40]);
+    assert_eq!(
+        pred.get("instance").unwrap().dtype(),
+        candle_core::DType::I64
+    );
+    let inst: Vec<i64> = pred
+        .get("instance")
+        .unwrap()
+        .get(0)
+        .unwrap()
+        .get(1)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    // The picture: 40 x 40 cells at 8 px; forward up, left on the left; instances coloured.
+    let img = image::open(out.join("instances.png")).unwrap().to_rgb8();
+    assert_eq!(img.dimensions(), (320, 320));
+    let bg = image::Rgb([24u8, 24, 28]);
+    let mut checked = 0;
+    for x in 0..40usize {
+        for y in 0..40usize {
+            // Sample the corner pixel of the cell, away from trajectory lines and the ego box.
+            let px = img.get_pixel(((39 - y) * 8) as u32, ((39 - x) * 8) as u32);
+            if (18..=21).contains(&x) && (18..=21).contains(&y) {
+                continue;
+            }
+            if inst[x * 40 + y] > 0 {
+                assert_ne!(
+                    *px, bg,
+                    "cell ({x},{y}) has an instance but background colour"
+                );
+                checked += 1;
+            }
+        }
+    }
+    assert!(checked > 0, "random weights should give some instances");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("prediction.json")).unwrap())
+            .unwrap();
+    assert!(json["instances"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|i| i["centroid_m"].is_array()));
+}
+
+/// Runs `predict` expecting exit code 2 with one stderr line containing `needle`, and no output.
+fn expect_bad(args: &[&str], extra: &[&Path], needle: &str, tag: &str) {
+    let d = tmpdir(tag);
+    let out = d.join("out");
+    let mut c = bin();
+    c.args(args);
+    for p in extra {
+        c.arg(p);
+    }
+    let o = c.arg("--out").arg(&out).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{tag}: {err}");
+    assert_eq!(
+        err.trim().lines().count(),
+        1,
+        "{tag}: one line expected: {err}"
+    );
+    assert!(err.contains(needle), "{tag}: {err} should name {needle}");
+    assert!(!err.contains("panicked"), "{tag}: {err}");
+    let left: Vec<_> = std::fs::read_dir(&out)
+        .map(|r| r.map(|e| e.unwrap().path()).collect())
+        .unwrap_or_default();
+    assert!(left.is_empty(), "{tag}: output left behind: {left:?}");
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let p = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &p);
+        } else {
+            std::fs::copy(e.path(), p).unwrap();
+        }
+    }
+}
+
+#[test]
+fn bad_inputs_exit_2_naming_the_item() {
+    let d = tmpdir("bad");
+    let w = weights(&d);
+    let ws = w.to_str().unwrap();
+    let toks = tokens();
+    // A rig missing a camera; a frame with 5 images; singular intrinsics.
+    let rig: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fixtures().join("rig.json")).unwrap())
+            .unwrap();
+    let write = |name: &str, v: &serde_json::Value| -> PathBuf {
+        let p = fixtures().join(format!(".test-{name}-{}.json", std::process::id()));
+        std::fs::write(&p, v.to_string()).unwrap();
+        p
+    };
+    let mut r1 = rig.clone();
+    r1["cameras"].as_array_mut().unwrap().remove(4);
+    let p1 = write("nocam", &r1);
+    expect_bad(
+        &["predict", "--weights", ws, "--rig"],
+        &[&p1],
+        "camera CAM_BACK",
+        "nocam",
+    );
+    let mut r2 = rig.clone();
+    r2["frames"][1]["images"]
+        .as_object_mut()
+        .unwrap()
+        .remove("CAM_FRONT_RIGHT");
+    let p2 = write("five", &r2);
+    expect_bad(
+        &["predict", "--weights", ws, "--rig"],
+        &[&p2],
+        "CAM_FRONT_RIGHT",
+        "five",
+    );
+    let mut r3 = rig.clone();
+    r3["cameras"][0]["intrinsics"] =
+        serde_json::json!([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 1.0]]);
+    let p3 = write("singular", &r3);
+    expect_bad(
+        &["predict", "--weights", ws, "--rig"],
+        &[&p3],
+        "CAM_FRONT_LEFT",
+        "singular",
+    );
+    for p in [p1, p2, p3] {
+        let _ = std::fs::remove_file(p);
+    }
+    // Unreadable and truncated images, a missing table, an unknown token: in a copy of the dataset.
+    let ds = d.join("nusc");
+    copy_dir(&fixtures().join("nuscenes"), &ds);
+    std::fs::write(ds.join("samples/CAM_BACK/CAM_BACK_0.jpg"), b"not a jpeg").unwrap();
+    let jpg = std::fs::read(ds.join("samples/CAM_FRONT/CAM_FRONT_3.jpg")).unwrap();
+    std::fs::write(
+        ds.join("samples/CAM_FRONT/CAM_FRONT_3.jpg"),
+        &jpg[..jpg.len() / 3],
+    )
+    .unwrap();
+    expect_bad(
+        &[
+            "predict",
+            "--weights",
+            ws,
+            "--sample",
+            &toks[2],
+            "--nuscenes",
+        ],
+        &[&ds],
+        "CAM_BACK_0.jpg",
+        "unreadable",
+    );
+    expect_bad(
+        &[
+            "predict",
+            "--weights",
+            ws,
+            "--sample",
+            &toks[3],
+            "--nuscenes",
+        ],
+        &[&ds],
+        "CAM_FRONT_3.jpg",
+        "truncated",
+    );
+    expect_bad(
+        &[
+            "predict",
+            "--weights",
+            ws,
+            "--sample",
+            "feedbeef",
+            "--nuscenes",
+        ],
+        &[&fixtures().join("nuscenes")],
+        "sample feedbeef",
+        "token",
+    );
+    std::fs::remove_file(ds.join("v1.0-mini/ego_pose.json")).unwrap();
+    expect_bad(
+        &[
+            "predict",
+            "--weights",
+            ws,
+            "--sample",
+            &toks[4],
+            "--nuscenes",
+        ],
+        &[&ds],
+        "ego_pose.json",
+        "table",
+    );
+    // NaN in preprocessed tensors; wrong image size; 5 cameras.
+    let f = TensorFile::read(&case("small_b0.case.safetensors")).unwrap();
+    let mut img: Vec<f32> = f
+        .f32("image")
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    img[100] = f32::NAN;
+    let dims = f.get("image").unwrap().dims().to_vec();
+    let t = |name: &str| f.f32(name).unwrap();
+    let nan = candle_core::Tensor::from_vec(img, dims, &Device::Cpu).unwrap();
+    let pn = d.join("nan.safetensors");
+    let (a, b, c) = (t("intrinsics"), t("extrinsics"), t("future_egomotion"));
+    powerbev::tensors::write_safetensors(
+        &pn,
+        &[
+            ("image", &nan),
+            ("intrinsics", &a),
+            ("extrinsics", &b),
+            ("future_egomotion", &c),
+        ],
+        None,
+    )
+    .unwrap();
+    let sw = case("small_b0.weights.safetensors");
+    expect_bad(
+        &["predict", "--tensors"],
+        &[&pn, Path::new("--weights"), &sw],
+        "image",
+        "nan",
+    );
+    let five = t("image").narrow(2, 0, 5).unwrap();
+    let p5 = d.join("five.safetensors");
+    powerbev::tensors::write_safetensors(
+        &p5,
+        &[
+            ("image", &five),
+            ("intrinsics", &a),
+            ("extrinsics", &b),
+            ("future_egomotion", &c),
+        ],
+        None,
+    )
+    .unwrap();
+    expect_bad(
+        &["predict", "--tensors"],
+        &[&p5, Path::new("--weights"), &sw],
+        "5 cameras",
+        "fivecams",
+    );
+    expect_bad(
+        &["predict", "--tensors"],
+        &[
+            &case("small_b4.case.safetensors"),
+            Path::new("--weights"),
+            &w,
+        ],
+        "image size",
+        "size",
+    );
+}
+
+#[test]
+fn bad_weights_and_configs_exit_2() {
+    let d = tmpdir("badw");
+    let junk = d.join("junk.safetensors");
+    std::fs::write(&junk, b"\x10\x00\x00\x00\x00\x00\x00\x00{not json}").unwrap();
+    expect_bad(
+        &["predict", "--tensors"],
+        &[
+            &case("small_b0.case.safetensors"),
+            Path::new("--weights"),
+            &junk,
+        ],
+        "junk.safetensors",
+        "junkw",
+    );
+    let zip = d.join("garbage.ckpt");
+    let mut z = b"PK\x03\x04".to_vec();
+    z.extend_from_slice(&[0x5a; 300]);
+    std::fs::write(&zip, z).unwrap();
+    expect_bad(
+        &["predict", "--tensors"],
+        &[
+            &case("small_b0.case.safetensors"),
+            Path::new("--weights"),
+            &zip,
+        ],
+        "garbage.ckpt",
+        "zipw",
+    );
+    let cfgp = d.join("neg.json");
+    std::fs::write(&cfgp, r#"{"LIFT": {"X_BOUND": [-50, 50, -0.5]}}"#).unwrap();
+    let o = bin()
+        .args(["init-weights", "--out"])
+        .arg(d.join("w.safetensors"))
+        .arg("--config")
+        .arg(&cfgp)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("LIFT.X_BOUND"));
+    std::fs::write(&cfgp, r#"{"LIFT": {"X_BOUND": [-50000, 50000, 0.01]}}"#).unwrap();
+    let o = bin()
+        .args(["init-weights", "--out"])
+        .arg(d.join("w.safetensors"))
+        .arg("--config")
+        .arg(&cfgp)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("too large"));
+    assert!(!d.join("w.safetensors").exists());
+    // Usage errors are exit 2 as well.
+    assert_eq!(
+        bin()
+            .args(["predict", "--bogus"])
+            .output()
+            .unwrap()
+            .status
+            .code(),
+        Some(2)
+    );
+}
+
+#[test]
+fn parity_exit_codes() {
+    // A mismatching case: the small_b0 case run with another seed's weights (small_b4 shapes
+    // differ, so perturb the case outputs instead) gives exit 1.
+    let d = tmpdir("par");
+    let f = TensorFile::read(&case("post_long.case.safetensors")).unwrap();
+    let seg = f.f32("segmentation").unwrap();
+    let flow = (f.f32("instance_flow").unwrap() * 0.0).unwrap();
+    let inst = f.get("instance").unwrap().clone();
+    let p = d.join("bad_post.case.safetensors");
+    let meta: std::collections::HashMap<String, String> = f.metadata.clone();
+    powerbev::tensors::write_safetensors(
+        &p,
+        &[
+            ("segmentation", &seg),
+            ("instance_flow", &flow),
+            ("instance", &inst),
+        ],
+        Some(meta),
+    )
+    .unwrap();
+    let o = bin()
+        .args(["parity", "--json", "--case"])
+        .arg(&p)
+        .output()
+        .unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+    let o = bin()
+        .args(["parity", "--json", "--case"])
+        .arg(case("post_long.case.safetensors"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["instance"]["match_fraction"], 1.0);
+    let o = bin()
+        .args(["parity", "--case"])
+        .arg(d.join("missing.safetensors"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+}
