@@ -11,8 +11,9 @@ use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor};
 use rayon::prelude::*;
 use std::sync::Arc;
 
-/// Scratch budget for one im2col band, in floats.
-const BAND_FLOATS: usize = 1 << 21;
+/// Scratch budget for one im2col band, in floats (1 MB: the band stays in L2; measured best
+/// among 2^16..2^23 on the full-size STconv).
+const BAND_FLOATS: usize = 1 << 18;
 
 #[derive(Clone)]
 pub struct ConvOp {
