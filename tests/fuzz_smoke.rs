@@ -90,7 +90,11 @@ fn ckpt_never_panics() {
     for i in 0..40 {
         // The zip directory sits at the end, data.pkl near the start: hit both.
         let mut v = src.clone();
-        let region = if i % 2 == 0 { 0..4096.min(v.len()) } else { v.len().saturating_sub(8192)..v.len() };
+        let region = if i % 2 == 0 {
+            0..4096.min(v.len())
+        } else {
+            v.len().saturating_sub(8192)..v.len()
+        };
         for _ in 0..1 + r.below(6) {
             let k = region.start + r.below(region.len());
             v[k] ^= 1 << r.below(8);
@@ -112,7 +116,10 @@ fn config_and_rig_json_never_panic() {
     let cfg = f.meta("config").unwrap().as_bytes().to_vec();
     let fixtures = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures");
     let rig = std::fs::read(fixtures.join("rig.json")).unwrap();
-    let tiny = powerbev::Config::from_json_str(&std::fs::read_to_string(fixtures.join("tiny_config.json")).unwrap()).unwrap();
+    let tiny = powerbev::Config::from_json_str(
+        &std::fs::read_to_string(fixtures.join("tiny_config.json")).unwrap(),
+    )
+    .unwrap();
     let d = tmpdir("fuzzrig");
     let mut r = Rng(42);
     for i in 0..2000 {
@@ -144,20 +151,37 @@ fn config_and_rig_json_never_panic() {
 
 #[test]
 fn nuscenes_tables_never_panic() {
-    let fixtures = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/nuscenes/v1.0-mini");
-    let tiny_path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/tiny_config.json");
-    let tiny = powerbev::Config::from_json_str(&std::fs::read_to_string(tiny_path).unwrap()).unwrap();
+    let fixtures =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/nuscenes/v1.0-mini");
+    let tiny_path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/tiny_config.json");
+    let tiny =
+        powerbev::Config::from_json_str(&std::fs::read_to_string(tiny_path).unwrap()).unwrap();
     let d = tmpdir("fuzznusc");
     let root = d.join("root");
     let meta = root.join("v1.0-mini");
     std::fs::create_dir_all(&meta).unwrap();
     // Images are not needed to exercise the tables: missing files are errors, not panics.
-    let tables = ["sample", "sample_data", "calibrated_sensor", "sensor", "ego_pose", "scene"];
-    let orig: Vec<Vec<u8>> = tables.iter().map(|t| std::fs::read(fixtures.join(format!("{t}.json"))).unwrap()).collect();
+    let tables = [
+        "sample",
+        "sample_data",
+        "calibrated_sensor",
+        "sensor",
+        "ego_pose",
+        "scene",
+    ];
+    let orig: Vec<Vec<u8>> = tables
+        .iter()
+        .map(|t| std::fs::read(fixtures.join(format!("{t}.json"))).unwrap())
+        .collect();
     let mut r = Rng(7);
     for i in 0..120 {
         for (k, t) in tables.iter().enumerate() {
-            let b = if k == i % tables.len() { mutate(&mut r, &orig[k]) } else { orig[k].clone() };
+            let b = if k == i % tables.len() {
+                mutate(&mut r, &orig[k])
+            } else {
+                orig[k].clone()
+            };
             std::fs::write(meta.join(format!("{t}.json")), b).unwrap();
         }
         no_panic("nuScenes tables", || {

@@ -17,14 +17,18 @@ pub fn exp_f32(x: f32) -> f32 {
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
     const SHIFTER: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer
-    let x = x.clamp(-87.0, 88.0);
-    let n = (x * LOG2E + SHIFTER) - SHIFTER;
+    let x = x.max(-87.0).min(88.0);
+    let t = x * LOG2E + SHIFTER;
+    let n = t - SHIFTER;
     let r = x - n * LN2_HI - n * LN2_LO;
+    // n as an integer straight from t's mantissa bits (t = 1.5 * 2^23 + n): integer ops that
+    // vectorise, unlike a float-to-int cast.
+    let ni = t.to_bits().wrapping_sub(SHIFTER.to_bits()) as i32;
     let p = 1.0
         + r * (1.0
             + r * (0.5
                 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    f32::from_bits(((n as i32 + 127) << 23) as u32) * p
+    f32::from_bits((ni.wrapping_add(127) as u32) << 23) * p
 }
 
 #[cfg(test)]
