@@ -14,6 +14,7 @@
 use crate::config::Config;
 use crate::error::{Error, Result};
 use candle_core::{DType, Tensor};
+use rayon::prelude::*;
 
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct PostParams {
@@ -86,8 +87,8 @@ pub fn predict_instance(
     }
     // argmax over classes (first max wins, as torch).
     let mut cls = vec![0u8; t * hw];
-    for ti in 0..t {
-        for i in 0..hw {
+    cls.par_chunks_mut(hw).enumerate().for_each(|(ti, frame)| {
+        for (i, out) in frame.iter_mut().enumerate() {
             let mut best = 0;
             let mut bv = seg[(ti * nc) * hw + i];
             for c in 1..nc {
@@ -97,12 +98,13 @@ pub fn predict_instance(
                     best = c;
                 }
             }
-            cls[ti * hw + i] = best as u8;
+            *out = best as u8;
         }
-    }
+    });
     let mut out = vec![0i64; t * hw];
     // 1. Centres from the t-1 vehicle probability.
     let prob: Vec<f32> = (0..hw)
+        .into_par_iter()
         .map(|i| {
             let m = (0..nc)
                 .map(|c| seg[c * hw + i])
@@ -117,28 +119,36 @@ pub fn predict_instance(
     let f0 = &flow[2 * hw..4 * hw];
     let mut inst0 = vec![0i64; hw];
     if !centres.is_empty() {
-        for r in 0..h {
-            for c in 0..w {
+        let cr_f: Vec<f32> = centres.iter().map(|c| c.0 as f32).collect();
+        let cc_f: Vec<f32> = centres.iter().map(|c| c.1 as f32).collect();
+        // Rows in parallel: each foreground pixel scans every centre (at most max_centres).
+        inst0.par_chunks_mut(w).enumerate().for_each(|(r, row)| {
+            for (c, out) in row.iter_mut().enumerate() {
                 let i = r * w + c;
                 if !fg0(i) {
                     continue;
                 }
                 let lr = r as f32 + f0[hw + i];
                 let lc = c as f32 + f0[i];
-                let mut best = 0usize;
-                let mut bd = f32::INFINITY;
-                for (k, &(cr, cc)) in centres.iter().enumerate() {
-                    let dr = cr as f32 - lr;
-                    let dc = cc as f32 - lc;
-                    let d = ((dr as f64) * (dr as f64) + (dc as f64) * (dc as f64)).sqrt() as f32;
-                    if d < bd {
-                        bd = d;
-                        best = k;
-                    }
-                }
-                inst0[i] = best as i64 + 1;
+                // Upstream: argmin over float32 distances, first index on ties. Pass 1 finds the
+                // smallest squared distance (no sqrt, vectorises); pass 2 returns the first
+                // centre whose rounded distance equals the minimum's.
+                let sq = |k: usize| -> f64 {
+                    let dr = (cr_f[k] - lr) as f64;
+                    let dc = (cc_f[k] - lc) as f64;
+                    dr * dr + dc * dc
+                };
+                let min = (0..centres.len()).map(sq).fold(f64::INFINITY, f64::min);
+                let dmin = min.sqrt() as f32;
+                let best = (0..centres.len())
+                    .find(|&k| {
+                        let d2 = sq(k);
+                        d2 <= min * (1.0 + 1e-6) + 1e-30 && d2.sqrt() as f32 == dmin
+                    })
+                    .unwrap_or(0);
+                *out = best as i64 + 1;
             }
-        }
+        });
         make_consecutive(&mut inst0);
     }
     out[hw..2 * hw].copy_from_slice(&inst0);
