@@ -252,3 +252,63 @@ fn schema_matches_the_shared_weights() {
     ours.sort();
     assert_eq!(ours, upstream);
 }
+
+/// The CLI on broken weights: exit 2, one stderr line naming the tensor, nothing written.
+#[test]
+fn cli_reports_weight_problems_with_exit_2() {
+    let missing = edited("climissing", |n, _, _, _| {
+        n != "model.stconv.flow_head.last_conv.weight"
+    });
+    let shape = edited("clishape", |n, _, shape, data| {
+        if n == "model.encoder.depth_layer.bias" {
+            *shape = vec![27];
+            data.truncate(27 * 4);
+        }
+        true
+    });
+    let f64w = edited("clif64", |n, dt, _, data| {
+        if n == "model.encoder.depth_layer.bias" {
+            *dt = safetensors::Dtype::F64;
+            *data = data
+                .chunks_exact(4)
+                .flat_map(|c| (f32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f64).to_le_bytes())
+                .collect();
+        }
+        true
+    });
+    for (w, needle, code) in [
+        (
+            &missing,
+            "missing tensor stconv.flow_head.last_conv.weight",
+            2,
+        ),
+        (
+            &shape,
+            "encoder.depth_layer.bias has shape [27], expected [28]",
+            2,
+        ),
+        // f64 weights are converted, not refused: parity still passes.
+        (&f64w, "", 0),
+    ] {
+        let out = w.parent().unwrap().join("out");
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_powerbev"))
+            .args(["predict", "--quiet", "--weights"])
+            .arg(w)
+            .arg("--tensors")
+            .arg(case("small_b0.case.safetensors"))
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(code), "{err}");
+        if code == 2 {
+            assert_eq!(err.trim().lines().count(), 1, "{err}");
+            assert!(err.contains(needle), "{err}");
+            assert!(
+                !out.exists() || std::fs::read_dir(&out).unwrap().next().is_none(),
+                "output left behind"
+            );
+        }
+    }
+}

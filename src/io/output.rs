@@ -96,10 +96,7 @@ pub fn render(
     }
     // The ego vehicle: a 4.5 m x 2 m box at the centre, forward up.
     let (xr, yr) = (cfg.lift.x_bound[2], cfg.lift.y_bound[2]);
-    let (cx, cy) = (
-        (-cfg.lift.x_bound[0] / xr) as f64,
-        (-cfg.lift.y_bound[0] / yr) as f64,
-    );
+    let (cx, cy) = (-cfg.lift.x_bound[0] / xr, -cfg.lift.y_bound[0] / yr);
     let (hl, hw) = (2.25 / xr, 1.0 / yr);
     let (x0, y0) = to_px(cx + hl, cy + hw, nx, ny, s);
     let (x1, y1) = to_px(cx - hl, cy - hw, nx, ny, s);

@@ -17,6 +17,8 @@ pub fn exp_f32(x: f32) -> f32 {
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
     const SHIFTER: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer
+                                       // max/min rather than clamp: NaN-tolerant and branch-free, so the loop vectorises.
+    #[allow(clippy::manual_clamp)]
     let x = x.max(-87.0).min(88.0);
     let t = x * LOG2E + SHIFTER;
     let n = t - SHIFTER;
@@ -29,6 +31,22 @@ pub fn exp_f32(x: f32) -> f32 {
             + r * (0.5
                 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
     f32::from_bits((ni.wrapping_add(127) as u32) << 23) * p
+}
+
+/// The contiguous f32 slice behind a CPU storage, or an error naming the op.
+pub(crate) fn f32_slice<'a>(
+    op: &str,
+    s: &'a CpuStorage,
+    l: &Layout,
+) -> candle_core::Result<&'a [f32]> {
+    let data = match s {
+        CpuStorage::F32(v) => v.as_slice(),
+        _ => candle_core::bail!("{op}: expected f32"),
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => candle_core::bail!("{op}: expected a contiguous tensor"),
+    }
 }
 
 #[cfg(test)]
@@ -45,21 +63,5 @@ mod exp_tests {
         }
         assert!(worst < 5e-7, "worst relative error {worst}");
         assert!(super::exp_f32(-200.0) < 1e-37 && super::exp_f32(200.0) > 1e38);
-    }
-}
-
-/// The contiguous f32 slice behind a CPU storage, or an error naming the op.
-pub(crate) fn f32_slice<'a>(
-    op: &str,
-    s: &'a CpuStorage,
-    l: &Layout,
-) -> candle_core::Result<&'a [f32]> {
-    let data = match s {
-        CpuStorage::F32(v) => v.as_slice(),
-        _ => candle_core::bail!("{op}: expected f32"),
-    };
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&data[a..b]),
-        None => candle_core::bail!("{op}: expected a contiguous tensor"),
     }
 }
