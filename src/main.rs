@@ -65,6 +65,9 @@ enum Cmd {
         /// Also write inputs.safetensors, the exact network inputs.
         #[arg(long)]
         save_inputs: bool,
+        /// Also write instances_cameras.png: the BEV framed by the six camera images.
+        #[arg(long)]
+        with_cameras: bool,
         #[arg(long)]
         quiet: bool,
         /// Print a machine-readable summary on stdout.
@@ -167,6 +170,7 @@ fn run(cli: Cli) -> Result<u8> {
             rig,
             tensors,
             save_inputs,
+            with_cameras,
             quiet,
             json,
         } => cmd_predict(PredictArgs {
@@ -180,6 +184,7 @@ fn run(cli: Cli) -> Result<u8> {
             rig,
             tensors,
             save_inputs,
+            with_cameras,
             quiet,
             json,
         }),
@@ -299,6 +304,7 @@ struct PredictArgs {
     rig: Option<PathBuf>,
     tensors: Option<PathBuf>,
     save_inputs: bool,
+    with_cameras: bool,
     quiet: bool,
     json: bool,
 }
@@ -403,8 +409,14 @@ fn cmd_predict(a: PredictArgs) -> Result<u8> {
                     ("future_egomotion", &ego),
                 ];
             }
+            let s_last = inputs.image.dim(1)? - 1;
+            let cams = if a.with_cameras {
+                Some(inputs.image.get(bi)?.get(s_last)?)
+            } else {
+                None
+            };
             let (files, summary) =
-                output::write_prediction(&cfg, &pred, bi, &d, &[], meta.clone())?;
+                output::write_prediction(&cfg, &pred, bi, &d, &[], meta.clone(), cams.as_ref())?;
             if a.save_inputs {
                 let p = d.join("inputs.safetensors");
                 powerbev::tensors::write_safetensors(&p, &extra, None)?;

@@ -285,7 +285,7 @@ fn end_to_end_writes_the_three_outputs() {
     let w = weights(&d);
     let out = d.join("out");
     let o = bin()
-        .args(["predict", "--json", "--weights"])
+        .args(["predict", "--json", "--with-cameras", "--weights"])
         .arg(&w)
         .arg("--nuscenes")
         .arg(fixtures().join("nuscenes"))

@@ -158,13 +158,22 @@ fn deterministic_and_thread_safe() {
 fn own_golden_odd_shapes_every_stage() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures");
     let f = TensorFile::read(&root.join("golden_odd.case.safetensors")).unwrap();
-    let engine = Engine::from_file(&root.join("golden_odd.weights.safetensors"), None, &Device::Cpu).unwrap();
+    let engine = Engine::from_file(
+        &root.join("golden_odd.weights.safetensors"),
+        None,
+        &Device::Cpu,
+    )
+    .unwrap();
     assert_eq!(engine.config().output_frames(), 5);
     let report = parity::network_case(&engine, &f).unwrap();
     eprintln!("golden_odd: {report}");
     for name in ALL {
         let rel = report["tensors"][name]["rel_l2"].as_f64().unwrap();
-        let tol = if name == "geometry" { GEOMETRY_TOL } else { TENSOR_TOL };
+        let tol = if name == "geometry" {
+            GEOMETRY_TOL
+        } else {
+            TENSOR_TOL
+        };
         assert!(rel <= tol, "{name}: {rel}");
     }
     assert_eq!(report["instance"]["mismatched_cells"], 0);

@@ -194,6 +194,44 @@ impl Drop for Staging {
     }
 }
 
+/// The BEV picture framed by the present frame's six camera images: front cameras above
+/// (FRONT_LEFT, FRONT, FRONT_RIGHT), back cameras below. `images`: (N, 3, H, W) normalised.
+pub fn with_cameras(bev: &image::RgbImage, images: &Tensor) -> Result<image::RgbImage> {
+    let (n, _, h, w) = images.dims4()?;
+    let v: Vec<f32> = images.flatten_all()?.to_vec1()?;
+    let per_row = n.div_ceil(2).max(1);
+    let width = (per_row * w).max(bev.width() as usize);
+    let height = 2 * h + bev.height() as usize;
+    let mut img = image::RgbImage::from_pixel(width as u32, height as u32, image::Rgb(BACKGROUND));
+    for cam in 0..n {
+        let (row, col) = (cam / per_row, cam % per_row);
+        let (x0, y0) = (
+            col * w,
+            if row == 0 {
+                0
+            } else {
+                h + bev.height() as usize
+            },
+        );
+        for y in 0..h {
+            for x in 0..w {
+                let px: [u8; 3] = std::array::from_fn(|c| {
+                    let z = v[((cam * 3 + c) * h + y) * w + x];
+                    ((z * crate::io::images::STD[c] + crate::io::images::MEAN[c]) * 255.0)
+                        .round()
+                        .clamp(0.0, 255.0) as u8
+                });
+                img.put_pixel((x0 + x) as u32, (y0 + y) as u32, image::Rgb(px));
+            }
+        }
+    }
+    let off = (width - bev.width() as usize) / 2;
+    for (x, y, p) in bev.enumerate_pixels() {
+        img.put_pixel(x + off as u32, y + h as u32, *p);
+    }
+    Ok(img)
+}
+
 fn save_png(img: &image::RgbImage, p: &Path) -> Result<()> {
     img.save_with_format(p, image::ImageFormat::Png)
         .map_err(|e| Error::format(p, format!("cannot write PNG: {e}")))
@@ -208,6 +246,7 @@ pub fn write_prediction(
     out: &Path,
     extra_tensors: &[(&str, &Tensor)],
     meta: serde_json::Value,
+    cameras: Option<&Tensor>,
 ) -> Result<(Vec<PathBuf>, serde_json::Value)> {
     let (_, t, nx, ny) = pred.instance.dims4()?;
     let inst: Vec<i64> = pred.instance.get(b)?.flatten_all()?.to_vec1()?;
@@ -219,10 +258,14 @@ pub fn write_prediction(
     );
     let mut st = Staging::new(out)?;
     // The present frame with the whole predicted trajectories, then one picture per future frame.
-    save_png(
-        &render(cfg, &inst[hw..2 * hw], &trajs, None),
-        &st.path("instances.png"),
-    )?;
+    let bev = render(cfg, &inst[hw..2 * hw], &trajs, None);
+    save_png(&bev, &st.path("instances.png"))?;
+    if let Some(imgs) = cameras {
+        save_png(
+            &with_cameras(&bev, imgs)?,
+            &st.path("instances_cameras.png"),
+        )?;
+    }
     for ti in 2..t {
         let name = format!("instances_t+{}.png", ti - 1);
         save_png(
