@@ -348,6 +348,11 @@ fn end_to_end_writes_the_three_outputs() {
         }
     }
     assert!(checked > 0, "random weights should give some instances");
+    // --with-cameras: the BEV framed by the six 64x128 camera images (3 per row).
+    let cams = image::open(out.join("instances_cameras.png"))
+        .unwrap()
+        .to_rgb8();
+    assert_eq!(cams.dimensions(), (3 * 128, 2 * 64 + 320));
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("prediction.json")).unwrap())
             .unwrap();
