@@ -4,7 +4,7 @@
 use crate::engine::{Engine, Inputs};
 use crate::error::Result;
 use crate::postprocess;
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
 use serde_json::{json, Value};
 use std::time::Instant;
 
@@ -124,7 +124,6 @@ pub fn run(engine: &Engine, inputs: &Inputs, runs: usize, warmup: usize) -> Resu
         post.push(t1.elapsed().as_secs_f64() * 1e3);
     }
     let streaming = engine.streaming_frame_ms(inputs, runs.max(1))?;
-    let _ = DType::F32;
     Ok(json!({
         "forward_ms": stats(&mut total),
         "stages_ms": {

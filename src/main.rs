@@ -37,43 +37,7 @@ enum Cmd {
         json: bool,
     },
     /// Predict instances from a nuScenes sample/scene, a rig file, or preprocessed tensors.
-    Predict {
-        /// Weights (.safetensors or Lightning .ckpt).
-        #[arg(long)]
-        weights: PathBuf,
-        /// Config when the weights carry none: a JSON file, `long` or `short`.
-        #[arg(long)]
-        config: Option<String>,
-        #[arg(long)]
-        out: PathBuf,
-        /// nuScenes dataroot (with VERSION/ tables and samples/).
-        #[arg(long)]
-        nuscenes: Option<PathBuf>,
-        #[arg(long, default_value = "v1.0-mini")]
-        version: String,
-        #[arg(long)]
-        sample: Option<String>,
-        /// Every valid sample of a scene.
-        #[arg(long)]
-        scene: Option<String>,
-        /// A rig file (six frames per timestep + calibration; see README).
-        #[arg(long)]
-        rig: Option<PathBuf>,
-        /// Preprocessed tensors (image, intrinsics, extrinsics, future_egomotion).
-        #[arg(long)]
-        tensors: Option<PathBuf>,
-        /// Also write inputs.safetensors, the exact network inputs.
-        #[arg(long)]
-        save_inputs: bool,
-        /// Also write instances_cameras.png: the BEV framed by the six camera images.
-        #[arg(long)]
-        with_cameras: bool,
-        #[arg(long)]
-        quiet: bool,
-        /// Print a machine-readable summary on stdout.
-        #[arg(long)]
-        json: bool,
-    },
+    Predict(PredictArgs),
     /// Write deterministic random weights (with the config embedded) for a config: a model to
     /// try the pipeline with when no trained checkpoint is at hand.
     InitWeights {
@@ -159,35 +123,7 @@ fn run(cli: Cli) -> Result<u8> {
             weights,
             json,
         } => cmd_parity(&case, weights.as_deref(), json),
-        Cmd::Predict {
-            weights,
-            config,
-            out,
-            nuscenes,
-            version,
-            sample,
-            scene,
-            rig,
-            tensors,
-            save_inputs,
-            with_cameras,
-            quiet,
-            json,
-        } => cmd_predict(PredictArgs {
-            weights,
-            config,
-            out,
-            nuscenes,
-            version,
-            sample,
-            scene,
-            rig,
-            tensors,
-            save_inputs,
-            with_cameras,
-            quiet,
-            json,
-        }),
+        Cmd::Predict(args) => cmd_predict(args),
         Cmd::InitWeights { config, out, seed } => {
             let cfg = load_config(&config)?;
             let bytes = powerbev::weights::random_safetensors(&cfg, seed)?;
@@ -293,19 +229,42 @@ fn cmd_parity(case: &Path, weights: Option<&Path>, json: bool) -> Result<u8> {
     Ok(if pass { 0 } else { 1 })
 }
 
+#[derive(clap::Args)]
 struct PredictArgs {
+    /// Weights (.safetensors or Lightning .ckpt).
+    #[arg(long)]
     weights: PathBuf,
+    /// Config when the weights carry none: a JSON file, `long` or `short`.
+    #[arg(long)]
     config: Option<String>,
+    #[arg(long)]
     out: PathBuf,
+    /// nuScenes dataroot (with VERSION/ tables and samples/).
+    #[arg(long)]
     nuscenes: Option<PathBuf>,
+    #[arg(long, default_value = "v1.0-mini")]
     version: String,
+    #[arg(long)]
     sample: Option<String>,
+    /// Every valid sample of a scene.
+    #[arg(long)]
     scene: Option<String>,
+    /// A rig file (six frames per timestep + calibration; see README).
+    #[arg(long)]
     rig: Option<PathBuf>,
+    /// Preprocessed tensors (image, intrinsics, extrinsics, future_egomotion).
+    #[arg(long)]
     tensors: Option<PathBuf>,
+    /// Also write inputs.safetensors, the exact network inputs.
+    #[arg(long)]
     save_inputs: bool,
+    /// Also write instances_cameras.png: the BEV framed by the six camera images.
+    #[arg(long)]
     with_cameras: bool,
+    #[arg(long)]
     quiet: bool,
+    /// Print a machine-readable summary on stdout.
+    #[arg(long)]
     json: bool,
 }
 

@@ -117,9 +117,9 @@ fn tensor_bytes(t: &Tensor) -> Result<(safetensors::Dtype, Vec<u8>)> {
                 v.iter().flat_map(|x| x.to_le_bytes()).collect(),
             )
         }
-        other => {
+        _ => {
+            // Other dtypes (f16, bf16, f64) are written as f32.
             let v: Vec<f32> = t.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
-            let _ = other;
             (
                 safetensors::Dtype::F32,
                 v.iter().flat_map(|x| x.to_le_bytes()).collect(),

@@ -120,7 +120,6 @@ fn config_and_rig_json_never_panic() {
         &std::fs::read_to_string(fixtures.join("tiny_config.json")).unwrap(),
     )
     .unwrap();
-    let d = tmpdir("fuzzrig");
     let mut r = Rng(42);
     for i in 0..2000 {
         let m = mutate(&mut r, &cfg);
@@ -146,7 +145,6 @@ fn config_and_rig_json_never_panic() {
             let _ = std::fs::remove_file(&p);
         }
     }
-    let _ = d;
 }
 
 #[test]

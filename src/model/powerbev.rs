@@ -7,7 +7,7 @@ use crate::model::stconv::MultiBranchSTconv;
 use crate::model::warp;
 use crate::ops::splat::{splat, SplatIndex};
 use crate::weights::Vb;
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use std::time::Instant;
 
 pub struct PowerBev {
@@ -178,10 +178,6 @@ impl PowerBev {
         }
         let bev = Tensor::stack(&frames, 1)?;
         self.predict_from_bev(&bev, egomotion, keep, times)
-    }
-
-    pub fn device(&self) -> Device {
-        Device::Cpu
     }
 }
 
