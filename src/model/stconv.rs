@@ -277,10 +277,15 @@ impl MultiBranchSTconv {
 
     /// x: (B, T_in, C, X, Y) -> (segmentation, instance_flow), each (B, T_out, ., X, Y).
     pub fn forward(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
-        let seg = self
-            .segmentation_head
-            .forward(&self.segmentation_branch.forward(x)?)?;
-        let flow = self.flow_head.forward(&self.flow_branch.forward(x)?)?;
-        Ok((seg, flow))
+        // The branches are independent: run them side by side, so one branch's serial ops
+        // (resampling, concatenation) overlap the other's parallel convolutions.
+        let (seg, flow) = rayon::join(
+            || {
+                self.segmentation_head
+                    .forward(&self.segmentation_branch.forward(x)?)
+            },
+            || self.flow_head.forward(&self.flow_branch.forward(x)?),
+        );
+        Ok((seg?, flow?))
     }
 }
