@@ -106,6 +106,25 @@ impl Encoder {
 
     /// images: (M, 3, H, W) -> depth (M, D, h, w) and context (M, C, h, w).
     pub fn forward(&self, images: &Tensor) -> Result<Lifted> {
+        let m = images.dim(0)?;
+        if m >= 4 {
+            // Two halves side by side: one half's serial ops (pooling, resampling) overlap the
+            // other's convolutions. Images are independent, so the result is the same.
+            let h = m / 2;
+            let (a, b) = rayon::join(
+                || self.forward_one(&images.narrow(0, 0, h)?),
+                || self.forward_one(&images.narrow(0, h, m - h)?),
+            );
+            let (a, b) = (a?, b?);
+            return Ok(Lifted {
+                depth: Tensor::cat(&[&a.depth, &b.depth], 0)?,
+                context: Tensor::cat(&[&a.context, &b.context], 0)?,
+            });
+        }
+        self.forward_one(images)
+    }
+
+    fn forward_one(&self, images: &Tensor) -> Result<Lifted> {
         let eps = self.backbone.endpoints(images)?;
         let (deep, shallow) = self.inputs;
         if eps.len() <= deep {
