@@ -259,14 +259,26 @@ pub fn find_centres(prob: &[f32], h: usize, w: usize, p: &PostParams) -> Vec<(us
     centres
 }
 
-/// Maps the sorted unique ids to 0..n, as upstream `make_instance_seg_consecutive`.
+/// Maps the sorted unique ids to 0..n, as upstream `make_instance_seg_consecutive` (ids here
+/// are small: 0..=number of centres, so a presence table replaces the sort).
 fn make_consecutive(ids: &mut [i64]) {
-    let mut u: Vec<i64> = ids.to_vec();
-    u.sort_unstable();
-    u.dedup();
+    let max = ids.iter().copied().max().unwrap_or(0).max(0) as usize;
+    let mut rank = vec![-1i64; max + 1];
+    for &v in ids.iter() {
+        if v >= 0 {
+            rank[v as usize] = 0;
+        }
+    }
+    let mut next = 0;
+    for r in rank.iter_mut() {
+        if *r == 0 {
+            *r = next;
+            next += 1;
+        }
+    }
     for v in ids.iter_mut() {
-        if let Ok(k) = u.binary_search(v) {
-            *v = k as i64;
+        if *v >= 0 {
+            *v = rank[*v as usize];
         }
     }
 }
