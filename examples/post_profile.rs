@@ -11,5 +11,8 @@ fn main() {
     for _ in 0..200 {
         powerbev::postprocess::predict_instance_tensor(&seg, &flow, e.post_params()).unwrap();
     }
-    println!("{:.2} ms per association", t.elapsed().as_secs_f64() * 1e3 / 200.0);
+    println!(
+        "{:.2} ms per association",
+        t.elapsed().as_secs_f64() * 1e3 / 200.0
+    );
 }
