@@ -261,6 +261,15 @@ struct PredictArgs {
     /// Also write instances_cameras.png: the BEV framed by the six camera images.
     #[arg(long)]
     with_cameras: bool,
+    /// Association: vehicle-probability threshold for centres (upstream 0.1).
+    #[arg(long)]
+    threshold: Option<f32>,
+    /// Association: NMS kernel (upstream round(350 / X_BOUND[1]); even sizes become the next odd).
+    #[arg(long)]
+    nms_kernel: Option<usize>,
+    /// Association: at most this many centres (upstream 100).
+    #[arg(long)]
+    max_centres: Option<usize>,
     #[arg(long)]
     quiet: bool,
     /// Print a machine-readable summary on stdout.
@@ -296,8 +305,19 @@ fn cmd_predict(a: PredictArgs) -> Result<u8> {
     } else {
         cfg
     };
-    let engine = Engine::from_store(store, cfg)?;
+    let mut engine = Engine::from_store(store, cfg)?;
     let cfg = engine.config().clone();
+    let mut post = engine.post_params().clone();
+    if let Some(t) = a.threshold {
+        post.threshold = t;
+    }
+    if let Some(k) = a.nms_kernel {
+        post.nms_kernel = k.max(1);
+    }
+    if let Some(m) = a.max_centres {
+        post.max_centres = m;
+    }
+    engine.set_post_params(post);
     // (output folder, inputs, description)
     let mut jobs: Vec<(PathBuf, powerbev::Inputs, serde_json::Value)> = Vec::new();
     if let Some(root) = &a.nuscenes {

@@ -266,12 +266,29 @@ pub fn post_case(f: &TensorFile) -> Result<Value> {
 }
 
 pub fn metrics_case(f: &TensorFile) -> Result<Value> {
-    let batches: usize = f.meta("batches").and_then(|s| s.parse().ok()).unwrap_or(0);
+    // Batches `pred_instance_0..` / `gt_instance_0..` in order, or one unsuffixed pair.
+    let mut names: Vec<(String, String)> = (0..)
+        .map(|i| (format!("pred_instance_{i}"), format!("gt_instance_{i}")))
+        .take_while(|(p, _)| f.has(p))
+        .collect();
+    if names.is_empty() {
+        names.push(("pred_instance".into(), "gt_instance".into()));
+    }
     let mut iou = IouMetric::new(2);
     let mut pan = PanopticMetric::new(2);
-    for i in 0..batches.max(1) {
-        let p = f.get(&format!("pred_instance_{i}"))?;
-        let g = f.get(&format!("gt_instance_{i}"))?;
+    for (pn, gn) in &names {
+        let p = f.get(pn)?;
+        let g = f.get(gn)?;
+        if p.dims() != g.dims() || p.rank() != 4 {
+            return Err(Error::input(
+                pn.clone(),
+                format!(
+                    "shape {:?} vs {gn} {:?}, expected equal (B, T, H, W)",
+                    p.dims(),
+                    g.dims()
+                ),
+            ));
+        }
         let (b, t, h, w) = p.dims4()?;
         let pv: Vec<i64> = p.flatten_all()?.to_vec1()?;
         let gv: Vec<i64> = g.flatten_all()?.to_vec1()?;

@@ -687,3 +687,94 @@ fn parity_exit_codes() {
         .unwrap();
     assert_eq!(o.status.code(), Some(2));
 }
+
+#[test]
+fn evaluate_subcommand() {
+    // The metrics case through the CLI: the upstream numbers.
+    let o = bin()
+        .args(["evaluate", "--json", "--input"])
+        .arg(case("metrics.case.safetensors"))
+        .output()
+        .unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let m: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!((m["pq"][1].as_f64().unwrap() - 0.7921291589736938).abs() < 1e-6);
+    // A perfect prediction (pred == gt, unsuffixed names): every score is 1, by definition.
+    let f = TensorFile::read(&case("metrics.case.safetensors")).unwrap();
+    let gt = f.get("gt_instance_0").unwrap();
+    let d = tmpdir("eval");
+    let p = d.join("perfect.safetensors");
+    powerbev::tensors::write_safetensors(&p, &[("pred_instance", gt), ("gt_instance", gt)], None)
+        .unwrap();
+    let o = bin()
+        .args(["evaluate", "--json", "--input"])
+        .arg(&p)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0));
+    let m: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    for k in ["iou", "pq", "sq", "rq"] {
+        assert!((m[k][1].as_f64().unwrap() - 1.0).abs() < 1e-6, "{k}: {m}");
+    }
+    // Mismatched shapes are a clear error.
+    let other = f.get("gt_instance_1").unwrap().narrow(1, 0, 3).unwrap();
+    let p = d.join("bad.safetensors");
+    powerbev::tensors::write_safetensors(
+        &p,
+        &[("pred_instance", &other), ("gt_instance", gt)],
+        None,
+    )
+    .unwrap();
+    let o = bin()
+        .args(["evaluate", "--input"])
+        .arg(&p)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("pred_instance"));
+}
+
+#[test]
+fn association_parameters_can_be_set() {
+    let d = tmpdir("postp");
+    let w = weights(&d);
+    let run = |extra: &[&str], tag: &str| -> Vec<i64> {
+        let out = d.join(tag);
+        let st = bin()
+            .args(["predict", "--quiet", "--weights"])
+            .arg(&w)
+            .arg("--nuscenes")
+            .arg(fixtures().join("nuscenes"))
+            .args(["--sample", &tokens()[4]])
+            .args(extra)
+            .arg("--out")
+            .arg(&out)
+            .status()
+            .unwrap();
+        assert!(st.success());
+        let p = TensorFile::read(&out.join("prediction.safetensors")).unwrap();
+        p.get("instance")
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap()
+    };
+    let default = run(&[], "default");
+    // One centre at most: every foreground pixel at t=0 gets id 1.
+    let one = run(&["--max-centres", "1"], "one");
+    let hw = 40 * 40;
+    assert!(one[hw..2 * hw].iter().all(|&v| v == 0 || v == 1));
+    assert!(
+        default[hw..2 * hw].iter().any(|&v| v > 1),
+        "default finds several instances"
+    );
+    // An impossible threshold: no centres, no instances.
+    let none = run(&["--threshold", "1.5"], "none");
+    assert!(none.iter().all(|&v| v == 0));
+}
