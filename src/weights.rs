@@ -161,6 +161,20 @@ impl WeightStore {
         let pth = candle_core::pickle::PthTensors::new(path, key).map_err(fmt)?;
         let mut store = WeightStore::new(source, device, Mode::Strict);
         store.config_json = config_json;
+        // A damaged or hostile pickle can claim tensors far larger than the archive holds:
+        // check every claim against its zip entry before anything is allocated.
+        let sizes = zip_entry_sizes(path)?;
+        for (name, info) in pth.tensor_infos() {
+            let need = (info.layout.start_offset() as u128)
+                + info.layout.shape().elem_count() as u128 * info.dtype.size_in_bytes() as u128;
+            let have = sizes.get(&info.path).copied().unwrap_or(0) as u128;
+            if need > have {
+                return Err(Error::format(
+                    path,
+                    format!("tensor {name} needs {need} bytes but its storage holds {have}"),
+                ));
+            }
+        }
         let names: Vec<String> = pth.tensor_infos().keys().cloned().collect();
         let prefixed = names.iter().any(|n| n.starts_with("model."));
         for full in names {
@@ -347,6 +361,23 @@ impl<'a> Vb<'a> {
     pub fn device(&self) -> &Device {
         &self.store.device
     }
+}
+
+/// Uncompressed sizes of the entries of a zip archive, by name.
+fn zip_entry_sizes(path: &Path) -> Result<HashMap<String, u64>> {
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut zip = zip::ZipArchive::new(std::io::BufReader::new(file))
+        .map_err(|e| Error::format(path, format!("not a readable checkpoint (zip): {e}")))?;
+    let mut out = HashMap::new();
+    for i in 0..zip.len() {
+        let e = zip
+            .by_index(i)
+            .map_err(|e| Error::format(path, format!("bad zip entry: {e}")))?;
+        if let Ok(n) = e.name() {
+            out.insert(n.to_string(), e.size());
+        }
+    }
+    Ok(out)
 }
 
 /// Reads a checkpoint's `data.pkl` for its `hyper_parameters` (as JSON) and whether it has a

@@ -312,3 +312,38 @@ fn cli_reports_weight_problems_with_exit_2() {
         }
     }
 }
+
+/// A checkpoint whose pickle claims more bytes than a tensor's storage holds is refused before
+/// anything is allocated, naming the tensor.
+#[test]
+fn ckpt_with_short_storage_is_refused() {
+    use std::io::{Read, Write};
+    let src = std::fs::File::open(case("small_b0.ckpt")).unwrap();
+    let mut zin = zip::ZipArchive::new(src).unwrap();
+    let d = tmpdir("shortckpt");
+    let out = d.join("short.ckpt");
+    let mut zout = zip::ZipWriter::new(std::fs::File::create(&out).unwrap());
+    let opts =
+        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    let mut cut = None;
+    for i in 0..zin.len() {
+        let mut e = zin.by_index(i).unwrap();
+        let name = e.name().unwrap().to_string();
+        let mut buf = Vec::new();
+        e.read_to_end(&mut buf).unwrap();
+        // Halve every sizeable tensor storage (network weights and optimizer state alike).
+        if name.contains("/data/") && buf.len() > 1024 {
+            buf.truncate(buf.len() / 2);
+            cut = Some(name.clone());
+        }
+        zout.start_file(name, opts).unwrap();
+        zout.write_all(&buf).unwrap();
+    }
+    zout.finish().unwrap();
+    assert!(cut.is_some());
+    let e = load_err(&out);
+    assert!(
+        e.contains("short.ckpt") && e.contains("bytes but its storage holds"),
+        "{e}"
+    );
+}
