@@ -123,6 +123,7 @@ pub fn predict_instance(
         let cc_f: Vec<f32> = centres.iter().map(|c| c.1 as f32).collect();
         // Rows in parallel: each foreground pixel scans every centre (at most max_centres).
         inst0.par_chunks_mut(w).enumerate().for_each(|(r, row)| {
+            let mut d2 = vec![0f64; centres.len()];
             for (c, out) in row.iter_mut().enumerate() {
                 let i = r * w + c;
                 if !fg0(i) {
@@ -130,21 +131,33 @@ pub fn predict_instance(
                 }
                 let lr = r as f32 + f0[hw + i];
                 let lc = c as f32 + f0[i];
-                // Upstream: argmin over float32 distances, first index on ties. Pass 1 finds the
-                // smallest squared distance (no sqrt, vectorises); pass 2 returns the first
-                // centre whose rounded distance equals the minimum's.
-                let sq = |k: usize| -> f64 {
-                    let dr = (cr_f[k] - lr) as f64;
-                    let dc = (cc_f[k] - lc) as f64;
-                    dr * dr + dc * dc
-                };
-                let min = (0..centres.len()).map(sq).fold(f64::INFINITY, f64::min);
+                // Upstream: argmin over float32 distances, first index on ties. The squared
+                // distances in one vectorisable pass; their minimum with four independent lanes
+                // (min is exact in any order); then the first centre whose rounded distance equals
+                // the minimum's.
+                for ((d, &cr), &cc) in d2.iter_mut().zip(&cr_f).zip(&cc_f) {
+                    let dr = (cr - lr) as f64;
+                    let dc = (cc - lc) as f64;
+                    *d = dr * dr + dc * dc;
+                }
+                let mut m = [f64::INFINITY; 4];
+                let chunks = d2.chunks_exact(4);
+                let rest = chunks.remainder();
+                for ch in chunks {
+                    for j in 0..4 {
+                        if ch[j] < m[j] {
+                            m[j] = ch[j];
+                        }
+                    }
+                }
+                let mut min = m[0].min(m[1]).min(m[2].min(m[3]));
+                for &v in rest {
+                    min = min.min(v);
+                }
                 let dmin = min.sqrt() as f32;
-                let best = (0..centres.len())
-                    .find(|&k| {
-                        let d2 = sq(k);
-                        d2 <= min * (1.0 + 1e-6) + 1e-30 && d2.sqrt() as f32 == dmin
-                    })
+                let best = d2
+                    .iter()
+                    .position(|&v| v <= min * (1.0 + 1e-6) + 1e-30 && v.sqrt() as f32 == dmin)
                     .unwrap_or(0);
                 *out = best as i64 + 1;
             }
