@@ -31,7 +31,7 @@ DEFAULT = {
              "D_BOUND": [4.0, 45.0, 6.0]},
     "MODEL": {"ENCODER": {"DOWNSAMPLE": 8, "NAME": "efficientnet-b0", "OUT_CHANNELS": 8,
                           "USE_DEPTH_DISTRIBUTION": True},
-              "STCONV": {"LATENT_DIM": 8, "NUM_FEATURES": [4, 6, 8, 8, 10], "NUM_BLOCKS": 3, "INPUT_EGOPOSE": True},
+              "STCONV": {"LATENT_DIM": 8, "NUM_FEATURES": [4, 4, 6, 6, 8], "NUM_BLOCKS": 3, "INPUT_EGOPOSE": True},
               "TEMPORAL_MODEL": {"NAME": "temporal_block"}, "SUBSAMPLE": False, "BN_MOMENTUM": 0.1},
     "DATASET": {"NAME": "nuscenes"}, "SEMANTIC_SEG": {"WEIGHTS": [1.0, 2.0]}, "INSTANCE_FLOW": {"ENABLED": True},
 }
