@@ -233,39 +233,34 @@ fn rig_and_tensor_paths_agree_with_nuscenes() {
     // CLI: nuScenes run with --save-inputs, then the saved tensors as input give the same result.
     let d = tmpdir("paths");
     let w = weights(&d);
-    let out1 = d.join("nusc");
-    let st = bin()
-        .args(["predict", "--quiet", "--save-inputs", "--weights"])
-        .arg(&w)
-        .arg("--nuscenes")
-        .arg(fixtures().join("nuscenes"))
-        .args(["--sample", &tokens()[4], "--out"])
-        .arg(&out1)
-        .status()
-        .unwrap();
-    assert!(st.success());
-    let out2 = d.join("tensors");
-    let st = bin()
-        .args(["predict", "--quiet", "--weights"])
-        .arg(&w)
-        .arg("--tensors")
-        .arg(out1.join("inputs.safetensors"))
-        .arg("--out")
-        .arg(&out2)
-        .status()
-        .unwrap();
-    assert!(st.success());
-    let out3 = d.join("rig");
-    let st = bin()
-        .args(["predict", "--quiet", "--weights"])
-        .arg(&w)
-        .arg("--rig")
-        .arg(fixtures().join("rig.json"))
-        .arg("--out")
-        .arg(&out3)
-        .status()
-        .unwrap();
-    assert!(st.success());
+    let predict = |source: &[&std::ffi::OsStr], out: &Path, extra: &[&str]| {
+        let st = bin()
+            .args(["predict", "--quiet", "--weights"])
+            .arg(&w)
+            .args(source)
+            .args(extra)
+            .arg("--out")
+            .arg(out)
+            .status()
+            .unwrap();
+        assert!(st.success(), "predict {source:?}");
+    };
+    let (out1, out2, out3) = (d.join("nusc"), d.join("tensors"), d.join("rig"));
+    let root = fixtures().join("nuscenes");
+    predict(
+        &[
+            "--nuscenes".as_ref(),
+            root.as_os_str(),
+            "--sample".as_ref(),
+            tokens()[4].as_ref(),
+        ],
+        &out1,
+        &["--save-inputs"],
+    );
+    let saved = out1.join("inputs.safetensors");
+    predict(&["--tensors".as_ref(), saved.as_os_str()], &out2, &[]);
+    let rigp = fixtures().join("rig.json");
+    predict(&["--rig".as_ref(), rigp.as_os_str()], &out3, &[]);
     let p1 = TensorFile::read(&out1.join("prediction.safetensors")).unwrap();
     let p2 = TensorFile::read(&out2.join("prediction.safetensors")).unwrap();
     let p3 = TensorFile::read(&out3.join("prediction.safetensors")).unwrap();

@@ -34,25 +34,10 @@ pub fn conv(x: &Tensor, w: &Tensor, op: &ConvOp) -> candle_core::Result<Tensor> 
     x.apply_op2_no_bwd(&w, op)
 }
 
-/// dst (m x n, row stride dst_rs) = lhs (m x k, row-major) * rhs (k x n, row stride rhs_rs).
+/// dst (m x n, row stride dst_rs) = lhs (m x k, strides lhs_rs / lhs_cs) * rhs (k x n, row
+/// stride rhs_rs). `parallel`: let gemm use the thread pool (off when the caller parallelises).
 #[allow(clippy::too_many_arguments)]
 fn matmul(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: &mut [f32],
-    dst_rs: usize,
-    lhs: &[f32],
-    lhs_rs: usize,
-    lhs_cs: usize,
-    rhs: &[f32],
-    rhs_rs: usize,
-) {
-    matmul_with(m, n, k, dst, dst_rs, lhs, lhs_rs, lhs_cs, rhs, rhs_rs, true)
-}
-
-#[allow(clippy::too_many_arguments)]
-fn matmul_with(
     m: usize,
     n: usize,
     k: usize,
@@ -102,25 +87,6 @@ fn matmul_with(
             par,
         );
     }
-}
-
-/// `matmul` on the calling thread only (the caller parallelises).
-#[allow(clippy::too_many_arguments)]
-fn matmul1(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: &mut [f32],
-    dst_rs: usize,
-    lhs: &[f32],
-    lhs_rs: usize,
-    lhs_cs: usize,
-    rhs: &[f32],
-    rhs_rs: usize,
-) {
-    matmul_with(
-        m, n, k, dst, dst_rs, lhs, lhs_rs, lhs_cs, rhs, rhs_rs, false,
-    )
 }
 
 /// p = f(p + b) (+ r): one monomorphised, vectorisable loop per activation.
@@ -296,6 +262,7 @@ impl ConvOp {
                 1,
                 &transpose(w, cout, cin),
                 cout,
+                true,
             );
         } else {
             // Work items: bands of output rows of one image, each unfolded and multiplied on one
@@ -322,9 +289,33 @@ impl ConvOp {
                             .chunks_exact(cin)
                             .flat_map(|row| row.iter().zip(sc).map(|(a, b)| a * b))
                             .collect();
-                        matmul1(cout, bw, cin, dst, drs, &ws, cin, 1, &xi[r0 * ow..], h * wd);
+                        matmul(
+                            cout,
+                            bw,
+                            cin,
+                            dst,
+                            drs,
+                            &ws,
+                            cin,
+                            1,
+                            &xi[r0 * ow..],
+                            h * wd,
+                            false,
+                        );
                     } else {
-                        matmul1(cout, bw, cin, dst, drs, w, cin, 1, &xi[r0 * ow..], h * wd);
+                        matmul(
+                            cout,
+                            bw,
+                            cin,
+                            dst,
+                            drs,
+                            w,
+                            cin,
+                            1,
+                            &xi[r0 * ow..],
+                            h * wd,
+                            false,
+                        );
                     }
                     return;
                 }
@@ -361,7 +352,7 @@ impl ConvOp {
                             }
                         }
                     }
-                    matmul1(cout, bw, k, dst, drs, w, k, 1, col, bw);
+                    matmul(cout, bw, k, dst, drs, w, k, 1, col, bw, false);
                 });
             };
             if band_rows == oh {
@@ -457,7 +448,7 @@ impl ConvOp {
         for img in 0..n {
             let xi = &x[img * cin * hw..(img + 1) * cin * hw];
             // lhs (m x cin): element (r, c) = w[c * m + r].
-            matmul(m, hw, cin, &mut cols, hw, w, 1, m, xi, hw);
+            matmul(m, hw, cin, &mut cols, hw, w, 1, m, xi, hw, true);
             let oi = &mut out[img * cout * oh * ow..(img + 1) * cout * oh * ow];
             oi.par_chunks_mut(oh * ow)
                 .enumerate()
