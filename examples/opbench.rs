@@ -39,6 +39,8 @@ fn main() {
             act: Act::None,
             transpose: None,
             in_scale: None,
+            bias_t: None,
+            in_scale_t: None,
         };
         let ours = med(|| {
             conv(&x, &wt, &op).unwrap();

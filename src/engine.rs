@@ -322,7 +322,10 @@ impl Engine {
         let reuse = matches!(&state.rig, Some((bits, _)) if *bits == key);
         if !reuse {
             let calib = calib_at(cfg, &k, &e, 1, 1, 0)?;
-            let index = self.model.splat_index(&calib[0], 1)?;
+            let index = self
+                .model
+                .splat_index(&calib[0], 1)?
+                .on_device(&self.device)?;
             state.rig = Some((key, index));
         }
         let index = match &state.rig {

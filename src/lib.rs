@@ -36,3 +36,44 @@ pub fn keep_freed_memory() {
 }
 pub use engine::{Engine, Inputs, Prediction};
 pub use error::{Error, Result};
+
+/// Parses a device name: `cpu`, `cuda` or `cuda:N`. CUDA needs a build with the `cuda` feature
+/// and a GPU; otherwise the error says which is missing.
+pub fn parse_device(spec: &str) -> Result<candle_core::Device> {
+    let s = spec.trim().to_ascii_lowercase();
+    if s == "cpu" {
+        return Ok(candle_core::Device::Cpu);
+    }
+    let ordinal = match s.strip_prefix("cuda") {
+        Some("") => 0,
+        Some(rest) => match rest.strip_prefix(':').and_then(|n| n.parse::<usize>().ok()) {
+            Some(n) => n,
+            None => {
+                return Err(Error::Device(format!(
+                    "unknown device {spec:?} (cpu, cuda or cuda:N)"
+                )))
+            }
+        },
+        None => {
+            return Err(Error::Device(format!(
+                "unknown device {spec:?} (cpu, cuda or cuda:N)"
+            )))
+        }
+    };
+    if !cfg!(feature = "cuda") {
+        return Err(Error::Device(format!(
+            "{spec}: this build has no CUDA support (build with --features cuda: scripts/build-cuda.sh)"
+        )));
+    }
+    candle_core::Device::new_cuda(ordinal)
+        .map_err(|e| Error::Device(format!("{spec}: cannot open the GPU: {e}")))
+}
+
+/// Waits for queued device work (a GPU runs asynchronously), so a timer read afterwards
+/// measures the work; nothing to wait for on the CPU.
+pub fn sync(device: &candle_core::Device) -> Result<()> {
+    if !device.is_cpu() {
+        device.synchronize()?;
+    }
+    Ok(())
+}

@@ -20,6 +20,9 @@ struct Cli {
     /// Worker threads (default: all cores; RAYON_NUM_THREADS is honoured too).
     #[arg(long, global = true)]
     threads: Option<usize>,
+    /// Where the network runs: cpu, cuda or cuda:N (CUDA needs a `--features cuda` build).
+    #[arg(long, global = true, default_value = "cpu")]
+    device: String,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -76,6 +79,12 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Check every custom kernel on the chosen --device against independent CPU results
+    /// (small random inputs); exit 1 when one is off.
+    DeviceCheck {
+        #[arg(long)]
+        json: bool,
+    },
     /// Print the list of tensors the engine expects (name, shape, dtype) as JSON.
     Schema {
         #[arg(long, default_value = "long")]
@@ -117,13 +126,14 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> Result<u8> {
+    let device = powerbev::parse_device(&cli.device)?;
     match cli.cmd {
         Cmd::Parity {
             case,
             weights,
             json,
-        } => cmd_parity(&case, weights.as_deref(), json),
-        Cmd::Predict(args) => cmd_predict(args),
+        } => cmd_parity(&case, weights.as_deref(), json, &device),
+        Cmd::Predict(args) => cmd_predict(args, &device),
         Cmd::InitWeights { config, out, seed } => {
             let cfg = load_config(&config)?;
             let bytes = powerbev::weights::random_safetensors(&cfg, seed)?;
@@ -151,10 +161,10 @@ fn run(cli: Cli) -> Result<u8> {
             json,
         } => {
             let engine = match (&weights, random_weights) {
-                (Some(w), false) => Engine::from_file(w, None, &Device::Cpu)?,
+                (Some(w), false) => Engine::from_file(w, None, &device)?,
                 (None, true) => {
                     let cfg = Config::preset(&preset)?;
-                    let store = powerbev::weights::WeightStore::random(7, &Device::Cpu);
+                    let store = powerbev::weights::WeightStore::random(7, &device);
                     Engine::from_store(store, Some(cfg))?
                 }
                 _ => {
@@ -174,6 +184,28 @@ fn run(cli: Cli) -> Result<u8> {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             }
             Ok(0)
+        }
+        Cmd::DeviceCheck { json } => {
+            let r = powerbev::ops::check::run(&device)?;
+            let pass = r.iter().all(|c| c.pass);
+            if json {
+                println!(
+                    "{}",
+                    serde_json::json!({ "device": cli.device, "pass": pass, "ops": r })
+                );
+            } else {
+                for c in &r {
+                    println!(
+                        "{:<32} rel_l2 {:9.2e}  max_abs {:9.2e}  {}",
+                        c.op,
+                        c.rel_l2,
+                        c.max_abs,
+                        if c.pass { "ok" } else { "FAIL" }
+                    );
+                }
+                println!("{}", if pass { "PASS" } else { "FAIL" });
+            }
+            Ok(if pass { 0 } else { 1 })
         }
         Cmd::Schema {
             preset,
@@ -204,7 +236,7 @@ fn default_weights(case: &Path) -> PathBuf {
     case.with_file_name(format!("{stem}.weights.safetensors"))
 }
 
-fn cmd_parity(case: &Path, weights: Option<&Path>, json: bool) -> Result<u8> {
+fn cmd_parity(case: &Path, weights: Option<&Path>, json: bool, device: &Device) -> Result<u8> {
     let f = TensorFile::read(case)?;
     let report = match parity::case_kind(&f)? {
         CaseKind::Network => {
@@ -212,7 +244,7 @@ fn cmd_parity(case: &Path, weights: Option<&Path>, json: bool) -> Result<u8> {
                 .map(Path::to_path_buf)
                 .unwrap_or_else(|| default_weights(case));
             let cfg = f.meta("config").map(Config::from_json_str).transpose()?;
-            let engine = Engine::from_file(&w, cfg, &Device::Cpu)?;
+            let engine = Engine::from_file(&w, cfg, device)?;
             parity::network_case(&engine, &f)?
         }
         CaseKind::Post => parity::post_case(&f)?,
@@ -287,7 +319,7 @@ fn load_config(c: &str) -> Result<Config> {
     })
 }
 
-fn cmd_predict(a: PredictArgs) -> Result<u8> {
+fn cmd_predict(a: PredictArgs, device: &Device) -> Result<u8> {
     use powerbev::io::{nuscenes::NuScenes, output, rig::Rig};
     let sources = [a.nuscenes.is_some(), a.rig.is_some(), a.tensors.is_some()];
     if sources.iter().filter(|&&x| x).count() != 1 {
@@ -299,7 +331,7 @@ fn cmd_predict(a: PredictArgs) -> Result<u8> {
     }
     let cfg = a.config.as_deref().map(load_config).transpose()?;
     // Weights' own config wins when present; --config fills in when they carry none.
-    let store = powerbev::weights::WeightStore::from_file(&a.weights, &Device::Cpu)?;
+    let store = powerbev::weights::WeightStore::from_file(&a.weights, device)?;
     let cfg = if store.config_json.is_some() {
         None
     } else {

@@ -773,3 +773,40 @@ fn association_parameters_can_be_set() {
     let none = run(&["--threshold", "1.5"], "none");
     assert!(none.iter().all(|&v| v == 0));
 }
+
+#[test]
+fn device_flag_and_device_check() {
+    // The custom kernels against independent CPU results, through the CLI.
+    let out = bin()
+        .args(["--device", "cpu", "device-check", "--json"])
+        .output()
+        .unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["pass"], true);
+    assert_eq!(v["ops"].as_array().unwrap().len(), 10);
+    // Unknown device names, and CUDA in a build without it (or without a GPU): exit 2, named.
+    for (dev, needle) in [("tpu", "unknown device"), ("cuda:x", "unknown device")] {
+        let out = bin()
+            .args(["--device", dev, "device-check"])
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(2));
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(needle) && err.contains(dev), "{err}");
+    }
+    if !cfg!(feature = "cuda") {
+        let out = bin()
+            .args(["--device", "cuda", "device-check"])
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(2));
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("no CUDA support"), "{err}");
+    }
+}

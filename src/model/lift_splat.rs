@@ -107,9 +107,10 @@ impl Encoder {
     /// images: (M, 3, H, W) -> depth (M, D, h, w) and context (M, C, h, w).
     pub fn forward(&self, images: &Tensor) -> Result<Lifted> {
         let m = images.dim(0)?;
-        if m >= 4 {
+        if m >= 4 && images.device().is_cpu() {
             // Two halves side by side: one half's serial ops (pooling, resampling) overlap the
-            // other's convolutions. Images are independent, so the result is the same.
+            // other's convolutions. Images are independent, so the result is the same. (A GPU
+            // runs one stream: nothing to overlap.)
             let h = m / 2;
             let (a, b) = rayon::join(
                 || self.forward_one(&images.narrow(0, 0, h)?),
@@ -271,6 +272,7 @@ pub fn splat_index(cfg: &Config, geometry: &[f32], samples: usize, cameras: usiz
         depth: d,
         pixels: h * w,
         grid: (nx, ny),
+        device_csr: None,
     }
 }
 

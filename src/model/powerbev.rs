@@ -72,9 +72,11 @@ impl PowerBev {
         let geo = lift_splat::geometry(&self.cfg, &calib.intrinsics, &calib.extrinsics)?;
         let index = lift_splat::splat_index(&self.cfg, &geo, samples, cams);
         let lifted = self.encoder.forward(images)?;
+        crate::sync(images.device())?;
         let t1 = Instant::now();
         times.encoder_ms += (t1 - t0).as_secs_f64() * 1e3;
         let bev = splat(&lifted.depth, &lifted.context, &index)?;
+        crate::sync(images.device())?;
         times.splat_ms += t1.elapsed().as_secs_f64() * 1e3;
         if let Some(k) = keep {
             let m = samples * cams;
@@ -115,9 +117,11 @@ impl PowerBev {
     ) -> Result<Tensor> {
         let t0 = Instant::now();
         let lifted = self.encoder.forward(images)?;
+        crate::sync(images.device())?;
         let t1 = Instant::now();
         times.encoder_ms += (t1 - t0).as_secs_f64() * 1e3;
         let bev = splat(&lifted.depth, &lifted.context, index)?;
+        crate::sync(images.device())?;
         times.splat_ms += t1.elapsed().as_secs_f64() * 1e3;
         Ok(bev)
     }
@@ -139,9 +143,11 @@ impl PowerBev {
         } else {
             warped.clone()
         };
+        crate::sync(x.device())?;
         let t1 = Instant::now();
         times.warp_ms += (t1 - t0).as_secs_f64() * 1e3;
         let out = self.stconv.forward(&x)?;
+        crate::sync(x.device())?;
         times.stconv_ms += t1.elapsed().as_secs_f64() * 1e3;
         if let Some(k) = keep {
             k.bev_features = Some(bev.clone());

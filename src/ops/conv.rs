@@ -91,10 +91,12 @@ impl Conv {
         Ok(self.weight.dim(if self.transpose { 1 } else { 0 })?)
     }
 
+    /// The bias as the CPU kernels take it (a host copy); None on other devices, whose kernels
+    /// read the bias tensor itself.
     fn bias_vec(&self) -> Result<Option<std::sync::Arc<Vec<f32>>>> {
         Ok(match &self.bias {
-            Some(b) => Some(std::sync::Arc::new(b.to_vec1::<f32>()?)),
-            None => None,
+            Some(b) if b.device().is_cpu() => Some(std::sync::Arc::new(b.to_vec1::<f32>()?)),
+            _ => None,
         })
     }
 
@@ -106,17 +108,15 @@ impl Conv {
     }
 
     fn op(&self) -> Result<super::gemm_conv::ConvOp> {
-        let bias = match &self.bias {
-            Some(b) => Some(std::sync::Arc::new(b.to_vec1::<f32>()?)),
-            None => None,
-        };
         Ok(super::gemm_conv::ConvOp {
             stride: self.stride,
             pad: self.pad,
-            bias,
+            bias: self.bias_vec()?,
             act: self.act,
             transpose: if self.transpose { Some(1) } else { None },
             in_scale: None,
+            bias_t: self.bias.clone(),
+            in_scale_t: None,
         })
     }
 
@@ -128,6 +128,7 @@ impl Conv {
                 self.stride,
                 self.pad,
                 self.bias_vec()?,
+                self.bias.as_ref(),
                 self.act,
             )?);
         }
@@ -147,9 +148,13 @@ impl Conv {
     ) -> Result<Tensor> {
         let (n, c, _, _) = x.dims4()?;
         let mut op = self.op()?;
-        op.in_scale = Some(std::sync::Arc::new(
-            scale.reshape((n * c,))?.to_vec1::<f32>()?,
-        ));
+        if x.device().is_cpu() {
+            op.in_scale = Some(std::sync::Arc::new(
+                scale.reshape((n * c,))?.to_vec1::<f32>()?,
+            ));
+        } else {
+            op.in_scale_t = Some(scale.reshape((n * c,))?);
+        }
         Ok(match residual {
             Some(r) => super::gemm_conv::conv_residual(x, &self.weight, r, &op)?,
             None => super::gemm_conv::conv(x, &self.weight, &op)?,
@@ -188,6 +193,16 @@ impl Conv {
             None => y,
         };
         apply_act(&y, self.act)
+    }
+}
+
+/// The activation as the CUDA kernels encode it: (code, leaky slope).
+pub fn act_code(act: Act) -> (i32, f32) {
+    match act {
+        Act::None => (0, 0.0),
+        Act::Relu => (1, 0.0),
+        Act::LeakyRelu(s) => (2, s),
+        Act::Swish => (3, 0.0),
     }
 }
 

@@ -11,7 +11,11 @@ use std::sync::Arc;
 struct Depthwise {
     stride: usize,
     pad: Pad,
+    /// Host copy for the CPU kernel.
     bias: Option<Arc<Vec<f32>>>,
+    /// Device tensor for `cuda_fwd`.
+    #[cfg_attr(not(feature = "cuda"), allow(dead_code))]
+    bias_t: Option<Tensor>,
     act: Act,
 }
 
@@ -21,16 +25,18 @@ pub fn depthwise_conv2d(
     stride: usize,
     pad: Pad,
 ) -> candle_core::Result<Tensor> {
-    depthwise_conv2d_fused(x, w, stride, pad, None, Act::None)
+    depthwise_conv2d_fused(x, w, stride, pad, None, None, Act::None)
 }
 
-/// Depthwise conv with the bias and activation applied as each plane is finished.
+/// Depthwise conv with the bias and activation applied as each plane is finished. The bias
+/// comes as a host copy (CPU) and as the tensor (CUDA); each device reads its own.
 pub fn depthwise_conv2d_fused(
     x: &Tensor,
     w: &Tensor,
     stride: usize,
     pad: Pad,
     bias: Option<Arc<Vec<f32>>>,
+    bias_t: Option<&Tensor>,
     act: Act,
 ) -> candle_core::Result<Tensor> {
     let x = x.contiguous()?;
@@ -41,6 +47,7 @@ pub fn depthwise_conv2d_fused(
             stride,
             pad,
             bias,
+            bias_t: bias_t.cloned(),
             act,
         },
     )
@@ -151,6 +158,60 @@ impl CustomOp2 for Depthwise {
             }
         });
         Ok((CpuStorage::F32(out), Shape::from((n, c, oh, ow))))
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s1: &candle_core::CudaStorage,
+        l1: &Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
+        use super::cuda::{launch, view, with_held};
+        use candle_core::backend::BackendStorage;
+        let name = self.name();
+        let dev = s1.device().clone();
+        let x = view(name, s1, l1)?;
+        let k = view(name, s2, l2)?;
+        let (n, c, h, w) = l1.shape().dims4()?;
+        let (kc, _, kh, kw) = l2.shape().dims4()?;
+        if kc != c {
+            candle_core::bail!("{name}: {c} channels but {kc} kernels");
+        }
+        let [pt, pb, pl, pr] = self.pad;
+        let s = self.stride;
+        if h + pt + pb < kh || w + pl + pr < kw {
+            candle_core::bail!("{name}: input {h}x{w} smaller than the kernel");
+        }
+        let oh = (h + pt + pb - kh) / s + 1;
+        let ow = (w + pl + pr - kw) / s + 1;
+        let total = n * c * oh * ow;
+        let (act, slope) = super::conv::act_code(self.act);
+        // SAFETY: the kernel writes every element.
+        let out = unsafe { dev.alloc::<f32>(total.max(1))? };
+        with_held(name, self.bias_t.as_ref(), |bias| {
+            if bias.as_ref().is_some_and(|b| b.len() != c) {
+                candle_core::bail!("{name}: bias length differs from {c} channels");
+            }
+            let has_bias = bias.is_some() as i32;
+            let b = bias.as_ref().unwrap_or(&k);
+            launch!(
+                dev,
+                "pb_depthwise",
+                total,
+                [&x, &k, b, &out],
+                [
+                    n as i32, c as i32, h as i32, w as i32, kh as i32, kw as i32, s as i32,
+                    pt as i32, pl as i32, oh as i32, ow as i32, act, slope, has_bias
+                ]
+            );
+            Ok(())
+        })?;
+        Ok((
+            candle_core::CudaStorage::wrap_cuda_slice(out, dev),
+            Shape::from((n, c, oh, ow)),
+        ))
     }
 }
 

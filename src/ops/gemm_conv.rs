@@ -26,6 +26,10 @@ pub struct ConvOp {
     /// 1x1 only: per image and input channel (N x Cin) factors applied to the input, folded
     /// into a per-image copy of the weights.
     pub in_scale: Option<Arc<Vec<f32>>>,
+    /// The bias and input scale as device tensors, for `cuda_fwd` (the host copies above are
+    /// the CPU kernel's).
+    pub bias_t: Option<Tensor>,
+    pub in_scale_t: Option<Tensor>,
 }
 
 pub fn conv(x: &Tensor, w: &Tensor, op: &ConvOp) -> candle_core::Result<Tensor> {
@@ -168,6 +172,17 @@ impl CustomOp2 for ConvOp {
         let w = f32_slice(self.name(), s2, l2)?;
         self.run(x, l1.shape().dims4()?, w, l2.shape().dims4()?, None)
     }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s1: &candle_core::CudaStorage,
+        l1: &Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
+        self.cuda_run(s1, l1, s2, l2, None)
+    }
 }
 
 /// A conv whose output gets a residual added after the activation: act(conv(x) + b) + r.
@@ -198,6 +213,19 @@ impl CustomOp3 for ConvResidual<'_> {
             Some((r, l3.shape())),
         )?;
         Ok((st, shape))
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s1: &candle_core::CudaStorage,
+        l1: &Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &Layout,
+        s3: &candle_core::CudaStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
+        self.0.cuda_run(s1, l1, s2, l2, Some((s3, l3)))
     }
 }
 
@@ -486,6 +514,201 @@ impl ConvOp {
     }
 }
 
+#[cfg(feature = "cuda")]
+impl ConvOp {
+    /// The CUDA path: im2col (unless 1x1) and a cuBLAS product per image, or for transposed
+    /// convs a product and a gather (col2im); then one fused epilogue pass (bias, activation,
+    /// residual).
+    fn cuda_run(
+        &self,
+        sx: &candle_core::CudaStorage,
+        lx: &Layout,
+        sw: &candle_core::CudaStorage,
+        lw: &Layout,
+        residual: Option<(&candle_core::CudaStorage, &Layout)>,
+    ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
+        use super::cuda::{launch, sgemm_rm, view, with_held};
+        use candle_core::backend::BackendStorage;
+        let name = "gemm-conv2d";
+        let dev = sx.device().clone();
+        let x = view(name, sx, lx)?;
+        let w = view(name, sw, lw)?;
+        let (n, cin, h, wd) = lx.shape().dims4()?;
+        let wdims = lw.shape().dims4()?;
+        let s = self.stride;
+        let [pt, pb, pl, pr] = self.pad;
+        let (cout, oh, ow) = if let Some(out_pad) = self.transpose {
+            let (wcin, cout, kh, kw) = wdims;
+            if wcin != cin {
+                candle_core::bail!(
+                    "{name} (transposed): input has {cin} channels, kernel expects {wcin}"
+                );
+            }
+            let oh = ((h - 1) * s + kh + out_pad).saturating_sub(2 * pt);
+            let ow = ((wd - 1) * s + kw + out_pad).saturating_sub(2 * pl);
+            (cout, oh, ow)
+        } else {
+            let (cout, wcin, kh, kw) = wdims;
+            if wcin != cin {
+                candle_core::bail!("{name}: input has {cin} channels, kernel expects {wcin}");
+            }
+            if h + pt + pb < kh || wd + pl + pr < kw {
+                candle_core::bail!("{name}: input {h}x{wd} smaller than the kernel");
+            }
+            (
+                cout,
+                (h + pt + pb - kh) / s + 1,
+                (wd + pl + pr - kw) / s + 1,
+            )
+        };
+        let p = oh * ow;
+        let total = n * cout * p;
+        if let Some((_, lr)) = residual {
+            if lr.shape().dims() != [n, cout, oh, ow] {
+                candle_core::bail!(
+                    "{name}: residual {:?}, output ({n}, {cout}, {oh}, {ow})",
+                    lr.dims()
+                );
+            }
+        }
+        // SAFETY: every element is written below before anything reads it.
+        let mut out = unsafe { dev.alloc::<f32>(total.max(1))? };
+        if let Some(_out_pad) = self.transpose {
+            let (_, _, kh, kw) = wdims;
+            let hw = h * wd;
+            let m = cout * kh * kw;
+            let mut cols = unsafe { dev.alloc::<f32>((m * hw).max(1))? };
+            for img in 0..n {
+                let xi = x.slice(img * cin * hw..(img + 1) * cin * hw);
+                // cols (m x hw) = W^T (W stored cin x m) * x_img (cin x hw).
+                sgemm_rm(&dev, (m, hw, cin), &w, true, 0, &xi, 0, &mut cols, 0, 1)?;
+                let mut oi = out.slice_mut(img * cout * p..(img + 1) * cout * p);
+                launch!(
+                    dev,
+                    "pb_col2im",
+                    cout * p,
+                    [&cols, &mut oi],
+                    [
+                        cout as i32,
+                        h as i32,
+                        wd as i32,
+                        kh as i32,
+                        kw as i32,
+                        s as i32,
+                        pt as i32,
+                        pl as i32,
+                        oh as i32,
+                        ow as i32
+                    ]
+                );
+            }
+        } else {
+            let (_, _, kh, kw) = wdims;
+            let k = cin * kh * kw;
+            let direct = kh == 1 && kw == 1 && s == 1 && self.pad == [0; 4];
+            if let Some(sc) = &self.in_scale_t {
+                if !direct || sc.elem_count() != n * cin {
+                    candle_core::bail!(
+                        "{name}: input scaling needs a 1x1 conv and N x Cin factors"
+                    );
+                }
+            }
+            if direct {
+                with_held(name, self.in_scale_t.as_ref(), |scale| {
+                    match scale {
+                        // Per-image weights w * s (the squeeze-excitation gate folded in).
+                        Some(sc) => {
+                            let ws = unsafe { dev.alloc::<f32>(n * cout * cin)? };
+                            launch!(
+                                dev,
+                                "pb_scale_weights",
+                                n * cout * cin,
+                                [&w, &sc, &ws],
+                                [n as i32, cout as i32, cin as i32]
+                            );
+                            sgemm_rm(
+                                &dev,
+                                (cout, p, cin),
+                                &ws,
+                                false,
+                                cout * cin,
+                                &x,
+                                cin * p,
+                                &mut out,
+                                cout * p,
+                                n,
+                            )
+                        }
+                        None => sgemm_rm(
+                            &dev,
+                            (cout, p, cin),
+                            &w,
+                            false,
+                            0,
+                            &x,
+                            cin * p,
+                            &mut out,
+                            cout * p,
+                            n,
+                        ),
+                    }
+                })?;
+            } else {
+                let mut col = unsafe { dev.alloc::<f32>((k * p).max(1))? };
+                for img in 0..n {
+                    let xi = x.slice(img * cin * h * wd..(img + 1) * cin * h * wd);
+                    launch!(
+                        dev,
+                        "pb_im2col",
+                        k * p,
+                        [&xi, &col],
+                        [
+                            cin as i32, h as i32, wd as i32, kh as i32, kw as i32, s as i32,
+                            pt as i32, pl as i32, oh as i32, ow as i32
+                        ]
+                    );
+                    let mut oi = out.slice_mut(img * cout * p..(img + 1) * cout * p);
+                    sgemm_rm(&dev, (cout, p, k), &w, false, 0, &col, 0, &mut oi, 0, 1)?;
+                }
+            }
+        }
+        let (act, slope) = super::conv::act_code(self.act);
+        let has_bias = self.bias_t.is_some();
+        let has_res = residual.is_some();
+        if has_bias || has_res || act != 0 {
+            let res = match residual {
+                Some((sr, lr)) => Some(view(name, sr, lr)?),
+                None => None,
+            };
+            with_held(name, self.bias_t.as_ref(), |bias| {
+                let fallback = out.slice(0..1);
+                let b = bias.as_ref().unwrap_or(&fallback);
+                let r = res.as_ref().unwrap_or(&fallback);
+                launch!(
+                    dev,
+                    "pb_epilogue",
+                    total,
+                    [&out, b, r],
+                    [
+                        cout as i32,
+                        p as i64,
+                        total as i64,
+                        act,
+                        slope,
+                        has_bias as i32,
+                        has_res as i32
+                    ]
+                );
+                Ok(())
+            })?;
+        }
+        Ok((
+            candle_core::CudaStorage::wrap_cuda_slice(out, dev),
+            Shape::from((n, cout, oh, ow)),
+        ))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -541,6 +764,8 @@ mod tests {
                 act: Act::None,
                 transpose: None,
                 in_scale: None,
+                bias_t: None,
+                in_scale_t: None,
             };
             let got = conv(&x, &wt, &op).unwrap();
             assert_eq!(got.dims(), want.dims());
@@ -561,6 +786,8 @@ mod tests {
             act: Act::None,
             transpose: Some(1),
             in_scale: None,
+            bias_t: None,
+            in_scale_t: None,
         };
         let got = conv(&x, &wt, &op).unwrap();
         assert_eq!(got.dims(), want.dims());
@@ -592,6 +819,8 @@ mod tests {
             act: Act::Swish,
             transpose: None,
             in_scale: None,
+            bias_t: None,
+            in_scale_t: None,
         };
         let got = conv(&x, &wt, &op).unwrap();
         assert!(max_diff(&got, &want) < 1e-5);

@@ -99,6 +99,39 @@ impl CustomOp1 for AffineWarp {
         });
         Ok((CpuStorage::F32(out), Shape::from((b, c, h, w))))
     }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s: &candle_core::CudaStorage,
+        l: &Layout,
+    ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
+        use super::cuda::{launch, view};
+        use candle_core::backend::BackendStorage;
+        let name = self.name();
+        let dev = s.device().clone();
+        let x = view(name, s, l)?;
+        let (b, c, h, w) = l.shape().dims4()?;
+        if self.thetas.len() != b {
+            candle_core::bail!("{name}: {} thetas for batch {b}", self.thetas.len());
+        }
+        let flat: Vec<f32> = self.thetas.iter().flatten().copied().collect();
+        let thetas = dev.clone_htod(&flat)?;
+        let total = b * c * h * w;
+        // SAFETY: the kernel writes every element.
+        let out = unsafe { dev.alloc::<f32>(total.max(1))? };
+        launch!(
+            dev,
+            "pb_affine_warp",
+            total,
+            [&x, &thetas, &out],
+            [b as i32, c as i32, h as i32, w as i32]
+        );
+        Ok((
+            candle_core::CudaStorage::wrap_cuda_slice(out, dev),
+            Shape::from((b, c, h, w)),
+        ))
+    }
 }
 
 #[cfg(test)]

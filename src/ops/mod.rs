@@ -1,7 +1,10 @@
 //! Kernels the stock candle ops do not cover well, as candle custom ops (`cpu_fwd` here, so a
 //! `cuda_fwd` can sit beside each one), plus the small conv helper the models share.
 
+pub mod check;
 pub mod conv;
+#[cfg(feature = "cuda")]
+pub(crate) mod cuda;
 pub mod depthwise;
 pub mod gemm_conv;
 pub mod grid_sample;

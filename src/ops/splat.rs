@@ -16,6 +16,61 @@ pub struct SplatIndex {
     pub depth: usize,
     pub pixels: usize,
     pub grid: (usize, usize),
+    /// On a GPU: the same index inverted (per BEV cell, the frustum points in it), uploaded
+    /// once per rig. See [`SplatIndex::on_device`].
+    pub device_csr: Option<Arc<DeviceCsr>>,
+}
+
+/// Cell -> points lists in CSR form, as u32 device tensors: `offsets` (samples * cells + 1),
+/// `points` (flat (sample, camera, depth, pixel) indices, ascending within a cell).
+#[derive(Debug)]
+pub struct DeviceCsr {
+    pub offsets: Tensor,
+    pub points: Tensor,
+}
+
+impl SplatIndex {
+    /// This index ready for `device`: on the CPU itself; elsewhere with the inverted index
+    /// uploaded (the gather form lets the GPU kernel sum each cell in a fixed order, the CPU
+    /// kernel's, without atomics).
+    pub fn on_device(&self, device: &candle_core::Device) -> candle_core::Result<SplatIndex> {
+        if device.is_cpu() || self.device_csr.is_some() {
+            return Ok(self.clone());
+        }
+        let (gx, gy) = self.grid;
+        let cells = gx * gy;
+        let per_sample = self.cameras * self.depth * self.pixels;
+        let mut counts = vec![0u32; self.samples * cells + 1];
+        for (i, &k) in self.cells.iter().enumerate() {
+            if k >= 0 {
+                counts[(i / per_sample) * cells + k as usize + 1] += 1;
+            }
+        }
+        for i in 1..counts.len() {
+            counts[i] += counts[i - 1];
+        }
+        let offsets = counts;
+        let mut fill = offsets.clone();
+        let mut points = vec![0u32; *offsets.last().unwrap_or(&0) as usize];
+        for (i, &k) in self.cells.iter().enumerate() {
+            if k >= 0 {
+                let o = (i / per_sample) * cells + k as usize;
+                points[fill[o] as usize] = i as u32;
+                fill[o] += 1;
+            }
+        }
+        if points.is_empty() {
+            points.push(0); // no zero-length buffers on the device
+        }
+        let n_off = offsets.len();
+        let n_pts = points.len();
+        let mut out = self.clone();
+        out.device_csr = Some(Arc::new(DeviceCsr {
+            offsets: Tensor::from_vec(offsets, n_off, device)?,
+            points: Tensor::from_vec(points, n_pts, device)?,
+        }));
+        Ok(out)
+    }
 }
 
 struct Splat {
@@ -30,7 +85,7 @@ pub fn splat(depth: &Tensor, context: &Tensor, index: &SplatIndex) -> candle_cor
     depth.apply_op2_no_bwd(
         &context,
         &Splat {
-            index: index.clone(),
+            index: index.on_device(depth.device())?,
         },
     )
 }
@@ -89,5 +144,69 @@ impl CustomOp2 for Splat {
                 }
             });
         Ok((CpuStorage::F32(out), Shape::from((ix.samples, c, gx, gy))))
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s1: &candle_core::CudaStorage,
+        l1: &Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
+        use super::cuda::{launch, view, with_held_u32};
+        use candle_core::backend::BackendStorage;
+        let name = self.name();
+        let dev = s1.device().clone();
+        let depth = view(name, s1, l1)?;
+        let ctx = view(name, s2, l2)?;
+        let ix = &self.index;
+        let (m, d, h, w) = l1.shape().dims4()?;
+        let (m2, c, h2, w2) = l2.shape().dims4()?;
+        let p = h * w;
+        if m != m2
+            || m != ix.samples * ix.cameras
+            || d != ix.depth
+            || p != ix.pixels
+            || (h, w) != (h2, w2)
+        {
+            candle_core::bail!(
+                "{name}: shapes depth {:?} context {:?} do not match the index",
+                l1.dims(),
+                l2.dims()
+            );
+        }
+        let csr = match &ix.device_csr {
+            Some(c) => c.clone(),
+            None => candle_core::bail!("{name}: index not prepared for the device"),
+        };
+        let (gx, gy) = ix.grid;
+        let cells = gx * gy;
+        let total = ix.samples * c * cells;
+        // SAFETY: the kernel writes every element.
+        let out = unsafe { dev.alloc::<f32>(total.max(1))? };
+        with_held_u32(name, &csr.offsets, |offsets| {
+            with_held_u32(name, &csr.points, |points| {
+                launch!(
+                    dev,
+                    "pb_splat",
+                    total,
+                    [&depth, &ctx, &offsets, &points, &out],
+                    [
+                        ix.samples as i32,
+                        ix.cameras as i32,
+                        d as i32,
+                        p as i32,
+                        c as i32,
+                        cells as i32
+                    ]
+                );
+                Ok(())
+            })
+        })?;
+        Ok((
+            candle_core::CudaStorage::wrap_cuda_slice(out, dev),
+            Shape::from((ix.samples, c, gx, gy)),
+        ))
     }
 }

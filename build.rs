@@ -1,0 +1,24 @@
+//! With the `cuda` feature: compiles src/ops/kernels.cu to PTX (embedded by src/ops/cuda.rs).
+//! Needs nvcc (NVCC or PATH) and CUDA_COMPUTE_CAP (default 90); the CPU build needs nothing.
+
+fn main() {
+    println!("cargo:rerun-if-changed=src/ops/kernels.cu");
+    println!("cargo:rerun-if-env-changed=CUDA_COMPUTE_CAP");
+    println!("cargo:rerun-if-env-changed=NVCC");
+    if std::env::var_os("CARGO_FEATURE_CUDA").is_none() {
+        return;
+    }
+    let out = std::path::PathBuf::from(std::env::var("OUT_DIR").expect("OUT_DIR"));
+    let cap = std::env::var("CUDA_COMPUTE_CAP").unwrap_or_else(|_| "90".into());
+    let nvcc = std::env::var("NVCC").unwrap_or_else(|_| "nvcc".into());
+    let ptx = out.join("powerbev_kernels.ptx");
+    let status = std::process::Command::new(&nvcc)
+        .args(["--ptx", "-O3", "-std=c++17"])
+        .arg(format!("--gpu-architecture=compute_{cap}"))
+        .arg("src/ops/kernels.cu")
+        .arg("-o")
+        .arg(&ptx)
+        .status()
+        .unwrap_or_else(|e| panic!("cannot run {nvcc} (set NVCC or PATH): {e}"));
+    assert!(status.success(), "nvcc failed on src/ops/kernels.cu");
+}

@@ -1,0 +1,316 @@
+//! Device self-check: every custom op run on a device against an independent result on the
+//! CPU (candle's stock ops for the convolutions, plain loops for splat and warp), on small
+//! random inputs covering the configurations the network uses (asymmetric padding, stride 2,
+//! depthwise, transposed, fused residual and squeeze-excitation scaling).
+//! `powerbev device-check --device cuda` runs it on a GPU; the test suite runs it on the CPU.
+
+use super::conv::{Act, Conv};
+use super::splat::{splat, SplatIndex};
+use crate::error::Result;
+use candle_core::{Device, Tensor};
+use std::sync::Arc;
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct OpCheck {
+    pub op: String,
+    pub max_abs: f32,
+    pub rel_l2: f64,
+    pub pass: bool,
+}
+
+/// Relative L2 error allowed: float32 sums in a different order (cuBLAS vs the reference).
+pub const TOLERANCE: f64 = 1e-5;
+
+fn rnd(shape: &[usize], seed: u64) -> Result<Tensor> {
+    let n: usize = shape.iter().product();
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(1);
+    let v: Vec<f32> = (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect();
+    Ok(Tensor::from_vec(v, shape, &Device::Cpu)?)
+}
+
+fn compare(op: &str, got: &Tensor, want: &Tensor) -> Result<OpCheck> {
+    let g: Vec<f32> = got.to_device(&Device::Cpu)?.flatten_all()?.to_vec1()?;
+    let w: Vec<f32> = want.flatten_all()?.to_vec1()?;
+    if g.len() != w.len() {
+        return Ok(OpCheck {
+            op: op.into(),
+            max_abs: f32::INFINITY,
+            rel_l2: f64::INFINITY,
+            pass: false,
+        });
+    }
+    let (mut num, mut den, mut max_abs) = (0f64, 0f64, 0f32);
+    for (a, b) in g.iter().zip(&w) {
+        let d = (a - b) as f64;
+        num += d * d;
+        den += (*b as f64) * (*b as f64);
+        max_abs = max_abs.max((a - b).abs());
+    }
+    let rel_l2 = (num / den.max(1e-30)).sqrt();
+    Ok(OpCheck {
+        op: op.into(),
+        max_abs,
+        rel_l2,
+        pass: rel_l2.is_finite() && rel_l2 <= TOLERANCE,
+    })
+}
+
+/// A conv whose parameters live on `dev`, and the same conv on the CPU.
+fn conv_pair(c: &Conv, dev: &Device) -> Result<Conv> {
+    let mut d = c.clone();
+    d.weight = c.weight.to_device(dev)?;
+    d.bias = c.bias.as_ref().map(|b| b.to_device(dev)).transpose()?;
+    Ok(d)
+}
+
+pub fn run(dev: &Device) -> Result<Vec<OpCheck>> {
+    let mut out = Vec::new();
+    let plain = |w: Tensor, b: Tensor, stride, pad, groups, transpose, act| Conv {
+        weight: w,
+        bias: Some(b),
+        stride,
+        pad,
+        groups,
+        transpose,
+        act,
+    };
+    // (name, conv, input shape)
+    let convs: Vec<(&str, Conv, [usize; 4])> = vec![
+        (
+            "conv3x3 s1 relu",
+            plain(
+                rnd(&[12, 8, 3, 3], 1)?,
+                rnd(&[12], 2)?,
+                1,
+                [1; 4],
+                1,
+                false,
+                Act::Relu,
+            ),
+            [2, 8, 13, 17],
+        ),
+        (
+            "conv3x3 s2 asym-pad swish",
+            plain(
+                rnd(&[10, 3, 3, 3], 3)?,
+                rnd(&[10], 4)?,
+                2,
+                [0, 1, 0, 1],
+                1,
+                false,
+                Act::Swish,
+            ),
+            [3, 3, 15, 20],
+        ),
+        (
+            "conv1x1",
+            plain(
+                rnd(&[24, 16, 1, 1], 5)?,
+                rnd(&[24], 6)?,
+                1,
+                [0; 4],
+                1,
+                false,
+                Act::None,
+            ),
+            [2, 16, 9, 11],
+        ),
+        (
+            "depthwise5x5 s2 asym-pad swish",
+            plain(
+                rnd(&[7, 1, 5, 5], 7)?,
+                rnd(&[7], 8)?,
+                2,
+                [1, 2, 1, 2],
+                7,
+                false,
+                Act::Swish,
+            ),
+            [2, 7, 17, 22],
+        ),
+        (
+            "depthwise3x3 s1",
+            plain(
+                rnd(&[6, 1, 3, 3], 9)?,
+                rnd(&[6], 10)?,
+                1,
+                [1; 4],
+                6,
+                false,
+                Act::None,
+            ),
+            [1, 6, 10, 12],
+        ),
+        (
+            "transposed3x3 s2 leaky",
+            plain(
+                rnd(&[8, 5, 3, 3], 11)?,
+                rnd(&[5], 12)?,
+                2,
+                [1; 4],
+                1,
+                true,
+                Act::LeakyRelu(0.1),
+            ),
+            [2, 8, 7, 9],
+        ),
+    ];
+    for (name, c, shape) in &convs {
+        let x = rnd(shape, 20)?;
+        let want = c.forward_reference(&x)?;
+        let got = conv_pair(c, dev)?.forward(&x.to_device(dev)?)?;
+        out.push(compare(name, &got, &want)?);
+    }
+    // Fused residual: act(conv(x) + b) + r.
+    {
+        let c = plain(
+            rnd(&[6, 6, 3, 3], 30)?,
+            rnd(&[6], 31)?,
+            1,
+            [1; 4],
+            1,
+            false,
+            Act::Relu,
+        );
+        let x = rnd(&[2, 6, 8, 10], 32)?;
+        let r = rnd(&[2, 6, 8, 10], 33)?;
+        let want = (c.forward_reference(&x)? + &r)?;
+        let got = conv_pair(&c, dev)?.forward_residual(&x.to_device(dev)?, &r.to_device(dev)?)?;
+        out.push(compare("conv3x3 + residual", &got, &want)?);
+    }
+    // Squeeze-excitation scaling folded into a 1x1 conv, plus a residual.
+    {
+        let c = plain(
+            rnd(&[9, 12, 1, 1], 40)?,
+            rnd(&[9], 41)?,
+            1,
+            [0; 4],
+            1,
+            false,
+            Act::None,
+        );
+        let x = rnd(&[2, 12, 7, 5], 42)?;
+        let s = rnd(&[2, 12, 1, 1], 43)?;
+        let r = rnd(&[2, 9, 7, 5], 44)?;
+        let want = (c.forward_reference(&x.broadcast_mul(&s)?)? + &r)?;
+        let got = conv_pair(&c, dev)?.forward_scaled(
+            &x.to_device(dev)?,
+            &s.to_device(dev)?,
+            Some(&r.to_device(dev)?),
+        )?;
+        out.push(compare("conv1x1 se-scaled + residual", &got, &want)?);
+    }
+    out.push(check_splat(dev)?);
+    out.push(check_warp(dev)?);
+    Ok(out)
+}
+
+fn check_splat(dev: &Device) -> Result<OpCheck> {
+    let (samples, cameras, d, h, w, c, gx, gy) = (2, 3, 4, 5, 6, 7, 9, 8);
+    let m = samples * cameras;
+    let p = h * w;
+    let depth = rnd(&[m, d, h, w], 50)?;
+    let ctx = rnd(&[m, c, h, w], 51)?;
+    // A pseudo-random index with about a fifth of the points outside the grid.
+    let mut s = 12345u64;
+    let cells: Vec<i32> = (0..m * d * p)
+        .map(|_| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let v = (s >> 33) as usize % (gx * gy * 5 / 4);
+            if v >= gx * gy {
+                -1
+            } else {
+                v as i32
+            }
+        })
+        .collect();
+    let dv: Vec<f32> = depth.flatten_all()?.to_vec1()?;
+    let cv: Vec<f32> = ctx.flatten_all()?.to_vec1()?;
+    let mut want = vec![0f32; samples * c * gx * gy];
+    for (i, &k) in cells.iter().enumerate() {
+        if k < 0 {
+            continue;
+        }
+        let (mi, pix) = (i / (d * p), i % p);
+        let sm = mi / cameras;
+        for ch in 0..c {
+            want[(sm * c + ch) * gx * gy + k as usize] += dv[i] * cv[(mi * c + ch) * p + pix];
+        }
+    }
+    let want = Tensor::from_vec(want, (samples, c, gx, gy), &Device::Cpu)?;
+    let index = SplatIndex {
+        cells: Arc::new(cells),
+        samples,
+        cameras,
+        depth: d,
+        pixels: p,
+        grid: (gx, gy),
+        device_csr: None,
+    };
+    let got = splat(&depth.to_device(dev)?, &ctx.to_device(dev)?, &index)?;
+    compare("lift-splat", &got, &want)
+}
+
+fn check_warp(dev: &Device) -> Result<OpCheck> {
+    let x = rnd(&[2, 3, 11, 13], 60)?;
+    let thetas = vec![
+        [0.98, -0.17, 0.05, 0.17, 0.98, -0.11],
+        [1.0, 0.0, -0.3, 0.0, 1.0, 0.2],
+    ];
+    // Independent reference: the 4-tap bilinear sample written out per pixel.
+    let (b, c, h, w) = (2, 3, 11, 13);
+    let xv: Vec<f32> = x.flatten_all()?.to_vec1()?;
+    let base = |i: usize, n: usize| -> f32 { ((2 * i + 1) as f32 / n as f32) - 1.0 };
+    let mut want = vec![0f32; b * c * h * w];
+    for bi in 0..b {
+        let t = thetas[bi];
+        for py in 0..h {
+            for px in 0..w {
+                let (xn, yn) = (base(px, w), base(py, h));
+                let gx = xn * t[0] + yn * t[1] + t[2];
+                let gy = xn * t[3] + yn * t[4] + t[5];
+                let ix = ((gx + 1.0) * w as f32 - 1.0) / 2.0;
+                let iy = ((gy + 1.0) * h as f32 - 1.0) / 2.0;
+                let (x0, y0) = (ix.floor(), iy.floor());
+                for ch in 0..c {
+                    let mut v = 0f32;
+                    for (cx, cy, wt) in [
+                        (x0, y0, (x0 + 1.0 - ix) * (y0 + 1.0 - iy)),
+                        (x0 + 1.0, y0, (ix - x0) * (y0 + 1.0 - iy)),
+                        (x0, y0 + 1.0, (x0 + 1.0 - ix) * (iy - y0)),
+                        (x0 + 1.0, y0 + 1.0, (ix - x0) * (iy - y0)),
+                    ] {
+                        if cx >= 0.0 && cy >= 0.0 && cx < w as f32 && cy < h as f32 {
+                            v += xv[((bi * c + ch) * h + cy as usize) * w + cx as usize] * wt;
+                        }
+                    }
+                    want[((bi * c + ch) * h + py) * w + px] = v;
+                }
+            }
+        }
+    }
+    let want = Tensor::from_vec(want, (b, c, h, w), &Device::Cpu)?;
+    let got = super::grid_sample::affine_warp(&x.to_device(dev)?, thetas)?;
+    compare("affine-warp", &got, &want)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn every_op_passes_on_the_cpu() {
+        let r = super::run(&candle_core::Device::Cpu).unwrap();
+        assert_eq!(r.len(), 10);
+        for c in &r {
+            assert!(c.pass, "{c:?}");
+        }
+    }
+}
