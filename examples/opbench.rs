@@ -28,6 +28,16 @@ fn main() {
         (1, 210, 48, 200, 200, 3, 1),
         (1, 96, 96, 200, 200, 3, 1),
         (1, 48, 48, 100, 100, 3, 1),
+        (1, 192, 96, 100, 100, 3, 1),
+        (6, 16, 8, 200, 200, 3, 1),
+        (6, 8, 8, 200, 200, 3, 1),
+        (6, 8, 4, 200, 200, 3, 1),
+        (6, 4, 2, 200, 200, 3, 1),
+        (6, 16, 16, 200, 200, 3, 1),
+        (1, 24, 24, 100, 100, 3, 1),
+        (6, 32, 16, 200, 200, 3, 1),
+        (1, 96, 96, 50, 50, 3, 1),
+        (1, 144, 144, 25, 25, 3, 1),
     ] {
         let x = Tensor::randn(0f32, 1.0, (n, cin, h, w), &d).unwrap();
         let wt = Tensor::randn(0f32, 0.1, (cout, cin, k, k), &d).unwrap();
@@ -41,16 +51,28 @@ fn main() {
             in_scale: None,
             bias_t: None,
             in_scale_t: None,
+            fast_paths: true,
         };
         let ours = med(|| {
             conv(&x, &wt, &op).unwrap();
+        });
+        let im2col = med(|| {
+            conv(
+                &x,
+                &wt,
+                &ConvOp {
+                    fast_paths: false,
+                    ..op.clone()
+                },
+            )
+            .unwrap();
         });
         let stock = med(|| {
             x.conv2d(&wt, p, s, 1, 1).unwrap();
         });
         let gflop = 2.0 * (n * cin * cout * h * w * k * k) as f64 / 1e9;
         println!(
-            "conv n{n} {cin}->{cout} {h}x{w} k{k}: ours {ours:.1} ms ({:.0} GFLOP/s), candle {stock:.1} ms",
+            "conv n{n} {cin}->{cout} {h}x{w} k{k}: ours {ours:.1} ms ({:.0} GFLOP/s eff.), im2col {im2col:.1} ms, candle {stock:.1} ms",
             gflop / ours * 1e3
         );
     }

@@ -117,6 +117,7 @@ impl Conv {
             in_scale: None,
             bias_t: self.bias.clone(),
             in_scale_t: None,
+            fast_paths: true,
         })
     }
 

@@ -30,6 +30,9 @@ pub struct ConvOp {
     /// the CPU kernel's).
     pub bias_t: Option<Tensor>,
     pub in_scale_t: Option<Tensor>,
+    /// Allow the Winograd F(2x2, 3x3) path for wide 3x3 stride-1 layers (off: im2col for all,
+    /// the oracle).
+    pub fast_paths: bool,
 }
 
 pub fn conv(x: &Tensor, w: &Tensor, op: &ConvOp) -> candle_core::Result<Tensor> {
@@ -41,7 +44,7 @@ pub fn conv(x: &Tensor, w: &Tensor, op: &ConvOp) -> candle_core::Result<Tensor> 
 /// dst (m x n, row stride dst_rs) = lhs (m x k, strides lhs_rs / lhs_cs) * rhs (k x n, row
 /// stride rhs_rs). `parallel`: let gemm use the thread pool (off when the caller parallelises).
 #[allow(clippy::too_many_arguments)]
-fn matmul(
+pub(crate) fn matmul(
     m: usize,
     n: usize,
     k: usize,
@@ -292,6 +295,17 @@ impl ConvOp {
                 cout,
                 true,
             );
+        } else if self.winograd_fits((cin, h, wd), wdims) {
+            let u = super::winograd::transform_weights(w, cout, cin);
+            for img in 0..n {
+                super::winograd::conv3x3(
+                    &x[img * cin * h * wd..(img + 1) * cin * h * wd],
+                    (cin, h, wd),
+                    &u,
+                    cout,
+                    &mut out[img * cout * p..(img + 1) * cout * p],
+                );
+            }
         } else {
             // Work items: bands of output rows of one image, each unfolded and multiplied on one
             // thread (gemm's own threading barely scales on small bands).
@@ -418,6 +432,29 @@ impl ConvOp {
         Ok((CpuStorage::F32(out), Shape::from((n, cout, oh, ow))))
     }
 }
+
+impl ConvOp {
+    /// Whether the Winograd path takes this conv: 3x3, stride 1, padding 1, on maps large
+    /// enough for the transforms to pay (measured: see README, performance).
+    fn winograd_fits(
+        &self,
+        (cin, h, w): (usize, usize, usize),
+        (cout, _, kh, kw): (usize, usize, usize, usize),
+    ) -> bool {
+        self.fast_paths
+            && kh == 3
+            && kw == 3
+            && self.stride == 1
+            && self.pad == [1; 4]
+            && self.in_scale.is_none()
+            && cin >= WINOGRAD_MIN_CHANNELS
+            && cout >= WINOGRAD_MIN_CHANNELS
+            && h * w >= WINOGRAD_MIN_PIXELS
+    }
+}
+
+const WINOGRAD_MIN_CHANNELS: usize = 32;
+const WINOGRAD_MIN_PIXELS: usize = 48 * 48;
 
 fn check_residual<'a>(
     r: Option<(&'a [f32], &Shape)>,
@@ -741,6 +778,52 @@ mod tests {
 
     /// Against candle's stock conv2d / conv_transpose2d (the oracle).
     #[test]
+    fn winograd_matches_im2col() {
+        // Odd and even sizes (partial edge tiles), channel counts around the gemm blocking, and
+        // the fused epilogue after it; the im2col path is the oracle.
+        let d = Device::Cpu;
+        for &(n, cin, cout, h, w) in &[
+            (1usize, 32usize, 32usize, 48usize, 48usize),
+            (2, 33, 40, 49, 51),
+            (1, 64, 37, 64, 50),
+            (1, 210, 48, 50, 52),
+        ] {
+            let x = Tensor::from_vec(rnd(n * cin * h * w, 5), (n, cin, h, w), &d).unwrap();
+            let wt = Tensor::from_vec(rnd(cout * 9 * cin, 6), (cout, cin, 3, 3), &d).unwrap();
+            let r = Tensor::from_vec(rnd(n * cout * h * w, 7), (n, cout, h, w), &d).unwrap();
+            let mut op = ConvOp {
+                stride: 1,
+                pad: [1; 4],
+                bias: Some(Arc::new(rnd(cout, 8))),
+                act: Act::LeakyRelu(0.01),
+                transpose: None,
+                in_scale: None,
+                bias_t: None,
+                in_scale_t: None,
+                fast_paths: false,
+            };
+            assert!(!op.winograd_fits((cin, h, w), (cout, cin, 3, 3)));
+            let want = conv_residual(&x, &wt, &r, &op).unwrap();
+            op.fast_paths = true;
+            assert!(op.winograd_fits((cin, h, w), (cout, cin, 3, 3)));
+            let got = conv_residual(&x, &wt, &r, &op).unwrap();
+            let scale = want
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            let md = max_diff(&got, &want);
+            assert!(
+                md < 2e-6 * scale.max(1.0) * (cin as f32).sqrt(),
+                "{:?}: {md}",
+                (n, cin, cout, h, w)
+            );
+        }
+    }
+
+    #[test]
     fn matches_candle_conv() {
         let d = Device::Cpu;
         for &(n, cin, cout, h, w, k, s, p) in &[
@@ -766,6 +849,7 @@ mod tests {
                 in_scale: None,
                 bias_t: None,
                 in_scale_t: None,
+                fast_paths: true,
             };
             let got = conv(&x, &wt, &op).unwrap();
             assert_eq!(got.dims(), want.dims());
@@ -788,6 +872,7 @@ mod tests {
             in_scale: None,
             bias_t: None,
             in_scale_t: None,
+            fast_paths: true,
         };
         let got = conv(&x, &wt, &op).unwrap();
         assert_eq!(got.dims(), want.dims());
@@ -821,6 +906,7 @@ mod tests {
             in_scale: None,
             bias_t: None,
             in_scale_t: None,
+            fast_paths: true,
         };
         let got = conv(&x, &wt, &op).unwrap();
         assert!(max_diff(&got, &want) < 1e-5);
