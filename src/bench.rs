@@ -123,7 +123,7 @@ pub fn run(engine: &Engine, inputs: &Inputs, runs: usize, warmup: usize) -> Resu
         let _ = postprocess::predict_instance_tensor(&seg, &flow, engine.post_params())?;
         post.push(t1.elapsed().as_secs_f64() * 1e3);
     }
-    let streaming = engine.streaming_frame_ms(inputs, runs.max(1))?;
+    let (streaming, st) = engine.streaming_profile(inputs, runs.max(1))?;
     Ok(json!({
         "forward_ms": stats(&mut total),
         "stages_ms": {
@@ -132,6 +132,11 @@ pub fn run(engine: &Engine, inputs: &Inputs, runs: usize, warmup: usize) -> Resu
         },
         "postprocess_ms": median(post),
         "streaming_frame_ms": streaming,
+        "streaming_stages_ms": {
+            "encoder": st.stages.encoder_ms, "lift_splat": st.stages.splat_ms,
+            "warp": st.stages.warp_ms, "stconv_and_heads": st.stages.stconv_ms,
+            "postprocess": st.postprocess_ms,
+        },
         "peak_rss_mb": peak_rss_mb(),
         "threads": rayon::current_num_threads(),
         "runs": runs.max(1),

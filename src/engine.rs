@@ -397,20 +397,27 @@ impl Engine {
 
     /// Median time of one streaming step (encode 6 images + predict + associate), in ms.
     pub fn streaming_frame_ms(&self, x: &Inputs, runs: usize) -> Result<f64> {
+        Ok(self.streaming_profile(x, runs)?.0)
+    }
+
+    /// Streaming steps timed: the median total (ms) and the timings of the median step.
+    pub fn streaming_profile(&self, x: &Inputs, runs: usize) -> Result<(f64, Timings)> {
         let frames = split_frames(x)?;
         let mut st = StreamState::new();
         for f in &frames {
             self.push_frame(&mut st, f)?;
         }
         let mut v = Vec::new();
-        for i in 0..runs {
+        for i in 0..runs.max(1) {
             let f = &frames[i % frames.len()];
             let t0 = Instant::now();
-            self.push_frame(&mut st, f)?;
-            v.push(t0.elapsed().as_secs_f64() * 1e3);
+            let p = self.push_frame(&mut st, f)?;
+            let ms = t0.elapsed().as_secs_f64() * 1e3;
+            v.push((ms, p.map(|p| p.times).unwrap_or_default()));
         }
-        v.sort_by(|a, b| a.total_cmp(b));
-        Ok(v[v.len() / 2])
+        v.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mid = v.swap_remove(v.len() / 2);
+        Ok(mid)
     }
 }
 

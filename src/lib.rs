@@ -65,8 +65,14 @@ pub fn parse_device(spec: &str) -> Result<candle_core::Device> {
             "{spec}: this build has no CUDA support (build with --features cuda: scripts/build-cuda.sh)"
         )));
     }
-    candle_core::Device::new_cuda(ordinal)
-        .map_err(|e| Error::Device(format!("{spec}: cannot open the GPU: {e}")))
+    // First line only: candle appends a backtrace to driver errors.
+    candle_core::Device::new_cuda(ordinal).map_err(|e| {
+        let msg = e.to_string();
+        Error::Device(format!(
+            "{spec}: cannot open the GPU: {}",
+            msg.lines().next().unwrap_or("")
+        ))
+    })
 }
 
 /// Waits for queued device work (a GPU runs asynchronously), so a timer read afterwards

@@ -691,7 +691,7 @@ impl ConvOp {
                     }
                 })?;
             } else {
-                let mut col = unsafe { dev.alloc::<f32>((k * p).max(1))? };
+                let col = unsafe { dev.alloc::<f32>((k * p).max(1))? };
                 for img in 0..n {
                     let xi = x.slice(img * cin * h * wd..(img + 1) * cin * h * wd);
                     launch!(
