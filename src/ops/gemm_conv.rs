@@ -447,14 +447,15 @@ impl ConvOp {
             && self.stride == 1
             && self.pad == [1; 4]
             && self.in_scale.is_none()
-            && cin >= WINOGRAD_MIN_CHANNELS
-            && cout >= WINOGRAD_MIN_CHANNELS
+            && cin * cout >= WINOGRAD_MIN_CHANNEL_PAIRS
             && h * w >= WINOGRAD_MIN_PIXELS
     }
 }
 
-const WINOGRAD_MIN_CHANNELS: usize = 32;
-const WINOGRAD_MIN_PIXELS: usize = 48 * 48;
+// Measured crossovers (examples/opbench, 2 threads): Winograd wins on 210->48 and 96->96 at
+// 200x200 and 192->96 at 100x100 (1.1-1.35x), loses on 48->48 at 100x100 and 96->96 at 50x50.
+const WINOGRAD_MIN_CHANNEL_PAIRS: usize = 64 * 64;
+const WINOGRAD_MIN_PIXELS: usize = 100 * 100;
 
 fn check_residual<'a>(
     r: Option<(&'a [f32], &Shape)>,
@@ -783,10 +784,9 @@ mod tests {
         // the fused epilogue after it; the im2col path is the oracle.
         let d = Device::Cpu;
         for &(n, cin, cout, h, w) in &[
-            (1usize, 32usize, 32usize, 48usize, 48usize),
-            (2, 33, 40, 49, 51),
-            (1, 64, 37, 64, 50),
-            (1, 210, 48, 50, 52),
+            (1usize, 64usize, 64usize, 100usize, 100usize),
+            (2, 65, 70, 101, 103),
+            (1, 210, 48, 100, 105),
         ] {
             let x = Tensor::from_vec(rnd(n * cin * h * w, 5), (n, cin, h, w), &d).unwrap();
             let wt = Tensor::from_vec(rnd(cout * 9 * cin, 6), (cout, cin, 3, 3), &d).unwrap();
