@@ -789,7 +789,7 @@ fn device_flag_and_device_check() {
     );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["pass"], true);
-    assert_eq!(v["ops"].as_array().unwrap().len(), 10);
+    assert_eq!(v["ops"].as_array().unwrap().len(), 12);
     // Unknown device names, and CUDA in a build without it (or without a GPU): exit 2, named.
     for (dev, needle) in [("tpu", "unknown device"), ("cuda:x", "unknown device")] {
         let out = bin()

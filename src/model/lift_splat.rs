@@ -6,6 +6,7 @@ use crate::error::{Error, Result};
 use crate::model::efficientnet::{block_args, last_block, EfficientNet};
 use crate::ops::conv::{softmax, Act, Conv};
 use crate::ops::splat::SplatIndex;
+use crate::ops::upsample::upsample_bilinear;
 use crate::weights::Vb;
 use candle_core::{DType, Device, Tensor};
 use std::sync::Arc;
@@ -30,7 +31,8 @@ impl UpsamplingConcat {
     }
 
     fn forward(&self, to_upsample: &Tensor, x: &Tensor) -> Result<Tensor> {
-        let up = to_upsample.upsample_bilinear2d_with_scale(2.0, 2.0, false)?;
+        let (_, _, h, w) = to_upsample.dims4()?;
+        let up = upsample_bilinear(to_upsample, (2 * h, 2 * w), false, Some((2.0, 2.0)))?;
         let cat = Tensor::cat(&[x, &up], 1)?;
         self.conv2.forward(&self.conv1.forward(&cat)?)
     }

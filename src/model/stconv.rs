@@ -4,6 +4,7 @@
 use crate::config::Config;
 use crate::error::Result;
 use crate::ops::conv::{Act, Conv};
+use crate::ops::upsample::upsample_bilinear;
 use crate::weights::Vb;
 use candle_core::Tensor;
 
@@ -75,7 +76,10 @@ impl Residual {
                 let xp = x.pad_with_zeros(2, 0, h % 2)?.pad_with_zeros(3, 0, w % 2)?;
                 xp.max_pool2d_with_stride(2, 2)?
             }
-            Kind::Up => x.upsample_bilinear2d_with_scale(2.0, 2.0, false)?,
+            Kind::Up => {
+                let (_, _, h, w) = x.dims4()?;
+                upsample_bilinear(x, (2 * h, 2 * w), false, Some((2.0, 2.0)))?
+            }
             Kind::Same => x.clone(),
         };
         self.conv.forward_residual(x, &proj.forward(&skip)?)
@@ -208,7 +212,7 @@ impl STconv {
                     let (_, _, h, w) = skip.dims4()?;
                     let (_, _, ph, pw) = prev.dims4()?;
                     let prev = if (ph, pw) != (h, w) {
-                        prev.upsample_bilinear2d(h, w, true)?
+                        upsample_bilinear(&prev, (h, w), true, None)?
                     } else {
                         prev
                     };

@@ -207,6 +207,21 @@ pub fn run(dev: &Device) -> Result<Vec<OpCheck>> {
         )?;
         out.push(compare("conv1x1 se-scaled + residual", &got, &want)?);
     }
+    // Bilinear resizing against candle's own (serial, f64) CPU version.
+    {
+        let x = rnd(&[2, 3, 7, 9], 70)?;
+        let want = x.upsample_bilinear2d_with_scale(2.0, 2.0, false)?;
+        let got = super::upsample::upsample_bilinear(
+            &x.to_device(dev)?,
+            (14, 18),
+            false,
+            Some((2.0, 2.0)),
+        )?;
+        out.push(compare("upsample-bilinear x2", &got, &want)?);
+        let want = x.upsample_bilinear2d(13, 5, true)?;
+        let got = super::upsample::upsample_bilinear(&x.to_device(dev)?, (13, 5), true, None)?;
+        out.push(compare("resize-bilinear align_corners", &got, &want)?);
+    }
     out.push(check_splat(dev)?);
     out.push(check_warp(dev)?);
     Ok(out)
@@ -308,7 +323,7 @@ mod tests {
     #[test]
     fn every_op_passes_on_the_cpu() {
         let r = super::run(&candle_core::Device::Cpu).unwrap();
-        assert_eq!(r.len(), 10);
+        assert_eq!(r.len(), 12);
         for c in &r {
             assert!(c.pass, "{c:?}");
         }

@@ -206,3 +206,30 @@ extern "C" __global__ void pb_affine_warp(const float* __restrict__ x,
         y[i] = v;
     }
 }
+
+// Bilinear resize with per-axis taps computed on the host (the CPU kernel's): yi/xi hold
+// (i0, i1) pairs, yw/xw the weight of i1. Vertical blend first, then horizontal, as the CPU.
+extern "C" __global__ void pb_upsample_bilinear(const float* __restrict__ x,
+                                                const int* __restrict__ yi,
+                                                const float* __restrict__ yw,
+                                                const int* __restrict__ xi,
+                                                const float* __restrict__ xw,
+                                                float* __restrict__ y, int planes, int h, int w,
+                                                int oh, int ow) {
+    const int64_t total = (int64_t)planes * oh * ow;
+    for (int64_t i = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; i < total;
+         i += (int64_t)gridDim.x * blockDim.x) {
+        const int ox = (int)(i % ow);
+        const int oy = (int)((i / ow) % oh);
+        const int64_t plane = i / ((int64_t)ow * oh);
+        const float* p = x + plane * h * w;
+        const int y0 = yi[2 * oy], y1 = yi[2 * oy + 1];
+        const int x0 = xi[2 * ox], x1 = xi[2 * ox + 1];
+        const float wy = yw[oy], wx = xw[ox];
+        const float r0 = __fadd_rn(__fmul_rn(p[(int64_t)y0 * w + x0], 1.0f - wy),
+                                   __fmul_rn(p[(int64_t)y1 * w + x0], wy));
+        const float r1 = __fadd_rn(__fmul_rn(p[(int64_t)y0 * w + x1], 1.0f - wy),
+                                   __fmul_rn(p[(int64_t)y1 * w + x1], wy));
+        y[i] = __fadd_rn(__fmul_rn(r0, 1.0f - wx), __fmul_rn(r1, wx));
+    }
+}

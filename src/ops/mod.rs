@@ -9,6 +9,7 @@ pub mod depthwise;
 pub mod gemm_conv;
 pub mod grid_sample;
 pub mod splat;
+pub mod upsample;
 pub mod winograd;
 
 use candle_core::{CpuStorage, Layout};

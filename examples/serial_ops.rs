@@ -1,0 +1,40 @@
+//! Times the resampling ops the STconv uses: candle's bilinear x2 upsampling against ours
+//! (ops::upsample), candle's 2x2 max-pool and cat.
+use candle_core::{Device, Tensor};
+use std::time::Instant;
+
+fn med(mut f: impl FnMut()) -> f64 {
+    f();
+    let mut v: Vec<f64> = (0..5)
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[2]
+}
+
+fn main() {
+    let d = Device::Cpu;
+    for &(c, h) in &[(192usize, 100usize), (288, 50), (48, 200), (72, 100)] {
+        let x = Tensor::randn(0f32, 1.0, (1, c, h, h), &d).unwrap();
+        let up = med(|| {
+            x.upsample_bilinear2d_with_scale(2.0, 2.0, false).unwrap();
+        });
+        let ours = med(|| {
+            powerbev::ops::upsample::upsample_bilinear(&x, (2 * h, 2 * h), false, Some((2.0, 2.0)))
+                .unwrap();
+        });
+        let pool = med(|| {
+            x.max_pool2d_with_stride(2, 2).unwrap();
+        });
+        let cat = med(|| {
+            Tensor::cat(&[&x, &x], 1).unwrap();
+        });
+        println!(
+            "c{c} {h}x{h}: upsample x2 candle {up:.1} ms, ours {ours:.1} ms; maxpool {pool:.1} ms, cat {cat:.1} ms"
+        );
+    }
+}
