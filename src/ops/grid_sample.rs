@@ -48,53 +48,57 @@ impl CustomOp1 for AffineWarp {
         }
         let xs = base_coords(w);
         let ys = base_coords(h);
-        let mut out = vec![0f32; b * c * h * w];
         let hw = h * w;
-        out.par_chunks_mut(c * hw).enumerate().for_each(|(bi, ob)| {
-            let t = self.thetas[bi];
-            // Per output pixel: the 4 source offsets and weights, shared by all channels.
-            let mut taps: Vec<([usize; 4], [f32; 4])> = Vec::with_capacity(hw);
-            for &yn in ys.iter() {
-                for &xn in xs.iter() {
-                    let gx = xn * t[0] + yn * t[1] + t[2];
-                    let gy = xn * t[3] + yn * t[4] + t[5];
-                    let ix = ((gx + 1.0) * w as f32 - 1.0) / 2.0;
-                    let iy = ((gy + 1.0) * h as f32 - 1.0) / 2.0;
-                    let x0 = ix.floor();
-                    let y0 = iy.floor();
-                    let (x1, y1) = (x0 + 1.0, y0 + 1.0);
-                    let wts = [
-                        (x1 - ix) * (y1 - iy),
-                        (ix - x0) * (y1 - iy),
-                        (x1 - ix) * (iy - y0),
-                        (ix - x0) * (iy - y0),
-                    ];
-                    let corners = [(x0, y0), (x1, y0), (x0, y1), (x1, y1)];
-                    let mut offs = [0usize; 4];
-                    let mut ws = [0f32; 4];
-                    for k in 0..4 {
-                        let (cx, cy) = corners[k];
-                        if cx >= 0.0 && cy >= 0.0 && cx < w as f32 && cy < h as f32 {
-                            offs[k] = cy as usize * w + cx as usize;
-                            ws[k] = wts[k];
+        // Per batch item and output pixel: the 4 source offsets and weights, shared by all
+        // channels; then every (item, channel) plane in parallel (B is 1 in a vehicle).
+        let taps: Vec<Vec<([usize; 4], [f32; 4])>> = self
+            .thetas
+            .iter()
+            .map(|t| {
+                let mut taps = Vec::with_capacity(hw);
+                for &yn in ys.iter() {
+                    for &xn in xs.iter() {
+                        let gx = xn * t[0] + yn * t[1] + t[2];
+                        let gy = xn * t[3] + yn * t[4] + t[5];
+                        let ix = ((gx + 1.0) * w as f32 - 1.0) / 2.0;
+                        let iy = ((gy + 1.0) * h as f32 - 1.0) / 2.0;
+                        let x0 = ix.floor();
+                        let y0 = iy.floor();
+                        let (x1, y1) = (x0 + 1.0, y0 + 1.0);
+                        let wts = [
+                            (x1 - ix) * (y1 - iy),
+                            (ix - x0) * (y1 - iy),
+                            (x1 - ix) * (iy - y0),
+                            (ix - x0) * (iy - y0),
+                        ];
+                        let corners = [(x0, y0), (x1, y0), (x0, y1), (x1, y1)];
+                        let mut offs = [0usize; 4];
+                        let mut ws = [0f32; 4];
+                        for k in 0..4 {
+                            let (cx, cy) = corners[k];
+                            if cx >= 0.0 && cy >= 0.0 && cx < w as f32 && cy < h as f32 {
+                                offs[k] = cy as usize * w + cx as usize;
+                                ws[k] = wts[k];
+                            }
                         }
+                        taps.push((offs, ws));
                     }
-                    taps.push((offs, ws));
                 }
-            }
-            for ch in 0..c {
-                let src = &x[(bi * c + ch) * hw..(bi * c + ch + 1) * hw];
-                let dst = &mut ob[ch * hw..(ch + 1) * hw];
-                for (o, (offs, ws)) in dst.iter_mut().zip(&taps) {
-                    // Same accumulation order as torch: nw, ne, sw, se.
-                    let mut v = 0f32;
-                    for k in 0..4 {
-                        if ws[k] != 0.0 {
-                            v += src[offs[k]] * ws[k];
-                        }
+                taps
+            })
+            .collect();
+        let mut out = vec![0f32; b * c * hw];
+        out.par_chunks_mut(hw).enumerate().for_each(|(plane, dst)| {
+            let src = &x[plane * hw..(plane + 1) * hw];
+            for (o, (offs, ws)) in dst.iter_mut().zip(&taps[plane / c]) {
+                // Same accumulation order as torch: nw, ne, sw, se.
+                let mut v = 0f32;
+                for k in 0..4 {
+                    if ws[k] != 0.0 {
+                        v += src[offs[k]] * ws[k];
                     }
-                    *o = v;
                 }
+                *o = v;
             }
         });
         Ok((CpuStorage::F32(out), Shape::from((b, c, h, w))))

@@ -78,6 +78,7 @@ impl CustomOp1 for Upsample {
         }
         let ty = taps(h, oh, self.align_corners, self.scale.map(|s| s.0));
         let tx = taps(w, ow, self.align_corners, self.scale.map(|s| s.1));
+        let doubling = ow == 2 * w && !self.align_corners && self.scale.map(|s| s.1) == Some(2.0);
         let mut out = vec![0f32; n * c * oh * ow];
         out.par_chunks_mut(oh * ow).enumerate().for_each(|(i, o)| {
             let plane = &x[i * h * w..(i + 1) * h * w];
@@ -87,8 +88,21 @@ impl CustomOp1 for Upsample {
                 for ((r, &va), &vb) in row.iter_mut().zip(a).zip(b) {
                     *r = va * (1.0 - wy) + vb * wy;
                 }
-                for (dst, &(x0, x1, wx)) in o[oy * ow..(oy + 1) * ow].iter_mut().zip(&tx) {
-                    *dst = row[x0] * (1.0 - wx) + row[x1] * wx;
+                let orow = &mut o[oy * ow..(oy + 1) * ow];
+                if doubling && w > 1 {
+                    // The x2 taps, written out: (k-1, k, 0.75) for output 2k (k >= 1, and
+                    // output 0 is row[0]), (k, k+1, 0.25) for 2k+1: unit-stride and vectorised,
+                    // the same products as the general loop below.
+                    orow[0] = row[0];
+                    orow[2 * w - 1] = row[w - 1] * 0.75 + row[w - 1] * 0.25;
+                    for (k, pair) in orow[1..2 * w - 1].chunks_exact_mut(2).enumerate() {
+                        pair[0] = row[k] * 0.75 + row[k + 1] * 0.25;
+                        pair[1] = row[k] * 0.25 + row[k + 1] * 0.75;
+                    }
+                } else {
+                    for (dst, &(x0, x1, wx)) in orow.iter_mut().zip(&tx) {
+                        *dst = row[x0] * (1.0 - wx) + row[x1] * wx;
+                    }
                 }
             }
         });
