@@ -30,26 +30,21 @@ pub struct DeviceCsr {
 }
 
 impl SplatIndex {
-    /// This index ready for `device`: on the CPU itself; elsewhere with the inverted index
-    /// uploaded (the gather form lets the GPU kernel sum each cell in a fixed order, the CPU
-    /// kernel's, without atomics).
-    pub fn on_device(&self, device: &candle_core::Device) -> candle_core::Result<SplatIndex> {
-        if device.is_cpu() || self.device_csr.is_some() {
-            return Ok(self.clone());
-        }
+    /// The index inverted: per BEV cell of each sample (`offsets`, samples * cells + 1 entries),
+    /// the frustum points in it (`points`, flat indices, ascending: the CPU kernel's order).
+    pub fn inverted(&self) -> (Vec<u32>, Vec<u32>) {
         let (gx, gy) = self.grid;
         let cells = gx * gy;
-        let per_sample = self.cameras * self.depth * self.pixels;
-        let mut counts = vec![0u32; self.samples * cells + 1];
+        let per_sample = (self.cameras * self.depth * self.pixels).max(1);
+        let mut offsets = vec![0u32; self.samples * cells + 1];
         for (i, &k) in self.cells.iter().enumerate() {
             if k >= 0 {
-                counts[(i / per_sample) * cells + k as usize + 1] += 1;
+                offsets[(i / per_sample) * cells + k as usize + 1] += 1;
             }
         }
-        for i in 1..counts.len() {
-            counts[i] += counts[i - 1];
+        for i in 1..offsets.len() {
+            offsets[i] += offsets[i - 1];
         }
-        let offsets = counts;
         let mut fill = offsets.clone();
         let mut points = vec![0u32; *offsets.last().unwrap_or(&0) as usize];
         for (i, &k) in self.cells.iter().enumerate() {
@@ -59,6 +54,17 @@ impl SplatIndex {
                 fill[o] += 1;
             }
         }
+        (offsets, points)
+    }
+
+    /// This index ready for `device`: on the CPU itself; elsewhere with the inverted index
+    /// uploaded (the gather form lets the GPU kernel sum each cell in a fixed order, the CPU
+    /// kernel's, without atomics).
+    pub fn on_device(&self, device: &candle_core::Device) -> candle_core::Result<SplatIndex> {
+        if device.is_cpu() || self.device_csr.is_some() {
+            return Ok(self.clone());
+        }
+        let (offsets, mut points) = self.inverted();
         if points.is_empty() {
             points.push(0); // no zero-length buffers on the device
         }
@@ -208,5 +214,79 @@ impl CustomOp2 for Splat {
             candle_core::CudaStorage::wrap_cuda_slice(out, dev),
             Shape::from((ix.samples, c, gx, gy)),
         ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn inverted_index_gather_equals_the_scatter_bit_for_bit() {
+        // The GPU kernel's gather (pb_splat), written out on the CPU over the inverted index,
+        // against the CPU kernel: same sums in the same order, so identical bits.
+        let (samples, cameras, d, h, w, c, gx, gy) = (2, 3, 5, 4, 7, 6, 10, 9);
+        let (m, p) = (samples * cameras, h * w);
+        let mut st = 99u64;
+        let mut next = || {
+            st = st
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (st >> 33) as usize
+        };
+        let cells: Vec<i32> = (0..m * d * p)
+            .map(|_| {
+                let v = next() % (gx * gy + 20);
+                if v >= gx * gy {
+                    -1
+                } else {
+                    v as i32
+                }
+            })
+            .collect();
+        let depth: Vec<f32> = (0..m * d * p)
+            .map(|_| (next() % 1000) as f32 / 999.0)
+            .collect();
+        let ctx: Vec<f32> = (0..m * c * p)
+            .map(|_| (next() % 2000) as f32 / 999.0 - 1.0)
+            .collect();
+        let index = SplatIndex {
+            cells: Arc::new(cells),
+            samples,
+            cameras,
+            depth: d,
+            pixels: p,
+            grid: (gx, gy),
+            device_csr: None,
+        };
+        let dev = Device::Cpu;
+        let dt = Tensor::from_vec(depth.clone(), (m, d, h, w), &dev).unwrap();
+        let ct = Tensor::from_vec(ctx.clone(), (m, c, h, w), &dev).unwrap();
+        let want: Vec<f32> = splat(&dt, &ct, &index)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let (offsets, points) = index.inverted();
+        assert_eq!(
+            points.len(),
+            index.cells.iter().filter(|&&k| k >= 0).count()
+        );
+        let ncell = gx * gy;
+        let mut got = vec![0f32; samples * c * ncell];
+        for (i, g) in got.iter_mut().enumerate() {
+            let (cell, ch, s) = (i % ncell, (i / ncell) % c, i / (ncell * c));
+            let o = s * ncell + cell;
+            let mut acc = 0f32;
+            for &fp in &points[offsets[o] as usize..offsets[o + 1] as usize] {
+                let fp = fp as usize;
+                let (pix, mi) = (fp % p, fp / (p * d));
+                acc += depth[fp] * ctx[(mi * c + ch) * p + pix];
+            }
+            *g = acc;
+        }
+        assert_eq!(got, want);
     }
 }
