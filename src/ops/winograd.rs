@@ -11,8 +11,9 @@
 use super::gemm_conv::matmul;
 use rayon::prelude::*;
 
-/// Scratch per band, in floats (V and M together): measured best among 2^17..2^21 here.
-const BAND_FLOATS: usize = 1 << 19;
+/// Scratch per band, in floats (V and M together): 8 MB, measured best among 2^17..2^23 on the
+/// STconv layers (examples/opbench, 2 threads).
+const BAND_FLOATS: usize = 1 << 21;
 
 /// U[xi][o][c] (16 x Cout x Cin) from weights (Cout, Cin, 3, 3).
 pub fn transform_weights(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
