@@ -197,6 +197,24 @@ impl Conv {
     }
 }
 
+/// Output size of a (non-transposed) conv, or an error naming `op` when the padded input is
+/// smaller than the kernel.
+pub(crate) fn out_size(
+    op: &str,
+    (h, w): (usize, usize),
+    (kh, kw): (usize, usize),
+    stride: usize,
+    [pt, pb, pl, pr]: Pad,
+) -> candle_core::Result<(usize, usize)> {
+    if h + pt + pb < kh || w + pl + pr < kw || stride == 0 {
+        candle_core::bail!("{op}: input {h}x{w} smaller than the kernel");
+    }
+    Ok((
+        (h + pt + pb - kh) / stride + 1,
+        (w + pl + pr - kw) / stride + 1,
+    ))
+}
+
 /// The activation as the CUDA kernels encode it: (code, leaky slope).
 pub fn act_code(act: Act) -> (i32, f32) {
     match act {

@@ -109,13 +109,9 @@ impl CustomOp2 for Depthwise {
         if self.bias.as_ref().is_some_and(|b| b.len() != c) {
             candle_core::bail!("depthwise-conv2d: bias length differs from {c} channels");
         }
-        let [pt, pb, pl, pr] = self.pad;
+        let [pt, _, pl, _] = self.pad;
         let s = self.stride;
-        if h + pt + pb < kh || w + pl + pr < kw {
-            candle_core::bail!("depthwise-conv2d: input {h}x{w} smaller than the kernel");
-        }
-        let oh = (h + pt + pb - kh) / s + 1;
-        let ow = (w + pl + pr - kw) / s + 1;
+        let (oh, ow) = super::conv::out_size(self.name(), (h, w), (kh, kw), s, self.pad)?;
         let mut out = vec![0f32; n * c * oh * ow];
         out.par_chunks_mut(oh * ow).enumerate().for_each(|(i, o)| {
             let ch = i % c;
@@ -179,13 +175,9 @@ impl CustomOp2 for Depthwise {
         if kc != c {
             candle_core::bail!("{name}: {c} channels but {kc} kernels");
         }
-        let [pt, pb, pl, pr] = self.pad;
+        let [pt, _, pl, _] = self.pad;
         let s = self.stride;
-        if h + pt + pb < kh || w + pl + pr < kw {
-            candle_core::bail!("{name}: input {h}x{w} smaller than the kernel");
-        }
-        let oh = (h + pt + pb - kh) / s + 1;
-        let ow = (w + pl + pr - kw) / s + 1;
+        let (oh, ow) = super::conv::out_size(name, (h, w), (kh, kw), s, self.pad)?;
         let total = n * c * oh * ow;
         let (act, slope) = super::conv::act_code(self.act);
         // SAFETY: the kernel writes every element.

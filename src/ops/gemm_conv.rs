@@ -261,13 +261,9 @@ impl ConvOp {
         if wcin != cin {
             candle_core::bail!("gemm-conv2d: input has {cin} channels, kernel expects {wcin}");
         }
-        let [pt, pb, pl, pr] = self.pad;
+        let [pt, _, pl, _] = self.pad;
         let s = self.stride;
-        if h + pt + pb < kh || wd + pl + pr < kw {
-            candle_core::bail!("gemm-conv2d: input {h}x{wd} smaller than the kernel");
-        }
-        let oh = (h + pt + pb - kh) / s + 1;
-        let ow = (wd + pl + pr - kw) / s + 1;
+        let (oh, ow) = super::conv::out_size("gemm-conv2d", (h, wd), (kh, kw), s, self.pad)?;
         let p = oh * ow;
         let k = cin * kh * kw;
         let direct = kh == 1 && kw == 1 && s == 1 && self.pad == [0; 4];
@@ -574,7 +570,7 @@ impl ConvOp {
         let (n, cin, h, wd) = lx.shape().dims4()?;
         let wdims = lw.shape().dims4()?;
         let s = self.stride;
-        let [pt, pb, pl, pr] = self.pad;
+        let [pt, _, pl, _] = self.pad;
         let (cout, oh, ow) = if let Some(out_pad) = self.transpose {
             let (wcin, cout, kh, kw) = wdims;
             if wcin != cin {
@@ -590,14 +586,8 @@ impl ConvOp {
             if wcin != cin {
                 candle_core::bail!("{name}: input has {cin} channels, kernel expects {wcin}");
             }
-            if h + pt + pb < kh || wd + pl + pr < kw {
-                candle_core::bail!("{name}: input {h}x{wd} smaller than the kernel");
-            }
-            (
-                cout,
-                (h + pt + pb - kh) / s + 1,
-                (wd + pl + pr - kw) / s + 1,
-            )
+            let (oh, ow) = super::conv::out_size(name, (h, wd), (kh, kw), s, self.pad)?;
+            (cout, oh, ow)
         };
         let p = oh * ow;
         let total = n * cout * p;

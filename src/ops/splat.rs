@@ -96,20 +96,9 @@ pub fn splat(depth: &Tensor, context: &Tensor, index: &SplatIndex) -> candle_cor
     )
 }
 
-impl CustomOp2 for Splat {
-    fn name(&self) -> &'static str {
-        "lift-splat"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let depth = f32_slice(self.name(), s1, l1)?;
-        let ctx = f32_slice(self.name(), s2, l2)?;
+impl Splat {
+    /// Depth (M, D, h, w) and context (M, C, h, w) against the index: (D, C, h * w).
+    fn check(&self, l1: &Layout, l2: &Layout) -> candle_core::Result<(usize, usize, usize)> {
         let ix = &self.index;
         let (m, d, h, w) = l1.shape().dims4()?;
         let (m2, c, h2, w2) = l2.shape().dims4()?;
@@ -127,6 +116,26 @@ impl CustomOp2 for Splat {
                 l2.dims()
             );
         }
+        Ok((d, c, p))
+    }
+}
+
+impl CustomOp2 for Splat {
+    fn name(&self) -> &'static str {
+        "lift-splat"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let depth = f32_slice(self.name(), s1, l1)?;
+        let ctx = f32_slice(self.name(), s2, l2)?;
+        let ix = &self.index;
+        let (d, c, p) = self.check(l1, l2)?;
         let (gx, gy) = ix.grid;
         let cells = gx * gy;
         let mut out = vec![0f32; ix.samples * c * cells];
@@ -167,21 +176,7 @@ impl CustomOp2 for Splat {
         let depth = view(name, s1, l1)?;
         let ctx = view(name, s2, l2)?;
         let ix = &self.index;
-        let (m, d, h, w) = l1.shape().dims4()?;
-        let (m2, c, h2, w2) = l2.shape().dims4()?;
-        let p = h * w;
-        if m != m2
-            || m != ix.samples * ix.cameras
-            || d != ix.depth
-            || p != ix.pixels
-            || (h, w) != (h2, w2)
-        {
-            candle_core::bail!(
-                "{name}: shapes depth {:?} context {:?} do not match the index",
-                l1.dims(),
-                l2.dims()
-            );
-        }
+        let (d, c, p) = self.check(l1, l2)?;
         let csr = match &ix.device_csr {
             Some(c) => c.clone(),
             None => candle_core::bail!("{name}: index not prepared for the device"),
