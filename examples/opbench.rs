@@ -1,21 +1,8 @@
 //! Micro-benchmark of the conv kernels against candle's stock ops (medians of 5 runs).
 use candle_core::{Device, Tensor};
+use powerbev::bench::median_ms as med;
 use powerbev::ops::conv::Act;
 use powerbev::ops::gemm_conv::{conv, ConvOp};
-use std::time::Instant;
-
-fn med(mut f: impl FnMut()) -> f64 {
-    f();
-    let mut v: Vec<f64> = (0..5)
-        .map(|_| {
-            let t = Instant::now();
-            f();
-            t.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[2]
-}
 
 fn main() {
     let d = Device::Cpu;

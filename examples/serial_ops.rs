@@ -1,20 +1,7 @@
 //! Times the resampling ops the STconv uses: candle's bilinear x2 upsampling against ours
 //! (ops::upsample), candle's 2x2 max-pool and cat.
 use candle_core::{Device, Tensor};
-use std::time::Instant;
-
-fn med(mut f: impl FnMut()) -> f64 {
-    f();
-    let mut v: Vec<f64> = (0..5)
-        .map(|_| {
-            let t = Instant::now();
-            f();
-            t.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[2]
-}
+use powerbev::bench::median_ms as med;
 
 fn main() {
     let d = Device::Cpu;

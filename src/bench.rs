@@ -97,6 +97,20 @@ fn median(mut v: Vec<f64>) -> f64 {
     }
 }
 
+/// Median wall time of `f` in ms over 5 runs after one warm-up (the micro-benchmarks).
+pub fn median_ms(mut f: impl FnMut()) -> f64 {
+    f();
+    median(
+        (0..5)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64() * 1e3
+            })
+            .collect(),
+    )
+}
+
 /// Peak resident set size of this process in MB (Linux), if known.
 pub fn peak_rss_mb() -> Option<f64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
