@@ -17,6 +17,9 @@ struct Depthwise {
     #[cfg_attr(not(feature = "cuda"), allow(dead_code))]
     bias_t: Option<Tensor>,
     act: Act,
+    /// Register-blocked kernels for 3x3 / 5x5 at stride 1 / 2 (off: the row-pass loop for
+    /// all, the oracle).
+    blocked: bool,
 }
 
 pub fn depthwise_conv2d(
@@ -49,6 +52,27 @@ pub fn depthwise_conv2d_fused(
             bias,
             bias_t: bias_t.cloned(),
             act,
+            blocked: true,
+        },
+    )
+}
+
+/// The row-pass kernel for every shape (the oracle of the blocked kernels).
+pub fn depthwise_conv2d_rows(
+    x: &Tensor,
+    w: &Tensor,
+    stride: usize,
+    pad: Pad,
+) -> candle_core::Result<Tensor> {
+    x.contiguous()?.apply_op2_no_bwd(
+        &w.contiguous()?,
+        &Depthwise {
+            stride,
+            pad,
+            bias: None,
+            bias_t: None,
+            act: Act::None,
+            blocked: false,
         },
     )
 }
@@ -87,6 +111,150 @@ pub fn depthwise_reference(
     (out, oh, ow)
 }
 
+/// Plane and output geometry shared by the per-plane kernels.
+struct PlaneGeo {
+    h: usize,
+    w: usize,
+    pt: usize,
+    pl: usize,
+    oh: usize,
+    ow: usize,
+}
+
+/// Any kernel size and stride: for each output row and tap, one pass over the valid columns
+/// (`o` must start zeroed).
+fn plane_rows(
+    plane: &[f32],
+    ker: &[f32],
+    (kh, kw): (usize, usize),
+    s: usize,
+    g: &PlaneGeo,
+    o: &mut [f32],
+) {
+    let PlaneGeo {
+        h,
+        w,
+        pt,
+        pl,
+        oh,
+        ow,
+    } = *g;
+    for oy in 0..oh {
+        let orow = &mut o[oy * ow..(oy + 1) * ow];
+        for ky in 0..kh {
+            let iy = (oy * s + ky) as isize - pt as isize;
+            if iy < 0 || iy as usize >= h {
+                continue;
+            }
+            let irow = &plane[iy as usize * w..(iy as usize + 1) * w];
+            for kx in 0..kw {
+                let wv = ker[ky * kw + kx];
+                // Valid output columns: 0 <= ox*s + kx - pl < w.
+                let lo = if kx >= pl { 0 } else { (pl - kx).div_ceil(s) };
+                let hi_num = (w + pl).saturating_sub(kx); // ox*s < hi_num
+                let hi = hi_num.div_ceil(s).min(ow);
+                if lo >= hi {
+                    continue;
+                }
+                if s == 1 {
+                    let off = lo + kx - pl;
+                    let src = &irow[off..off + (hi - lo)];
+                    for (ov, iv) in orow[lo..hi].iter_mut().zip(src) {
+                        *ov += wv * iv;
+                    }
+                } else {
+                    for ox in lo..hi {
+                        orow[ox] += wv * irow[ox * s + kx - pl];
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Output columns computed together, one vector register of accumulators.
+const LANES: usize = 8;
+
+/// K x K, stride S (1 or 2): the plane is first copied into a zero-padded scratch (for stride 2
+/// with even and odd columns split, so every tap reads contiguous memory); then each block of
+/// `LANES` output columns sums its K*K taps in registers and is stored once. The taps are added
+/// in the same order as `plane_rows` (row-major over the kernel, from zero; padding adds exact
+/// zeros), so both give the same bits.
+fn plane_blocked<const K: usize, const S: usize>(
+    plane: &[f32],
+    ker: &[f32],
+    g: &PlaneGeo,
+    o: &mut [f32],
+    scratch: &mut Vec<f32>,
+) {
+    let PlaneGeo {
+        h,
+        w,
+        pt,
+        pl,
+        oh,
+        ow,
+    } = *g;
+    let owp = ow.div_ceil(LANES) * LANES;
+    // One padded row: S == 1: owp + K - 1 columns; S == 2: even half then odd half, each
+    // owp + K / 2 columns (tap kx reads half kx % 2 from column kx / 2 on).
+    let half = owp + K / 2;
+    let rw = if S == 1 { owp + K - 1 } else { 2 * half };
+    let rows = (oh - 1) * S + K;
+    scratch.clear();
+    scratch.resize(rows * rw, 0.0);
+    for r in 0..rows {
+        let Some(iy) = r.checked_sub(pt).filter(|&iy| iy < h) else {
+            continue;
+        };
+        let src = &plane[iy * w..(iy + 1) * w];
+        let dst = &mut scratch[r * rw..(r + 1) * rw];
+        if S == 1 {
+            // Padded column c holds input column c - pl.
+            let n = w.min(rw - pl);
+            dst[pl..pl + n].copy_from_slice(&src[..n]);
+        } else {
+            for (parity, part) in dst.chunks_exact_mut(half).enumerate() {
+                // Column j of this half: padded column 2 * j + parity.
+                for (j, d) in part.iter_mut().enumerate() {
+                    if let Some(ix) = (2 * j + parity).checked_sub(pl).filter(|&ix| ix < w) {
+                        *d = src[ix];
+                    }
+                }
+            }
+        }
+    }
+    let mut taps = [0f32; 25];
+    taps[..K * K].copy_from_slice(&ker[..K * K]);
+    for oy in 0..oh {
+        let orow = &mut o[oy * ow..(oy + 1) * ow];
+        for xb in (0..ow).step_by(LANES) {
+            let mut acc = [0f32; LANES];
+            for ky in 0..K {
+                let row = &scratch[(oy * S + ky) * rw..(oy * S + ky + 1) * rw];
+                for kx in 0..K {
+                    let wv = taps[ky * K + kx];
+                    let off = if S == 1 {
+                        xb + kx
+                    } else {
+                        (kx % 2) * half + xb + kx / 2
+                    };
+                    // Always LANES long (the padded row has room); a fixed-size view lets
+                    // the lane loop compile to one vector multiply-add.
+                    let Some(src) = row[off..].first_chunk::<LANES>() else {
+                        continue;
+                    };
+                    for l in 0..LANES {
+                        acc[l] += wv * src[l];
+                    }
+                }
+            }
+            let n = LANES.min(ow - xb);
+            orow[xb..xb + n].copy_from_slice(&acc[..n]);
+        }
+    }
+}
+
 impl CustomOp2 for Depthwise {
     fn name(&self) -> &'static str {
         "depthwise-conv2d"
@@ -113,46 +281,33 @@ impl CustomOp2 for Depthwise {
         let s = self.stride;
         let (oh, ow) = super::conv::out_size(self.name(), (h, w), (kh, kw), s, self.pad)?;
         let mut out = vec![0f32; n * c * oh * ow];
-        out.par_chunks_mut(oh * ow).enumerate().for_each(|(i, o)| {
-            let ch = i % c;
-            let plane = &x[i * h * w..(i + 1) * h * w];
-            let ker = &k[ch * kh * kw..(ch + 1) * kh * kw];
-            for oy in 0..oh {
-                let orow = &mut o[oy * ow..(oy + 1) * ow];
-                for ky in 0..kh {
-                    let iy = (oy * s + ky) as isize - pt as isize;
-                    if iy < 0 || iy as usize >= h {
-                        continue;
-                    }
-                    let irow = &plane[iy as usize * w..(iy as usize + 1) * w];
-                    for kx in 0..kw {
-                        let wv = ker[ky * kw + kx];
-                        // Valid output columns: 0 <= ox*s + kx - pl < w.
-                        let lo = if kx >= pl { 0 } else { (pl - kx).div_ceil(s) };
-                        let hi_num = (w + pl).saturating_sub(kx); // ox*s < hi_num
-                        let hi = hi_num.div_ceil(s).min(ow);
-                        if lo >= hi {
-                            continue;
-                        }
-                        if s == 1 {
-                            let off = lo + kx - pl;
-                            let src = &irow[off..off + (hi - lo)];
-                            for (ov, iv) in orow[lo..hi].iter_mut().zip(src) {
-                                *ov += wv * iv;
-                            }
-                        } else {
-                            for ox in lo..hi {
-                                orow[ox] += wv * irow[ox * s + kx - pl];
-                            }
-                        }
-                    }
+        let geo = PlaneGeo {
+            h,
+            w,
+            pt,
+            pl,
+            oh,
+            ow,
+        };
+        let blocked = self.blocked && s <= 2 && kh == kw && (kh == 3 || kh == 5);
+        out.par_chunks_mut(oh * ow)
+            .enumerate()
+            .for_each_init(Vec::new, |scratch, (i, o)| {
+                let ch = i % c;
+                let plane = &x[i * h * w..(i + 1) * h * w];
+                let ker = &k[ch * kh * kw..(ch + 1) * kh * kw];
+                match (blocked, kh, s) {
+                    (true, 3, 1) => plane_blocked::<3, 1>(plane, ker, &geo, o, scratch),
+                    (true, 3, 2) => plane_blocked::<3, 2>(plane, ker, &geo, o, scratch),
+                    (true, 5, 1) => plane_blocked::<5, 1>(plane, ker, &geo, o, scratch),
+                    (true, 5, 2) => plane_blocked::<5, 2>(plane, ker, &geo, o, scratch),
+                    _ => plane_rows(plane, ker, (kh, kw), s, &geo, o),
                 }
-            }
-            if self.bias.is_some() || self.act != Act::None {
-                let b = self.bias.as_ref().map_or(0.0, |b| b[ch]);
-                activate_plane(o, b, self.act, None);
-            }
-        });
+                if self.bias.is_some() || self.act != Act::None {
+                    let b = self.bias.as_ref().map_or(0.0, |b| b[ch]);
+                    activate_plane(o, b, self.act, None);
+                }
+            });
         Ok((CpuStorage::F32(out), Shape::from((n, c, oh, ow))))
     }
 
@@ -220,6 +375,13 @@ mod tests {
             (10, 11, 5, 2, [1, 2, 1, 2]),
             (8, 8, 3, 2, [0, 1, 0, 1]),
             (7, 6, 5, 1, [2, 2, 2, 2]),
+            (14, 30, 5, 1, [2, 2, 2, 2]),
+            (28, 60, 5, 2, [1, 2, 1, 2]),
+            (56, 120, 3, 2, [0, 1, 0, 1]),
+            (3, 17, 3, 1, [1, 1, 1, 1]),
+            (5, 9, 5, 2, [2, 2, 2, 2]),
+            (1, 1, 3, 1, [1, 1, 1, 1]),
+            (2, 3, 3, 2, [1, 1, 1, 1]),
         ] {
             let (n, c) = (2, 3);
             let xs: Vec<f32> = (0..n * c * h * w)
@@ -237,6 +399,16 @@ mod tests {
             for (a, b) in got.iter().zip(&r) {
                 assert!((a - b).abs() < 1e-5, "{a} vs {b}");
             }
+            // The register-blocked kernel adds the same products in the same order as the
+            // row-pass kernel: the same bits.
+            let rows = depthwise_conv2d_rows(&x, &kt, s, pad).unwrap();
+            let rows: Vec<f32> = rows.flatten_all().unwrap().to_vec1().unwrap();
+            assert!(
+                got.iter()
+                    .zip(&rows)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "blocked and row-pass kernels differ for {h}x{w} k{k} s{s} {pad:?}"
+            );
         }
     }
 }

@@ -14,6 +14,8 @@ use std::sync::Arc;
 /// Scratch budget for one im2col band, in floats (1 MB: the band stays in L2; measured best
 /// among 2^16..2^23 on the full-size STconv).
 const BAND_FLOATS: usize = 1 << 18;
+/// Output budget of one 1x1 band, in floats (its epilogue runs while it is in L2).
+const DIRECT_BAND_FLOATS: usize = 1 << 17;
 
 #[derive(Clone)]
 pub struct ConvOp {
@@ -60,23 +62,96 @@ pub(crate) fn matmul(
     if m == 0 || n == 0 {
         return;
     }
-    // Bounds the raw-pointer call below relies on.
     assert!(dst.len() >= (m - 1) * dst_rs + n);
-    assert!(rhs.len() >= (k.max(1) - 1) * rhs_rs + n || k == 0);
-    assert!(lhs.len() > (m - 1) * lhs_rs + (k.max(1) - 1) * lhs_cs || k == 0);
     let threads = rayon::current_num_threads();
     let par = if parallel && m * n * k > 1 << 15 && threads > 1 {
         gemm::Parallelism::Rayon(threads)
     } else {
         gemm::Parallelism::None
     };
-    // SAFETY: the asserts above keep every index the product touches inside the slices.
+    // SAFETY: the assert above keeps the destination inside `dst`.
+    unsafe {
+        gemm_raw(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            dst_rs,
+            lhs,
+            lhs_rs,
+            lhs_cs,
+            rhs,
+            rhs_rs,
+            par,
+        )
+    }
+}
+
+/// `matmul` on one thread into a raw destination.
+///
+/// # Safety
+/// `dst` must be valid for writes of the m x n elements at `dst + i * dst_rs + j`, and no one
+/// else may access them during the call.
+#[allow(clippy::too_many_arguments)]
+unsafe fn matmul_raw(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut f32,
+    dst_rs: usize,
+    lhs: &[f32],
+    lhs_rs: usize,
+    lhs_cs: usize,
+    rhs: &[f32],
+    rhs_rs: usize,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    // SAFETY: the destination is the caller's promise; the sources are checked in gemm_raw.
+    unsafe {
+        gemm_raw(
+            m,
+            n,
+            k,
+            dst,
+            dst_rs,
+            lhs,
+            lhs_rs,
+            lhs_cs,
+            rhs,
+            rhs_rs,
+            gemm::Parallelism::None,
+        )
+    }
+}
+
+/// # Safety
+/// As `matmul_raw` (m, n >= 1); the sources are bounds-checked here.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_raw(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut f32,
+    dst_rs: usize,
+    lhs: &[f32],
+    lhs_rs: usize,
+    lhs_cs: usize,
+    rhs: &[f32],
+    rhs_rs: usize,
+    par: gemm::Parallelism,
+) {
+    // Bounds the raw-pointer reads rely on.
+    assert!(rhs.len() >= (k.max(1) - 1) * rhs_rs + n || k == 0);
+    assert!(lhs.len() > (m - 1) * lhs_rs + (k.max(1) - 1) * lhs_cs || k == 0);
+    // SAFETY: reads stay inside the checked slices; writes are the caller's promise.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            dst.as_mut_ptr(),
+            dst,
             1,
             dst_rs as isize,
             false,
@@ -261,11 +336,9 @@ impl ConvOp {
         if wcin != cin {
             candle_core::bail!("gemm-conv2d: input has {cin} channels, kernel expects {wcin}");
         }
-        let [pt, _, pl, _] = self.pad;
         let s = self.stride;
         let (oh, ow) = super::conv::out_size("gemm-conv2d", (h, wd), (kh, kw), s, self.pad)?;
         let p = oh * ow;
-        let k = cin * kh * kw;
         let direct = kh == 1 && kw == 1 && s == 1 && self.pad == [0; 4];
         let residual = check_residual(residual, (n, cout, oh, ow))?;
         if let Some(sc) = &self.in_scale {
@@ -303,119 +376,16 @@ impl ConvOp {
                 );
             }
         } else {
-            // Work items: bands of output rows of one image, each unfolded and multiplied on one
-            // thread (gemm's own threading barely scales on small bands).
-            let threads = rayon::current_num_threads().max(1);
-            let per_image = (2 * threads).div_ceil(n).max(1);
-            let budget_rows = (BAND_FLOATS / (k * ow).max(1)).max(1);
-            let band_rows = oh.div_ceil(per_image).min(budget_rows).max(1);
-            let bands: Vec<(usize, usize, usize)> = (0..n)
-                .flat_map(|img| {
-                    (0..oh)
-                        .step_by(band_rows)
-                        .map(move |r0| (img, r0, band_rows.min(oh - r0)))
-                })
-                .collect();
-            // One band: unfold (unless 1x1) and multiply into `dst` (row stride `drs`).
-            let band = |img: usize, r0: usize, rows: usize, dst: &mut [f32], drs: usize| {
-                let xi = &x[img * cin * h * wd..(img + 1) * cin * h * wd];
-                let bw = rows * ow;
-                if direct {
-                    if let Some(sc) = &self.in_scale {
-                        let sc = &sc[img * cin..(img + 1) * cin];
-                        let ws: Vec<f32> = w
-                            .chunks_exact(cin)
-                            .flat_map(|row| row.iter().zip(sc).map(|(a, b)| a * b))
-                            .collect();
-                        matmul(
-                            cout,
-                            bw,
-                            cin,
-                            dst,
-                            drs,
-                            &ws,
-                            cin,
-                            1,
-                            &xi[r0 * ow..],
-                            h * wd,
-                            false,
-                        );
-                    } else {
-                        matmul(
-                            cout,
-                            bw,
-                            cin,
-                            dst,
-                            drs,
-                            w,
-                            cin,
-                            1,
-                            &xi[r0 * ow..],
-                            h * wd,
-                            false,
-                        );
-                    }
-                    return;
-                }
-                SCRATCH.with(|scratch| {
-                    let mut scratch = scratch.borrow_mut();
-                    if scratch.len() < k * bw {
-                        scratch.resize(k * bw, 0.0);
-                    }
-                    let col = &mut scratch[..k * bw];
-                    for (ri, dstc) in col.chunks_mut(bw).enumerate() {
-                        let ci = ri / (kh * kw);
-                        let ky = (ri / kw) % kh;
-                        let kx = ri % kw;
-                        let src = &xi[ci * h * wd..(ci + 1) * h * wd];
-                        for (j, orow) in dstc.chunks_mut(ow).enumerate() {
-                            let iy = ((r0 + j) * s + ky) as isize - pt as isize;
-                            if iy < 0 || iy as usize >= h {
-                                orow.fill(0.0);
-                                continue;
-                            }
-                            let srow = &src[iy as usize * wd..(iy as usize + 1) * wd];
-                            // Valid ox: 0 <= ox*s + kx - pl < wd.
-                            let lo = if kx >= pl { 0 } else { (pl - kx).div_ceil(s) }.min(ow);
-                            let hi = (wd + pl).saturating_sub(kx).div_ceil(s).clamp(lo, ow);
-                            orow[..lo].fill(0.0);
-                            orow[hi..].fill(0.0);
-                            if s == 1 {
-                                let off = lo + kx - pl;
-                                orow[lo..hi].copy_from_slice(&srow[off..off + (hi - lo)]);
-                            } else {
-                                for (ox, o) in orow[lo..hi].iter_mut().enumerate() {
-                                    *o = srow[(ox + lo) * s + kx - pl];
-                                }
-                            }
-                        }
-                    }
-                    matmul(cout, bw, k, dst, drs, w, k, 1, col, bw, false);
-                });
-            };
-            if band_rows == oh {
-                // Whole images per task: write in place.
-                out.par_chunks_mut(cout * p)
-                    .enumerate()
-                    .for_each(|(img, oi)| band(img, 0, oh, oi, p));
-            } else {
-                let results: Vec<Vec<f32>> = bands
-                    .par_iter()
-                    .map(|&(img, r0, rows)| {
-                        let mut dst = alloc_out(cout * rows * ow);
-                        band(img, r0, rows, &mut dst, rows * ow);
-                        dst
-                    })
-                    .collect();
-                for (&(img, r0, rows), res) in bands.iter().zip(&results) {
-                    let bw = rows * ow;
-                    let oi = &mut out[img * cout * p..(img + 1) * cout * p];
-                    for co in 0..cout {
-                        oi[co * p + r0 * ow..co * p + r0 * ow + bw]
-                            .copy_from_slice(&res[co * bw..(co + 1) * bw]);
-                    }
-                }
-            }
+            self.banded(
+                x,
+                (n, cin, h, wd),
+                w,
+                (cout, kh, kw),
+                (oh, ow),
+                residual,
+                &mut out,
+            );
+            return Ok((CpuStorage::F32(out), Shape::from((n, cout, oh, ow))));
         }
         epilogue(
             &mut out,
@@ -426,6 +396,151 @@ impl ConvOp {
             residual,
         );
         Ok((CpuStorage::F32(out), Shape::from((n, cout, oh, ow))))
+    }
+}
+
+/// The output pointer shared by the band tasks, each of which writes only its own elements.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: the tasks holding copies write disjoint elements (see `banded`).
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+impl OutPtr {
+    /// # Safety
+    /// As `pointer::add`: `off` within the allocation.
+    unsafe fn at(self, off: usize) -> *mut f32 {
+        // SAFETY: the caller's promise.
+        unsafe { self.0.add(off) }
+    }
+}
+
+impl ConvOp {
+    /// The gemm paths (1x1 straight from the input, k x k through an im2col scratch) in bands of
+    /// output rows, one band per task: each band is multiplied into its place in `out` and gets
+    /// its epilogue (bias, activation, residual) while still in cache.
+    #[allow(clippy::too_many_arguments)]
+    fn banded(
+        &self,
+        x: &[f32],
+        (n, cin, h, wd): (usize, usize, usize, usize),
+        w: &[f32],
+        (cout, kh, kw): (usize, usize, usize),
+        (oh, ow): (usize, usize),
+        residual: Option<&[f32]>,
+        out: &mut [f32],
+    ) {
+        let [pt, _, pl, _] = self.pad;
+        let s = self.stride;
+        let p = oh * ow;
+        let k = cin * kh * kw;
+        let direct = kh == 1 && kw == 1 && s == 1 && self.pad == [0; 4];
+        assert_eq!(out.len(), n * cout * p);
+        // Bands: at least two per thread (gemm's own threading barely scales on small bands);
+        // the scratch (im2col) or the band's output (1x1) within its budget.
+        let threads = rayon::current_num_threads().max(1);
+        let per_image = (2 * threads).div_ceil(n).max(1);
+        let row_floats = if direct { cout * ow } else { k * ow };
+        let budget = if direct {
+            DIRECT_BAND_FLOATS
+        } else {
+            BAND_FLOATS
+        };
+        let budget_rows = (budget / row_floats.max(1)).max(1);
+        let band_rows = oh.div_ceil(per_image).min(budget_rows).max(1);
+        let bands: Vec<(usize, usize, usize)> = (0..n)
+            .flat_map(|img| {
+                (0..oh)
+                    .step_by(band_rows)
+                    .map(move |r0| (img, r0, band_rows.min(oh - r0)))
+            })
+            .collect();
+        // Squeeze-excitation: the per-image input scale folded into per-image weights.
+        let scaled: Option<Vec<f32>> = self.in_scale.as_ref().map(|sc| {
+            (0..n)
+                .flat_map(|img| {
+                    let sc = &sc[img * cin..(img + 1) * cin];
+                    w.chunks_exact(cin)
+                        .flat_map(move |row| row.iter().zip(sc).map(|(a, b)| a * b))
+                })
+                .collect()
+        });
+        let bias = self.bias.as_deref().map(|v| v.as_slice());
+        let act = self.act;
+        let dst = OutPtr(out.as_mut_ptr());
+        bands.par_iter().for_each(|&(img, r0, rows)| {
+            let xi = &x[img * cin * h * wd..(img + 1) * cin * h * wd];
+            let bw = rows * ow;
+            let base = img * cout * p + r0 * ow;
+            // SAFETY (both products and the epilogue): this band's elements are columns
+            // r0 * ow .. r0 * ow + bw of the image's `cout` rows of length p, inside `out`
+            // (r0 + rows <= oh); no other band has any of them.
+            let d = unsafe { dst.at(base) };
+            if direct {
+                let wts = scaled
+                    .as_ref()
+                    .map_or(w, |v| &v[img * cout * cin..(img + 1) * cout * cin]);
+                unsafe { matmul_raw(cout, bw, cin, d, p, wts, cin, 1, &xi[r0 * ow..], h * wd) };
+            } else {
+                SCRATCH.with(|scratch| {
+                    let mut scratch = scratch.borrow_mut();
+                    if scratch.len() < k * bw {
+                        scratch.resize(k * bw, 0.0);
+                    }
+                    let col = &mut scratch[..k * bw];
+                    im2col(xi, (h, wd), (kh, kw), s, (pt, pl), (r0, rows, ow), col);
+                    unsafe { matmul_raw(cout, bw, k, d, p, w, k, 1, col, bw) };
+                });
+            }
+            if bias.is_none() && act == Act::None && residual.is_none() {
+                return;
+            }
+            for co in 0..cout {
+                let row = unsafe { std::slice::from_raw_parts_mut(d.add(co * p), bw) };
+                let r = residual.map(|r| &r[base + co * p..base + co * p + bw]);
+                activate_plane(row, bias.map_or(0.0, |b| b[co]), act, r);
+            }
+        });
+    }
+}
+
+/// Unfold output rows r0 .. r0 + rows of one image into `col` ((cin * kh * kw) x (rows * ow)).
+fn im2col(
+    xi: &[f32],
+    (h, wd): (usize, usize),
+    (kh, kw): (usize, usize),
+    s: usize,
+    (pt, pl): (usize, usize),
+    (r0, rows, ow): (usize, usize, usize),
+    col: &mut [f32],
+) {
+    let bw = rows * ow;
+    for (ri, dstc) in col.chunks_mut(bw).enumerate() {
+        let ci = ri / (kh * kw);
+        let ky = (ri / kw) % kh;
+        let kx = ri % kw;
+        let src = &xi[ci * h * wd..(ci + 1) * h * wd];
+        for (j, orow) in dstc.chunks_mut(ow).enumerate() {
+            let iy = ((r0 + j) * s + ky) as isize - pt as isize;
+            if iy < 0 || iy as usize >= h {
+                orow.fill(0.0);
+                continue;
+            }
+            let srow = &src[iy as usize * wd..(iy as usize + 1) * wd];
+            // Valid ox: 0 <= ox*s + kx - pl < wd.
+            let lo = if kx >= pl { 0 } else { (pl - kx).div_ceil(s) }.min(ow);
+            let hi = (wd + pl).saturating_sub(kx).div_ceil(s).clamp(lo, ow);
+            orow[..lo].fill(0.0);
+            orow[hi..].fill(0.0);
+            if s == 1 {
+                let off = lo + kx - pl;
+                orow[lo..hi].copy_from_slice(&srow[off..off + (hi - lo)]);
+            } else {
+                for (ox, o) in orow[lo..hi].iter_mut().enumerate() {
+                    *o = srow[(ox + lo) * s + kx - pl];
+                }
+            }
+        }
     }
 }
 
