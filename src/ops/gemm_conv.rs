@@ -6,7 +6,7 @@
 //! Candle's stock conv (kept as the test oracle) copies and transposes around its matmul.
 
 use super::conv::{Act, Pad};
-use super::f32_slice;
+use super::{f32_slice, OutPtr};
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor};
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -198,6 +198,23 @@ pub(crate) fn activate_plane(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>)
     }
 }
 
+/// What follows a product: per output channel bias, then the activation.
+pub(crate) struct Epilogue<'a> {
+    pub bias: Option<&'a [f32]>,
+    pub act: Act,
+}
+
+impl Epilogue<'_> {
+    /// act(row + bias[co]) (+ residual row) in place.
+    #[inline]
+    pub(crate) fn apply(&self, row: &mut [f32], co: usize, residual: Option<&[f32]>) {
+        if self.bias.is_none() && self.act == Act::None && residual.is_none() {
+            return;
+        }
+        activate_plane(row, self.bias.map_or(0.0, |b| b[co]), self.act, residual);
+    }
+}
+
 /// out = act(out + bias) (+ residual), one pass.
 fn epilogue(
     out: &mut [f32],
@@ -366,15 +383,22 @@ impl ConvOp {
             );
         } else if self.winograd_fits((cin, h, wd), wdims) {
             let u = super::winograd::transform_weights(w, cout, cin);
-            for img in 0..n {
+            let epi = Epilogue {
+                bias: self.bias.as_deref().map(|v| v.as_slice()),
+                act: self.act,
+            };
+            for (img, oi) in out.chunks_exact_mut(cout * p).enumerate() {
                 super::winograd::conv3x3(
                     &x[img * cin * h * wd..(img + 1) * cin * h * wd],
                     (cin, h, wd),
                     &u,
                     cout,
-                    &mut out[img * cout * p..(img + 1) * cout * p],
+                    oi,
+                    &epi,
+                    residual.map(|r| &r[img * cout * p..(img + 1) * cout * p]),
                 );
             }
+            return Ok((CpuStorage::F32(out), Shape::from((n, cout, oh, ow))));
         } else {
             self.banded(
                 x,
@@ -396,22 +420,6 @@ impl ConvOp {
             residual,
         );
         Ok((CpuStorage::F32(out), Shape::from((n, cout, oh, ow))))
-    }
-}
-
-/// The output pointer shared by the band tasks, each of which writes only its own elements.
-#[derive(Clone, Copy)]
-struct OutPtr(*mut f32);
-// SAFETY: the tasks holding copies write disjoint elements (see `banded`).
-unsafe impl Send for OutPtr {}
-unsafe impl Sync for OutPtr {}
-
-impl OutPtr {
-    /// # Safety
-    /// As `pointer::add`: `off` within the allocation.
-    unsafe fn at(self, off: usize) -> *mut f32 {
-        // SAFETY: the caller's promise.
-        unsafe { self.0.add(off) }
     }
 }
 

@@ -14,6 +14,22 @@ pub mod winograd;
 
 use candle_core::{CpuStorage, Layout};
 
+/// The output pointer shared by the band tasks, each of which writes only its own elements.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: the tasks holding copies write disjoint elements (see `banded`).
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+impl OutPtr {
+    /// # Safety
+    /// As `pointer::add`: `off` within the allocation.
+    unsafe fn at(self, off: usize) -> *mut f32 {
+        // SAFETY: the caller's promise.
+        unsafe { self.0.add(off) }
+    }
+}
+
 /// exp(x) in float32 without a libm call, so loops over it vectorise: range reduction by ln 2
 /// and a degree-6 Taylor polynomial on |r| <= ln2/2 (relative error about 2e-7, ~1-2 ulp).
 #[inline(always)]

@@ -8,7 +8,8 @@
 //! matrices of Cin x tiles), 16 products M = U V with the transformed weights U = G g G^T
 //! (Cout x Cin each), and Y = A^T M A back into the output.
 
-use super::gemm_conv::matmul;
+use super::gemm_conv::{matmul, Epilogue};
+use super::OutPtr;
 use rayon::prelude::*;
 
 /// Scratch per band, in floats (V and M together): 8 MB, measured best among 2^17..2^23 on the
@@ -43,31 +44,40 @@ pub fn transform_weights(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
     u
 }
 
-/// out (Cout, H, W) = conv3x3(x (Cin, H, W), padding 1), for one image. `u` from
-/// [`transform_weights`]. Parallel over bands of tile rows.
-pub fn conv3x3(
+/// out (Cout, H, W) = epilogue(conv3x3(x (Cin, H, W), padding 1)) (+ residual), for one
+/// image. `u` from [`transform_weights`]. Parallel over bands of tile rows, each written into
+/// its place in `out` with the epilogue applied row by row while in cache.
+pub(crate) fn conv3x3(
     x: &[f32],
     (cin, h, w): (usize, usize, usize),
     u: &[f32],
     cout: usize,
     out: &mut [f32],
+    epi: &Epilogue,
+    residual: Option<&[f32]>,
 ) {
     let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+    let p = h * w;
+    assert_eq!(out.len(), cout * p);
+    assert!(residual.is_none_or(|r| r.len() == cout * p));
     let rows = (BAND_FLOATS / (16 * (cin + cout) * tw).max(1)).clamp(1, th);
     let threads = rayon::current_num_threads().max(1);
     // At least two bands per thread, for balance.
     let rows = rows.min(th.div_ceil(2 * threads)).max(1);
     let bands: Vec<usize> = (0..th).step_by(rows).collect();
-    // Each band writes output rows [2*t0, 2*(t0+rows)) of every channel: disjoint, but spread
-    // over channels, so bands return their rows and the copy-out is serial.
-    let results: Vec<(usize, usize, Vec<f32>)> = bands
-        .par_iter()
-        .map(|&t0| {
-            let nr = rows.min(th - t0);
-            let nt = nr * tw;
-            let mut v = vec![0f32; 16 * cin * nt];
-            let mut m = vec![0f32; 16 * cout * nt];
-            input_transform(x, (cin, h, w), t0, nr, tw, &mut v);
+    let dst = OutPtr(out.as_mut_ptr());
+    bands.par_iter().for_each(|&t0| {
+        let nr = rows.min(th - t0);
+        let nt = nr * tw;
+        SCRATCH.with(|scratch| {
+            let mut scratch = scratch.borrow_mut();
+            let need = 16 * (cin + cout) * nt;
+            if scratch.len() < need {
+                scratch.resize(need, 0.0);
+            }
+            let (v, m) = scratch[..need].split_at_mut(16 * cin * nt);
+            // Every element of v is written by the input transform, of m by the products.
+            input_transform(x, (cin, h, w), t0, nr, tw, v);
             for xi in 0..16 {
                 matmul(
                     cout,
@@ -85,18 +95,21 @@ pub fn conv3x3(
             }
             let oy0 = 2 * t0;
             let orows = (2 * nr).min(h - oy0);
-            let mut y = vec![0f32; cout * orows * w];
-            output_transform(&m, cout, nr, tw, orows, w, &mut y);
-            (oy0, orows, y)
-        })
-        .collect();
-    let p = h * w;
-    for (oy0, orows, y) in results {
-        for o in 0..cout {
-            out[o * p + oy0 * w..o * p + (oy0 + orows) * w]
-                .copy_from_slice(&y[o * orows * w..(o + 1) * orows * w]);
-        }
-    }
+            output_transform(m, cout, nr, tw, orows, w, |o, oy, vals: &[f32]| {
+                let off = o * p + (oy0 + oy) * w;
+                // SAFETY: output row oy0 + oy (< h) of channel o belongs to this band alone
+                // (bands cover disjoint tile rows), and lies inside `out` (asserted above).
+                let row = unsafe { std::slice::from_raw_parts_mut(dst.at(off), w) };
+                row.copy_from_slice(vals);
+                epi.apply(row, o, residual.map(|r| &r[off..off + w]));
+            });
+        });
+    });
+}
+
+thread_local! {
+    /// Per-thread V and M scratch, reused across bands and layers.
+    static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 /// V[xi][c][t] for the tiles of tile rows t0..t0+nr (t = row * tw + column). Input rows are
@@ -155,7 +168,7 @@ fn input_transform(
     }
 }
 
-/// y (Cout, orows, W) from M[xi][o][t].
+/// The output rows (o, oy < orows), each of width `w`, from M[xi][o][t], handed to `emit`.
 fn output_transform(
     m: &[f32],
     cout: usize,
@@ -163,11 +176,12 @@ fn output_transform(
     tw: usize,
     orows: usize,
     w: usize,
-    y: &mut [f32],
+    mut emit: impl FnMut(usize, usize, &[f32]),
 ) {
     let nt = nr * tw;
     let mut even = vec![[0f32; 2]; tw];
     let mut odd = vec![[0f32; 2]; tw];
+    let mut line = vec![0f32; 2 * tw];
     for o in 0..cout {
         for r in 0..nr {
             let ti0 = r * tw;
@@ -190,13 +204,11 @@ fn output_transform(
                 if oy >= orows {
                     continue;
                 }
-                let row = &mut y[(o * orows + oy) * w..(o * orows + oy + 1) * w];
-                for (tx, pair) in row.chunks_mut(2).enumerate() {
+                for (tx, pair) in line.chunks_exact_mut(2).enumerate() {
                     pair[0] = even[tx][i];
-                    if pair.len() > 1 {
-                        pair[1] = odd[tx][i];
-                    }
+                    pair[1] = odd[tx][i];
                 }
+                emit(o, oy, &line[..w]);
             }
         }
     }
