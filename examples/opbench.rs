@@ -39,6 +39,7 @@ fn main() {
             bias_t: None,
             in_scale_t: None,
             fast_paths: true,
+            winograd: None,
         };
         let ours = med(|| {
             conv(&x, &wt, &op).unwrap();
@@ -49,6 +50,7 @@ fn main() {
                 &wt,
                 &ConvOp {
                     fast_paths: false,
+                    winograd: None,
                     ..op.clone()
                 },
             )

@@ -80,6 +80,7 @@ pub fn run(dev: &Device) -> Result<Vec<OpCheck>> {
         groups,
         transpose,
         act,
+        winograd: Default::default(),
     };
     // (name, conv, input shape)
     let convs: Vec<(&str, Conv, [usize; 4])> = vec![

@@ -26,6 +26,8 @@ pub struct Conv {
     pub groups: usize,
     pub transpose: bool,
     pub act: Act,
+    /// Winograd-transformed weights, made on first use (the weights never change).
+    pub winograd: std::sync::Arc<super::gemm_conv::WinogradCache>,
 }
 
 /// Batch norm parameters as upstream stores them, read and folded into a scale and shift.
@@ -72,6 +74,7 @@ impl Conv {
             groups,
             transpose,
             act,
+            winograd: Default::default(),
         })
     }
 
@@ -84,6 +87,7 @@ impl Conv {
             groups: 1,
             transpose: false,
             act,
+            winograd: Default::default(),
         }
     }
 
@@ -118,6 +122,7 @@ impl Conv {
             bias_t: self.bias.clone(),
             in_scale_t: None,
             fast_paths: true,
+            winograd: Some(self.winograd.clone()),
         })
     }
 

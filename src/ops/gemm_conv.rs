@@ -35,6 +35,24 @@ pub struct ConvOp {
     /// Allow the Winograd F(2x2, 3x3) path for wide 3x3 stride-1 layers (off: im2col for all,
     /// the oracle).
     pub fast_paths: bool,
+    /// Where to keep the Winograd-transformed weights between calls (None: transform per call).
+    pub winograd: Option<Arc<WinogradCache>>,
+}
+
+/// Transformed weights of one conv, per tile size, made once.
+#[derive(Default)]
+pub struct WinogradCache {
+    f2: std::sync::OnceLock<Vec<f32>>,
+    f4: std::sync::OnceLock<Vec<f32>>,
+}
+
+impl std::fmt::Debug for WinogradCache {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("WinogradCache")
+            .field("f2", &self.f2.get().is_some())
+            .field("f4", &self.f4.get().is_some())
+            .finish()
+    }
 }
 
 pub fn conv(x: &Tensor, w: &Tensor, op: &ConvOp) -> candle_core::Result<Tensor> {
@@ -381,17 +399,38 @@ impl ConvOp {
                 cout,
                 true,
             );
-        } else if self.winograd_fits((cin, h, wd), wdims) {
-            let u = super::winograd::transform_weights(w, cout, cin);
+        } else if let Some(tile) = self.winograd_tile((cin, h, wd), wdims) {
+            let make = || match tile {
+                Tile::F2 => super::winograd::transform_weights(w, cout, cin),
+                Tile::F4 => super::winograd::transform_weights4(w, cout, cin),
+            };
+            let fresh;
+            let u: &[f32] = match &self.winograd {
+                Some(c) => match tile {
+                    Tile::F2 => c.f2.get_or_init(make),
+                    Tile::F4 => c.f4.get_or_init(make),
+                },
+                None => {
+                    fresh = make();
+                    &fresh
+                }
+            };
+            if u.len() != (if tile == Tile::F2 { 16 } else { 36 }) * cout * cin {
+                candle_core::bail!("gemm-conv2d: cached Winograd weights do not fit this kernel");
+            }
             let epi = Epilogue {
                 bias: self.bias.as_deref().map(|v| v.as_slice()),
                 act: self.act,
             };
+            let run = match tile {
+                Tile::F2 => super::winograd::conv3x3,
+                Tile::F4 => super::winograd::conv3x3_f4,
+            };
             for (img, oi) in out.chunks_exact_mut(cout * p).enumerate() {
-                super::winograd::conv3x3(
+                run(
                     &x[img * cin * h * wd..(img + 1) * cin * h * wd],
                     (cin, h, wd),
-                    &u,
+                    u,
                     cout,
                     oi,
                     &epi,
@@ -552,29 +591,49 @@ fn im2col(
     }
 }
 
+/// Winograd tile sizes: F(2x2, 3x3) and F(4x4, 3x3).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum Tile {
+    F2,
+    F4,
+}
+
 impl ConvOp {
-    /// Whether the Winograd path takes this conv: 3x3, stride 1, padding 1, on maps large
-    /// enough for the transforms to pay (measured: see README, performance).
-    fn winograd_fits(
+    /// The Winograd tile for this conv, if any: 3x3, stride 1, padding 1, on maps large
+    /// enough for the transforms to pay (measured: see the thresholds below).
+    pub(crate) fn winograd_tile(
         &self,
         (cin, h, w): (usize, usize, usize),
         (cout, _, kh, kw): (usize, usize, usize, usize),
-    ) -> bool {
-        self.fast_paths
+    ) -> Option<Tile> {
+        if !(self.fast_paths
             && kh == 3
             && kw == 3
             && self.stride == 1
             && self.pad == [1; 4]
-            && self.in_scale.is_none()
-            && cin * cout >= WINOGRAD_MIN_CHANNEL_PAIRS
-            && h * w >= WINOGRAD_MIN_PIXELS
+            && self.in_scale.is_none())
+        {
+            return None;
+        }
+        let (pairs, pixels) = (cin * cout, h * w);
+        if pairs >= F4_MIN_CHANNEL_PAIRS && pixels >= F4_MIN_PIXELS {
+            Some(Tile::F4)
+        } else if pairs >= F2_MIN_CHANNEL_PAIRS && pixels >= F2_MIN_PIXELS {
+            Some(Tile::F2)
+        } else {
+            None
+        }
     }
 }
 
-// Measured crossovers (examples/opbench, 2 threads): Winograd wins on 210->48 and 96->96 at
-// 200x200 and 192->96 at 100x100 (1.1-1.35x), loses on 48->48 at 100x100 and 96->96 at 50x50.
-const WINOGRAD_MIN_CHANNEL_PAIRS: usize = 64 * 64;
-const WINOGRAD_MIN_PIXELS: usize = 100 * 100;
+// Measured crossovers (examples/opbench, 2 threads, ms, F(4x4) / F(2x2) / im2col): 96->96 at
+// 200x200 12.1 / 16.0 / 20.4, 48->48 at 200x200 4.5 / 6.6 / 6.6, 48->48 at 100x100
+// 1.3 / 1.6 / 1.7; at 50x50 F(2x2) wins (192->192 7.5 / 3.7 / 5.0), at 25x25 neither
+// (288->288 12.4 / 3.5 / 2.8), nor on the heads' few channels (16->8 x6 at 200x200 6.2 / 7.2 / 3.9).
+const F4_MIN_CHANNEL_PAIRS: usize = 48 * 48;
+const F4_MIN_PIXELS: usize = 100 * 100;
+const F2_MIN_CHANNEL_PAIRS: usize = 96 * 96;
+const F2_MIN_PIXELS: usize = 50 * 50;
 
 fn check_residual<'a>(
     r: Option<(&'a [f32], &Shape)>,
@@ -896,10 +955,12 @@ mod tests {
         // Odd and even sizes (partial edge tiles), channel counts around the gemm blocking, and
         // the fused epilogue after it; the im2col path is the oracle.
         let d = Device::Cpu;
-        for &(n, cin, cout, h, w) in &[
-            (1usize, 64usize, 64usize, 100usize, 100usize),
-            (2, 65, 70, 101, 103),
-            (1, 210, 48, 100, 105),
+        for &(n, cin, cout, h, w, tile) in &[
+            (1usize, 64usize, 64usize, 100usize, 100usize, Tile::F4),
+            (2, 65, 70, 101, 103, Tile::F4),
+            (1, 210, 48, 100, 105, Tile::F4),
+            (1, 96, 100, 50, 50, Tile::F2),
+            (2, 97, 101, 51, 53, Tile::F2),
         ] {
             let x = Tensor::from_vec(rnd(n * cin * h * w, 5), (n, cin, h, w), &d).unwrap();
             let wt = Tensor::from_vec(rnd(cout * 9 * cin, 6), (cout, cin, 3, 3), &d).unwrap();
@@ -914,11 +975,12 @@ mod tests {
                 bias_t: None,
                 in_scale_t: None,
                 fast_paths: false,
+                winograd: None,
             };
-            assert!(!op.winograd_fits((cin, h, w), (cout, cin, 3, 3)));
+            assert_eq!(op.winograd_tile((cin, h, w), (cout, cin, 3, 3)), None);
             let want = conv_residual(&x, &wt, &r, &op).unwrap();
             op.fast_paths = true;
-            assert!(op.winograd_fits((cin, h, w), (cout, cin, 3, 3)));
+            assert_eq!(op.winograd_tile((cin, h, w), (cout, cin, 3, 3)), Some(tile));
             let got = conv_residual(&x, &wt, &r, &op).unwrap();
             let scale = want
                 .abs()
@@ -963,6 +1025,7 @@ mod tests {
                 bias_t: None,
                 in_scale_t: None,
                 fast_paths: true,
+                winograd: None,
             };
             let got = conv(&x, &wt, &op).unwrap();
             assert_eq!(got.dims(), want.dims());
@@ -986,6 +1049,7 @@ mod tests {
             bias_t: None,
             in_scale_t: None,
             fast_paths: true,
+            winograd: None,
         };
         let got = conv(&x, &wt, &op).unwrap();
         assert_eq!(got.dims(), want.dims());
@@ -1020,6 +1084,7 @@ mod tests {
             bias_t: None,
             in_scale_t: None,
             fast_paths: true,
+            winograd: None,
         };
         let got = conv(&x, &wt, &op).unwrap();
         assert!(max_diff(&got, &want) < 1e-5);

@@ -213,3 +213,365 @@ fn output_transform(
         }
     }
 }
+
+// ---- F(4x4, 3x3): 36 products per 4x4 output tile instead of 144 (4x fewer than direct,
+// 1.78x fewer than F(2x2, 3x3)), with the standard points 0, +-1, +-2 and infinity.
+
+/// U[xi][o][c] (36 x Cout x Cin) = G g G^T from weights (Cout, Cin, 3, 3), computed in f64 and
+/// rounded once.
+pub fn transform_weights4(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
+    const G: [[f64; 3]; 6] = [
+        [1.0 / 4.0, 0.0, 0.0],
+        [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
+        [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
+        [1.0 / 24.0, 1.0 / 12.0, 1.0 / 6.0],
+        [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
+        [0.0, 0.0, 1.0],
+    ];
+    let mut u = vec![0f32; 36 * cout * cin];
+    for o in 0..cout {
+        for c in 0..cin {
+            let g = &w[(o * cin + c) * 9..(o * cin + c) * 9 + 9];
+            // t = G g (6x3), then U = t G^T (6x6).
+            let mut t = [[0f64; 3]; 6];
+            for (i, row) in G.iter().enumerate() {
+                for j in 0..3 {
+                    t[i][j] = (0..3).map(|k| row[k] * g[k * 3 + j] as f64).sum();
+                }
+            }
+            for i in 0..6 {
+                for (j, gj) in G.iter().enumerate() {
+                    let v: f64 = (0..3).map(|k| t[i][k] * gj[k]).sum();
+                    u[((i * 6 + j) * cout + o) * cin + c] = v as f32;
+                }
+            }
+        }
+    }
+    u
+}
+
+/// N slices of length `n`, `stride` apart, from `buf` (which must hold them).
+fn strided<const N: usize>(buf: &mut [f32], stride: usize, n: usize) -> [&mut [f32]; N] {
+    let mut rest = buf;
+    std::array::from_fn(|k| {
+        let r = std::mem::take(&mut rest);
+        let (head, tail) = if k + 1 < N {
+            r.split_at_mut(stride)
+        } else {
+            (r, &mut [][..])
+        };
+        rest = tail;
+        &mut head[..n]
+    })
+}
+
+/// out[a] = (B^T d)[a] for six equally long rows d[0..6], element-wise (vectorises over
+/// tiles).
+#[inline(always)]
+fn bt6(d: [&[f32]; 6], out: [&mut [f32]; 6]) {
+    let [o0, o1, o2, o3, o4, o5] = out;
+    let n = o0.len();
+    let (d0, d1, d2, d3, d4, d5) = (
+        &d[0][..n],
+        &d[1][..n],
+        &d[2][..n],
+        &d[3][..n],
+        &d[4][..n],
+        &d[5][..n],
+    );
+    let (o1, o2, o3, o4, o5) = (
+        &mut o1[..n],
+        &mut o2[..n],
+        &mut o3[..n],
+        &mut o4[..n],
+        &mut o5[..n],
+    );
+    for t in 0..n {
+        let (a, b, c, e, f, g) = (d0[t], d1[t], d2[t], d3[t], d4[t], d5[t]);
+        o0[t] = 4.0 * a - 5.0 * c + f;
+        o1[t] = -4.0 * (b + c) + e + f;
+        o2[t] = 4.0 * (b - c) - e + f;
+        o3[t] = 2.0 * (e - b) - c + f;
+        o4[t] = 2.0 * (b - e) - c + f;
+        o5[t] = 4.0 * b - 5.0 * e + g;
+    }
+}
+
+/// out[a] = (A^T m)[a] (4 rows) for six equally long rows m[0..6].
+#[inline(always)]
+fn at4(m: [&[f32]; 6], out: [&mut [f32]; 4]) {
+    let [o0, o1, o2, o3] = out;
+    let n = o0.len();
+    let (m0, m1, m2, m3, m4, m5) = (
+        &m[0][..n],
+        &m[1][..n],
+        &m[2][..n],
+        &m[3][..n],
+        &m[4][..n],
+        &m[5][..n],
+    );
+    let (o1, o2, o3) = (&mut o1[..n], &mut o2[..n], &mut o3[..n]);
+    for t in 0..n {
+        let (bc_p, bc_m) = (m1[t] + m2[t], m1[t] - m2[t]);
+        let (de_p, de_m) = (m3[t] + m4[t], m3[t] - m4[t]);
+        o0[t] = m0[t] + bc_p + de_p;
+        o1[t] = bc_m + 2.0 * de_m;
+        o2[t] = bc_p + 4.0 * de_p;
+        o3[t] = bc_m + 8.0 * de_m + m5[t];
+    }
+}
+
+/// out (Cout, H, W) = epilogue(conv3x3(x, padding 1)) (+ residual) for one image by F(4x4,
+/// 3x3); `u` from [`transform_weights4`]. Bands of tile rows in parallel, as [`conv3x3`].
+pub(crate) fn conv3x3_f4(
+    x: &[f32],
+    (cin, h, w): (usize, usize, usize),
+    u: &[f32],
+    cout: usize,
+    out: &mut [f32],
+    epi: &Epilogue,
+    residual: Option<&[f32]>,
+) {
+    let (th, tw) = (h.div_ceil(4), w.div_ceil(4));
+    let p = h * w;
+    assert_eq!(out.len(), cout * p);
+    assert!(residual.is_none_or(|r| r.len() == cout * p));
+    let rows = (BAND_FLOATS / (36 * (cin + cout) * tw).max(1)).clamp(1, th);
+    let threads = rayon::current_num_threads().max(1);
+    let rows = rows.min(th.div_ceil(2 * threads)).max(1);
+    let bands: Vec<usize> = (0..th).step_by(rows).collect();
+    let dst = OutPtr(out.as_mut_ptr());
+    bands.par_iter().for_each(|&t0| {
+        let nr = rows.min(th - t0);
+        let nt = nr * tw;
+        SCRATCH.with(|scratch| {
+            let mut scratch = scratch.borrow_mut();
+            let need = 36 * (cin + cout) * nt;
+            if scratch.len() < need {
+                scratch.resize(need, 0.0);
+            }
+            let (v, m) = scratch[..need].split_at_mut(36 * cin * nt);
+            input_transform4(x, (cin, h, w), t0, nr, tw, v);
+            for xi in 0..36 {
+                matmul(
+                    cout,
+                    nt,
+                    cin,
+                    &mut m[xi * cout * nt..(xi + 1) * cout * nt],
+                    nt,
+                    &u[xi * cout * cin..(xi + 1) * cout * cin],
+                    cin,
+                    1,
+                    &v[xi * cin * nt..(xi + 1) * cin * nt],
+                    nt,
+                    false,
+                );
+            }
+            let oy0 = 4 * t0;
+            let orows = (4 * nr).min(h - oy0);
+            output_transform4(m, cout, nr, tw, orows, w, |o, oy, vals: &[f32]| {
+                let off = o * p + (oy0 + oy) * w;
+                // SAFETY: as in `conv3x3`: this band alone owns output row oy0 + oy.
+                let row = unsafe { std::slice::from_raw_parts_mut(dst.at(off), w) };
+                row.copy_from_slice(vals);
+                epi.apply(row, o, residual.map(|r| &r[off..off + w]));
+            });
+        });
+    });
+}
+
+/// V[xi][c][t] (xi = 6 * a + b) for the tiles of tile rows t0..t0+nr: each tile's 6x6 patch
+/// (input rows 4 * ty - 1 .., columns 4 * tx - 1 ..) read as six column phases with unit
+/// stride across tiles.
+fn input_transform4(
+    x: &[f32],
+    (cin, h, w): (usize, usize, usize),
+    t0: usize,
+    nr: usize,
+    tw: usize,
+    v: &mut [f32],
+) {
+    let nt = nr * tw;
+    // d[i][j][t]: patch row i, column j of tile t; tmp[a][j][t] = (B^T d)[a][j].
+    let mut d = vec![0f32; 36 * tw];
+    let mut tmp = vec![0f32; 36 * tw];
+    for c in 0..cin {
+        let plane = &x[c * h * w..(c + 1) * h * w];
+        for r in 0..nr {
+            for i in 0..6 {
+                let iy = (4 * (t0 + r) + i) as isize - 1;
+                let src = (iy >= 0 && (iy as usize) < h)
+                    .then(|| &plane[iy as usize * w..(iy as usize + 1) * w]);
+                for j in 0..6 {
+                    let dj = &mut d[(i * 6 + j) * tw..(i * 6 + j + 1) * tw];
+                    let Some(row) = src else {
+                        dj.fill(0.0);
+                        continue;
+                    };
+                    // Input column 4t + j - 1, inside the row (0 <= 4t + j - 1 < w) for t in lo..hi.
+                    let lo = usize::from(j == 0);
+                    let hi = ((w + 4).saturating_sub(j) / 4).min(tw);
+                    dj[..lo.min(hi)].fill(0.0);
+                    dj[hi.max(lo)..].fill(0.0);
+                    for (t, e) in dj.iter_mut().enumerate().take(hi).skip(lo) {
+                        *e = row[4 * t + j - 1];
+                    }
+                }
+            }
+            // Along patch rows, for each column j: tmp[a][j] = (B^T d[.][j])[a].
+            for j in 0..6 {
+                let rows6: [&[f32]; 6] =
+                    std::array::from_fn(|i| &d[(i * 6 + j) * tw..(i * 6 + j + 1) * tw]);
+                bt6(rows6, strided(&mut tmp[j * tw..], 6 * tw, tw));
+            }
+            // Along patch columns, for each row a: V[6a + b] = (B^T tmp[a][.])[b].
+            let base = r * tw;
+            for a in 0..6 {
+                let cols6: [&[f32]; 6] =
+                    std::array::from_fn(|j| &tmp[(a * 6 + j) * tw..(a * 6 + j + 1) * tw]);
+                let off = (a * 6 * cin + c) * nt + base;
+                bt6(cols6, strided(&mut v[off..], cin * nt, tw));
+            }
+        }
+    }
+}
+
+/// The output rows (o, oy < orows) from M[xi][o][t] by Y = A^T M A, handed to `emit`.
+fn output_transform4(
+    m: &[f32],
+    cout: usize,
+    nr: usize,
+    tw: usize,
+    orows: usize,
+    w: usize,
+    mut emit: impl FnMut(usize, usize, &[f32]),
+) {
+    let nt = nr * tw;
+    // s[a][j][t] = (A^T M)[a][j]; y[a][b][t] = (s[a] A)[b].
+    let mut s = vec![0f32; 24 * tw];
+    let mut y = vec![0f32; 16 * tw];
+    let mut line = vec![0f32; 4 * tw];
+    for o in 0..cout {
+        for r in 0..nr {
+            let ti0 = r * tw;
+            let mrow = |xi: usize| &m[(xi * cout + o) * nt + ti0..(xi * cout + o) * nt + ti0 + tw];
+            for j in 0..6 {
+                let mm: [&[f32]; 6] = std::array::from_fn(|i| mrow(i * 6 + j));
+                at4(mm, strided(&mut s[j * tw..], 6 * tw, tw));
+            }
+            for a in 0..4 {
+                let mm: [&[f32]; 6] =
+                    std::array::from_fn(|j| &s[(a * 6 + j) * tw..(a * 6 + j + 1) * tw]);
+                at4(mm, strided(&mut y[a * 4 * tw..], tw, tw));
+            }
+            for a in 0..4 {
+                let oy = 4 * r + a;
+                if oy >= orows {
+                    continue;
+                }
+                for (t, quad) in line.chunks_exact_mut(4).enumerate() {
+                    for (b, q) in quad.iter_mut().enumerate() {
+                        *q = y[(a * 4 + b) * tw + t];
+                    }
+                }
+                emit(o, oy, &line[..w]);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ops::conv::Act;
+
+    /// Plain 3x3 convolution, padding 1, accumulated in f64.
+    fn direct(x: &[f32], (cin, h, w): (usize, usize, usize), wt: &[f32], cout: usize) -> Vec<f64> {
+        let mut out = vec![0f64; cout * h * w];
+        for o in 0..cout {
+            for y in 0..h {
+                for xx in 0..w {
+                    let mut s = 0f64;
+                    for c in 0..cin {
+                        for ky in 0..3 {
+                            for kx in 0..3 {
+                                let (iy, ix) = (y + ky, xx + kx);
+                                if iy >= 1 && ix >= 1 && iy <= h && ix <= w {
+                                    s += x[(c * h + iy - 1) * w + ix - 1] as f64
+                                        * wt[((o * cin + c) * 3 + ky) * 3 + kx] as f64;
+                                }
+                            }
+                        }
+                    }
+                    out[(o * h + y) * w + xx] = s;
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn both_tiles_match_direct_sum_on_every_edge_case() {
+        // Sizes below, at and around the tile sizes (partial tiles, maps narrower than a
+        // 6x6 patch), plus a residual and an activation through the fused epilogue.
+        for &(cin, cout, h, w) in &[
+            (3usize, 2usize, 1usize, 1usize),
+            (2, 3, 2, 5),
+            (4, 4, 5, 2),
+            (3, 5, 7, 9),
+            (5, 3, 8, 8),
+            (6, 7, 13, 11),
+        ] {
+            let x: Vec<f32> = (0..cin * h * w)
+                .map(|i| ((i * 37 % 101) as f32) / 50.0 - 1.0)
+                .collect();
+            let wt: Vec<f32> = (0..cout * cin * 9)
+                .map(|i| ((i * 13 % 17) as f32) / 8.0 - 1.0)
+                .collect();
+            let res: Vec<f32> = (0..cout * h * w)
+                .map(|i| ((i * 7 % 11) as f32) / 5.0 - 1.0)
+                .collect();
+            let bias: Vec<f32> = (0..cout).map(|o| o as f32 * 0.25 - 0.5).collect();
+            let want: Vec<f64> = direct(&x, (cin, h, w), &wt, cout)
+                .iter()
+                .enumerate()
+                .map(|(i, &v)| {
+                    let v = v + bias[i / (h * w)] as f64;
+                    (if v >= 0.0 { v } else { v * 0.01 }) + res[i] as f64
+                })
+                .collect();
+            let epi = Epilogue {
+                bias: Some(&bias),
+                act: Act::LeakyRelu(0.01),
+            };
+            let mut f2 = vec![f32::NAN; cout * h * w];
+            conv3x3(
+                &x,
+                (cin, h, w),
+                &transform_weights(&wt, cout, cin),
+                cout,
+                &mut f2,
+                &epi,
+                Some(&res),
+            );
+            let mut f4 = vec![f32::NAN; cout * h * w];
+            conv3x3_f4(
+                &x,
+                (cin, h, w),
+                &transform_weights4(&wt, cout, cin),
+                cout,
+                &mut f4,
+                &epi,
+                Some(&res),
+            );
+            for (name, got) in [("F(2x2)", &f2), ("F(4x4)", &f4)] {
+                for (i, (&g, &e)) in got.iter().zip(&want).enumerate() {
+                    assert!(
+                        (g as f64 - e).abs() <= 1e-5 * (1.0 + e.abs()),
+                        "{name} {cin}->{cout} {h}x{w} element {i}: {g} vs {e}"
+                    );
+                }
+            }
+        }
+    }
+}
