@@ -65,4 +65,28 @@ fn main() {
             gflop / ours * 1e3
         );
     }
+    // Transposed 3x3 stride 2 (the decoder's upsampling convs): ours (gemm + col2im) vs candle.
+    for &(cin, cout, h) in &[(192usize, 96usize, 100usize), (288, 96, 50), (384, 144, 25)] {
+        let x = Tensor::randn(0f32, 1.0, (1, cin, h, h), &d).unwrap();
+        let wt = Tensor::randn(0f32, 0.1, (cin, cout, 3, 3), &d).unwrap();
+        let op = ConvOp {
+            stride: 2,
+            pad: [1; 4],
+            bias: None,
+            act: Act::None,
+            transpose: Some(1),
+            in_scale: None,
+            bias_t: None,
+            in_scale_t: None,
+            fast_paths: true,
+            winograd: None,
+        };
+        let ours = med(|| {
+            conv(&x, &wt, &op).unwrap();
+        });
+        let stock = med(|| {
+            x.conv_transpose2d(&wt, 1, 1, 2, 1).unwrap();
+        });
+        println!("tconv {cin}->{cout} {h}x{h} -> x2: ours {ours:.1} ms, candle {stock:.1} ms");
+    }
 }

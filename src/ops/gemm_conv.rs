@@ -1035,15 +1035,60 @@ mod tests {
                 (n, cin, cout, h, w, k, s, p)
             );
         }
-        // Transposed: stride 2, padding 1, output_padding 1.
+        // Transposed (stride 2 or 3, kernel 3 or 4, padding 0-2, output_padding 0 or 1) against
+        // candle's, then a fused bias, activation and residual.
+        for &(n, cin, cout, h, w, k, s, p, op_) in &[
+            (
+                2usize, 6usize, 3usize, 5usize, 4usize, 3usize, 2usize, 1usize, 1usize,
+            ),
+            (1, 5, 4, 7, 9, 3, 2, 1, 0),
+            (1, 4, 5, 1, 1, 3, 2, 1, 1),
+            (2, 3, 2, 6, 5, 4, 2, 1, 0),
+            (1, 4, 3, 5, 6, 3, 3, 0, 1),
+            (1, 3, 3, 4, 4, 3, 2, 2, 1),
+            (1, 40, 24, 13, 11, 3, 2, 1, 1),
+        ] {
+            let x = Tensor::from_vec(rnd(n * cin * h * w, 3), (n, cin, h, w), &d).unwrap();
+            let wt = Tensor::from_vec(rnd(cin * cout * k * k, 4), (cin, cout, k, k), &d).unwrap();
+            let want = x.conv_transpose2d(&wt, p, op_, s, 1).unwrap();
+            {
+                let op = ConvOp {
+                    stride: s,
+                    pad: [p; 4],
+                    bias: None,
+                    act: Act::None,
+                    transpose: Some(op_),
+                    in_scale: None,
+                    bias_t: None,
+                    in_scale_t: None,
+                    fast_paths: true,
+                    winograd: None,
+                };
+                let got = conv(&x, &wt, &op).unwrap();
+                assert_eq!(got.dims(), want.dims());
+                let md = max_diff(&got, &want);
+                assert!(md < 1e-4, "{:?}: {md}", (n, cin, cout, h, w, k, s, p, op_));
+            }
+        }
         let x = Tensor::from_vec(rnd(2 * 6 * 5 * 4, 3), (2, 6, 5, 4), &d).unwrap();
         let wt = Tensor::from_vec(rnd(6 * 3 * 9, 4), (6, 3, 3, 3), &d).unwrap();
-        let want = x.conv_transpose2d(&wt, 1, 1, 2, 1).unwrap();
+        let (oh, ow) = (10, 8);
+        let r = Tensor::from_vec(rnd(2 * 3 * oh * ow, 5), (2, 3, oh, ow), &d).unwrap();
+        let bias = vec![0.3f32, -0.1, 0.2];
+        let want = (x
+            .conv_transpose2d(&wt, 1, 1, 2, 1)
+            .unwrap()
+            .broadcast_add(&Tensor::from_vec(bias.clone(), (1, 3, 1, 1), &d).unwrap())
+            .unwrap()
+            .relu()
+            .unwrap()
+            + &r)
+            .unwrap();
         let op = ConvOp {
             stride: 2,
             pad: [1; 4],
-            bias: None,
-            act: Act::None,
+            bias: Some(Arc::new(bias)),
+            act: Act::Relu,
             transpose: Some(1),
             in_scale: None,
             bias_t: None,
@@ -1051,8 +1096,7 @@ mod tests {
             fast_paths: true,
             winograd: None,
         };
-        let got = conv(&x, &wt, &op).unwrap();
-        assert_eq!(got.dims(), want.dims());
+        let got = conv_residual(&x, &wt, &r, &op).unwrap();
         assert!(max_diff(&got, &want) < 1e-4);
     }
 
