@@ -215,11 +215,16 @@ fn plane_blocked<const K: usize, const S: usize>(
             dst[pl..pl + n].copy_from_slice(&src[..n]);
         } else {
             for (parity, part) in dst.chunks_exact_mut(half).enumerate() {
-                // Column j of this half: padded column 2 * j + parity.
-                for (j, d) in part.iter_mut().enumerate() {
-                    if let Some(ix) = (2 * j + parity).checked_sub(pl).filter(|&ix| ix < w) {
-                        *d = src[ix];
-                    }
+                // Column j of this half: padded column 2 * j + parity, input column
+                // 2 * j + parity - pl, inside the row for j in lo..hi (the rest stays zero).
+                let lo = pl.saturating_sub(parity).div_ceil(2);
+                let hi = (w + pl - parity).div_ceil(2).min(half);
+                if lo >= hi {
+                    continue;
+                }
+                let first = 2 * lo + parity - pl;
+                for (d, &v) in part[lo..hi].iter_mut().zip(src[first..].iter().step_by(2)) {
+                    *d = v;
                 }
             }
         }
