@@ -206,8 +206,29 @@ fn map_plane<F: Fn(f32) -> f32>(p: &mut [f32], b: f32, r: Option<&[f32]>, f: F) 
     }
 }
 
-/// act(p + b) (+ r) over one plane, the activation chosen outside the loop.
+/// act(p + b) (+ r) over one plane, the activation chosen outside the loop. Swish (exp and a
+/// division per element) runs 16 lanes wide where the CPU has AVX-512 (the build targets
+/// AVX2); the lanes do the same IEEE operations, so the result is the same bits.
 pub(crate) fn activate_plane(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>) {
+    #[cfg(target_arch = "x86_64")]
+    if act == Act::Swish && std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has AVX-512F (checked just above).
+        unsafe { activate_plane_avx512(p, b, act, r) };
+        return;
+    }
+    activate_plane_portable(p, b, act, r)
+}
+
+/// # Safety
+/// The CPU must support AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn activate_plane_avx512(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>) {
+    activate_plane_portable(p, b, act, r)
+}
+
+#[inline(always)]
+fn activate_plane_portable(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>) {
     match act {
         Act::None => map_plane(p, b, r, |v| v),
         Act::Relu => map_plane(p, b, r, |v| v.max(0.0)),
