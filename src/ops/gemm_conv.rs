@@ -972,6 +972,21 @@ mod tests {
 
     /// Against candle's stock conv2d / conv_transpose2d (the oracle).
     #[test]
+    fn swish_dispatch_gives_the_portable_bits() {
+        // Whatever path `activate_plane` takes on this CPU, it equals the portable loop bit
+        // for bit (odd length: vector remainder; values across exp's clamping range).
+        let xs: Vec<f32> = (0..1001).map(|i| (i as f32 - 500.0) * 0.37).collect();
+        let res: Vec<f32> = (0..1001).map(|i| (i % 7) as f32 * 0.5).collect();
+        for r in [None, Some(&res[..])] {
+            let mut a = xs.clone();
+            let mut b = xs.clone();
+            activate_plane(&mut a, 0.25, Act::Swish, r);
+            activate_plane_portable(&mut b, 0.25, Act::Swish, r);
+            assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
+        }
+    }
+
+    #[test]
     fn winograd_matches_im2col() {
         // Odd and even sizes (partial edge tiles), channel counts around the gemm blocking, and
         // the fused epilogue after it; the im2col path is the oracle.
