@@ -392,36 +392,43 @@ fn input_transform4(
     v: &mut [f32],
 ) {
     let nt = nr * tw;
-    // d[i][j][t]: patch row i, column j of tile t; tmp[a][j][t] = (B^T d)[a][j].
-    let mut d = vec![0f32; 36 * tw];
+    let tp = tw + 1;
+    // prow: one input row zero-padded (padded column k = input column k - 1);
+    // ph[i][m][t] = prow_i[4t + m], so patch column j of tile t is ph[i][j % 4][t + j / 4];
+    // tmp[a][j][t] = (B^T d)[a][j].
+    let mut prow = vec![0f32; 4 * tp];
+    let mut ph = vec![0f32; 6 * 4 * tp];
     let mut tmp = vec![0f32; 36 * tw];
     for c in 0..cin {
         let plane = &x[c * h * w..(c + 1) * h * w];
         for r in 0..nr {
             for i in 0..6 {
                 let iy = (4 * (t0 + r) + i) as isize - 1;
-                let src = (iy >= 0 && (iy as usize) < h)
-                    .then(|| &plane[iy as usize * w..(iy as usize + 1) * w]);
-                for j in 0..6 {
-                    let dj = &mut d[(i * 6 + j) * tw..(i * 6 + j + 1) * tw];
-                    let Some(row) = src else {
-                        dj.fill(0.0);
-                        continue;
-                    };
-                    // Input column 4t + j - 1, inside the row (0 <= 4t + j - 1 < w) for t in lo..hi.
-                    let lo = usize::from(j == 0);
-                    let hi = ((w + 4).saturating_sub(j) / 4).min(tw);
-                    dj[..lo.min(hi)].fill(0.0);
-                    dj[hi.max(lo)..].fill(0.0);
-                    for (t, e) in dj.iter_mut().enumerate().take(hi).skip(lo) {
-                        *e = row[4 * t + j - 1];
-                    }
+                let phi = &mut ph[i * 4 * tp..(i + 1) * 4 * tp];
+                if iy < 0 || iy as usize >= h {
+                    phi.fill(0.0);
+                    continue;
+                }
+                let row = &plane[iy as usize * w..(iy as usize + 1) * w];
+                let n = w.min(4 * tp - 1);
+                prow[1..1 + n].copy_from_slice(&row[..n]);
+                let (p0, rest) = phi.split_at_mut(tp);
+                let (p1, rest) = rest.split_at_mut(tp);
+                let (p2, p3) = rest.split_at_mut(tp);
+                for (t, q) in prow.chunks_exact(4).enumerate() {
+                    p0[t] = q[0];
+                    p1[t] = q[1];
+                    p2[t] = q[2];
+                    p3[t] = q[3];
                 }
             }
             // Along patch rows, for each column j: tmp[a][j] = (B^T d[.][j])[a].
             for j in 0..6 {
-                let rows6: [&[f32]; 6] =
-                    std::array::from_fn(|i| &d[(i * 6 + j) * tw..(i * 6 + j + 1) * tw]);
+                let (m, sh) = (j % 4, j / 4);
+                let rows6: [&[f32]; 6] = std::array::from_fn(|i| {
+                    let base = (i * 4 + m) * tp + sh;
+                    &ph[base..base + tw]
+                });
                 bt6(rows6, strided(&mut tmp[j * tw..], 6 * tw, tw));
             }
             // Along patch columns, for each row a: V[6a + b] = (B^T tmp[a][.])[b].
