@@ -525,13 +525,16 @@ impl ConvOp {
             .collect();
         // Squeeze-excitation: the per-image input scale folded into per-image weights.
         let scaled: Option<Vec<f32>> = self.in_scale.as_ref().map(|sc| {
-            (0..n)
-                .flat_map(|img| {
-                    let sc = &sc[img * cin..(img + 1) * cin];
-                    w.chunks_exact(cin)
-                        .flat_map(move |row| row.iter().zip(sc).map(|(a, b)| a * b))
-                })
-                .collect()
+            let mut v = alloc_out(n * cout * cin);
+            for (img, vi) in v.chunks_exact_mut(cout * cin).enumerate() {
+                let sc = &sc[img * cin..(img + 1) * cin];
+                for (dst, row) in vi.chunks_exact_mut(cin).zip(w.chunks_exact(cin)) {
+                    for ((d, &a), &b) in dst.iter_mut().zip(row).zip(sc) {
+                        *d = a * b;
+                    }
+                }
+            }
+            v
         });
         let bias = self.bias.as_deref().map(|v| v.as_slice());
         let act = self.act;
