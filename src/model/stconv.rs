@@ -74,15 +74,19 @@ impl Residual {
             Kind::Down => {
                 let (_, _, h, w) = x.dims4()?;
                 let xp = x.pad_with_zeros(2, 0, h % 2)?.pad_with_zeros(3, 0, w % 2)?;
-                xp.max_pool2d_with_stride(2, 2)?
+                proj.forward(&xp.max_pool2d_with_stride(2, 2)?)?
             }
             Kind::Up => {
+                // Upstream upsamples, then projects (1x1 conv + batch norm). Both are linear and
+                // the bilinear weights of each output sum to 1, so projecting first is the same
+                // map (to float rounding) with the projection on a quarter of the pixels and
+                // the resize on fewer channels.
                 let (_, _, h, w) = x.dims4()?;
-                upsample_bilinear(x, (2 * h, 2 * w), false, Some((2.0, 2.0)))?
+                upsample_bilinear(&proj.forward(x)?, (2 * h, 2 * w), false, Some((2.0, 2.0)))?
             }
-            Kind::Same => x.clone(),
+            Kind::Same => proj.forward(x)?,
         };
-        self.conv.forward_residual(x, &proj.forward(&skip)?)
+        self.conv.forward_residual(x, &skip)
     }
 }
 
