@@ -191,13 +191,17 @@ impl STconv {
         })
     }
 
-    /// x: (B, T_in, C, X, Y) -> (B, T_out, latent, X, Y).
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    /// x: (B, T_in, C, X, Y) -> (B, T_out, latent, X, Y). `first`: the output of the first
+    /// encoder block when the caller already has it (computed for both branches at once).
+    fn forward(&self, x: &Tensor, first: Option<Tensor>) -> Result<Tensor> {
         // Encoder: a pyramid of (B, T_in * C_i, H_i, W_i).
         let mut y = fold(x)?;
         let mut pyramid = Vec::new();
-        for stage in &self.encoder {
-            y = run(stage, &y)?;
+        for (i, stage) in self.encoder.iter().enumerate() {
+            y = match (i, &first) {
+                (0, Some(f)) => run(&stage[1..], f)?,
+                _ => run(stage, &y)?,
+            };
             pyramid.push(y.clone());
         }
         // Predictor: per scale, T_in -> T_out frames.
@@ -270,26 +274,104 @@ pub struct MultiBranchSTconv {
     segmentation_head: Head,
     flow_branch: STconv,
     flow_head: Head,
+    /// The two branches' first blocks stacked along the output channels: both read the same
+    /// input, so one conv (one unfolding or Winograd transform of the input, one wider product)
+    /// does the work of two. Per output channel it is the same computation.
+    shared_first: Option<(Residual, usize)>,
+}
+
+/// One block computing `a` and `b` side by side (output channels of `a` first), where both
+/// are the same kind of block on the same input; None when they differ in shape or kind.
+fn stack_blocks(a: &Residual, b: &Residual) -> Result<Option<(Residual, usize)>> {
+    let same = |x: &Conv, y: &Conv| {
+        x.stride == y.stride
+            && x.pad == y.pad
+            && x.groups == 1
+            && y.groups == 1
+            && !x.transpose
+            && !y.transpose
+            && x.act == y.act
+            && x.bias.is_some() == y.bias.is_some()
+            && x.weight.dims()[1..] == y.weight.dims()[1..]
+    };
+    let stack = |x: &Conv, y: &Conv| -> Result<Conv> {
+        let bias = match (&x.bias, &y.bias) {
+            (Some(p), Some(q)) => Some(Tensor::cat(&[p, q], 0)?),
+            _ => None,
+        };
+        Ok(Conv {
+            weight: Tensor::cat(&[&x.weight, &y.weight], 0)?,
+            bias,
+            winograd: Default::default(),
+            ..x.clone()
+        })
+    };
+    if a.kind != Kind::Same || b.kind != Kind::Same || !same(&a.conv, &b.conv) {
+        return Ok(None);
+    }
+    let projection = match (&a.projection, &b.projection) {
+        (None, None) => None,
+        (Some(p), Some(q)) if same(p, q) => Some(stack(p, q)?),
+        _ => return Ok(None),
+    };
+    Ok(Some((
+        Residual {
+            conv: stack(&a.conv, &b.conv)?,
+            projection,
+            kind: Kind::Same,
+        },
+        a.conv.out_channels()?,
+    )))
 }
 
 impl MultiBranchSTconv {
     pub fn load(vb: &Vb, cfg: &Config, in_channels: usize) -> Result<Self> {
         let l = cfg.stconv.latent_dim;
+        let segmentation_branch = STconv::load(&vb.pp("segmentation_branch"), cfg, in_channels)?;
+        let flow_branch = STconv::load(&vb.pp("flow_branch"), cfg, in_channels)?;
+        let shared_first = match (
+            segmentation_branch.encoder.first().and_then(|s| s.first()),
+            flow_branch.encoder.first().and_then(|s| s.first()),
+        ) {
+            (Some(a), Some(b)) => stack_blocks(a, b)?,
+            _ => None,
+        };
         Ok(MultiBranchSTconv {
-            segmentation_branch: STconv::load(&vb.pp("segmentation_branch"), cfg, in_channels)?,
+            segmentation_branch,
             segmentation_head: Head::load(&vb.pp("segmentation_head"), l, cfg.n_classes())?,
-            flow_branch: STconv::load(&vb.pp("flow_branch"), cfg, in_channels)?,
+            flow_branch,
             flow_head: Head::load(&vb.pp("flow_head"), l, 2)?,
+            shared_first,
         })
     }
 
     /// x: (B, T_in, C, X, Y) -> (segmentation, instance_flow), each (B, T_out, ., X, Y).
     pub fn forward(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        self.forward_with(x, true)
+    }
+
+    /// `stacked`: compute both first blocks as one (else each branch its own; the test of
+    /// the stacking compares both ways).
+    fn forward_with(&self, x: &Tensor, stacked: bool) -> Result<(Tensor, Tensor)> {
+        let (seg_first, flow_first) = match (&self.shared_first, stacked) {
+            (Some((block, split)), true) => {
+                let y = block.forward(&fold(x)?)?;
+                let rest = y.dim(1)? - split;
+                (
+                    Some(y.narrow(1, 0, *split)?.contiguous()?),
+                    Some(y.narrow(1, *split, rest)?.contiguous()?),
+                )
+            }
+            _ => (None, None),
+        };
         let seg_branch = || {
             self.segmentation_head
-                .forward(&self.segmentation_branch.forward(x)?)
+                .forward(&self.segmentation_branch.forward(x, seg_first)?)
         };
-        let flow_branch = || self.flow_head.forward(&self.flow_branch.forward(x)?);
+        let flow_branch = || {
+            self.flow_head
+                .forward(&self.flow_branch.forward(x, flow_first)?)
+        };
         if !x.device().is_cpu() {
             // A GPU runs one stream: nothing to overlap.
             return Ok((seg_branch()?, flow_branch()?));
@@ -299,5 +381,42 @@ impl MultiBranchSTconv {
         // faster than one after the other on 2 cores).
         let (seg, flow) = rayon::join(seg_branch, flow_branch);
         Ok((seg?, flow?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::weights::WeightStore;
+    use candle_core::Device;
+
+    #[test]
+    fn stacked_first_blocks_equal_separate_ones() {
+        let mut cfg = Config::long();
+        cfg.stconv.num_features = vec![4, 6, 8];
+        cfg.stconv.num_blocks = 2;
+        cfg.stconv.latent_dim = 8;
+        let in_ch = 10;
+        let store = WeightStore::random(11, &Device::Cpu);
+        let m = MultiBranchSTconv::load(&store.root().pp("stconv"), &cfg, in_ch).unwrap();
+        assert!(m.shared_first.is_some());
+        let t_in = cfg.time_receptive_field;
+        // Odd sizes, so the pyramid has uneven levels.
+        let x = Tensor::randn(0f32, 1.0, (2, t_in, in_ch, 23, 18), &Device::Cpu).unwrap();
+        let (s1, f1) = m.forward_with(&x, true).unwrap();
+        let (s2, f2) = m.forward_with(&x, false).unwrap();
+        for (a, b) in [(s1, s2), (f1, f2)] {
+            assert_eq!(a.dims(), b.dims());
+            let scale = b
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            let d = (a - &b).unwrap().abs().unwrap().max_all().unwrap();
+            let d = d.to_scalar::<f32>().unwrap();
+            assert!(scale > 0.0 && d <= 1e-5 * scale, "{d} vs scale {scale}");
+        }
     }
 }
