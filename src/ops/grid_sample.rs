@@ -91,12 +91,12 @@ impl CustomOp1 for AffineWarp {
         out.par_chunks_mut(hw).enumerate().for_each(|(plane, dst)| {
             let src = &x[plane * hw..(plane + 1) * hw];
             for (o, (offs, ws)) in dst.iter_mut().zip(&taps[plane / c]) {
-                // Same accumulation order as torch: nw, ne, sw, se.
+                // Same accumulation order as torch: nw, ne, sw, se. Corners outside the map
+                // carry weight 0 at offset 0, so the loop has no branches; adding 0 * v (v
+                // finite) leaves the sum unchanged.
                 let mut v = 0f32;
                 for k in 0..4 {
-                    if ws[k] != 0.0 {
-                        v += src[offs[k]] * ws[k];
-                    }
+                    v += src[offs[k]] * ws[k];
                 }
                 *o = v;
             }
