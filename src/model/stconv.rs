@@ -327,8 +327,11 @@ fn stack_blocks(a: &Residual, b: &Residual) -> Result<Option<(Residual, usize)>>
 impl MultiBranchSTconv {
     pub fn load(vb: &Vb, cfg: &Config, in_channels: usize) -> Result<Self> {
         let l = cfg.stconv.latent_dim;
+        // In upstream's module order (the weight schema lists tensors as they are requested).
         let segmentation_branch = STconv::load(&vb.pp("segmentation_branch"), cfg, in_channels)?;
+        let segmentation_head = Head::load(&vb.pp("segmentation_head"), l, cfg.n_classes())?;
         let flow_branch = STconv::load(&vb.pp("flow_branch"), cfg, in_channels)?;
+        let flow_head = Head::load(&vb.pp("flow_head"), l, 2)?;
         let shared_first = match (
             segmentation_branch.encoder.first().and_then(|s| s.first()),
             flow_branch.encoder.first().and_then(|s| s.first()),
@@ -338,9 +341,9 @@ impl MultiBranchSTconv {
         };
         Ok(MultiBranchSTconv {
             segmentation_branch,
-            segmentation_head: Head::load(&vb.pp("segmentation_head"), l, cfg.n_classes())?,
+            segmentation_head,
             flow_branch,
-            flow_head: Head::load(&vb.pp("flow_head"), l, 2)?,
+            flow_head,
             shared_first,
         })
     }
