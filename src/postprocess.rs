@@ -175,7 +175,9 @@ pub fn predict_instance(
         let prev = &prev[(ti - 1) * hw..];
         let cur = &mut cur[..hw];
         let fl = &flow[ti * 2 * hw..(ti + 1) * 2 * hw];
-        for (r, &yr) in ys.iter().enumerate() {
+        // Rows in parallel: each reads only the previous frame.
+        cur.par_chunks_mut(w).enumerate().for_each(|(r, cur_row)| {
+            let yr = ys[r];
             for (c, &xc) in xs.iter().enumerate() {
                 let i = r * w + c;
                 let k = cls[ti * hw + i] as i64;
@@ -202,10 +204,10 @@ pub fn predict_instance(
                     && ix.is_finite()
                     && iy.is_finite()
                 {
-                    cur[i] = prev[iy as usize * w + ix as usize] * k;
+                    cur_row[c] = prev[iy as usize * w + ix as usize] * k;
                 }
             }
-        }
+        });
     }
     Ok(out)
 }
