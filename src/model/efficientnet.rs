@@ -166,36 +166,19 @@ impl MbConv {
     }
 
     fn forward(&self, inputs: &Tensor) -> Result<Tensor> {
-        let t0 = std::time::Instant::now();
         let mut x = match &self.expand {
             Some(c) => c.forward(inputs)?,
             None => inputs.clone(),
         };
-        let t1 = std::time::Instant::now();
         x = self.depthwise.forward(&x)?;
-        let t2 = std::time::Instant::now();
         let residual = if self.skip { Some(inputs) } else { None };
         match &self.se {
             // Squeeze-excitation: x * sigmoid(s) feeds only the 1x1 projection, so the scale is
             // folded into per-image projection weights instead of rewriting x.
             Some((reduce, expand)) => {
                 let s = expand.forward(&reduce.forward(&global_avg_pool(&x)?)?)?;
-                let t3 = std::time::Instant::now();
-                let r = self
-                    .project
-                    .forward_scaled(&x, &candle_nn::ops::sigmoid(&s)?, residual);
-                let t4 = std::time::Instant::now();
-                if std::env::var("LT").is_ok() {
-                    eprintln!(
-                        "LT {:?} {:.2} {:.2} {:.2} {:.2}",
-                        x.dims(),
-                        (t1 - t0).as_secs_f64() * 1e3,
-                        (t2 - t1).as_secs_f64() * 1e3,
-                        (t3 - t2).as_secs_f64() * 1e3,
-                        (t4 - t3).as_secs_f64() * 1e3
-                    );
-                }
-                r
+                self.project
+                    .forward_scaled(&x, &candle_nn::ops::sigmoid(&s)?, residual)
             }
             None => match residual {
                 Some(r) => self.project.forward_residual(&x, r),
