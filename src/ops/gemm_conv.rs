@@ -447,17 +447,7 @@ impl ConvOp {
                 Tile::F2 => super::winograd::conv3x3,
                 Tile::F4 => super::winograd::conv3x3_f4,
             };
-            for (img, oi) in out.chunks_exact_mut(cout * p).enumerate() {
-                run(
-                    &x[img * cin * h * wd..(img + 1) * cin * h * wd],
-                    (cin, h, wd),
-                    u,
-                    cout,
-                    oi,
-                    &epi,
-                    residual.map(|r| &r[img * cout * p..(img + 1) * cout * p]),
-                );
-            }
+            run(x, (n, cin, h, wd), u, cout, &mut out, &epi, residual);
             return Ok((CpuStorage::F32(out), Shape::from((n, cout, oh, ow))));
         } else {
             self.banded(
@@ -1000,6 +990,7 @@ mod tests {
             (1, 210, 48, 100, 105, Tile::F4),
             (1, 96, 100, 50, 50, Tile::F2),
             (2, 97, 101, 51, 53, Tile::F2),
+            (3, 100, 96, 50, 51, Tile::F2),
         ] {
             let x = Tensor::from_vec(rnd(n * cin * h * w, 5), (n, cin, h, w), &d).unwrap();
             let wt = Tensor::from_vec(rnd(cout * 9 * cin, 6), (cout, cin, 3, 3), &d).unwrap();

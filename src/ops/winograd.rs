@@ -49,7 +49,7 @@ pub fn transform_weights(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
 /// its place in `out` with the epilogue applied row by row while in cache.
 pub(crate) fn conv3x3(
     x: &[f32],
-    (cin, h, w): (usize, usize, usize),
+    (n, cin, h, w): (usize, usize, usize, usize),
     u: &[f32],
     cout: usize,
     out: &mut [f32],
@@ -58,15 +58,19 @@ pub(crate) fn conv3x3(
 ) {
     let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
     let p = h * w;
-    assert_eq!(out.len(), cout * p);
-    assert!(residual.is_none_or(|r| r.len() == cout * p));
+    assert_eq!(out.len(), n * cout * p);
+    assert_eq!(x.len(), n * cin * p);
+    assert!(residual.is_none_or(|r| r.len() == n * cout * p));
     let rows = (BAND_FLOATS / (16 * (cin + cout) * tw).max(1)).clamp(1, th);
+    // At least two bands per thread over all images, for balance (bands of a batch of small
+    // maps span whole images, so the products stay wide).
     let threads = rayon::current_num_threads().max(1);
-    // At least two bands per thread, for balance.
-    let rows = rows.min(th.div_ceil(2 * threads)).max(1);
-    let bands: Vec<usize> = (0..th).step_by(rows).collect();
+    let rows = rows.min(th.div_ceil((2 * threads).div_ceil(n))).max(1);
+    let bands: Vec<(usize, usize)> = (0..n)
+        .flat_map(|img| (0..th).step_by(rows).map(move |t0| (img, t0)))
+        .collect();
     let dst = OutPtr(out.as_mut_ptr());
-    bands.par_iter().for_each(|&t0| {
+    bands.par_iter().for_each(|&(img, t0)| {
         let nr = rows.min(th - t0);
         let nt = nr * tw;
         SCRATCH.with(|scratch| {
@@ -77,7 +81,14 @@ pub(crate) fn conv3x3(
             }
             let (v, m) = scratch[..need].split_at_mut(16 * cin * nt);
             // Every element of v is written by the input transform, of m by the products.
-            input_transform(x, (cin, h, w), t0, nr, tw, v);
+            input_transform(
+                &x[img * cin * p..(img + 1) * cin * p],
+                (cin, h, w),
+                t0,
+                nr,
+                tw,
+                v,
+            );
             for xi in 0..16 {
                 matmul(
                     cout,
@@ -96,7 +107,7 @@ pub(crate) fn conv3x3(
             let oy0 = 2 * t0;
             let orows = (2 * nr).min(h - oy0);
             output_transform(m, cout, nr, tw, orows, w, |o, oy, vals: &[f32]| {
-                let off = o * p + (oy0 + oy) * w;
+                let off = (img * cout + o) * p + (oy0 + oy) * w;
                 // SAFETY: output row oy0 + oy (< h) of channel o belongs to this band alone
                 // (bands cover disjoint tile rows), and lies inside `out` (asserted above).
                 let row = unsafe { std::slice::from_raw_parts_mut(dst.at(off), w) };
@@ -325,7 +336,7 @@ fn at4(m: [&[f32]; 6], out: [&mut [f32]; 4]) {
 /// 3x3); `u` from [`transform_weights4`]. Bands of tile rows in parallel, as [`conv3x3`].
 pub(crate) fn conv3x3_f4(
     x: &[f32],
-    (cin, h, w): (usize, usize, usize),
+    (n, cin, h, w): (usize, usize, usize, usize),
     u: &[f32],
     cout: usize,
     out: &mut [f32],
@@ -334,14 +345,19 @@ pub(crate) fn conv3x3_f4(
 ) {
     let (th, tw) = (h.div_ceil(4), w.div_ceil(4));
     let p = h * w;
-    assert_eq!(out.len(), cout * p);
-    assert!(residual.is_none_or(|r| r.len() == cout * p));
+    assert_eq!(out.len(), n * cout * p);
+    assert_eq!(x.len(), n * cin * p);
+    assert!(residual.is_none_or(|r| r.len() == n * cout * p));
     let rows = (BAND_FLOATS / (36 * (cin + cout) * tw).max(1)).clamp(1, th);
+    // At least two bands per thread over all images, for balance (bands of a batch of small
+    // maps span whole images, so the products stay wide).
     let threads = rayon::current_num_threads().max(1);
-    let rows = rows.min(th.div_ceil(2 * threads)).max(1);
-    let bands: Vec<usize> = (0..th).step_by(rows).collect();
+    let rows = rows.min(th.div_ceil((2 * threads).div_ceil(n))).max(1);
+    let bands: Vec<(usize, usize)> = (0..n)
+        .flat_map(|img| (0..th).step_by(rows).map(move |t0| (img, t0)))
+        .collect();
     let dst = OutPtr(out.as_mut_ptr());
-    bands.par_iter().for_each(|&t0| {
+    bands.par_iter().for_each(|&(img, t0)| {
         let nr = rows.min(th - t0);
         let nt = nr * tw;
         SCRATCH.with(|scratch| {
@@ -351,7 +367,14 @@ pub(crate) fn conv3x3_f4(
                 scratch.resize(need, 0.0);
             }
             let (v, m) = scratch[..need].split_at_mut(36 * cin * nt);
-            input_transform4(x, (cin, h, w), t0, nr, tw, v);
+            input_transform4(
+                &x[img * cin * p..(img + 1) * cin * p],
+                (cin, h, w),
+                t0,
+                nr,
+                tw,
+                v,
+            );
             for xi in 0..36 {
                 matmul(
                     cout,
@@ -370,7 +393,7 @@ pub(crate) fn conv3x3_f4(
             let oy0 = 4 * t0;
             let orows = (4 * nr).min(h - oy0);
             output_transform4(m, cout, nr, tw, orows, w, |o, oy, vals: &[f32]| {
-                let off = o * p + (oy0 + oy) * w;
+                let off = (img * cout + o) * p + (oy0 + oy) * w;
                 // SAFETY: as in `conv3x3`: this band alone owns output row oy0 + oy.
                 let row = unsafe { std::slice::from_raw_parts_mut(dst.at(off), w) };
                 row.copy_from_slice(vals);
@@ -554,7 +577,7 @@ mod tests {
             let mut f2 = vec![f32::NAN; cout * h * w];
             conv3x3(
                 &x,
-                (cin, h, w),
+                (1, cin, h, w),
                 &transform_weights(&wt, cout, cin),
                 cout,
                 &mut f2,
@@ -564,7 +587,7 @@ mod tests {
             let mut f4 = vec![f32::NAN; cout * h * w];
             conv3x3_f4(
                 &x,
-                (cin, h, w),
+                (1, cin, h, w),
                 &transform_weights4(&wt, cout, cin),
                 cout,
                 &mut f4,
