@@ -44,10 +44,73 @@ pub fn transform_weights(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
     u
 }
 
-/// out (Cout, H, W) = epilogue(conv3x3(x (Cin, H, W), padding 1)) (+ residual), for one
-/// image. `u` from [`transform_weights`]. Parallel over bands of tile rows, each written into
-/// its place in `out` with the epilogue applied row by row while in cache.
+/// Input transform: (image, (Cin, H, W), first tile row, tile rows, tiles per row, V).
+type InputTransform = fn(&[f32], (usize, usize, usize), usize, usize, usize, &mut [f32]);
+/// Receives output rows: (channel, row within the band, values).
+type EmitRow<'a> = &'a mut dyn FnMut(usize, usize, &[f32]);
+/// Output transform: (M, Cout, tile rows, tiles per row, output rows, W, emit).
+type OutputTransform = fn(&[f32], usize, usize, usize, usize, usize, EmitRow);
+
+/// One Winograd tile size: output tile `m` x `m`, input patch `a` x `a` (a = m + 2), and its
+/// transforms.
+struct Tiling {
+    m: usize,
+    a: usize,
+    /// V[xi][c][t] for tile rows t0..t0+nr of one image.
+    input: InputTransform,
+    /// Output rows (o, oy < orows) from M[xi][o][t], handed to the callback.
+    output: OutputTransform,
+}
+
+const F2X2: Tiling = Tiling {
+    m: 2,
+    a: 4,
+    input: input_transform,
+    output: output_transform,
+};
+
+const F4X4: Tiling = Tiling {
+    m: 4,
+    a: 6,
+    input: input_transform4,
+    output: output_transform4,
+};
+
+/// out (N, Cout, H, W) = epilogue(conv3x3(x (N, Cin, H, W), padding 1)) (+ residual) by
+/// F(2x2, 3x3); `u` from [`transform_weights`].
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn conv3x3(
+    x: &[f32],
+    dims: (usize, usize, usize, usize),
+    u: &[f32],
+    cout: usize,
+    out: &mut [f32],
+    epi: &Epilogue,
+    residual: Option<&[f32]>,
+) {
+    tiled(&F2X2, x, dims, u, cout, out, epi, residual)
+}
+
+/// As [`conv3x3`] by F(4x4, 3x3); `u` from [`transform_weights4`].
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn conv3x3_f4(
+    x: &[f32],
+    dims: (usize, usize, usize, usize),
+    u: &[f32],
+    cout: usize,
+    out: &mut [f32],
+    epi: &Epilogue,
+    residual: Option<&[f32]>,
+) {
+    tiled(&F4X4, x, dims, u, cout, out, epi, residual)
+}
+
+/// The Winograd driver: bands of tile rows over all images in parallel; per band the input
+/// transform, a*a products M = U V, and the output transform, each output row written into its
+/// place in `out` with the epilogue applied while in cache.
+#[allow(clippy::too_many_arguments)]
+fn tiled(
+    t: &Tiling,
     x: &[f32],
     (n, cin, h, w): (usize, usize, usize, usize),
     u: &[f32],
@@ -56,12 +119,14 @@ pub(crate) fn conv3x3(
     epi: &Epilogue,
     residual: Option<&[f32]>,
 ) {
-    let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+    let aa = t.a * t.a;
+    let (th, tw) = (h.div_ceil(t.m), w.div_ceil(t.m));
     let p = h * w;
     assert_eq!(out.len(), n * cout * p);
     assert_eq!(x.len(), n * cin * p);
+    assert_eq!(u.len(), aa * cout * cin);
     assert!(residual.is_none_or(|r| r.len() == n * cout * p));
-    let rows = (BAND_FLOATS / (16 * (cin + cout) * tw).max(1)).clamp(1, th);
+    let rows = (BAND_FLOATS / (aa * (cin + cout) * tw).max(1)).clamp(1, th);
     // At least two bands per thread over all images, for balance (bands of a batch of small
     // maps span whole images, so the products stay wide).
     let threads = rayon::current_num_threads().max(1);
@@ -75,21 +140,15 @@ pub(crate) fn conv3x3(
         let nt = nr * tw;
         SCRATCH.with(|scratch| {
             let mut scratch = scratch.borrow_mut();
-            let need = 16 * (cin + cout) * nt;
+            let need = aa * (cin + cout) * nt;
             if scratch.len() < need {
                 scratch.resize(need, 0.0);
             }
-            let (v, m) = scratch[..need].split_at_mut(16 * cin * nt);
+            let (v, m) = scratch[..need].split_at_mut(aa * cin * nt);
             // Every element of v is written by the input transform, of m by the products.
-            input_transform(
-                &x[img * cin * p..(img + 1) * cin * p],
-                (cin, h, w),
-                t0,
-                nr,
-                tw,
-                v,
-            );
-            for xi in 0..16 {
+            let xi_img = &x[img * cin * p..(img + 1) * cin * p];
+            (t.input)(xi_img, (cin, h, w), t0, nr, tw, v);
+            for xi in 0..aa {
                 matmul(
                     cout,
                     nt,
@@ -104,9 +163,9 @@ pub(crate) fn conv3x3(
                     false,
                 );
             }
-            let oy0 = 2 * t0;
-            let orows = (2 * nr).min(h - oy0);
-            output_transform(m, cout, nr, tw, orows, w, |o, oy, vals: &[f32]| {
+            let oy0 = t.m * t0;
+            let orows = (t.m * nr).min(h - oy0);
+            (t.output)(m, cout, nr, tw, orows, w, &mut |o, oy, vals: &[f32]| {
                 let off = (img * cout + o) * p + (oy0 + oy) * w;
                 // SAFETY: output row oy0 + oy (< h) of channel o belongs to this band alone
                 // (bands cover disjoint tile rows), and lies inside `out` (asserted above).
@@ -187,7 +246,7 @@ fn output_transform(
     tw: usize,
     orows: usize,
     w: usize,
-    mut emit: impl FnMut(usize, usize, &[f32]),
+    emit: EmitRow,
 ) {
     let nt = nr * tw;
     let mut even = vec![[0f32; 2]; tw];
@@ -332,77 +391,6 @@ fn at4(m: [&[f32]; 6], out: [&mut [f32]; 4]) {
     }
 }
 
-/// out (Cout, H, W) = epilogue(conv3x3(x, padding 1)) (+ residual) for one image by F(4x4,
-/// 3x3); `u` from [`transform_weights4`]. Bands of tile rows in parallel, as [`conv3x3`].
-pub(crate) fn conv3x3_f4(
-    x: &[f32],
-    (n, cin, h, w): (usize, usize, usize, usize),
-    u: &[f32],
-    cout: usize,
-    out: &mut [f32],
-    epi: &Epilogue,
-    residual: Option<&[f32]>,
-) {
-    let (th, tw) = (h.div_ceil(4), w.div_ceil(4));
-    let p = h * w;
-    assert_eq!(out.len(), n * cout * p);
-    assert_eq!(x.len(), n * cin * p);
-    assert!(residual.is_none_or(|r| r.len() == n * cout * p));
-    let rows = (BAND_FLOATS / (36 * (cin + cout) * tw).max(1)).clamp(1, th);
-    // At least two bands per thread over all images, for balance (bands of a batch of small
-    // maps span whole images, so the products stay wide).
-    let threads = rayon::current_num_threads().max(1);
-    let rows = rows.min(th.div_ceil((2 * threads).div_ceil(n))).max(1);
-    let bands: Vec<(usize, usize)> = (0..n)
-        .flat_map(|img| (0..th).step_by(rows).map(move |t0| (img, t0)))
-        .collect();
-    let dst = OutPtr(out.as_mut_ptr());
-    bands.par_iter().for_each(|&(img, t0)| {
-        let nr = rows.min(th - t0);
-        let nt = nr * tw;
-        SCRATCH.with(|scratch| {
-            let mut scratch = scratch.borrow_mut();
-            let need = 36 * (cin + cout) * nt;
-            if scratch.len() < need {
-                scratch.resize(need, 0.0);
-            }
-            let (v, m) = scratch[..need].split_at_mut(36 * cin * nt);
-            input_transform4(
-                &x[img * cin * p..(img + 1) * cin * p],
-                (cin, h, w),
-                t0,
-                nr,
-                tw,
-                v,
-            );
-            for xi in 0..36 {
-                matmul(
-                    cout,
-                    nt,
-                    cin,
-                    &mut m[xi * cout * nt..(xi + 1) * cout * nt],
-                    nt,
-                    &u[xi * cout * cin..(xi + 1) * cout * cin],
-                    cin,
-                    1,
-                    &v[xi * cin * nt..(xi + 1) * cin * nt],
-                    nt,
-                    false,
-                );
-            }
-            let oy0 = 4 * t0;
-            let orows = (4 * nr).min(h - oy0);
-            output_transform4(m, cout, nr, tw, orows, w, |o, oy, vals: &[f32]| {
-                let off = (img * cout + o) * p + (oy0 + oy) * w;
-                // SAFETY: as in `conv3x3`: this band alone owns output row oy0 + oy.
-                let row = unsafe { std::slice::from_raw_parts_mut(dst.at(off), w) };
-                row.copy_from_slice(vals);
-                epi.apply(row, o, residual.map(|r| &r[off..off + w]));
-            });
-        });
-    });
-}
-
 /// V[xi][c][t] (xi = 6 * a + b) for the tiles of tile rows t0..t0+nr: each tile's 6x6 patch
 /// (input rows 4 * ty - 1 .., columns 4 * tx - 1 ..) read as six column phases with unit
 /// stride across tiles.
@@ -474,7 +462,7 @@ fn output_transform4(
     tw: usize,
     orows: usize,
     w: usize,
-    mut emit: impl FnMut(usize, usize, &[f32]),
+    emit: EmitRow,
 ) {
     let nt = nr * tw;
     // s[a][j][t] = (A^T M)[a][j]; y[a][b][t] = (s[a] A)[b].
