@@ -443,11 +443,7 @@ impl ConvOp {
                 bias: self.bias.as_deref().map(|v| v.as_slice()),
                 act: self.act,
             };
-            let run = match tile {
-                Tile::F2 => super::winograd::conv3x3,
-                Tile::F4 => super::winograd::conv3x3_f4,
-            };
-            run(x, (n, cin, h, wd), u, cout, &mut out, &epi, residual);
+            super::winograd::conv3x3(tile, x, (n, cin, h, wd), u, cout, &mut out, &epi, residual);
             return Ok((CpuStorage::F32(out), Shape::from((n, cout, oh, ow))));
         } else {
             self.banded(

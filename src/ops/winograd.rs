@@ -8,7 +8,7 @@
 //! matrices of Cin x tiles), 16 products M = U V with the transformed weights U = G g G^T
 //! (Cout x Cin each), and Y = A^T M A back into the output.
 
-use super::gemm_conv::{matmul, Epilogue};
+use super::gemm_conv::{matmul, Epilogue, Tile};
 use super::OutPtr;
 use rayon::prelude::*;
 
@@ -76,10 +76,11 @@ const F4X4: Tiling = Tiling {
     output: output_transform4,
 };
 
-/// out (N, Cout, H, W) = epilogue(conv3x3(x (N, Cin, H, W), padding 1)) (+ residual) by
-/// F(2x2, 3x3); `u` from [`transform_weights`].
+/// out (N, Cout, H, W) = epilogue(conv3x3(x (N, Cin, H, W), padding 1)) (+ residual) by the
+/// given tile size; `u` from [`transform_weights`] (F(2x2)) or [`transform_weights4`] (F(4x4)).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn conv3x3(
+    tile: Tile,
     x: &[f32],
     dims: (usize, usize, usize, usize),
     u: &[f32],
@@ -88,21 +89,11 @@ pub(crate) fn conv3x3(
     epi: &Epilogue,
     residual: Option<&[f32]>,
 ) {
-    tiled(&F2X2, x, dims, u, cout, out, epi, residual)
-}
-
-/// As [`conv3x3`] by F(4x4, 3x3); `u` from [`transform_weights4`].
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn conv3x3_f4(
-    x: &[f32],
-    dims: (usize, usize, usize, usize),
-    u: &[f32],
-    cout: usize,
-    out: &mut [f32],
-    epi: &Epilogue,
-    residual: Option<&[f32]>,
-) {
-    tiled(&F4X4, x, dims, u, cout, out, epi, residual)
+    let t = match tile {
+        Tile::F2 => &F2X2,
+        Tile::F4 => &F4X4,
+    };
+    tiled(t, x, dims, u, cout, out, epi, residual)
 }
 
 /// The Winograd driver: bands of tile rows over all images in parallel; per band the input
@@ -564,6 +555,7 @@ mod tests {
             };
             let mut f2 = vec![f32::NAN; cout * h * w];
             conv3x3(
+                Tile::F2,
                 &x,
                 (1, cin, h, w),
                 &transform_weights(&wt, cout, cin),
@@ -573,7 +565,8 @@ mod tests {
                 Some(&res),
             );
             let mut f4 = vec![f32::NAN; cout * h * w];
-            conv3x3_f4(
+            conv3x3(
+                Tile::F4,
                 &x,
                 (1, cin, h, w),
                 &transform_weights4(&wt, cout, cin),
