@@ -119,7 +119,12 @@ pub fn peak_rss_mb() -> Option<f64> {
     Some(kb / 1024.0)
 }
 
+/// Everything timed on the engine's workers (its thread count and FP mode), post-processing too.
 pub fn run(engine: &Engine, inputs: &Inputs, runs: usize, warmup: usize) -> Result<Value> {
+    engine.run(|| run_here(engine, inputs, runs, warmup))
+}
+
+fn run_here(engine: &Engine, inputs: &Inputs, runs: usize, warmup: usize) -> Result<Value> {
     for _ in 0..warmup {
         engine.forward(inputs, None)?;
     }
@@ -152,7 +157,8 @@ pub fn run(engine: &Engine, inputs: &Inputs, runs: usize, warmup: usize) -> Resu
             "postprocess": st.postprocess_ms,
         },
         "peak_rss_mb": peak_rss_mb(),
-        "threads": rayon::current_num_threads(),
+        "threads": engine.runtime().threads(),
+        "flush_denormals": engine.runtime().options().flush_denormals,
         "runs": runs.max(1),
     }))
 }

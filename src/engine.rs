@@ -5,9 +5,11 @@ use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::model::powerbev::{Calib, Intermediates, PowerBev, StageTimes};
 use crate::postprocess::{self, PostParams};
+use crate::runtime::{EngineOptions, Runtime};
 use crate::weights::WeightStore;
 use candle_core::{DType, Device, Tensor};
 use std::path::Path;
+use std::sync::Arc;
 use std::time::Instant;
 
 /// Network inputs, laid out as the upstream data pipeline produces them.
@@ -47,14 +49,25 @@ pub struct Engine {
     cfg: Config,
     device: Device,
     post: PostParams,
+    runtime: Arc<Runtime>,
 }
 
 impl Engine {
     /// Loads weights (`.safetensors` or Lightning `.ckpt`). The configuration embedded in the
     /// file wins unless `cfg` is given.
     pub fn from_file(path: &Path, cfg: Option<Config>, device: &Device) -> Result<Engine> {
+        Engine::open(path, cfg, device, &EngineOptions::default())
+    }
+
+    /// [`Engine::from_file`] with thread/FP-mode options.
+    pub fn open(
+        path: &Path,
+        cfg: Option<Config>,
+        device: &Device,
+        options: &EngineOptions,
+    ) -> Result<Engine> {
         let store = WeightStore::from_file(path, device)?;
-        Engine::from_store(store, cfg)
+        Engine::from_store_with(store, cfg, options)
     }
 
     pub fn from_bytes(bytes: &[u8], cfg: Option<Config>, device: &Device) -> Result<Engine> {
@@ -63,6 +76,14 @@ impl Engine {
     }
 
     pub fn from_store(store: WeightStore, cfg: Option<Config>) -> Result<Engine> {
+        Engine::from_store_with(store, cfg, &EngineOptions::default())
+    }
+
+    pub fn from_store_with(
+        store: WeightStore,
+        cfg: Option<Config>,
+        options: &EngineOptions,
+    ) -> Result<Engine> {
         let cfg = match (cfg, &store.config_json) {
             (Some(c), _) => c,
             (None, Some(j)) => Config::from_json_str(j)?,
@@ -84,7 +105,31 @@ impl Engine {
             model,
             cfg,
             device,
+            runtime: Arc::new(Runtime::new(options)?),
         })
+    }
+
+    /// The same engine with other thread/FP-mode options (a new worker pool).
+    pub fn with_options(mut self, options: &EngineOptions) -> Result<Engine> {
+        self.runtime = Arc::new(Runtime::new(options)?);
+        Ok(self)
+    }
+
+    /// The same engine on a runtime shared with other engines (one worker pool for all).
+    pub fn with_runtime(mut self, runtime: Arc<Runtime>) -> Engine {
+        self.runtime = runtime;
+        self
+    }
+
+    pub fn runtime(&self) -> &Arc<Runtime> {
+        &self.runtime
+    }
+
+    /// Runs `f` on the engine's workers, in its floating-point mode (subnormals flushed unless
+    /// turned off): for stage-level use of [`Engine::model`]. The public methods do this
+    /// themselves.
+    pub fn run<R: Send>(&self, f: impl FnOnce() -> R + Send) -> R {
+        self.runtime.install(f)
     }
 
     pub fn config(&self) -> &Config {
@@ -208,6 +253,14 @@ impl Engine {
         x: &Inputs,
         keep: Option<&mut Intermediates>,
     ) -> Result<(Tensor, Tensor, StageTimes)> {
+        self.run(|| self.forward_here(x, keep))
+    }
+
+    fn forward_here(
+        &self,
+        x: &Inputs,
+        keep: Option<&mut Intermediates>,
+    ) -> Result<(Tensor, Tensor, StageTimes)> {
         self.validate(x)?;
         let s = self.cfg.time_receptive_field;
         let calib = self.calibration(x)?;
@@ -228,8 +281,12 @@ impl Engine {
 
     /// The full pipeline: network, then instance association.
     pub fn predict(&self, x: &Inputs) -> Result<Prediction> {
+        self.run(|| self.predict_here(x))
+    }
+
+    fn predict_here(&self, x: &Inputs) -> Result<Prediction> {
         let t0 = Instant::now();
-        let (segmentation, instance_flow, stages) = self.forward(x, None)?;
+        let (segmentation, instance_flow, stages) = self.forward_here(x, None)?;
         let t1 = Instant::now();
         let instance =
             postprocess::predict_instance_tensor(&segmentation, &instance_flow, &self.post)?;
@@ -300,6 +357,14 @@ impl Engine {
     /// Streaming: encodes only the new frame's images, keeps the previous frames' BEV features,
     /// and predicts once the receptive field is full. Identical to `predict` on the same frames.
     pub fn push_frame(
+        &self,
+        state: &mut StreamState,
+        frame: &FrameInput,
+    ) -> Result<Option<Prediction>> {
+        self.run(|| self.push_frame_here(state, frame))
+    }
+
+    fn push_frame_here(
         &self,
         state: &mut StreamState,
         frame: &FrameInput,
@@ -402,6 +467,10 @@ impl Engine {
 
     /// Streaming steps timed: the median total (ms) and the timings of the median step.
     pub fn streaming_profile(&self, x: &Inputs, runs: usize) -> Result<(f64, Timings)> {
+        self.run(|| self.streaming_profile_here(x, runs))
+    }
+
+    fn streaming_profile_here(&self, x: &Inputs, runs: usize) -> Result<(f64, Timings)> {
         let frames = split_frames(x)?;
         let mut st = StreamState::new();
         for f in &frames {

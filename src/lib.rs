@@ -15,6 +15,7 @@ pub mod model;
 pub mod ops;
 pub mod parity;
 pub mod postprocess;
+pub mod runtime;
 pub mod tensors;
 pub mod weights;
 
@@ -36,6 +37,7 @@ pub fn keep_freed_memory() {
 }
 pub use engine::{Engine, Inputs, Prediction};
 pub use error::{Error, Result};
+pub use runtime::EngineOptions;
 
 /// Parses a device name: `cpu`, `cuda` or `cuda:N`. CUDA needs a build with the `cuda` feature
 /// and a GPU; otherwise the error says which is missing.

@@ -20,6 +20,10 @@ struct Cli {
     /// Worker threads (default: all cores; RAYON_NUM_THREADS is honoured too).
     #[arg(long, global = true)]
     threads: Option<usize>,
+    /// Compute with IEEE subnormal floats instead of flushing them to zero (the default): only
+    /// for measuring what flushing buys; much slower with peaky depth heads.
+    #[arg(long, global = true)]
+    keep_subnormals: bool,
     /// Where the network runs: cpu, cuda or cuda:N (CUDA needs a `--features cuda` build).
     #[arg(long, global = true, default_value = "cpu")]
     device: String,
@@ -51,6 +55,9 @@ enum Cmd {
         out: PathBuf,
         #[arg(long, default_value_t = 7)]
         seed: u64,
+        /// A peaky depth head, as a trained one has (its softmax underflows to subnormals).
+        #[arg(long)]
+        peaky_depth: bool,
     },
     /// Evaluate predicted vs ground-truth instance sequences (IoU, VPQ).
     Evaluate {
@@ -67,6 +74,10 @@ enum Cmd {
         /// Deterministic random weights of a preset (no checkpoint needed).
         #[arg(long)]
         random_weights: bool,
+        /// With --random-weights: a peaky depth head, as a trained one has (its softmax
+        /// underflows to subnormal floats: the case that must not run slower).
+        #[arg(long)]
+        peaky_depth: bool,
         #[arg(long, default_value = "long")]
         preset: String,
         /// Inputs from a network case (default: synthetic inputs of the config's size).
@@ -127,16 +138,25 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<u8> {
     let device = powerbev::parse_device(&cli.device)?;
+    let opts = powerbev::EngineOptions::default()
+        .threads(cli.threads.unwrap_or(0))
+        .flush_denormals(!cli.keep_subnormals);
     match cli.cmd {
         Cmd::Parity {
             case,
             weights,
             json,
-        } => cmd_parity(&case, weights.as_deref(), json, &device),
-        Cmd::Predict(args) => cmd_predict(args, &device),
-        Cmd::InitWeights { config, out, seed } => {
+        } => cmd_parity(&case, weights.as_deref(), json, &device, &opts),
+        Cmd::Predict(args) => cmd_predict(args, &device, &opts),
+        Cmd::InitWeights {
+            config,
+            out,
+            seed,
+            peaky_depth,
+        } => {
             let cfg = load_config(&config)?;
-            let bytes = powerbev::weights::random_safetensors(&cfg, seed)?;
+            let peaky = peaky_depth.then(|| powerbev::weights::PeakyDepth::for_config(&cfg));
+            let bytes = powerbev::weights::random_safetensors_with(&cfg, seed, peaky)?;
             powerbev::tensors::write_atomic(&out, &bytes)?;
             Ok(0)
         }
@@ -154,6 +174,7 @@ fn run(cli: Cli) -> Result<u8> {
         Cmd::Bench {
             weights,
             random_weights,
+            peaky_depth,
             preset,
             case,
             runs,
@@ -161,11 +182,16 @@ fn run(cli: Cli) -> Result<u8> {
             json,
         } => {
             let engine = match (&weights, random_weights) {
-                (Some(w), false) => Engine::from_file(w, None, &device)?,
+                (Some(w), false) => Engine::open(w, None, &device, &opts)?,
                 (None, true) => {
                     let cfg = Config::preset(&preset)?;
-                    let store = powerbev::weights::WeightStore::random(7, &device);
-                    Engine::from_store(store, Some(cfg))?
+                    let store = if peaky_depth {
+                        let p = powerbev::weights::PeakyDepth::for_config(&cfg);
+                        powerbev::weights::WeightStore::random_peaky(7, p, &device)
+                    } else {
+                        powerbev::weights::WeightStore::random(7, &device)
+                    };
+                    Engine::from_store_with(store, Some(cfg), &opts)?
                 }
                 _ => {
                     return Err(
@@ -236,7 +262,13 @@ fn default_weights(case: &Path) -> PathBuf {
     case.with_file_name(format!("{stem}.weights.safetensors"))
 }
 
-fn cmd_parity(case: &Path, weights: Option<&Path>, json: bool, device: &Device) -> Result<u8> {
+fn cmd_parity(
+    case: &Path,
+    weights: Option<&Path>,
+    json: bool,
+    device: &Device,
+    opts: &powerbev::EngineOptions,
+) -> Result<u8> {
     let f = TensorFile::read(case)?;
     let report = match parity::case_kind(&f)? {
         CaseKind::Network => {
@@ -244,7 +276,7 @@ fn cmd_parity(case: &Path, weights: Option<&Path>, json: bool, device: &Device) 
                 .map(Path::to_path_buf)
                 .unwrap_or_else(|| default_weights(case));
             let cfg = f.meta("config").map(Config::from_json_str).transpose()?;
-            let engine = Engine::from_file(&w, cfg, device)?;
+            let engine = Engine::open(&w, cfg, device, opts)?;
             parity::network_case(&engine, &f)?
         }
         CaseKind::Post => parity::post_case(&f)?,
@@ -319,7 +351,7 @@ fn load_config(c: &str) -> Result<Config> {
     })
 }
 
-fn cmd_predict(a: PredictArgs, device: &Device) -> Result<u8> {
+fn cmd_predict(a: PredictArgs, device: &Device, opts: &powerbev::EngineOptions) -> Result<u8> {
     use powerbev::io::{nuscenes::NuScenes, output, rig::Rig};
     let sources = [a.nuscenes.is_some(), a.rig.is_some(), a.tensors.is_some()];
     if sources.iter().filter(|&&x| x).count() != 1 {
@@ -337,7 +369,7 @@ fn cmd_predict(a: PredictArgs, device: &Device) -> Result<u8> {
     } else {
         cfg
     };
-    let mut engine = Engine::from_store(store, cfg)?;
+    let mut engine = Engine::from_store_with(store, cfg, opts)?;
     let cfg = engine.config().clone();
     let mut post = engine.post_params().clone();
     if let Some(t) = a.threshold {

@@ -32,8 +32,30 @@ enum Mode {
     /// Record what the network asks for (schema generation); serve zeros.
     Schema,
     /// Serve deterministic random tensors (benchmarks without a checkpoint).
-    Random(RefCell<u64>),
+    Random(RefCell<u64>, Option<PeakyDepth>),
 }
+
+/// Random weights whose depth head is peaky, as a trained one is: the depth logits (the first
+/// `bins` output channels of `encoder.depth_layer`) scaled up, so the depth softmax gives
+/// probabilities far below f32's normal range (the subnormal case benchmarks must cover).
+#[derive(Debug, Clone, Copy)]
+pub struct PeakyDepth {
+    pub bins: usize,
+    pub logit_scale: f32,
+}
+
+impl PeakyDepth {
+    /// The bench preset: about 2 % of the lift's outer-product values are subnormal with the
+    /// synthetic bench inputs (IEEE arithmetic), like randomised upstream-style weights.
+    pub fn for_config(cfg: &crate::Config) -> Self {
+        PeakyDepth {
+            bins: cfg.depth_bins(),
+            logit_scale: PEAKY_LOGIT_SCALE,
+        }
+    }
+}
+
+const PEAKY_LOGIT_SCALE: f32 = 40.0;
 
 /// One tensor the network expects: its upstream name and shape (always float32 here).
 #[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -82,8 +104,21 @@ impl WeightStore {
         WeightStore::new(
             format!("<random seed {seed}>"),
             device,
-            Mode::Random(RefCell::new(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1)),
+            Mode::Random(
+                RefCell::new(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1),
+                None,
+            ),
         )
+    }
+
+    /// Random weights as [`WeightStore::random`], the depth head made peaky.
+    pub fn random_peaky(seed: u64, peaky: PeakyDepth, device: &Device) -> Self {
+        let mut s = WeightStore::random(seed, device);
+        s.source = format!("<random seed {seed}, peaky depth x{}>", peaky.logit_scale);
+        if let Mode::Random(_, p) = &mut s.mode {
+            *p = Some(peaky);
+        }
+        s
     }
 
     /// Loads `.safetensors` or a Lightning/PyTorch `.ckpt` (zip pickle), by content.
@@ -231,7 +266,7 @@ impl WeightStore {
         let zeros = || Tensor::zeros(shape, DType::F32, &self.device).map_err(Error::from);
         match &self.mode {
             Mode::Schema => zeros(),
-            Mode::Random(state) => {
+            Mode::Random(state, peaky) => {
                 let n: usize = shape.iter().product();
                 let mut s = state.borrow_mut();
                 let fan_in: usize = shape.iter().skip(1).product::<usize>().max(1);
@@ -253,6 +288,15 @@ impl WeightStore {
                         }
                     })
                     .collect();
+                let mut v = v;
+                if let Some(p) = peaky {
+                    if name == "encoder.depth_layer.weight" || name == "encoder.depth_layer.bias" {
+                        let per_channel = n / shape[0].max(1);
+                        for x in &mut v[..(p.bins * per_channel).min(n)] {
+                            *x *= p.logit_scale;
+                        }
+                    }
+                }
                 Tensor::from_vec(v, shape, &self.device).map_err(Error::from)
             }
             Mode::Strict => {
@@ -459,8 +503,20 @@ fn object_to_json(o: &candle_core::pickle::Object) -> serde_json::Value {
 
 /// A safetensors file of deterministic random weights for `cfg`, the config in its metadata.
 pub fn random_safetensors(cfg: &crate::Config, seed: u64) -> Result<Vec<u8>> {
+    random_safetensors_with(cfg, seed, None)
+}
+
+/// [`random_safetensors`], optionally with a peaky depth head.
+pub fn random_safetensors_with(
+    cfg: &crate::Config,
+    seed: u64,
+    peaky: Option<PeakyDepth>,
+) -> Result<Vec<u8>> {
     let specs = crate::engine::schema(cfg)?;
-    let store = WeightStore::random(seed, &Device::Cpu);
+    let store = match peaky {
+        Some(p) => WeightStore::random_peaky(seed, p, &Device::Cpu),
+        None => WeightStore::random(seed, &Device::Cpu),
+    };
     let root = store.root();
     let mut owned = Vec::with_capacity(specs.len());
     for s in &specs {

@@ -3,7 +3,14 @@
 `powerbev bench` (same config, same input sizes, random weights, eval mode).
 
 Usage: tools/upstream_bench.py --upstream PATH/TO/PowerBEV [--preset long|short] [--runs 5]
-       [--threads 2] [--json]
+       [--threads 2] [--json] [--init default|calibrated] [--seed 0]
+       [--save-weights W.safetensors | --weights W.safetensors]
+
+Weights: upstream's own initialisation (`--init default`), or that initialisation with every batch
+norm calibrated on the bench inputs and then perturbed (`--init calibrated`, the way the shared
+parity cases were randomised, so every layer does real work). `--save-weights` writes exactly the
+weights this run times (the state_dict names, the config in the metadata) so `powerbev bench
+--weights` times the same network; `--weights` times a file instead (e.g. `powerbev init-weights`).
 
 PATH/TO/PowerBEV is a checkout of EdwardLeeLPZ/PowerBEV (v1.2); nothing of it is copied here.
 Needs torch and efficientnet_pytorch. torchvision, scipy and pyquaternion are only imported by
@@ -94,6 +101,47 @@ def synthetic_inputs(torch, s=3, n=6, h=224, w=480):
     return image, intr, ext, ego
 
 
+def calibrate_and_perturb(torch, model, inputs, seed):
+    """Batch-norm statistics from one pass over the inputs, then every BN perturbed."""
+    g = torch.Generator().manual_seed(seed + 1)
+    bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average: one pass gives the batch statistics
+    model.train()
+    with torch.no_grad():
+        model(*inputs)
+    model.eval()
+    with torch.no_grad():
+        for m in bns:
+            c = m.num_features
+            u = lambda: torch.rand(c, generator=g)
+            m.weight.mul_(0.75 + 0.5 * u())
+            m.bias.add_(0.1 * torch.randn(c, generator=g))
+            m.running_mean.add_(0.1 * m.running_var.sqrt() * torch.randn(c, generator=g))
+            m.running_var.mul_(0.75 + 0.5 * u())
+
+
+def save_weights(model, cfg, path):
+    from safetensors.torch import save_file
+
+    sd = {k: v.detach().contiguous() for k, v in model.state_dict().items()
+          if v.is_floating_point() and k not in ("frustum",)}
+    save_file(sd, path, metadata={"config": json.dumps(cfg)})
+
+
+def load_weights(torch, model, path):
+    from safetensors.torch import load_file
+
+    sd = load_file(path)
+    if any(k.startswith("model.") for k in sd):
+        sd = {k[len("model."):]: v for k, v in sd.items() if k.startswith("model.")}
+    missing, unexpected = model.load_state_dict(sd, strict=False)
+    missing = [k for k in missing if not k.endswith("num_batches_tracked") and k != "frustum"]
+    if missing or unexpected:
+        sys.exit(f"{path}: missing {missing[:5]}..., unexpected {unexpected[:5]}...")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--upstream", required=True)
@@ -101,6 +149,10 @@ def main():
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--init", default="default", choices=["default", "calibrated"])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--weights", help="time these weights (safetensors) instead of an init")
+    ap.add_argument("--save-weights", help="write the timed weights to this safetensors file")
     a = ap.parse_args()
     sys.path.insert(0, a.upstream)
     stub_missing()
@@ -113,10 +165,16 @@ def main():
     from powerbev.utils.instance import predict_instance_segmentation
 
     torch.set_num_threads(a.threads)
-    torch.manual_seed(0)
+    torch.manual_seed(a.seed)
     cfg = config(a.preset)
     model = PowerBEV(cfg).eval()
     image, intr, ext, ego = synthetic_inputs(torch)
+    if a.weights:
+        load_weights(torch, model, a.weights)
+    elif a.init == "calibrated":
+        calibrate_and_perturb(torch, model, (image, intr, ext, ego), a.seed)
+    if a.save_weights:
+        save_weights(model, cfg, a.save_weights)
     fwd, perc, pred, post = [], [], [], []
     with torch.no_grad():
         model(image, intr, ext, ego)  # warm-up
@@ -131,7 +189,8 @@ def main():
             post.append((time.perf_counter() - t0) * 1e3)
     r = {"forward_ms": statistics.median(fwd), "perception_ms": statistics.median(perc),
          "prediction_ms": statistics.median(pred), "postprocess_ms": statistics.median(post),
-         "threads": a.threads, "runs": a.runs, "torch": torch.__version__}
+         "threads": a.threads, "runs": a.runs, "torch": torch.__version__,
+         "weights": a.weights or f"init {a.init}, seed {a.seed}"}
     print(json.dumps(r) if a.json else json.dumps(r, indent=2))
 
 

@@ -4,7 +4,8 @@
 use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::model::efficientnet::{block_args, last_block, EfficientNet};
-use crate::ops::conv::{softmax, Act, Conv};
+use crate::ops::conv::{Act, Conv};
+use crate::ops::softmax::softmax_channels;
 use crate::ops::splat::SplatIndex;
 use crate::ops::upsample::upsample_bilinear;
 use crate::weights::Vb;
@@ -139,7 +140,7 @@ impl Encoder {
         let x = self.upsampling.forward(&eps[deep], &eps[shallow])?;
         let x = self.depth_layer.forward(&x)?;
         if self.use_depth {
-            let depth = softmax(&x.narrow(1, 0, self.d)?, 1)?;
+            let depth = softmax_channels(&x.narrow(1, 0, self.d)?)?;
             let context = x.narrow(1, self.d, self.c)?.contiguous()?;
             Ok(Lifted { depth, context })
         } else {

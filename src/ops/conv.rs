@@ -239,14 +239,6 @@ pub fn apply_act(y: &Tensor, act: Act) -> Result<Tensor> {
     })
 }
 
-/// Softmax over `dim` computed as torch does (subtract the max, exponentiate, normalise).
-pub fn softmax(x: &Tensor, dim: usize) -> Result<Tensor> {
-    let max = x.max_keepdim(dim)?;
-    let e = x.broadcast_sub(&max)?.exp()?;
-    let s = e.sum_keepdim(dim)?;
-    Ok(e.broadcast_div(&s)?)
-}
-
 /// Mean over the spatial dims, keeping them: (N, C, H, W) -> (N, C, 1, 1). On the CPU one
 /// parallel pass over the planes (candle's mean reduces twice, serially); elsewhere candle's.
 pub fn global_avg_pool(x: &Tensor) -> Result<Tensor> {

@@ -8,6 +8,7 @@ pub(crate) mod cuda;
 pub mod depthwise;
 pub mod gemm_conv;
 pub mod grid_sample;
+pub mod softmax;
 pub mod splat;
 pub mod upsample;
 pub mod winograd;
