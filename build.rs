@@ -5,6 +5,11 @@ fn main() {
     println!("cargo:rerun-if-changed=src/ops/kernels.cu");
     println!("cargo:rerun-if-env-changed=CUDA_COMPUTE_CAP");
     println!("cargo:rerun-if-env-changed=NVCC");
+    // The C ABI's shared library carries its name, so programs linked against it by path
+    // (CMake) record `libpowerbev.so`, not the build folder.
+    if std::env::var("CARGO_CFG_TARGET_OS").as_deref() == Ok("linux") {
+        println!("cargo:rustc-cdylib-link-arg=-Wl,-soname,libpowerbev.so");
+    }
     if std::env::var_os("CARGO_FEATURE_CUDA").is_none() {
         return;
     }

@@ -119,6 +119,64 @@ pub fn peak_rss_mb() -> Option<f64> {
     Some(kb / 1024.0)
 }
 
+/// Median time (ms) of one raw streaming step: six 8-bit RGB frames at the config's original
+/// camera resolution (random pixels, the synthetic rig's calibration) through
+/// [`Engine::push_raw`], i.e. preprocessing included: what a C/C++ or Python caller pays.
+pub fn raw_streaming_ms(engine: &Engine, runs: usize) -> Result<f64> {
+    let cfg = engine.config();
+    let (w, h) = (cfg.image.original_width, cfg.image.original_height);
+    let n = cfg.n_cameras();
+    let mut st = 0x2545_f491_4f6c_dd1du64;
+    let pixels: Vec<Vec<u8>> = (0..n)
+        .map(|_| {
+            (0..w * h * 3)
+                .map(|_| {
+                    st ^= st << 13;
+                    st ^= st >> 7;
+                    st ^= st << 17;
+                    (st >> 56) as u8
+                })
+                .collect()
+        })
+        .collect();
+    let x = synthetic_inputs(cfg, 1, 1)?;
+    let ext: Vec<f32> = x.extrinsics.flatten_all()?.to_vec1()?;
+    let f = w as f32 * 0.8;
+    let cams: Vec<crate::io::raw::RawCamera> = (0..n)
+        .map(|c| crate::io::raw::RawCamera {
+            rgb: &pixels[c],
+            width: w,
+            height: h,
+            stride: 3 * w,
+            intrinsics: [
+                [f, 0.0, w as f32 / 2.0],
+                [0.0, f, h as f32 / 2.0],
+                [0.0, 0.0, 1.0],
+            ],
+            cam_to_ego: std::array::from_fn(|r| std::array::from_fn(|k| ext[c * 16 + r * 4 + k])),
+        })
+        .collect();
+    let mut state = crate::engine::StreamState::new();
+    let mut times = Vec::new();
+    for i in 0..cfg.time_receptive_field + runs.max(1) {
+        let mut pose = [[0f64; 4]; 4];
+        for (k, row) in pose.iter_mut().enumerate() {
+            row[k] = 1.0;
+        }
+        pose[0][3] = 2.0 * i as f64;
+        let frame = crate::io::raw::RawFrame {
+            cameras: &cams,
+            ego_to_world: pose,
+        };
+        let t0 = Instant::now();
+        engine.push_raw(&mut state, &frame)?;
+        if i >= cfg.time_receptive_field {
+            times.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    Ok(median(times))
+}
+
 /// Everything timed on the engine's workers (its thread count and FP mode), post-processing too.
 pub fn run(engine: &Engine, inputs: &Inputs, runs: usize, warmup: usize) -> Result<Value> {
     engine.run(|| run_here(engine, inputs, runs, warmup))
@@ -143,6 +201,7 @@ fn run_here(engine: &Engine, inputs: &Inputs, runs: usize, warmup: usize) -> Res
         post.push(t1.elapsed().as_secs_f64() * 1e3);
     }
     let (streaming, st) = engine.streaming_profile(inputs, runs.max(1))?;
+    let raw = raw_streaming_ms(engine, runs)?;
     Ok(json!({
         "forward_ms": stats(&mut total),
         "stages_ms": {
@@ -151,6 +210,7 @@ fn run_here(engine: &Engine, inputs: &Inputs, runs: usize, warmup: usize) -> Res
         },
         "postprocess_ms": median(post),
         "streaming_frame_ms": streaming,
+        "streaming_raw_frame_ms": raw,
         "streaming_stages_ms": {
             "encoder": st.stages.encoder_ms, "lift_splat": st.stages.splat_ms,
             "warp": st.stages.warp_ms, "stconv_and_heads": st.stages.stconv_ms,

@@ -335,6 +335,8 @@ pub struct StreamState {
     ego: std::collections::VecDeque<[f32; 6]>,
     /// Fixed-rig cache: the calibration bits and the splat index built from them.
     rig: Option<(Vec<u32>, crate::ops::splat::SplatIndex)>,
+    /// Ego-to-world pose of the last raw frame ([`Engine::push_raw`]), for the ego motion.
+    last_pose: Option<[[f64; 4]; 4]>,
 }
 
 impl StreamState {
@@ -431,6 +433,24 @@ impl Engine {
                 total_ms: t0.elapsed().as_secs_f64() * 1e3,
             },
         }))
+    }
+
+    /// Streaming on raw frames: 8-bit RGB at the cameras' own resolution, calibration and the
+    /// ego pose (see [`crate::io::raw`]). Preprocessing, the ego motion from the previous raw
+    /// frame's pose and the prediction all run on the engine's workers. Same results as
+    /// [`Engine::push_frame`] on the preprocessed frames (and as `predict --rig`). A frame that
+    /// fails validation leaves the stream as it was.
+    pub fn push_raw(
+        &self,
+        state: &mut StreamState,
+        frame: &crate::io::raw::RawFrame,
+    ) -> Result<Option<Prediction>> {
+        self.run(|| {
+            let input = crate::io::raw::frame_input(&self.cfg, frame, state.last_pose.as_ref())?;
+            let out = self.push_frame_here(state, &input)?;
+            state.last_pose = Some(frame.ego_to_world);
+            Ok(out)
+        })
     }
 
     fn validate_frame(&self, f: &FrameInput) -> Result<()> {

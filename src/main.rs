@@ -96,6 +96,14 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Write a rig's frames as raw RGB (binary PPM) + calibration text, for programs without an
+    /// image decoder (the C/C++ examples): the exact pixels and matrices `predict --rig` uses.
+    ExportRaw {
+        #[arg(long)]
+        rig: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Print the list of tensors the engine expects (name, shape, dtype) as JSON.
     Schema {
         #[arg(long, default_value = "long")]
@@ -209,6 +217,12 @@ fn run(cli: Cli) -> Result<u8> {
             } else {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             }
+            Ok(0)
+        }
+        Cmd::ExportRaw { rig, out } => {
+            let (r, dir) = powerbev::io::rig::Rig::read(&rig)?;
+            let files = r.export_raw(&dir, &out)?;
+            eprintln!("wrote {} files to {}", files.len(), out.display());
             Ok(0)
         }
         Cmd::DeviceCheck { json } => {

@@ -45,8 +45,9 @@ pub struct PeakyDepth {
 }
 
 impl PeakyDepth {
-    /// The bench preset: about 2 % of the lift's outer-product values are subnormal with the
-    /// synthetic bench inputs (IEEE arithmetic), like randomised upstream-style weights.
+    /// The bench preset: with the synthetic bench inputs and IEEE arithmetic, ~6 % of the lift's
+    /// depth x feature products and ~0.7 % of the BEV features are subnormal (the engine's
+    /// flushing removes them; `--keep-subnormals` shows what they cost).
     pub fn for_config(cfg: &crate::Config) -> Self {
         PeakyDepth {
             bins: cfg.depth_bins(),
@@ -55,7 +56,7 @@ impl PeakyDepth {
     }
 }
 
-const PEAKY_LOGIT_SCALE: f32 = 40.0;
+const PEAKY_LOGIT_SCALE: f32 = 300.0;
 
 /// One tensor the network expects: its upstream name and shape (always float32 here).
 #[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]

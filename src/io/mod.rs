@@ -3,4 +3,5 @@
 pub mod images;
 pub mod nuscenes;
 pub mod output;
+pub mod raw;
 pub mod rig;

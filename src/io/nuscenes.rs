@@ -163,8 +163,13 @@ pub fn camera_to_flat_lidar(
 pub fn egomotion(p0: &EgoPose, p1: &EgoPose) -> Result<[f32; 6]> {
     let m0 = pose_matrix(quat_to_rot(p0.rotation)?, p0.translation);
     let m1 = pose_matrix(quat_to_rot(p1.rotation)?, p1.translation);
+    Ok(egomotion_between(&m0, &m1))
+}
+
+/// [`egomotion`] from the two ego-to-world matrices.
+pub fn egomotion_between(m0: &M4, m1: &M4) -> [f32; 6] {
     // Upstream builds the matrices in float32; emulate that rounding.
-    let f = |m: M4| -> [[f32; 4]; 4] {
+    let f = |m: &M4| -> [[f32; 4]; 4] {
         std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)] as f32))
     };
     let (a0, a1) = (f(m0), f(m1));
@@ -182,7 +187,7 @@ pub fn egomotion(p0: &EgoPose, p1: &EgoPose) -> Result<[f32; 6]> {
             m[i][j] = (0..4).map(|k| inv[i][k] * a0[k][j]).sum();
         }
     }
-    Ok(crate::model::warp::mat2pose_vec(&m))
+    crate::model::warp::mat2pose_vec(&m)
 }
 
 impl NuScenes {

@@ -316,3 +316,62 @@ pub fn write_prediction(
     std::fs::write(&p, text).map_err(|e| Error::io(&p, e))?;
     Ok((st.commit()?, summary))
 }
+
+/// One sample's prediction as plain arrays, laid out (frames, x, y) row-major with frame 0 = t-1,
+/// 1 = t=0, then the future: what the C ABI and the Python module hand out.
+#[derive(Debug, Clone)]
+pub struct InstanceBev {
+    pub frames: usize,
+    pub x: usize,
+    pub y: usize,
+    pub instance: Vec<i32>,
+    /// Softmax probability of the vehicle class.
+    pub vehicle_probability: Vec<f32>,
+    /// The instances present at t=0, with their centroids per frame (cells and metres).
+    pub trajectories: Vec<postprocess::Trajectory>,
+}
+
+impl InstanceBev {
+    /// Batch item `b` of `pred`.
+    pub fn new(cfg: &Config, pred: &Prediction, b: usize) -> Result<Self> {
+        let (_, frames, x, y) = pred.instance.dims4()?;
+        let inst: Vec<i64> = pred.instance.get(b)?.flatten_all()?.to_vec1()?;
+        let seg: Vec<f32> = pred
+            .segmentation
+            .get(b)?
+            .to_dtype(candle_core::DType::F32)?
+            .flatten_all()?
+            .to_vec1()?;
+        let classes = pred.segmentation.dim(2)?;
+        let hw = x * y;
+        let mut prob = vec![0f32; frames * hw];
+        if classes >= 2 {
+            for t in 0..frames {
+                let base = t * classes * hw;
+                for i in 0..hw {
+                    let logit = |c: usize| seg[base + c * hw + i];
+                    let m = (0..classes).map(logit).fold(f32::NEG_INFINITY, f32::max);
+                    let z: f32 = (0..classes).map(|c| (logit(c) - m).exp()).sum();
+                    prob[t * hw + i] = (logit(1) - m).exp() / z;
+                }
+            }
+        }
+        let trajectories = postprocess::trajectories(
+            &inst,
+            (frames, x, y),
+            Some((cfg.lift.x_bound, cfg.lift.y_bound)),
+        );
+        let instance = inst
+            .iter()
+            .map(|&v| i32::try_from(v).map_err(|_| Error::Internal(format!("instance id {v}"))))
+            .collect::<Result<_>>()?;
+        Ok(InstanceBev {
+            frames,
+            x,
+            y,
+            instance,
+            vehicle_probability: prob,
+            trajectories,
+        })
+    }
+}

@@ -23,6 +23,7 @@ use crate::engine::Inputs;
 use crate::error::{Error, Result};
 use crate::io::images::{self, ResizeCrop};
 use crate::io::nuscenes::{egomotion, pose_matrix, quat_to_rot, EgoPose};
+use crate::io::raw::{Mat3, Mat4};
 use candle_core::{Device, Tensor};
 use serde::Deserialize;
 use std::collections::HashMap;
@@ -52,6 +53,25 @@ pub struct RigFrame {
 pub struct Rig {
     pub cameras: Vec<RigCamera>,
     pub frames: Vec<RigFrame>,
+}
+
+impl RigCamera {
+    /// Intrinsics (at the original resolution) and camera-to-ego, as the engine takes them.
+    pub fn matrices(&self) -> Result<(Mat3, Mat4)> {
+        let k: [[f32; 3]; 3] =
+            std::array::from_fn(|r| std::array::from_fn(|c| self.intrinsics[r][c] as f32));
+        let e = pose_matrix(quat_to_rot(self.rotation)?, self.translation);
+        let e: [[f32; 4]; 4] = std::array::from_fn(|r| std::array::from_fn(|c| e[(r, c)] as f32));
+        Ok((k, e))
+    }
+}
+
+impl Pose {
+    /// The 4x4 matrix (row-major) of this pose.
+    pub fn matrix(&self) -> Result<[[f64; 4]; 4]> {
+        let m = pose_matrix(quat_to_rot(self.rotation)?, self.translation);
+        Ok(std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)])))
+    }
 }
 
 impl Rig {
@@ -86,7 +106,7 @@ impl Rig {
         let n = names.len();
         let mut image = Vec::with_capacity(s * n * 3 * h * w);
         let mut intr: Vec<f32> = Vec::new();
-        let mut extr = Vec::new();
+        let mut extr: Vec<f32> = Vec::new();
         let mut ego = Vec::new();
         for (t, fr) in frames.iter().enumerate() {
             for cam in &cams {
@@ -99,8 +119,7 @@ impl Rig {
                 let p = dir.join(rel);
                 let img = images::load_rgb(&p)?;
                 let rc = ResizeCrop::for_frame(cfg, img.width, img.height)?;
-                let k: [[f32; 3]; 3] =
-                    std::array::from_fn(|r| std::array::from_fn(|c| cam.intrinsics[r][c] as f32));
+                let (k, e) = cam.matrices()?;
                 crate::model::lift_splat::check_intrinsics(&k).map_err(|msg| {
                     Error::Calibration {
                         item: format!("intrinsics of camera {}", cam.name),
@@ -108,12 +127,7 @@ impl Rig {
                     }
                 })?;
                 intr.extend(images::update_intrinsics(&k, &rc).iter().flatten());
-                let e = pose_matrix(quat_to_rot(cam.rotation)?, cam.translation);
-                for r in 0..4 {
-                    for c in 0..4 {
-                        extr.push(e[(r, c)] as f32);
-                    }
-                }
+                extr.extend(e.iter().flatten());
                 image.extend(images::preprocess(&img, &rc));
             }
             let pose = |p: &Pose| EgoPose {
@@ -134,5 +148,63 @@ impl Rig {
             extrinsics: Tensor::from_vec(extr, (1, s, n, 4, 4), &dev)?,
             future_egomotion: Tensor::from_vec(ego, (1, s, 6), &dev)?,
         })
+    }
+}
+
+impl Rig {
+    /// Writes the rig as raw frames for programs without an image decoder (the C/C++ examples):
+    /// each frame's images decoded to binary PPM (`f<t>_<camera>.ppm`, the very pixels the rig
+    /// reader feeds the engine), and `frames.txt` with every matrix in a form `strtod`/`strtof`
+    /// read back bit for bit:
+    ///
+    /// ```text
+    /// powerbev-raw-frames 1
+    /// frames <S> cameras <N>
+    /// frame <t> ego_to_world <16 doubles, row-major>
+    /// camera <name> <file.ppm> intrinsics <9 floats> cam_to_ego <16 floats>   (N lines)
+    /// ```
+    pub fn export_raw(&self, dir: &Path, out: &Path) -> Result<Vec<PathBuf>> {
+        use std::fmt::Write;
+        let mut st = crate::io::output::Staging::new(out)?;
+        let mut txt = format!(
+            "powerbev-raw-frames 1\nframes {} cameras {}\n",
+            self.frames.len(),
+            self.cameras.len()
+        );
+        for (t, fr) in self.frames.iter().enumerate() {
+            let pose = fr.ego_pose.matrix()?;
+            let _ = write!(txt, "frame {t} ego_to_world");
+            for v in pose.iter().flatten() {
+                let _ = write!(txt, " {v:?}");
+            }
+            txt.push('\n');
+            for cam in &self.cameras {
+                let rel = fr.images.get(&cam.name).ok_or_else(|| {
+                    Error::input(
+                        format!("camera {} of frame {t}", cam.name),
+                        "no image given",
+                    )
+                })?;
+                let img = images::load_rgb(&dir.join(rel))?;
+                let name = format!("f{t}_{}.ppm", cam.name);
+                let p = st.path(&name);
+                let mut bytes = format!("P6\n{} {}\n255\n", img.width, img.height).into_bytes();
+                bytes.extend_from_slice(&img.data);
+                std::fs::write(&p, bytes).map_err(|e| Error::io(&p, e))?;
+                let (k, e) = cam.matrices()?;
+                let _ = write!(txt, "camera {} {name} intrinsics", cam.name);
+                for v in k.iter().flatten() {
+                    let _ = write!(txt, " {v:?}");
+                }
+                txt.push_str(" cam_to_ego");
+                for v in e.iter().flatten() {
+                    let _ = write!(txt, " {v:?}");
+                }
+                txt.push('\n');
+            }
+        }
+        let p = st.path("frames.txt");
+        std::fs::write(&p, txt).map_err(|e| Error::io(&p, e))?;
+        st.commit()
     }
 }
