@@ -18,7 +18,10 @@ fn main() {
     let nvcc = std::env::var("NVCC").unwrap_or_else(|_| "nvcc".into());
     let ptx = out.join("powerbev_kernels.ptx");
     let status = std::process::Command::new(&nvcc)
-        .args(["--ptx", "-O3", "-std=c++17"])
+        // IEEE subnormals kept (as cuBLAS keeps them): NVIDIA GPUs run fp32 add/mul/fma on
+        // subnormals at full speed, so there is nothing to gain from flushing there, and one rule
+        // holds for every GPU kernel. (The CPU path flushes: see src/runtime.rs.)
+        .args(["--ptx", "-O3", "-std=c++17", "--ftz=false"])
         .arg(format!("--gpu-architecture=compute_{cap}"))
         .arg("src/ops/kernels.cu")
         .arg("-o")

@@ -4,7 +4,7 @@
 use anyhow::Result;
 use candle_core::Device;
 use clap::{Parser, Subcommand};
-use powerbev::parity::{self, CaseKind};
+use powerbev::parity;
 use powerbev::tensors::TensorFile;
 use powerbev::{Config, Engine, Error};
 use std::path::{Path, PathBuf};
@@ -267,15 +267,6 @@ fn run(cli: Cli) -> Result<u8> {
     }
 }
 
-fn default_weights(case: &Path) -> PathBuf {
-    let name = case
-        .file_name()
-        .map(|s| s.to_string_lossy().to_string())
-        .unwrap_or_default();
-    let stem = name.strip_suffix(".case.safetensors").unwrap_or(&name);
-    case.with_file_name(format!("{stem}.weights.safetensors"))
-}
-
 fn cmd_parity(
     case: &Path,
     weights: Option<&Path>,
@@ -283,20 +274,7 @@ fn cmd_parity(
     device: &Device,
     opts: &powerbev::EngineOptions,
 ) -> Result<u8> {
-    let f = TensorFile::read(case)?;
-    let report = match parity::case_kind(&f)? {
-        CaseKind::Network => {
-            let w = weights
-                .map(Path::to_path_buf)
-                .unwrap_or_else(|| default_weights(case));
-            let cfg = f.meta("config").map(Config::from_json_str).transpose()?;
-            let engine = Engine::open(&w, cfg, device, opts)?;
-            parity::network_case(&engine, &f)?
-        }
-        CaseKind::Post => parity::post_case(&f)?,
-        CaseKind::Metrics => parity::metrics_case(&f)?,
-        CaseKind::Preprocess => parity::preprocess_case(&f, case)?,
-    };
+    let report = parity::run_case(case, weights, device, opts)?;
     let pass = report["pass"].as_bool().unwrap_or(false);
     if json {
         println!("{}", serde_json::to_string(&report)?);

@@ -102,6 +102,43 @@ pub fn case_kind(f: &TensorFile) -> Result<CaseKind> {
     }
 }
 
+/// A network case's weights by default: its sibling `<name>.weights.safetensors`.
+pub fn default_weights(case: &std::path::Path) -> std::path::PathBuf {
+    let name = case
+        .file_name()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or_default();
+    let stem = name.strip_suffix(".case.safetensors").unwrap_or(&name);
+    case.with_file_name(format!("{stem}.weights.safetensors"))
+}
+
+/// Runs any kind of case file (`powerbev parity`): network cases with `weights` (default
+/// [`default_weights`]) on `device`, post-processing, metrics and preprocessing cases.
+pub fn run_case(
+    case: &std::path::Path,
+    weights: Option<&std::path::Path>,
+    device: &candle_core::Device,
+    options: &crate::EngineOptions,
+) -> Result<Value> {
+    let f = TensorFile::read(case)?;
+    match case_kind(&f)? {
+        CaseKind::Network => {
+            let w = weights
+                .map(std::path::Path::to_path_buf)
+                .unwrap_or_else(|| default_weights(case));
+            let cfg = f
+                .meta("config")
+                .map(crate::Config::from_json_str)
+                .transpose()?;
+            let engine = Engine::open(&w, cfg, device, options)?;
+            network_case(&engine, &f)
+        }
+        CaseKind::Post => post_case(&f),
+        CaseKind::Metrics => metrics_case(&f),
+        CaseKind::Preprocess => preprocess_case(&f, case),
+    }
+}
+
 pub fn case_inputs(f: &TensorFile) -> Result<Inputs> {
     Ok(Inputs {
         image: f.f32("image")?,

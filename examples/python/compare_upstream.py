@@ -1,0 +1,79 @@
+#!/usr/bin/env python3
+"""The parity check against an exported model, live: build upstream's PowerBEV in torch, run it
+and the powerbev engine in-process on the same inputs and weights, print per-tensor differences.
+
+  python examples/python/compare_upstream.py --upstream PATH/TO/PowerBEV \
+      --weights ../shared/parity/small_b4.weights.safetensors \
+      --case ../shared/parity/small_b4.case.safetensors
+
+--weights: a safetensors state_dict with the config in its metadata (the parity cases' weights,
+`powerbev init-weights`, `tools/upstream_bench.py --save-weights`); --case: the inputs (any
+parity case of that config). Needs torch, efficientnet_pytorch, safetensors and an upstream
+checkout (EdwardLeeLPZ/PowerBEV v1.2; nothing of it is copied here).
+"""
+import argparse
+import json
+import pathlib
+import sys
+import time
+import types
+
+import numpy as np
+
+import powerbev as ours  # upstream's package has the same name: keep ours as `ours`
+
+for name in [m for m in sys.modules if m == "powerbev" or m.startswith("powerbev.")]:
+    del sys.modules[name]
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--upstream", required=True)
+    ap.add_argument("--weights", required=True)
+    ap.add_argument("--case", required=True)
+    a = ap.parse_args()
+    # Upstream's `powerbev` is a namespace package (no __init__.py), which an installed regular
+    # package of the name would shadow: register it explicitly.
+    sys.path.insert(0, a.upstream)
+    upstream_pkg = types.ModuleType("powerbev")
+    upstream_pkg.__path__ = [str(pathlib.Path(a.upstream) / "powerbev")]
+    sys.modules["powerbev"] = upstream_pkg
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2] / "tools"))
+    import torch
+    from safetensors import safe_open
+    from safetensors.numpy import load_file
+    from upstream_bench import Node, stub_missing
+
+    stub_missing()
+    from efficientnet_pytorch import EfficientNet
+
+    EfficientNet.from_pretrained = classmethod(lambda cls, name, **kw: cls.from_name(name))
+    from powerbev.models.powerbev import PowerBEV  # upstream's
+
+    with safe_open(a.weights, "np") as f:
+        cfg = json.loads(f.metadata()["config"])
+    model = PowerBEV(Node(cfg)).eval()
+    sd = {k.removeprefix("model."): torch.from_numpy(v) for k, v in load_file(a.weights).items()}
+    missing, unexpected = model.load_state_dict(sd, strict=False)
+    missing = [k for k in missing if not k.endswith("num_batches_tracked")]
+    assert not missing, f"upstream model lacks weights: {missing[:5]}"
+    c = load_file(a.case)
+    x = [c[k] for k in ("image", "intrinsics", "extrinsics", "future_egomotion")]
+    with torch.no_grad():
+        t0 = time.perf_counter()
+        up = model(*[torch.from_numpy(v) for v in x])
+        t_up = time.perf_counter() - t0
+    engine = ours.Engine(a.weights)
+    t0 = time.perf_counter()
+    out = engine.predict(*x)
+    t_ours = time.perf_counter() - t0
+    for k in ("segmentation", "instance_flow"):
+        ref = up[k].numpy()
+        d = out[k].astype(np.float64) - ref
+        rel = np.linalg.norm(d) / np.linalg.norm(ref)
+        print(f"{k:>14}: rel_l2 {rel:.2e}  max_abs {np.abs(d).max():.2e}")
+    print(f"forward: upstream {t_up * 1e3:.0f} ms, powerbev {t_ours * 1e3:.0f} ms (in-process)")
+
+
+if __name__ == "__main__":
+    main()
