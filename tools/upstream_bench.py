@@ -57,6 +57,20 @@ def stub_missing():
     stub("pyquaternion", Quaternion=None)
 
 
+def use_upstream_package(path):
+    """Makes `import powerbev` find upstream's package at `path`: it is a namespace package (no
+    __init__.py), which an installed regular package of the name (this project's Python module)
+    would shadow."""
+    import pathlib
+
+    sys.path.insert(0, path)
+    for name in [m for m in sys.modules if m == "powerbev" or m.startswith("powerbev.")]:
+        del sys.modules[name]
+    pkg = types.ModuleType("powerbev")
+    pkg.__path__ = [str(pathlib.Path(path) / "powerbev")]
+    sys.modules["powerbev"] = pkg
+
+
 class Node(dict):
     """Attribute access over a nested dict, like the upstream CfgNode."""
 
@@ -137,7 +151,9 @@ def load_weights(torch, model, path):
     if any(k.startswith("model.") for k in sd):
         sd = {k[len("model."):]: v for k, v in sd.items() if k.startswith("model.")}
     missing, unexpected = model.load_state_dict(sd, strict=False)
-    missing = [k for k in missing if not k.endswith("num_batches_tracked") and k != "frustum"]
+    # Buffers the model computes from its config, not weights.
+    derived = ("frustum", "bev_resolution", "bev_start_position", "bev_dimension")
+    missing = [k for k in missing if not k.endswith("num_batches_tracked") and k not in derived]
     if missing or unexpected:
         sys.exit(f"{path}: missing {missing[:5]}..., unexpected {unexpected[:5]}...")
 
@@ -154,7 +170,7 @@ def main():
     ap.add_argument("--weights", help="time these weights (safetensors) instead of an init")
     ap.add_argument("--save-weights", help="write the timed weights to this safetensors file")
     a = ap.parse_args()
-    sys.path.insert(0, a.upstream)
+    use_upstream_package(a.upstream)
     stub_missing()
     import torch
     from efficientnet_pytorch import EfficientNet

@@ -16,14 +16,10 @@ import json
 import pathlib
 import sys
 import time
-import types
 
 import numpy as np
 
 import powerbev as ours  # upstream's package has the same name: keep ours as `ours`
-
-for name in [m for m in sys.modules if m == "powerbev" or m.startswith("powerbev.")]:
-    del sys.modules[name]
 
 
 def main():
@@ -32,13 +28,10 @@ def main():
     ap.add_argument("--weights", required=True)
     ap.add_argument("--case", required=True)
     a = ap.parse_args()
-    # Upstream's `powerbev` is a namespace package (no __init__.py), which an installed regular
-    # package of the name would shadow: register it explicitly.
-    sys.path.insert(0, a.upstream)
-    upstream_pkg = types.ModuleType("powerbev")
-    upstream_pkg.__path__ = [str(pathlib.Path(a.upstream) / "powerbev")]
-    sys.modules["powerbev"] = upstream_pkg
     sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2] / "tools"))
+    from upstream_bench import use_upstream_package
+
+    use_upstream_package(a.upstream)
     import torch
     from safetensors import safe_open
     from safetensors.numpy import load_file
