@@ -302,21 +302,13 @@ pub unsafe extern "C" fn powerbev_stream_push(
             if c.rgb.is_null() {
                 return Err(Error::input(format!("{item} rgb"), "is NULL"));
             }
-            if (c.stride as usize) < 3 * c.width as usize {
-                return Err(Error::input(
-                    format!("{item} stride"),
-                    format!(
-                        "{} bytes per row, below 3 * width = {}",
-                        c.stride,
-                        3 * c.width
-                    ),
-                ));
-            }
-            let len = if c.height == 0 {
-                0
-            } else {
-                c.stride as usize * (c.height as usize - 1) + 3 * c.width as usize
-            };
+            // Checked before the buffer is touched: the slice below must not outrun it.
+            let len = crate::io::raw::buffer_len(
+                &item,
+                c.width as usize,
+                c.height as usize,
+                c.stride as usize,
+            )?;
             // SAFETY: the caller's buffer holds `height` rows of `stride` bytes (the last row
             // at least 3 * width).
             let rgb = unsafe { std::slice::from_raw_parts(c.rgb, len) };

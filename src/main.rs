@@ -33,6 +33,16 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
+    /// The first run in one command: random weights for the shipped fixture's small config, then
+    /// `predict` on the fixture's nuScenes scene; prints where the pictures are.
+    Demo {
+        /// Where to write (one folder per sample, plus the weights).
+        #[arg(long, default_value = "out/demo")]
+        out: PathBuf,
+        /// The fixture folder (default: the one in the source tree this binary was built from).
+        #[arg(long)]
+        fixtures: Option<PathBuf>,
+    },
     /// Compare the engine with an upstream golden case.
     Parity {
         #[arg(long)]
@@ -156,6 +166,51 @@ fn run(cli: Cli) -> Result<u8> {
             json,
         } => cmd_parity(&case, weights.as_deref(), json, &device, &opts),
         Cmd::Predict(args) => cmd_predict(args, &device, &opts),
+        Cmd::Demo { out, fixtures } => {
+            let fx =
+                fixtures.unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures"));
+            let cfg = load_config(&fx.join("tiny_config.json").display().to_string())?;
+            std::fs::create_dir_all(&out).map_err(|e| Error::io(&out, e))?;
+            let weights = out.join("tiny-random.safetensors");
+            powerbev::tensors::write_atomic(
+                &weights,
+                &powerbev::weights::random_safetensors(&cfg, 7)?,
+            )?;
+            let args = PredictArgs {
+                weights,
+                config: None,
+                out: out.clone(),
+                nuscenes: Some(fx.join("nuscenes")),
+                version: "v1.0-mini".into(),
+                sample: None,
+                scene: Some("scene-0001".into()),
+                rig: None,
+                tensors: None,
+                save_inputs: false,
+                with_cameras: true,
+                threshold: None,
+                nms_kernel: None,
+                max_centres: None,
+                quiet: false,
+                json: false,
+            };
+            let code = cmd_predict(args, &device, &opts)?;
+            let mut pics: Vec<PathBuf> = std::fs::read_dir(&out)
+                .map_err(|e| Error::io(&out, e))?
+                .filter_map(|e| e.ok().map(|e| e.path().join("instances_cameras.png")))
+                .filter(|p| p.exists())
+                .collect();
+            pics.sort();
+            match pics.first() {
+                Some(p) => eprintln!(
+                    "demo: {} samples predicted; open {} (and instances.png, prediction.json beside it)",
+                    pics.len(),
+                    p.display()
+                ),
+                None => eprintln!("demo: nothing predicted"),
+            }
+            Ok(code)
+        }
         Cmd::InitWeights {
             config,
             out,

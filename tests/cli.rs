@@ -810,3 +810,39 @@ fn device_flag_and_device_check() {
         assert!(err.contains("no CUDA support"), "{err}");
     }
 }
+
+#[test]
+fn demo_predicts_the_fixture_scene_in_one_command() {
+    let out = tmpdir("demo");
+    let r = bin()
+        .args(["--threads", "2", "demo", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&r.stderr);
+    assert!(r.status.success(), "{stderr}");
+    // The fixture scene has 5 samples; the last 3 have two previous samples.
+    let samples: Vec<_> = std::fs::read_dir(&out)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.path().join("instances.png").exists())
+        .collect();
+    assert_eq!(samples.len(), 3, "{stderr}");
+    for s in &samples {
+        for f in [
+            "instances_cameras.png",
+            "prediction.json",
+            "prediction.safetensors",
+        ] {
+            assert!(
+                s.path().join(f).exists(),
+                "{f} missing in {}",
+                s.path().display()
+            );
+        }
+    }
+    assert!(
+        stderr.contains("demo: 3 samples predicted; open "),
+        "{stderr}"
+    );
+}

@@ -44,6 +44,21 @@ fn camera_item(cfg: &Config, i: usize) -> String {
     }
 }
 
+/// The bytes an image of `height` rows `stride` apart occupies (the last row only `3 * width`),
+/// or an error naming `item` when the stride is below a row of pixels.
+pub fn buffer_len(item: &str, width: usize, height: usize, stride: usize) -> Result<usize> {
+    if stride < 3 * width {
+        return Err(Error::input(
+            format!("{item} stride"),
+            format!("{stride} bytes per row, below 3 * width = {}", 3 * width),
+        ));
+    }
+    Ok(match height {
+        0 => 0,
+        h => stride * (h - 1) + 3 * width,
+    })
+}
+
 /// Checks a raw frame without touching its pixels beyond the declared extent, naming the camera
 /// and field at fault.
 pub fn validate(cfg: &Config, f: &RawFrame) -> Result<()> {
@@ -66,17 +81,7 @@ pub fn validate(cfg: &Config, f: &RawFrame) -> Result<()> {
                 format!("empty image {}x{}", c.width, c.height),
             ));
         }
-        if c.stride < 3 * c.width {
-            return Err(Error::input(
-                format!("{item} stride"),
-                format!(
-                    "{} bytes per row, below 3 * width = {}",
-                    c.stride,
-                    3 * c.width
-                ),
-            ));
-        }
-        let need = c.stride * (c.height - 1) + 3 * c.width;
+        let need = buffer_len(&item, c.width, c.height, c.stride)?;
         if c.rgb.len() < need {
             return Err(Error::input(
                 format!("{item} rgb"),
