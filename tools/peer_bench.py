@@ -1,0 +1,124 @@
+#!/usr/bin/env python3
+"""The CPU runtimes a user would pick instead of powerbev, timed on upstream's model: the encoder
+(six images 224x480 -> depth softmax + context, i.e. one streaming step's lift, without the outer
+product that powerbev fuses into the splat) and the STconv + heads (3 frames of 200x200 BEV
+features -> segmentation + flow), in torch eager, ONNX Runtime and OpenVINO (f32, and bf16 via
+INFERENCE_PRECISION_HINT), with the output error of each against torch f32. Prints one JSON line.
+
+  tools/peer_bench.py --upstream PATH/TO/PowerBEV --weights W.safetensors [--runs 3] [--threads 2]
+
+--weights: the file `powerbev bench --weights` times too (e.g. target/bench-weights/*.safetensors
+from scripts/bench-side-by-side.sh), so both sides run the same network. Needs torch,
+efficientnet_pytorch, safetensors, onnx, onnxruntime, openvino (PyPI); none of it is needed by the
+engine or its tests.
+"""
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from upstream_bench import config, load_weights, stub_missing, synthetic_inputs, use_upstream_package  # noqa: E402
+
+
+def median_ms(f, runs):
+    f()
+    ts = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        f()
+        ts.append((time.perf_counter() - t0) * 1e3)
+    return round(statistics.median(ts), 1)
+
+
+def rel_l2(a, b):
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-30))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--upstream", required=True)
+    ap.add_argument("--weights", required=True)
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=2)
+    a = ap.parse_args()
+    use_upstream_package(a.upstream)
+    stub_missing()
+    import torch
+    from efficientnet_pytorch import EfficientNet
+
+    EfficientNet.from_pretrained = classmethod(lambda cls, name, **kw: cls.from_name(name))
+    from powerbev.models.powerbev import PowerBEV
+
+    torch.set_num_threads(a.threads)
+    cfg = config("long")
+    model = PowerBEV(cfg).eval()
+    load_weights(torch, model, a.weights)
+    # The memory-efficient swish is a custom autograd function ONNX cannot export.
+    model.encoder.backbone.set_swish(memory_efficient=False)
+
+    class Lift(torch.nn.Module):
+        def __init__(self, enc):
+            super().__init__()
+            self.enc = enc
+
+        def forward(self, x):
+            x = self.enc.depth_layer(self.enc.get_features(x))
+            return x[:, : self.enc.D].softmax(dim=1), x[:, self.enc.D : self.enc.D + self.enc.C]
+
+    class Predict(torch.nn.Module):
+        def __init__(self, stconv):
+            super().__init__()
+            self.stconv = stconv
+
+        def forward(self, x):
+            out = self.stconv(x)
+            return out["segmentation"], out["instance_flow"]
+
+    image, *_ = synthetic_inputs(torch)
+    stages = {
+        "encoder_6_images": (Lift(model.encoder).eval(), image[0, 0].contiguous()),
+        "stconv_and_heads": (Predict(model.stconv).eval(), torch.randn(1, 3, 70, 200, 200, generator=torch.Generator().manual_seed(2))),
+    }
+    import onnxruntime as ort
+    import openvino as ov
+
+    core = ov.Core()
+    report = {"threads": a.threads, "runs": a.runs, "weights": a.weights, "torch": torch.__version__,
+              "onnxruntime": ort.__version__, "openvino": ov.__version__, "stages": {}}
+    with tempfile.TemporaryDirectory() as d, torch.no_grad():
+        for name, (mod, x) in stages.items():
+            ref = [t.numpy() for t in mod(x)]
+            r = {"torch_f32_ms": median_ms(lambda: mod(x), a.runs)}
+            path = os.path.join(d, f"{name}.onnx")
+            torch.onnx.export(mod, (x,), path, opset_version=17, dynamo=False,
+                              input_names=["x"], output_names=["a", "b"])
+            so = ort.SessionOptions()
+            so.intra_op_num_threads = a.threads
+            so.inter_op_num_threads = 1
+            sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+            xn = x.numpy()
+            out = sess.run(None, {"x": xn})
+            r["onnxruntime_f32_ms"] = median_ms(lambda: sess.run(None, {"x": xn}), a.runs)
+            r["onnxruntime_f32_rel_l2"] = max(rel_l2(o, g) for o, g in zip(out, ref))
+            for prec in ["f32", "bf16"]:
+                cm = core.compile_model(path, "CPU", {"INFERENCE_NUM_THREADS": a.threads,
+                                                     "INFERENCE_PRECISION_HINT": prec})
+                req = cm.create_infer_request()
+                req.infer({0: xn})
+                out = [req.get_output_tensor(i).data.copy() for i in range(2)]
+                r[f"openvino_{prec}_ms"] = median_ms(lambda: req.infer({0: xn}), a.runs)
+                r[f"openvino_{prec}_rel_l2"] = max(rel_l2(o, g) for o, g in zip(out, ref))
+            report["stages"][name] = r
+            print(name, r, file=sys.stderr, flush=True)
+    print(json.dumps(report))
+
+
+if __name__ == "__main__":
+    main()
