@@ -11,6 +11,7 @@ pub mod config;
 pub mod engine;
 pub mod error;
 pub mod io;
+pub mod labels;
 pub mod metrics;
 pub mod model;
 pub mod ops;

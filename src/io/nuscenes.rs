@@ -272,6 +272,33 @@ impl NuScenes {
         self.pose(&self.sd(sample, "LIDAR_TOP")?.ego_pose_token)
     }
 
+    /// The LIDAR_TOP ego pose of a sample (upstream's reference pose of the sample).
+    pub fn lidar_ego_pose(&self, sample: &str) -> Result<&EgoPose> {
+        self.lidar_pose(sample)
+    }
+
+    /// The samples from `past` before `sample` to `future` after it, all of its scene, in time
+    /// order (one window of upstream's `get_indices`).
+    pub fn window(&self, sample: &str, past: usize, future: usize) -> Result<Vec<String>> {
+        let &i = self
+            .sample_index
+            .get(sample)
+            .ok_or_else(|| Error::input(format!("sample {sample}"), "not found in sample.json"))?;
+        let scene = &self.samples[i].scene_token;
+        let ok = i >= past
+            && i + future < self.samples.len()
+            && (i - past..=i + future).all(|j| &self.samples[j].scene_token == scene);
+        if !ok {
+            return Err(Error::input(
+                format!("sample {sample}"),
+                format!("needs {past} previous and {future} next samples in its scene"),
+            ));
+        }
+        Ok((i - past..=i + future)
+            .map(|j| self.samples[j].token.clone())
+            .collect())
+    }
+
     /// Tokens of the samples that have S-1 previous samples in their scene (predictable).
     pub fn valid_samples(&self, scene_name: Option<&str>, s: usize) -> Result<Vec<String>> {
         let scene_token = match scene_name {
