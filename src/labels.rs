@@ -313,7 +313,7 @@ pub fn fill_poly(img: &mut [i64], w: usize, h: usize, pts: &[(i64, i64)], v: i64
     fill_edges(img, w, h, &mut edges, v);
 }
 
-fn fill_edges(img: &mut [i64], w: usize, h: usize, edges: &mut Vec<Edge>, v: i64) {
+fn fill_edges(img: &mut [i64], w: usize, h: usize, edges: &mut [Edge], v: i64) {
     let total = edges.len();
     if total < 2 {
         return;
@@ -331,7 +331,7 @@ fn fill_edges(img: &mut [i64], w: usize, h: usize, edges: &mut Vec<Edge>, v: i64
     if y_max < 0 || y_min >= hi || x_max < 0 || x_min >= wi << XY_SHIFT {
         return;
     }
-    edges.sort_by(|a, b| (a.y0, a.x, a.dx).cmp(&(b.y0, b.x, b.dx)));
+    edges.sort_by_key(|e| (e.y0, e.x, e.dx));
     let y_max = y_max.min(hi);
     let mut next = 0; // the next edge to enter the active list
     let mut active: Vec<usize> = Vec::new();
@@ -571,4 +571,28 @@ pub fn labels(
         instance: inst[from * hw..].to_vec(),
         flow: flow[from * 2 * hw..].to_vec(),
     })
+}
+
+impl Labels {
+    /// As upstream's `labels` dict: `segmentation` (1, T, 1, X, Y) and `instance` (1, T, X, Y)
+    /// int64, `flow` (1, T, 2, X, Y) float32.
+    pub fn tensors(&self) -> Result<Vec<(&'static str, candle_core::Tensor)>> {
+        use candle_core::{Device, Tensor};
+        let (t, x, y) = (self.frames, self.x, self.y);
+        let dev = Device::Cpu;
+        Ok(vec![
+            (
+                "segmentation",
+                Tensor::from_slice(&self.segmentation, (1, t, 1, x, y), &dev)?,
+            ),
+            (
+                "instance",
+                Tensor::from_slice(&self.instance, (1, t, x, y), &dev)?,
+            ),
+            (
+                "flow",
+                Tensor::from_slice(&self.flow, (1, t, 2, x, y), &dev)?,
+            ),
+        ])
+    }
 }

@@ -43,6 +43,26 @@ enum Cmd {
         #[arg(long)]
         fixtures: Option<PathBuf>,
     },
+    /// Ground-truth labels of one sample from the nuScenes annotations, as upstream's dataset and
+    /// trainer build them: segmentation, instance (int64) and flow (float32) over frames t-1,
+    /// t=0 and the future.
+    Labels {
+        #[arg(long)]
+        nuscenes: PathBuf,
+        #[arg(long, default_value = "v1.0-mini")]
+        version: String,
+        /// The present frame of the window.
+        #[arg(long)]
+        sample: String,
+        /// The model's config from its weights (or give --config).
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        /// A JSON config file, `long` or `short`.
+        #[arg(long)]
+        config: Option<String>,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Compare the engine with an upstream golden case.
     Parity {
         #[arg(long)]
@@ -166,6 +186,58 @@ fn run(cli: Cli) -> Result<u8> {
             json,
         } => cmd_parity(&case, weights.as_deref(), json, &device, &opts),
         Cmd::Predict(args) => cmd_predict(args, &device, &opts),
+        Cmd::Labels {
+            nuscenes,
+            version,
+            sample,
+            weights,
+            config,
+            out,
+        } => {
+            let cfg = match (weights, config) {
+                (Some(w), None) => {
+                    let store = powerbev::weights::WeightStore::from_file(&w, &Device::Cpu)?;
+                    let json = store.config_json.ok_or_else(|| {
+                        Error::input(
+                            format!("weights {}", w.display()),
+                            "carry no config: give --config",
+                        )
+                    })?;
+                    Config::from_json_str(&json)?
+                }
+                (None, Some(c)) => load_config(&c)?,
+                _ => {
+                    return Err(
+                        Error::input("labels", "give exactly one of --weights, --config").into(),
+                    )
+                }
+            };
+            let nusc = powerbev::io::nuscenes::NuScenes::open(&nuscenes, &version)?;
+            let anns = powerbev::labels::Annotations::load(&nusc)?;
+            let l = powerbev::labels::labels(
+                &nusc,
+                &anns,
+                &cfg,
+                &powerbev::labels::LabelOptions::default(),
+                &sample,
+            )?;
+            let tensors = l.tensors()?;
+            let refs: Vec<(&str, &candle_core::Tensor)> =
+                tensors.iter().map(|(n, t)| (*n, t)).collect();
+            powerbev::tensors::write_safetensors(&out, &refs, None)?;
+            eprintln!(
+                "labels of {sample}: {} frames, {} instances -> {}",
+                l.frames,
+                {
+                    let mut ids = l.instance.clone();
+                    ids.sort_unstable();
+                    ids.dedup();
+                    ids.len().saturating_sub(1)
+                },
+                out.display()
+            );
+            Ok(0)
+        }
         Cmd::Demo { out, fixtures } => {
             let fx =
                 fixtures.unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures"));
