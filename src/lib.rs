@@ -10,6 +10,7 @@ pub mod capi;
 pub mod config;
 pub mod engine;
 pub mod error;
+pub mod eval;
 pub mod io;
 pub mod labels;
 pub mod metrics;
@@ -18,6 +19,7 @@ pub mod ops;
 pub mod parity;
 pub mod postprocess;
 pub mod runtime;
+pub mod splits;
 pub mod tensors;
 pub mod weights;
 

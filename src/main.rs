@@ -93,7 +93,20 @@ enum Cmd {
     Evaluate {
         /// Safetensors with `pred_instance[_i]` and `gt_instance[_i]` (B, T, H, W) int64 tensors.
         #[arg(long)]
-        input: PathBuf,
+        input: Option<PathBuf>,
+        /// Or: evaluate --weights on a nuScenes split (labels from the annotations).
+        #[arg(long)]
+        nuscenes: Option<PathBuf>,
+        #[arg(long, default_value = "v1.0-mini")]
+        version: String,
+        /// mini_val, mini_train, val, train, test.
+        #[arg(long)]
+        split: Option<String>,
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        /// Write each window's outputs to DIR/<sample token>/ (the predict format).
+        #[arg(long)]
+        save_predictions: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },
@@ -295,14 +308,59 @@ fn run(cli: Cli) -> Result<u8> {
             powerbev::tensors::write_atomic(&out, &bytes)?;
             Ok(0)
         }
-        Cmd::Evaluate { input, json } => {
-            let f = TensorFile::read(&input)?;
-            let r = powerbev::parity::metrics_case(&f)?;
-            let m = &r["metrics"];
+        Cmd::Evaluate {
+            input,
+            nuscenes,
+            version,
+            split,
+            weights,
+            save_predictions,
+            json,
+        } => {
+            let out = match (input, nuscenes, split, weights) {
+                (Some(input), None, None, None) => {
+                    let f = TensorFile::read(&input)?;
+                    powerbev::parity::metrics_case(&f)?["metrics"].clone()
+                }
+                (None, Some(root), Some(split), Some(w)) => {
+                    let scenes = powerbev::splits::scenes(&split).ok_or_else(|| {
+                        Error::input(
+                            format!("split {split}"),
+                            format!("unknown (one of {})", powerbev::splits::names().join(", ")),
+                        )
+                    })?;
+                    let engine = Engine::open(&w, None, &device, &opts)?;
+                    let nusc = powerbev::io::nuscenes::NuScenes::open(&root, &version)?;
+                    let t0 = std::time::Instant::now();
+                    let mut progress = |done: usize, total: usize| {
+                        let el = t0.elapsed().as_secs_f64();
+                        let rate = done as f64 / el.max(1e-9);
+                        eprintln!(
+                            "[{done}/{total}] {rate:.2} samples/s, ETA {:.0} s",
+                            (total - done) as f64 / rate.max(1e-9)
+                        );
+                    };
+                    let r = powerbev::eval::evaluate(
+                        &engine,
+                        &nusc,
+                        &scenes,
+                        save_predictions.as_deref(),
+                        &mut progress,
+                    )?;
+                    serde_json::to_value(&r)?
+                }
+                _ => {
+                    return Err(Error::input(
+                        "evaluate",
+                        "give --input F, or --nuscenes ROOT --split NAME --weights W",
+                    )
+                    .into())
+                }
+            };
             if json {
-                println!("{}", serde_json::to_string(m)?);
+                println!("{}", serde_json::to_string(&out)?);
             } else {
-                println!("{}", serde_json::to_string_pretty(m)?);
+                println!("{}", serde_json::to_string_pretty(&out)?);
             }
             Ok(0)
         }

@@ -65,6 +65,9 @@ pub struct Scene {
     pub name: String,
 }
 
+/// (images, intrinsics, extrinsics, image files) of one sample's cameras, flattened.
+type FrameData = (Vec<f32>, Vec<f32>, Vec<f32>, Vec<PathBuf>);
+
 /// The tables of one nuScenes version, indexed by token.
 pub struct NuScenes {
     pub dataroot: PathBuf,
@@ -344,47 +347,12 @@ impl NuScenes {
         let mut ego = Vec::with_capacity(s * 6);
         let mut files = Vec::new();
         for j in i + 1 - s..=i {
-            let tok = &self.samples[j].token;
-            let lidar = self.lidar_pose(tok)?;
-            let mut frame_files = Vec::new();
-            for cam in &cfg.image.names {
-                let sd = self.sd(tok, cam)?;
-                let cs = self
-                    .calibrated
-                    .get(&sd.calibrated_sensor_token)
-                    .ok_or_else(|| {
-                        Error::input(
-                            format!("calibrated_sensor {}", sd.calibrated_sensor_token),
-                            "not found",
-                        )
-                    })?;
-                let cam_pose = self.pose(&sd.ego_pose_token)?;
-                let e = camera_to_flat_lidar(lidar, cam_pose, cs)?;
-                for r in 0..4 {
-                    for c in 0..4 {
-                        extr.push(e[(r, c)] as f32);
-                    }
-                }
-                if cs.camera_intrinsic.len() != 3
-                    || cs.camera_intrinsic.iter().any(|r| r.len() != 3)
-                {
-                    return Err(Error::input(
-                        format!("camera {cam} of sample {tok}"),
-                        "camera_intrinsic is not 3x3",
-                    ));
-                }
-                let k: [[f32; 3]; 3] = std::array::from_fn(|r| {
-                    std::array::from_fn(|c| cs.camera_intrinsic[r][c] as f32)
-                });
-                let path = self.dataroot.join(&sd.filename);
-                let img = images::load_rgb(&path)?;
-                let rc = ResizeCrop::for_frame(cfg, img.width, img.height)?;
-                let k = images::update_intrinsics(&k, &rc);
-                intr.extend(k.iter().flatten());
-                image.extend(images::preprocess(&img, &rc));
-                frame_files.push(path);
-            }
+            let (im, k, e, frame_files) = self.frame_data(cfg, j)?;
+            image.extend(im);
+            intr.extend(k);
+            extr.extend(e);
             files.push(frame_files);
+            let lidar = self.lidar_pose(&self.samples[j].token)?;
             let motion = match self.samples.get(j + 1) {
                 Some(next) if &next.scene_token == scene => {
                     egomotion(lidar, self.lidar_pose(&next.token)?)?
@@ -401,6 +369,84 @@ impl NuScenes {
             future_egomotion: Tensor::from_vec(ego, (1, s, 6), &dev)?,
         };
         Ok((inputs, files))
+    }
+
+    /// One sample's six preprocessed images (channel-major), intrinsics and extrinsics (flat),
+    /// and the image files, as upstream's `get_input_data`.
+    fn frame_data(&self, cfg: &Config, j: usize) -> Result<FrameData> {
+        let (h, w) = cfg.image.final_dim;
+        let n = cfg.n_cameras();
+        let mut image = Vec::with_capacity(n * 3 * h * w);
+        let mut intr: Vec<f32> = Vec::with_capacity(n * 9);
+        let mut extr: Vec<f32> = Vec::with_capacity(n * 16);
+        let tok = &self.samples[j].token;
+        let lidar = self.lidar_pose(tok)?;
+        let mut frame_files = Vec::new();
+        for cam in &cfg.image.names {
+            let sd = self.sd(tok, cam)?;
+            let cs = self
+                .calibrated
+                .get(&sd.calibrated_sensor_token)
+                .ok_or_else(|| {
+                    Error::input(
+                        format!("calibrated_sensor {}", sd.calibrated_sensor_token),
+                        "not found",
+                    )
+                })?;
+            let cam_pose = self.pose(&sd.ego_pose_token)?;
+            let e = camera_to_flat_lidar(lidar, cam_pose, cs)?;
+            for r in 0..4 {
+                for c in 0..4 {
+                    extr.push(e[(r, c)] as f32);
+                }
+            }
+            if cs.camera_intrinsic.len() != 3 || cs.camera_intrinsic.iter().any(|r| r.len() != 3) {
+                return Err(Error::input(
+                    format!("camera {cam} of sample {tok}"),
+                    "camera_intrinsic is not 3x3",
+                ));
+            }
+            let k: [[f32; 3]; 3] =
+                std::array::from_fn(|r| std::array::from_fn(|c| cs.camera_intrinsic[r][c] as f32));
+            let path = self.dataroot.join(&sd.filename);
+            let img = images::load_rgb(&path)?;
+            let rc = ResizeCrop::for_frame(cfg, img.width, img.height)?;
+            let k = images::update_intrinsics(&k, &rc);
+            intr.extend(k.iter().flatten());
+            image.extend(images::preprocess(&img, &rc));
+            frame_files.push(path);
+        }
+        Ok((image, intr, extr, frame_files))
+    }
+
+    /// One sample as a streaming frame: its six images and calibration, and the ego motion from
+    /// the previous sample of its scene (None at a scene's first sample).
+    pub fn frame_input(&self, cfg: &Config, sample: &str) -> Result<crate::engine::FrameInput> {
+        let &j = self
+            .sample_index
+            .get(sample)
+            .ok_or_else(|| Error::input(format!("sample {sample}"), "not found in sample.json"))?;
+        let (image, intr, extr, _) = self.frame_data(cfg, j)?;
+        let (h, w) = cfg.image.final_dim;
+        let n = cfg.n_cameras();
+        let prev = j
+            .checked_sub(1)
+            .map(|p| &self.samples[p])
+            .filter(|p| p.scene_token == self.samples[j].scene_token);
+        let egomotion_from_previous = match prev {
+            Some(p) => Some(egomotion(
+                self.lidar_pose(&p.token)?,
+                self.lidar_pose(sample)?,
+            )?),
+            None => None,
+        };
+        let dev = Device::Cpu;
+        Ok(crate::engine::FrameInput {
+            image: Tensor::from_vec(image, (n, 3, h, w), &dev)?,
+            intrinsics: Tensor::from_vec(intr, (n, 3, 3), &dev)?,
+            extrinsics: Tensor::from_vec(extr, (n, 4, 4), &dev)?,
+            egomotion_from_previous,
+        })
     }
 
     pub fn sensor_channel(&self, calibrated_sensor: &str) -> Option<&str> {
