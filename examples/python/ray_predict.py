@@ -6,8 +6,8 @@
 Each row is a preprocessed sample (a parity case, `predict --save-inputs`'s inputs.safetensors,
 or anything with image / intrinsics / extrinsics / future_egomotion); each actor loads the
 engine once and predicts a batch of rows; the driver collects the instance counts. Needs
-`pip install "ray[data]"`. Not run by the test suite (the CLI-sharded evaluation is the tested
-distributed path).
+`pip install "ray[data]"`. Run by hand (ray 2.61, a local cluster: two actors, the small_b0 case
+twice, 5 instances each); not part of the test suite.
 """
 import argparse
 
