@@ -40,27 +40,9 @@ fn mini_val_evaluates_its_five_windows_and_scores_them_as_upstream() {
         let (_, t, c, x, y) = seg.dims5().unwrap();
         let hw = x * y;
         let s: Vec<f32> = seg.flatten_all().unwrap().to_vec1().unwrap();
-        let inst: Vec<i64> = p
-            .get("instance")
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
-        let gs: Vec<i64> = f
-            .get(&format!("label_segmentation_{k}"))
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
-        let gi: Vec<i64> = f
-            .get(&format!("label_instance_{k}"))
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
+        let inst = common::i64s(&p, "instance");
+        let gs = common::i64s(&f, &format!("label_segmentation_{k}"));
+        let gi = common::i64s(&f, &format!("label_instance_{k}"));
         let (mut pf, mut gf) = (vec![], vec![]);
         for fr in 1..t {
             let cls: Vec<i64> = (0..hw)

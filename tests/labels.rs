@@ -18,27 +18,9 @@ fn labels_equal_upstream_on_every_mini_val_window() {
     assert_eq!(samples.len(), 5);
     for (k, tok) in samples.iter().enumerate() {
         let l = labels(&nusc, &anns, &cfg, &LabelOptions::default(), tok).unwrap();
-        let seg: Vec<i64> = f
-            .get(&format!("label_segmentation_{k}"))
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
-        let inst: Vec<i64> = f
-            .get(&format!("label_instance_{k}"))
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
-        let flow: Vec<f32> = f
-            .get(&format!("label_flow_{k}"))
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
+        let seg = common::i64s(&f, &format!("label_segmentation_{k}"));
+        let inst = common::i64s(&f, &format!("label_instance_{k}"));
+        let flow = common::f32s(&f, &format!("label_flow_{k}"));
         let d_seg = seg
             .iter()
             .zip(&l.segmentation)
@@ -90,20 +72,8 @@ fn labels_command_writes_upstreams_tensors_and_refuses_bad_samples() {
         ("segmentation", "label_segmentation_3"),
         ("instance", "label_instance_3"),
     ] {
-        let a: Vec<i64> = l
-            .get(ours)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
-        let b: Vec<i64> = f
-            .get(theirs)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
+        let a = common::i64s(&l, ours);
+        let b = common::i64s(&f, theirs);
         assert_eq!(
             l.get(ours).unwrap().dims(),
             f.get(theirs).unwrap().dims(),

@@ -26,3 +26,22 @@ pub fn tmpdir(tag: &str) -> PathBuf {
     std::fs::create_dir_all(&d).unwrap();
     d
 }
+
+/// A tensor of a case file, flattened, as int64 / float32 values.
+pub fn i64s(f: &powerbev::tensors::TensorFile, name: &str) -> Vec<i64> {
+    f.get(name)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap()
+}
+
+pub fn f32s(f: &powerbev::tensors::TensorFile, name: &str) -> Vec<f32> {
+    f.get(name)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap()
+}
