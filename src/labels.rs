@@ -89,6 +89,11 @@ impl Annotations {
         Ok(Annotations { by_sample })
     }
 
+    /// No annotation at all (a test split).
+    pub fn is_empty(&self) -> bool {
+        self.by_sample.is_empty()
+    }
+
     fn of(&self, sample: &str) -> &[(SampleAnnotation, String)] {
         self.by_sample.get(sample).map_or(&[], |v| v.as_slice())
     }

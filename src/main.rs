@@ -4,8 +4,8 @@
 use anyhow::Result;
 use candle_core::Device;
 use clap::{Parser, Subcommand};
-use powerbev::parity;
 use powerbev::tensors::TensorFile;
+use powerbev::{eval, parity};
 use powerbev::{Config, Engine, Error};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -102,11 +102,35 @@ enum Cmd {
         /// mini_val, mini_train, val, train, test.
         #[arg(long)]
         split: Option<String>,
+        /// Or: these scenes (by name; repeatable).
+        #[arg(long)]
+        scene: Vec<String>,
         #[arg(long)]
         weights: Option<PathBuf>,
         /// Write each window's outputs to DIR/<sample token>/ (the predict format).
         #[arg(long)]
         save_predictions: Option<PathBuf>,
+        /// Evaluate shard I of N (whole scenes, round-robin in sorted scene order). Default:
+        /// from SLURM_ARRAY_TASK_ID/_MIN/_COUNT, or JOB_COMPLETION_INDEX with --num-shards.
+        #[arg(long)]
+        shard: Option<String>,
+        /// The shard count where the environment does not say it (Kubernetes Indexed Jobs).
+        #[arg(long)]
+        num_shards: Option<usize>,
+        /// Write the metric accumulators to FILE (atomically, after every scene); `{shard}` in
+        /// the name becomes the shard index.
+        #[arg(long)]
+        state: Option<String>,
+        /// With --state: keep the windows an existing state file holds and skip its finished
+        /// scenes (a rerun resumes).
+        #[arg(long)]
+        skip_existing: bool,
+        /// Merge shard state files into one run's report.
+        #[arg(long, num_args = 1..)]
+        merge: Vec<PathBuf>,
+        /// With --merge: accept states that do not cover the whole split.
+        #[arg(long)]
+        allow_partial: bool,
         #[arg(long)]
         json: bool,
     },
@@ -313,49 +337,128 @@ fn run(cli: Cli) -> Result<u8> {
             nuscenes,
             version,
             split,
+            scene,
             weights,
             save_predictions,
+            shard,
+            num_shards,
+            state,
+            skip_existing,
+            merge,
+            allow_partial,
             json,
         } => {
-            let out = match (input, nuscenes, split, weights) {
-                (Some(input), None, None, None) => {
-                    let f = TensorFile::read(&input)?;
-                    powerbev::parity::metrics_case(&f)?["metrics"].clone()
-                }
-                (None, Some(root), Some(split), Some(w)) => {
-                    let scenes = powerbev::splits::scenes(&split).ok_or_else(|| {
-                        Error::input(
-                            format!("split {split}"),
-                            format!("unknown (one of {})", powerbev::splits::names().join(", ")),
-                        )
-                    })?;
-                    let engine = Engine::open(&w, None, &device, &opts)?;
-                    let nusc = powerbev::io::nuscenes::NuScenes::open(&root, &version)?;
-                    let t0 = std::time::Instant::now();
-                    let mut progress = |done: usize, total: usize| {
-                        let el = t0.elapsed().as_secs_f64();
-                        let rate = done as f64 / el.max(1e-9);
-                        eprintln!(
-                            "[{done}/{total}] {rate:.2} samples/s, ETA {:.0} s",
-                            (total - done) as f64 / rate.max(1e-9)
-                        );
-                    };
-                    let r = powerbev::eval::evaluate(
-                        &engine,
-                        &nusc,
-                        &scenes,
-                        save_predictions.as_deref(),
-                        &mut progress,
-                    )?;
-                    serde_json::to_value(&r)?
-                }
-                _ => {
+            let out = if !merge.is_empty() {
+                let states = merge
+                    .iter()
+                    .map(|p| Ok((p.display().to_string(), eval::State::read(p)?)))
+                    .collect::<powerbev::Result<Vec<_>>>()?;
+                serde_json::to_value(eval::merge(&states, allow_partial)?)?
+            } else if let Some(input) = input {
+                if nuscenes.is_some() || weights.is_some() {
                     return Err(Error::input(
                         "evaluate",
-                        "give --input F, or --nuscenes ROOT --split NAME --weights W",
+                        "--input evaluates a tensor file: no --nuscenes/--weights with it",
                     )
-                    .into())
+                    .into());
                 }
+                let f = TensorFile::read(&input)?;
+                powerbev::parity::metrics_case(&f)?["metrics"].clone()
+            } else if let (Some(root), Some(w)) = (nuscenes, weights) {
+                let (name, scenes) = match (split, scene.is_empty()) {
+                    (Some(split), true) => {
+                        let scenes = powerbev::splits::scenes(&split).ok_or_else(|| {
+                            Error::input(
+                                format!("split {split}"),
+                                format!(
+                                    "unknown (one of {})",
+                                    powerbev::splits::names().join(", ")
+                                ),
+                            )
+                        })?;
+                        (split, scenes)
+                    }
+                    (None, false) => (format!("scenes:{}", scene.join(",")), scene),
+                    _ => {
+                        return Err(Error::input(
+                            "evaluate",
+                            "give one of --split NAME or --scene NAME...",
+                        )
+                        .into())
+                    }
+                };
+                let shard = match shard {
+                    Some(s) => eval::Shard::parse(&s)?,
+                    None => eval::Shard::from_env(&|k| std::env::var(k).ok(), num_shards)?
+                        .unwrap_or(eval::Shard::ALL),
+                };
+                let state_path =
+                    state.map(|s| PathBuf::from(s.replace("{shard}", &shard.index.to_string())));
+                if skip_existing && state_path.is_none() {
+                    return Err(Error::input("--skip-existing", "needs --state FILE").into());
+                }
+                let engine = Engine::open(&w, None, &device, &opts)?;
+                let nusc = powerbev::io::nuscenes::NuScenes::open(&root, &version)?;
+                let explicit = name.starts_with("scenes:");
+                for s in scenes.iter().filter(|_| explicit) {
+                    if !nusc.scenes.iter().any(|r| &r.name == s) {
+                        return Err(Error::input(
+                            format!("scene {s}"),
+                            format!(
+                                "not in {}",
+                                root.join(&version).join("scene.json").display()
+                            ),
+                        )
+                        .into());
+                    }
+                }
+                let identity = eval::Identity::new(&w, engine.config(), &version, &name)?;
+                let resume = match &state_path {
+                    Some(p) if skip_existing && p.exists() => Some(eval::State::read(p)?),
+                    _ => None,
+                };
+                let t0 = std::time::Instant::now();
+                let mut progress = |done: usize, total: usize| {
+                    let el = t0.elapsed().as_secs_f64();
+                    let rate = done as f64 / el.max(1e-9);
+                    eprintln!(
+                        "[{done}/{total}] {rate:.2} samples/s, ETA {:.0} s",
+                        total.saturating_sub(done) as f64 / rate.max(1e-9)
+                    );
+                };
+                let mut checkpoint = |s: &eval::State| match &state_path {
+                    Some(p) => s.write(p),
+                    None => Ok(()),
+                };
+                let st = eval::evaluate(
+                    &engine,
+                    &nusc,
+                    &scenes,
+                    eval::Run {
+                        identity,
+                        shard,
+                        save: save_predictions.as_deref(),
+                        resume,
+                        progress: &mut progress,
+                        checkpoint: &mut checkpoint,
+                    },
+                )?;
+                if let Some(p) = &state_path {
+                    st.write(p)?;
+                }
+                let mut v =
+                    serde_json::to_value(eval::Report::from_states(std::slice::from_ref(&st)))?;
+                if st.shard.count > 1 {
+                    v["shard"] = serde_json::to_value(st.shard)?;
+                }
+                v
+            } else {
+                return Err(Error::input(
+                    "evaluate",
+                    "give --input F, --nuscenes ROOT (--split NAME | --scene NAME...) --weights W, \
+                     or --merge STATE...",
+                )
+                .into());
             };
             if json {
                 println!("{}", serde_json::to_string(&out)?);
@@ -559,8 +662,13 @@ fn cmd_predict(a: PredictArgs, device: &Device, opts: &powerbev::EngineOptions) 
         post.max_centres = m;
     }
     engine.set_post_params(post);
-    // (output folder, inputs, description)
-    let mut jobs: Vec<(PathBuf, powerbev::Inputs, serde_json::Value)> = Vec::new();
+    // (output folder, inputs, description, ground truth)
+    let mut jobs: Vec<(
+        PathBuf,
+        powerbev::Inputs,
+        serde_json::Value,
+        Option<powerbev::labels::Labels>,
+    )> = Vec::new();
     if let Some(root) = &a.nuscenes {
         let nusc = NuScenes::open(root, &a.version)?;
         let tokens = match (&a.sample, &a.scene) {
@@ -578,13 +686,40 @@ fn cmd_predict(a: PredictArgs, device: &Device, opts: &powerbev::EngineOptions) 
             return Err(Error::input("scene", "has no sample with enough previous frames").into());
         }
         let many = tokens.len() > 1;
+        // Ground truth where the dataset has annotations (not the test split) and the sample's
+        // window has its future frames.
+        let has_table = root
+            .join(&a.version)
+            .join("sample_annotation.json")
+            .exists();
+        let anns = match has_table {
+            true => Some(powerbev::labels::Annotations::load(&nusc)?).filter(|a| !a.is_empty()),
+            false => None,
+        };
         for t in tokens {
             let (inputs, _) = nusc.inputs(&cfg, &t)?;
             let dir = if many { a.out.join(&t) } else { a.out.clone() };
+            let gt = match &anns {
+                Some(anns)
+                    if nusc
+                        .window(&t, cfg.time_receptive_field - 1, cfg.n_future_frames)
+                        .is_ok() =>
+                {
+                    Some(powerbev::labels::labels(
+                        &nusc,
+                        anns,
+                        &cfg,
+                        &Default::default(),
+                        &t,
+                    )?)
+                }
+                _ => None,
+            };
             jobs.push((
                 dir,
                 inputs,
                 serde_json::json!({"source": "nuscenes", "sample": t}),
+                gt,
             ));
         }
     } else if let Some(r) = &a.rig {
@@ -594,6 +729,7 @@ fn cmd_predict(a: PredictArgs, device: &Device, opts: &powerbev::EngineOptions) 
             a.out.clone(),
             inputs,
             serde_json::json!({"source": "rig", "file": r}),
+            None,
         ));
     } else if let Some(t) = &a.tensors {
         let f = TensorFile::read(t)?;
@@ -602,11 +738,12 @@ fn cmd_predict(a: PredictArgs, device: &Device, opts: &powerbev::EngineOptions) 
             a.out.clone(),
             inputs,
             serde_json::json!({"source": "tensors", "file": t}),
+            None,
         ));
     }
     let n = jobs.len();
     let mut summaries = Vec::new();
-    for (i, (dir, inputs, meta)) in jobs.into_iter().enumerate() {
+    for (i, (dir, inputs, meta, gt)) in jobs.into_iter().enumerate() {
         let pred = engine.predict(&inputs)?;
         let b = inputs.image.dim(0)?;
         for bi in 0..b {
@@ -635,8 +772,12 @@ fn cmd_predict(a: PredictArgs, device: &Device, opts: &powerbev::EngineOptions) 
             } else {
                 None
             };
+            let extras = output::Extras {
+                cameras: cams.as_ref(),
+                ground_truth: gt.as_ref(),
+            };
             let (files, summary) =
-                output::write_prediction(&cfg, &pred, bi, &d, &[], meta.clone(), cams.as_ref())?;
+                output::write_prediction(&cfg, &pred, bi, &d, meta.clone(), extras)?;
             if a.save_inputs {
                 let p = d.join("inputs.safetensors");
                 powerbev::tensors::write_safetensors(&p, &extra, None)?;

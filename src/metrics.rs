@@ -3,12 +3,14 @@
 
 use std::collections::{BTreeMap, HashMap};
 
-/// Accumulates per-class IoU over many samples.
-#[derive(Debug, Clone)]
+/// Accumulates per-class IoU over many samples. Its sums are pixel counts (exact in f64), so
+/// accumulators of disjoint sample sets merge exactly in any order ([`IouMetric::absorb`]).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct IouMetric {
     n_classes: usize,
     tp: Vec<f64>,
     fp: Vec<f64>,
+    #[serde(rename = "fn")]
     fn_: Vec<f64>,
     support: Vec<f64>,
 }
@@ -44,6 +46,20 @@ impl IouMetric {
         }
     }
 
+    /// Adds another accumulator's counts (same class count).
+    pub fn absorb(&mut self, o: &IouMetric) {
+        for c in 0..self.n_classes.min(o.n_classes) {
+            self.tp[c] += o.tp[c];
+            self.fp[c] += o.fp[c];
+            self.fn_[c] += o.fn_[c];
+            self.support[c] += o.support[c];
+        }
+    }
+
+    pub fn n_classes(&self) -> usize {
+        self.n_classes
+    }
+
     pub fn compute(&self) -> Vec<f64> {
         (0..self.n_classes)
             .map(|c| {
@@ -59,14 +75,22 @@ impl IouMetric {
 
 /// Panoptic quality, temporally consistent: an id switch counts as a false positive and a
 /// false negative. Accumulates over sequences.
-#[derive(Debug, Clone)]
+///
+/// The sums are f32, as upstream's. tp/fp/fn are counts (exact below 2^24), but the IoU sum
+/// depends on the order of its additions, so every addend is also kept in `terms`:
+/// [`PanopticMetric::absorb`] replays them, which makes folding per-window accumulators in
+/// dataset order bit-identical to one pass over the dataset (what sharded evaluation needs).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PanopticMetric {
     n_classes: usize,
     vehicle_id: usize,
     iou: Vec<f32>,
     tp: Vec<f32>,
     fp: Vec<f32>,
+    #[serde(rename = "fn")]
     fn_: Vec<f32>,
+    /// (class, IoU) in the order they were added to `iou`.
+    terms: Vec<(usize, f32)>,
 }
 
 #[derive(Debug, Clone, serde::Serialize)]
@@ -86,7 +110,27 @@ impl PanopticMetric {
             tp: vec![0.0; n_classes],
             fp: vec![0.0; n_classes],
             fn_: vec![0.0; n_classes],
+            terms: Vec::new(),
         }
+    }
+
+    /// Adds another accumulator (of later samples) as if its sequences had been updated here.
+    pub fn absorb(&mut self, o: &PanopticMetric) {
+        for c in 0..self.n_classes.min(o.n_classes) {
+            self.tp[c] += o.tp[c];
+            self.fp[c] += o.fp[c];
+            self.fn_[c] += o.fn_[c];
+        }
+        for &(c, v) in &o.terms {
+            if c < self.n_classes {
+                self.iou[c] += v;
+                self.terms.push((c, v));
+            }
+        }
+    }
+
+    pub fn n_classes(&self) -> usize {
+        self.n_classes
     }
 
     /// One sequence: pred and gt instance ids, (T, H*W) frames; 0 is background.
@@ -172,6 +216,7 @@ impl PanopticMetric {
             }
             self.tp[pc as usize] += 1.0;
             self.iou[pc as usize] += iou;
+            self.terms.push((pc as usize, iou));
             mapping.insert(t, p);
         }
         for (&t, &cls) in tgt_cls.iter() {

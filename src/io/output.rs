@@ -4,6 +4,7 @@
 use crate::config::Config;
 use crate::engine::Prediction;
 use crate::error::{Error, Result};
+use crate::labels::Labels;
 use crate::postprocess::{self, Trajectory};
 use candle_core::Tensor;
 use serde_json::json;
@@ -26,6 +27,7 @@ const PALETTE: [[u8; 3]; 12] = [
 ];
 const BACKGROUND: [u8; 3] = [24, 24, 28];
 const EGO: [u8; 3] = [240, 240, 240];
+const GT_OUTLINE: [u8; 3] = [255, 214, 0];
 
 pub fn colour(id: i64) -> [u8; 3] {
     PALETTE[(id.unsigned_abs() as usize + PALETTE.len() - 1) % PALETTE.len()]
@@ -239,15 +241,63 @@ fn save_png(img: &image::RgbImage, p: &Path) -> Result<()> {
 
 /// Everything `predict` writes for batch item `b`, into `out`. Returns the written paths and
 /// the JSON summary.
+/// What a prediction folder may carry besides the prediction.
+#[derive(Default, Clone, Copy)]
+pub struct Extras<'a> {
+    /// The camera images of the present frame (6, 3, H, W): `instances_cameras.png`.
+    pub cameras: Option<&'a Tensor>,
+    /// The sample's ground truth (labels from the annotations): outlined in the pictures, and
+    /// the sample's IoU / VPQ in `prediction.json`.
+    pub ground_truth: Option<&'a Labels>,
+}
+
+/// Ground-truth outlines: a 1-pixel line on each side of a labelled cell that borders a cell
+/// of another instance (or the grid's edge).
+fn outline(img: &mut image::RgbImage, cfg: &Config, gt: &[i64]) {
+    let (nx, ny, _) = cfg.bev_dimension();
+    let s = cell_px(nx, ny) as i64;
+    let id = |x: i64, y: i64| -> i64 {
+        if x < 0 || y < 0 || x >= nx as i64 || y >= ny as i64 {
+            0
+        } else {
+            gt[x as usize * ny + y as usize]
+        }
+    };
+    for x in 0..nx as i64 {
+        for y in 0..ny as i64 {
+            let v = id(x, y);
+            if v == 0 {
+                continue;
+            }
+            // Cell (x, y) covers pixels [px0, px0+s) x [py0, py0+s): +x is up, +y is left.
+            let (px0, py0) = ((ny as i64 - 1 - y) * s, (nx as i64 - 1 - x) * s);
+            for k in 0..s {
+                if id(x + 1, y) != v {
+                    put(img, px0 + k, py0, GT_OUTLINE);
+                }
+                if id(x - 1, y) != v {
+                    put(img, px0 + k, py0 + s - 1, GT_OUTLINE);
+                }
+                if id(x, y + 1) != v {
+                    put(img, px0, py0 + k, GT_OUTLINE);
+                }
+                if id(x, y - 1) != v {
+                    put(img, px0 + s - 1, py0 + k, GT_OUTLINE);
+                }
+            }
+        }
+    }
+}
+
 pub fn write_prediction(
     cfg: &Config,
     pred: &Prediction,
     b: usize,
     out: &Path,
-    extra_tensors: &[(&str, &Tensor)],
     meta: serde_json::Value,
-    cameras: Option<&Tensor>,
+    extras: Extras<'_>,
 ) -> Result<(Vec<PathBuf>, serde_json::Value)> {
+    let cameras = extras.cameras;
     let (_, t, nx, ny) = pred.instance.dims4()?;
     let inst: Vec<i64> = pred.instance.get(b)?.flatten_all()?.to_vec1()?;
     let hw = nx * ny;
@@ -258,7 +308,28 @@ pub fn write_prediction(
     );
     let mut st = Staging::new(out)?;
     // The present frame with the whole predicted trajectories, then one picture per future frame.
-    let bev = render(cfg, &inst[hw..2 * hw], &trajs, None);
+    let gt = extras.ground_truth;
+    if let Some(l) = gt {
+        if (l.frames, l.x, l.y) != (t, nx, ny) {
+            return Err(Error::Internal(format!(
+                "ground truth {}x{}x{} vs prediction {t}x{nx}x{ny}",
+                l.frames, l.x, l.y
+            )));
+        }
+    }
+    let frame = |ti: usize| {
+        let mut img = render(
+            cfg,
+            &inst[ti * hw..(ti + 1) * hw],
+            &trajs,
+            (ti > 1).then_some(ti),
+        );
+        if let Some(l) = gt {
+            outline(&mut img, cfg, &l.instance[ti * hw..(ti + 1) * hw]);
+        }
+        img
+    };
+    let bev = frame(1);
     save_png(&bev, &st.path("instances.png"))?;
     if let Some(imgs) = cameras {
         save_png(
@@ -268,20 +339,16 @@ pub fn write_prediction(
     }
     for ti in 2..t {
         let name = format!("instances_t+{}.png", ti - 1);
-        save_png(
-            &render(cfg, &inst[ti * hw..(ti + 1) * hw], &trajs, Some(ti)),
-            &st.path(&name),
-        )?;
+        save_png(&frame(ti), &st.path(&name))?;
     }
     let seg = pred.segmentation.get(b)?.unsqueeze(0)?;
     let flow = pred.instance_flow.get(b)?.unsqueeze(0)?;
     let ins = pred.instance.get(b)?.unsqueeze(0)?;
-    let mut tensors: Vec<(&str, &Tensor)> = vec![
+    let tensors: Vec<(&str, &Tensor)> = vec![
         ("segmentation", &seg),
         ("instance_flow", &flow),
         ("instance", &ins),
     ];
-    tensors.extend_from_slice(extra_tensors);
     let p = st.path("prediction.safetensors");
     crate::tensors::write_safetensors(&p, &tensors, None)?;
     let instances: Vec<serde_json::Value> = trajs
@@ -298,6 +365,30 @@ pub fn write_prediction(
         })
         .collect();
     let (gx, gy, _) = cfg.bev_dimension();
+    let ground_truth = match gt {
+        Some(l) => {
+            let (iou, panoptic) = crate::eval::score_window(pred, b, l)?;
+            let m = crate::eval::fold(&[crate::eval::WindowScore {
+                index: 0,
+                sample: String::new(),
+                iou,
+                panoptic,
+            }]);
+            let n = l.instance[hw..2 * hw]
+                .iter()
+                .filter(|&&v| v > 0)
+                .collect::<std::collections::BTreeSet<_>>()
+                .len();
+            json!({
+                "instances_t0": n,
+                "outline": "instances*.png: ground-truth instances outlined in yellow",
+                "metrics": m,
+                "vpq": m.pq.get(1),
+                "vehicle_iou": m.iou.get(1),
+            })
+        }
+        None => serde_json::Value::Null,
+    };
     let summary = json!({
         "meta": meta,
         "config": {
@@ -308,6 +399,7 @@ pub fn write_prediction(
             "frames": {"input": cfg.time_receptive_field, "output": t, "index_0": "t-1", "index_1": "t=0"},
         },
         "instances": instances,
+        "ground_truth": ground_truth,
         "timings_ms": pred.times,
     });
     let p = st.path("prediction.json");
