@@ -309,6 +309,9 @@ pub struct Run<'a> {
     pub save: Option<&'a Path>,
     /// A previous state of the same shard: its windows are kept, its finished scenes skipped.
     pub resume: Option<State>,
+    /// Each window from its own input frames (`Engine::predict`), not streamed: the naive
+    /// cost, 3x the encoder work; same metrics up to float rounding.
+    pub per_window: bool,
     /// After each window: (done, total) of this shard.
     pub progress: &'a mut dyn FnMut(usize, usize),
     /// After each scene, with the state so far (to write it, so a killed run can resume).
@@ -368,10 +371,18 @@ pub fn evaluate(
         };
         let last = presents[last];
         let mut st = StreamState::new();
-        for j in *start..=last {
+        // Streaming: every sample of the run once. Per window: only the presents, each with its
+        // whole input window (the naive cost, for comparison).
+        let steps: Vec<usize> = match run.per_window {
+            false => (*start..=last).collect(),
+            true => todo.iter().map(|&w| presents[w]).collect(),
+        };
+        for j in steps {
             let tok = nusc.samples[j].token.clone();
-            let frame = nusc.frame_input(&cfg, &tok)?;
-            let pred = engine.push_frame(&mut st, &frame)?;
+            let pred = match run.per_window {
+                false => engine.push_frame(&mut st, &nusc.frame_input(&cfg, &tok)?)?,
+                true => Some(engine.predict(&nusc.inputs(&cfg, &tok)?.0)?),
+            };
             let Some(w) = presents.iter().position(|&p| p == j) else {
                 continue;
             };

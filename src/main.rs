@@ -131,6 +131,10 @@ enum Cmd {
         /// With --merge: accept states that do not cover the whole split.
         #[arg(long)]
         allow_partial: bool,
+        /// Predict each window from its own frames instead of streaming each scene (the naive
+        /// cost: every sample's images encoded three times), for comparison.
+        #[arg(long)]
+        per_window: bool,
         #[arg(long)]
         json: bool,
     },
@@ -346,6 +350,7 @@ fn run(cli: Cli) -> Result<u8> {
             skip_existing,
             merge,
             allow_partial,
+            per_window,
             json,
         } => {
             let out = if !merge.is_empty() {
@@ -439,6 +444,7 @@ fn run(cli: Cli) -> Result<u8> {
                         shard,
                         save: save_predictions.as_deref(),
                         resume,
+                        per_window,
                         progress: &mut progress,
                         checkpoint: &mut checkpoint,
                     },

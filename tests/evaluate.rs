@@ -341,3 +341,64 @@ fn saved_predictions_carry_ground_truth_metrics_and_outlines() {
     }
     assert!(outlined > 0, "some sample has ground truth at t=0");
 }
+
+/// `predict` on an annotated nuScenes sample writes the same ground-truth block as evaluate.
+#[test]
+fn predict_on_an_annotated_sample_scores_it() {
+    let f = TensorFile::read(&case("nusc_eval/eval.case.safetensors")).unwrap();
+    let samples: Vec<String> = serde_json::from_str(f.meta("samples").unwrap()).unwrap();
+    let dir = tmpdir("predict-gt");
+    let tok = &samples[1];
+    let r = std::process::Command::new(env!("CARGO_BIN_EXE_powerbev"))
+        .args(["--threads", "2", "predict", "--nuscenes"])
+        .arg(case("nusc_eval/nuscenes"))
+        .args(["--version", "v1.0-mini", "--sample", tok, "--weights"])
+        .arg(case("nusc_eval/eval.weights.safetensors"))
+        .arg("--out")
+        .arg(dir.join("p"))
+        .output()
+        .unwrap();
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let ev = evaluate(&["--save-predictions", "e"], &[], &dir);
+    json(&ev);
+    let read = |p: std::path::PathBuf| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
+    };
+    let p = read(dir.join("p/prediction.json"));
+    let e = read(dir.join("e").join(tok).join("prediction.json"));
+    assert!(p["ground_truth"]["metrics"].is_object(), "{p}");
+    // The windowed forward (predict) and the streaming one (evaluate) agree to float
+    // rounding, so the per-sample scores agree to well below a cell.
+    for k in ["iou", "pq", "denominator"] {
+        let a: Vec<f64> = serde_json::from_value(p["ground_truth"]["metrics"][k].clone()).unwrap();
+        let b: Vec<f64> = serde_json::from_value(e["ground_truth"]["metrics"][k].clone()).unwrap();
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 1e-3, "{k}: {a:?} vs {b:?}");
+        }
+    }
+    assert_eq!(
+        p["ground_truth"]["instances_t0"],
+        e["ground_truth"]["instances_t0"]
+    );
+}
+
+/// The naive per-window path (each window's three frames encoded afresh) scores the same
+/// windows the same as the streaming path.
+#[test]
+fn per_window_evaluation_agrees_with_streaming() {
+    let dir = tmpdir("per-window");
+    let s = json(&evaluate(&[], &[], &dir));
+    let w = json(&evaluate(&["--per-window"], &[], &dir));
+    assert_eq!(s["sample_tokens"], w["sample_tokens"]);
+    for k in ["iou", "pq", "sq", "rq", "denominator"] {
+        let a: Vec<f64> = serde_json::from_value(s["metrics"][k].clone()).unwrap();
+        let b: Vec<f64> = serde_json::from_value(w["metrics"][k].clone()).unwrap();
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(&b) {
+            assert!(
+                (x - y).abs() <= 1e-3 * y.abs().max(1.0),
+                "{k}: {a:?} vs {b:?}"
+            );
+        }
+    }
+}
