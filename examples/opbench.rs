@@ -1,8 +1,7 @@
 //! Micro-benchmark of the conv kernels against candle's stock ops (medians of 5 runs).
 use candle_core::{Device, Tensor};
 use powerbev::bench::median_ms as med;
-use powerbev::ops::conv::Act;
-use powerbev::ops::gemm_conv::{conv, ConvOp};
+use powerbev::ops::conv::{conv, ConvOp};
 
 fn main() {
     let d = Device::Cpu;
@@ -29,32 +28,12 @@ fn main() {
         let x = Tensor::randn(0f32, 1.0, (n, cin, h, w), &d).unwrap();
         let wt = Tensor::randn(0f32, 0.1, (cout, cin, k, k), &d).unwrap();
         let p = k / 2;
-        let op = ConvOp {
-            stride: s,
-            pad: [p; 4],
-            bias: None,
-            act: Act::None,
-            transpose: None,
-            in_scale: None,
-            bias_t: None,
-            in_scale_t: None,
-            fast_paths: true,
-            winograd: None,
-        };
+        let op = ConvOp::new(s, [p; 4]);
         let ours = med(|| {
             conv(&x, &wt, &op).unwrap();
         });
         let im2col = med(|| {
-            conv(
-                &x,
-                &wt,
-                &ConvOp {
-                    fast_paths: false,
-                    winograd: None,
-                    ..op.clone()
-                },
-            )
-            .unwrap();
+            conv(&x, &wt, &op.clone().fast_paths(false)).unwrap();
         });
         let stock = med(|| {
             x.conv2d(&wt, p, s, 1, 1).unwrap();
@@ -69,18 +48,7 @@ fn main() {
     for &(cin, cout, h) in &[(192usize, 96usize, 100usize), (288, 96, 50), (384, 144, 25)] {
         let x = Tensor::randn(0f32, 1.0, (1, cin, h, h), &d).unwrap();
         let wt = Tensor::randn(0f32, 0.1, (cin, cout, 3, 3), &d).unwrap();
-        let op = ConvOp {
-            stride: 2,
-            pad: [1; 4],
-            bias: None,
-            act: Act::None,
-            transpose: Some(1),
-            in_scale: None,
-            bias_t: None,
-            in_scale_t: None,
-            fast_paths: true,
-            winograd: None,
-        };
+        let op = ConvOp::new(2, [1; 4]).transposed(1);
         let ours = med(|| {
             conv(&x, &wt, &op).unwrap();
         });

@@ -137,7 +137,10 @@ pub struct Shard {
 }
 
 impl Shard {
-    pub const ALL: Shard = Shard { index: 0, count: 1 };
+    /// The whole split.
+    pub fn all() -> Shard {
+        Shard { index: 0, count: 1 }
+    }
 
     /// `I/N` with 0 <= I < N.
     pub fn parse(s: &str) -> Result<Shard> {

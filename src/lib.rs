@@ -5,9 +5,9 @@
 //! (association). [`engine::Engine`] ties them together.
 #![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used))]
 
-pub mod bench;
 pub mod capi;
 pub mod config;
+pub mod diag;
 pub mod engine;
 pub mod error;
 pub mod eval;
@@ -16,7 +16,6 @@ pub mod labels;
 pub mod metrics;
 pub mod model;
 pub mod ops;
-pub mod parity;
 pub mod postprocess;
 pub mod runtime;
 pub mod splits;
@@ -24,6 +23,8 @@ pub mod tensors;
 pub mod weights;
 
 pub use config::Config;
+/// The parity check and the benchmark (in [`diag`]), at the paths they have always had.
+pub use diag::{bench, parity};
 
 /// Tunes glibc malloc for this workload: layer outputs (tens of MB) are allocated and freed every
 /// few milliseconds, and by default glibc serves them with mmap and unmaps them on free, so each

@@ -395,7 +395,7 @@ fn run(cli: Cli) -> Result<u8> {
                 let shard = match shard {
                     Some(s) => eval::Shard::parse(&s)?,
                     None => eval::Shard::from_env(&|k| std::env::var(k).ok(), num_shards)?
-                        .unwrap_or(eval::Shard::ALL),
+                        .unwrap_or_else(eval::Shard::all),
                 };
                 let state_path =
                     state.map(|s| PathBuf::from(s.replace("{shard}", &shard.index.to_string())));
@@ -520,7 +520,7 @@ fn run(cli: Cli) -> Result<u8> {
             Ok(0)
         }
         Cmd::DeviceCheck { json } => {
-            let r = powerbev::ops::check::run(&device)?;
+            let r = powerbev::diag::device_check::run(&device)?;
             let pass = r.iter().all(|c| c.pass);
             if json {
                 println!(

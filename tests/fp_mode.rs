@@ -61,20 +61,20 @@ fn an_engine_call_leaves_the_callers_mxcsr_as_it_was() {
 /// inputs; with IEEE arithmetic they do not (so this test can tell the modes apart).
 #[test]
 fn every_kernel_flushes_on_the_engines_workers() {
-    use powerbev::ops::conv::{Act, Conv};
+    use powerbev::model::layers::{Conv, ConvSpec};
     use powerbev::runtime::Runtime;
     let dev = Device::Cpu;
     let rnd = |shape: &[usize], scale: f64| {
         (Tensor::randn(0f32, 1.0, shape, &dev).unwrap() * scale).unwrap()
     };
     let conv = |o: usize, i: usize, k: usize, pad: usize| {
-        Conv::plain(rnd(&[o, i, k, k], 1.0), None, 1, [pad; 4], Act::None)
+        Conv::new(rnd(&[o, i, k, k], 1.0), None, ConvSpec::k1().pad([pad; 4]))
     };
-    let transposed = Conv {
-        transpose: true,
-        stride: 2,
-        ..Conv::plain(rnd(&[8, 6, 3, 3], 1.0), None, 2, [1; 4], Act::None)
-    };
+    let transposed = Conv::new(
+        rnd(&[8, 6, 3, 3], 1.0),
+        None,
+        ConvSpec::k3().stride(2).transposed(),
+    );
     let index = {
         // 2 cameras x 3 depths x 4 pixels onto a 3x3 grid, several points per cell.
         let cells: Vec<i32> = (0..24).map(|i| i * 5 % 9).collect();
@@ -122,7 +122,9 @@ fn every_kernel_flushes_on_the_engines_workers() {
         (
             "depthwise 3x3 stride 2",
             vec![1, 8, 11, 11],
-            Box::new(|x| powerbev::ops::depthwise::depthwise_conv2d(x, &dw, 2, [1; 4]).unwrap()),
+            Box::new(|x| {
+                powerbev::ops::conv::depthwise::depthwise_conv2d(x, &dw, 2, [1; 4]).unwrap()
+            }),
         ),
         (
             "bilinear upsampling",
@@ -135,7 +137,7 @@ fn every_kernel_flushes_on_the_engines_workers() {
             "affine warp",
             vec![1, 4, 9, 9],
             Box::new(|x| {
-                powerbev::ops::grid_sample::affine_warp(x, vec![[0.9, 0.1, 0.05, -0.1, 0.9, 0.02]])
+                powerbev::ops::affine_warp::affine_warp(x, vec![[0.9, 0.1, 0.05, -0.1, 0.9, 0.02]])
                     .unwrap()
             }),
         ),

@@ -6,7 +6,8 @@
 
 use crate::config::EncoderName;
 use crate::error::Result;
-use crate::ops::conv::{global_avg_pool, Act, Conv, Pad};
+use crate::model::layers::{Act, Conv, ConvSpec, Pad};
+use crate::ops::pool::global_avg_pool;
 use crate::weights::Vb;
 use candle_core::Tensor;
 
@@ -117,11 +118,7 @@ impl MbConv {
                 w,
                 &vb.pp("_bn0"),
                 BN_EPS,
-                1,
-                [0; 4],
-                1,
-                false,
-                Act::Swish,
+                ConvSpec::k1().act(Act::Swish),
             )?)
         } else {
             None
@@ -133,29 +130,25 @@ impl MbConv {
             w,
             &vb.pp("_bn1"),
             BN_EPS,
-            a.stride,
-            pad,
-            oup,
-            false,
-            Act::Swish,
+            ConvSpec::k1()
+                .pad(pad)
+                .stride(a.stride)
+                .groups(oup)
+                .act(Act::Swish),
         )?;
         let sq = 1usize.max((a.input_filters as f64 * SE_RATIO) as usize);
-        let reduce = Conv::plain(
+        let reduce = Conv::new(
             vb.get(&[sq, oup, 1, 1], "_se_reduce.weight")?,
             Some(vb.get(&[sq], "_se_reduce.bias")?),
-            1,
-            [0; 4],
-            Act::Swish,
+            ConvSpec::k1().act(Act::Swish),
         );
-        let expand_se = Conv::plain(
+        let expand_se = Conv::new(
             vb.get(&[oup, sq, 1, 1], "_se_expand.weight")?,
             Some(vb.get(&[oup], "_se_expand.bias")?),
-            1,
-            [0; 4],
-            Act::None,
+            ConvSpec::k1(),
         );
         let w = vb.get(&[a.output_filters, oup, 1, 1], "_project_conv.weight")?;
-        let project = Conv::with_bn(w, &vb.pp("_bn2"), BN_EPS, 1, [0; 4], 1, false, Act::None)?;
+        let project = Conv::with_bn(w, &vb.pp("_bn2"), BN_EPS, ConvSpec::k1())?;
         Ok(MbConv {
             expand,
             depthwise,
@@ -203,11 +196,10 @@ impl EfficientNet {
             w,
             &vb.pp("_bn0"),
             BN_EPS,
-            2,
-            same_pad(img, 3, 2),
-            1,
-            false,
-            Act::Swish,
+            ConvSpec::k1()
+                .pad(same_pad(img, 3, 2))
+                .stride(2)
+                .act(Act::Swish),
         )?;
         let args = block_args(name);
         let blocks = args[..=last]

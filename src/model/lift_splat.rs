@@ -4,7 +4,7 @@
 use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::model::efficientnet::{block_args, last_block, EfficientNet};
-use crate::ops::conv::{Act, Conv};
+use crate::model::layers::{Act, Conv, ConvSpec};
 use crate::ops::softmax::softmax_channels;
 use crate::ops::splat::SplatIndex;
 use crate::ops::upsample::upsample_bilinear;
@@ -26,8 +26,8 @@ impl UpsamplingConcat {
         let w1 = vb.get(&[cout, cin, 3, 3], "conv.0.weight")?;
         let w2 = vb.get(&[cout, cout, 3, 3], "conv.3.weight")?;
         Ok(UpsamplingConcat {
-            conv1: Conv::with_bn(w1, &vb.pp("conv.1"), BN_EPS, 1, [1; 4], 1, false, Act::Relu)?,
-            conv2: Conv::with_bn(w2, &vb.pp("conv.4"), BN_EPS, 1, [1; 4], 1, false, Act::Relu)?,
+            conv1: Conv::with_bn(w1, &vb.pp("conv.1"), BN_EPS, ConvSpec::k3().act(Act::Relu))?,
+            conv2: Conv::with_bn(w2, &vb.pp("conv.4"), BN_EPS, ConvSpec::k3().act(Act::Relu))?,
         })
     }
 
@@ -89,12 +89,10 @@ impl Encoder {
         let c = cfg.encoder.out_channels;
         let use_depth = cfg.encoder.use_depth_distribution;
         let nout = if use_depth { c + d } else { c };
-        let depth_layer = Conv::plain(
+        let depth_layer = Conv::new(
             vb.get(&[nout, cout, 1, 1], "depth_layer.weight")?,
             Some(vb.get(&[nout], "depth_layer.bias")?),
-            1,
-            [0; 4],
-            Act::None,
+            ConvSpec::k1(),
         );
         Ok(Encoder {
             backbone,

@@ -1,6 +1,7 @@
 //! The PowerBEV network, one module per stage as the paper names them.
 
 pub mod efficientnet;
+pub mod layers;
 pub mod lift_splat;
 pub mod powerbev;
 pub mod stconv;

@@ -3,7 +3,7 @@
 
 use crate::config::Config;
 use crate::error::Result;
-use crate::ops::conv::{Act, Conv};
+use crate::model::layers::{Act, Conv, ConvSpec};
 use crate::ops::upsample::upsample_bilinear;
 use crate::weights::Vb;
 use candle_core::Tensor;
@@ -32,15 +32,20 @@ impl Residual {
         let conv = match kind {
             Kind::Up => {
                 let w = vb.get(&[cin, cout, 3, 3], "layers.0.weight")?;
-                Conv::with_bn(w, &bn, BN_EPS, 2, [1; 4], 1, true, LEAKY)?
+                Conv::with_bn(
+                    w,
+                    &bn,
+                    BN_EPS,
+                    ConvSpec::k3().stride(2).transposed().act(LEAKY),
+                )?
             }
             Kind::Down => {
                 let w = vb.get(&[cout, cin, 3, 3], "layers.0.weight")?;
-                Conv::with_bn(w, &bn, BN_EPS, 2, [1; 4], 1, false, LEAKY)?
+                Conv::with_bn(w, &bn, BN_EPS, ConvSpec::k3().stride(2).act(LEAKY))?
             }
             Kind::Same => {
                 let w = vb.get(&[cout, cin, 3, 3], "layers.0.weight")?;
-                Conv::with_bn(w, &bn, BN_EPS, 1, [1; 4], 1, false, LEAKY)?
+                Conv::with_bn(w, &bn, BN_EPS, ConvSpec::k3().act(LEAKY))?
             }
         };
         let projection = if cin == cout && kind == Kind::Same {
@@ -52,11 +57,7 @@ impl Residual {
                 w,
                 &p.pp("bn_skip_proj"),
                 BN_EPS,
-                1,
-                [0; 4],
-                1,
-                false,
-                Act::None,
+                ConvSpec::k1(),
             )?)
         };
         Ok(Residual {
@@ -249,12 +250,10 @@ impl Head {
             .enumerate()
             .map(|(i, &(a, b))| Residual::load(&h.pp(i), a, b, Kind::Same))
             .collect::<Result<Vec<_>>>()?;
-        let last = Conv::plain(
+        let last = Conv::new(
             vb.get(&[out, l / 4, 3, 3], "last_conv.weight")?,
             Some(vb.get(&[out], "last_conv.bias")?),
-            1,
-            [1; 4],
-            Act::None,
+            ConvSpec::k3(),
         );
         Ok(Head { blocks, last })
     }

@@ -2,7 +2,7 @@
 //! vectors; affine grid + bilinear sampling), then the ego-pose channels.
 
 use crate::error::Result;
-use crate::ops::grid_sample::affine_warp;
+use crate::ops::affine_warp::affine_warp;
 use candle_core::Tensor;
 
 type M4 = [[f32; 4]; 4];

@@ -1,17 +1,16 @@
-//! Kernels the stock candle ops do not cover well, as candle custom ops (`cpu_fwd` here, so a
-//! `cuda_fwd` can sit beside each one), plus the small conv helper the models share.
+//! Kernels the stock candle ops do not cover well, as candle custom ops (`cpu_fwd` and
+//! `cuda_fwd` side by side, one call site for both): the convolutions (`conv/`, one file per
+//! algorithm), the affine BEV warp, the splat, bilinear upsampling, the depth softmax and the
+//! spatial mean.
 
-pub mod check;
+pub mod affine_warp;
 pub mod conv;
 #[cfg(feature = "cuda")]
 pub(crate) mod cuda;
-pub mod depthwise;
-pub mod gemm_conv;
-pub mod grid_sample;
+pub mod pool;
 pub mod softmax;
 pub mod splat;
 pub mod upsample;
-pub mod winograd;
 
 use candle_core::{CpuStorage, Layout};
 
@@ -38,8 +37,9 @@ pub fn exp_f32(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
-    const SHIFTER: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer
-                                       // max/min rather than clamp: NaN-tolerant and branch-free, so the loop vectorises.
+    // 1.5 * 2^23: adding it rounds to an integer.
+    const SHIFTER: f32 = 12_582_912.0;
+    // max/min rather than clamp: NaN-tolerant and branch-free, so the loop vectorises.
     #[allow(clippy::manual_clamp)]
     let x = x.max(-87.0).min(88.0);
     let t = x * LOG2E + SHIFTER;

@@ -1,15 +1,33 @@
-//! 3x3 stride-1 convolutions (padding 1) by Winograd's minimal filtering F(2x2, 3x3): each 2x2
-//! output tile costs 16 multiplies per (input, output) channel pair instead of 36, so the
-//! products shrink 2.25x. The STconv U-Nets are mostly such convolutions on 200x200 and
+//! 3x3 stride-1 convolutions (padding 1) by Winograd's minimal filtering, F(2x2, 3x3) and
+//! F(4x4, 3x3): a 2x2 output tile costs 16 multiplies per (input, output) channel pair instead
+//! of 36 (2.25x fewer), a 4x4 tile 36 instead of 144 (4x). The STconv U-Nets are mostly such convolutions on 200x200 and
 //! 100x100 maps. The transforms only add, subtract and halve (no large constants), so the
 //! result stays within float32 rounding of the direct sum (the im2col path, kept as oracle).
 //!
-//! Per band of tile rows of one image: V = B^T d B for every input tile and channel (16
-//! matrices of Cin x tiles), 16 products M = U V with the transformed weights U = G g G^T
+//! Per band of tile rows of one image: V = B^T d B for every input tile and channel (16 or 36
+//! matrices of Cin x tiles), as many products M = U V with the transformed weights U = G g G^T
 //! (Cout x Cin each), and Y = A^T M A back into the output.
 
-use super::gemm_conv::{matmul, Epilogue, Tile};
-use super::OutPtr;
+use super::epilogue::Epilogue;
+use super::gemm::{matmul_into, View};
+use crate::ops::OutPtr;
+
+/// Winograd tile sizes: F(2x2, 3x3) and F(4x4, 3x3).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Tile {
+    F2,
+    F4,
+}
+
+impl Tile {
+    /// Floats of the transformed weights of a cout x cin kernel.
+    pub fn transformed_len(self, cout: usize, cin: usize) -> usize {
+        match self {
+            Tile::F2 => 16 * cout * cin,
+            Tile::F4 => 36 * cout * cin,
+        }
+    }
+}
 use rayon::prelude::*;
 
 /// Scratch per band, in floats (V and M together): 8 MB, measured best among 2^17..2^23 on the
@@ -140,17 +158,12 @@ fn tiled(
             let xi_img = &x[img * cin * p..(img + 1) * cin * p];
             (t.input)(xi_img, (cin, h, w), t0, nr, tw, v);
             for xi in 0..aa {
-                matmul(
-                    cout,
-                    nt,
-                    cin,
+                matmul_into(
+                    (cout, nt, cin),
                     &mut m[xi * cout * nt..(xi + 1) * cout * nt],
                     nt,
-                    &u[xi * cout * cin..(xi + 1) * cout * cin],
-                    cin,
-                    1,
-                    &v[xi * cin * nt..(xi + 1) * cin * nt],
-                    nt,
+                    View::rows(&u[xi * cout * cin..(xi + 1) * cout * cin], cin),
+                    View::rows(&v[xi * cin * nt..(xi + 1) * cin * nt], nt),
                     false,
                 );
             }

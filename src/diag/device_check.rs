@@ -4,9 +4,9 @@
 //! depthwise, transposed, fused residual and squeeze-excitation scaling).
 //! `powerbev device-check --device cuda` runs it on a GPU; the test suite runs it on the CPU.
 
-use super::conv::{Act, Conv};
-use super::splat::{splat, SplatIndex};
 use crate::error::Result;
+use crate::model::layers::{Act, Conv, ConvSpec};
+use crate::ops::splat::{splat, SplatIndex};
 use candle_core::{Device, Tensor};
 use std::sync::Arc;
 
@@ -22,43 +22,27 @@ pub struct OpCheck {
 pub const TOLERANCE: f64 = 1e-5;
 
 fn rnd(shape: &[usize], seed: u64) -> Result<Tensor> {
-    let n: usize = shape.iter().product();
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(1);
-    let v: Vec<f32> = (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        })
-        .collect();
-    Ok(Tensor::from_vec(v, shape, &Device::Cpu)?)
+    super::rnd_tensor(shape, seed)
 }
 
 fn compare(op: &str, got: &Tensor, want: &Tensor) -> Result<OpCheck> {
     let g: Vec<f32> = got.to_device(&Device::Cpu)?.flatten_all()?.to_vec1()?;
     let w: Vec<f32> = want.flatten_all()?.to_vec1()?;
-    if g.len() != w.len() {
-        return Ok(OpCheck {
-            op: op.into(),
-            max_abs: f32::INFINITY,
+    let s = super::stat(&g, &w);
+    let s = if g.len() == w.len() {
+        s
+    } else {
+        super::Stat {
             rel_l2: f64::INFINITY,
-            pass: false,
-        });
-    }
-    let (mut num, mut den, mut max_abs) = (0f64, 0f64, 0f32);
-    for (a, b) in g.iter().zip(&w) {
-        let d = (a - b) as f64;
-        num += d * d;
-        den += (*b as f64) * (*b as f64);
-        max_abs = max_abs.max((a - b).abs());
-    }
-    let rel_l2 = (num / den.max(1e-30)).sqrt();
+            max_abs: f64::INFINITY,
+            ..s
+        }
+    };
     Ok(OpCheck {
         op: op.into(),
-        max_abs,
-        rel_l2,
-        pass: rel_l2.is_finite() && rel_l2 <= TOLERANCE,
+        max_abs: s.max_abs as f32,
+        rel_l2: s.rel_l2,
+        pass: s.rel_l2.is_finite() && s.rel_l2 <= TOLERANCE,
     })
 }
 
@@ -72,15 +56,15 @@ fn conv_pair(c: &Conv, dev: &Device) -> Result<Conv> {
 
 pub fn run(dev: &Device) -> Result<Vec<OpCheck>> {
     let mut out = Vec::new();
-    let plain = |w: Tensor, b: Tensor, stride, pad, groups, transpose, act| Conv {
-        weight: w,
-        bias: Some(b),
-        stride,
-        pad,
-        groups,
-        transpose,
-        act,
-        winograd: Default::default(),
+    let plain = |w: Tensor, b: Tensor, stride, pad, groups, transpose, act| {
+        let spec = ConvSpec {
+            stride,
+            pad,
+            groups,
+            transpose,
+            act,
+        };
+        Conv::new(w, Some(b), spec)
     };
     // (name, conv, input shape)
     let convs: Vec<(&str, Conv, [usize; 4])> = vec![
@@ -212,7 +196,7 @@ pub fn run(dev: &Device) -> Result<Vec<OpCheck>> {
     {
         let x = rnd(&[2, 3, 7, 9], 70)?;
         let want = x.upsample_bilinear2d_with_scale(2.0, 2.0, false)?;
-        let got = super::upsample::upsample_bilinear(
+        let got = crate::ops::upsample::upsample_bilinear(
             &x.to_device(dev)?,
             (14, 18),
             false,
@@ -220,7 +204,7 @@ pub fn run(dev: &Device) -> Result<Vec<OpCheck>> {
         )?;
         out.push(compare("upsample-bilinear x2", &got, &want)?);
         let want = x.upsample_bilinear2d(13, 5, true)?;
-        let got = super::upsample::upsample_bilinear(&x.to_device(dev)?, (13, 5), true, None)?;
+        let got = crate::ops::upsample::upsample_bilinear(&x.to_device(dev)?, (13, 5), true, None)?;
         out.push(compare("resize-bilinear align_corners", &got, &want)?);
     }
     out.push(check_splat(dev)?);
@@ -315,7 +299,7 @@ fn check_warp(dev: &Device) -> Result<OpCheck> {
         }
     }
     let want = Tensor::from_vec(want, (b, c, h, w), &Device::Cpu)?;
-    let got = super::grid_sample::affine_warp(&x.to_device(dev)?, thetas)?;
+    let got = crate::ops::affine_warp::affine_warp(&x.to_device(dev)?, thetas)?;
     compare("affine-warp", &got, &want)
 }
 

@@ -16,12 +16,7 @@ use std::time::Instant;
 pub const GEOMETRY_TOL: f64 = 1e-5;
 pub const TENSOR_TOL: f64 = 1e-4;
 
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct Stat {
-    pub rel_l2: f64,
-    pub max_abs: f64,
-    pub max_ref: f64,
-}
+pub use super::Stat;
 
 pub fn compare(ours: &Tensor, reference: &Tensor) -> Result<Stat> {
     if ours.dims() != reference.dims() {
@@ -36,28 +31,7 @@ pub fn compare(ours: &Tensor, reference: &Tensor) -> Result<Stat> {
     }
     let a: Vec<f32> = ours.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
     let b: Vec<f32> = reference.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
-    let (mut num, mut den, mut max_abs, mut max_ref) = (0f64, 0f64, 0f64, 0f64);
-    for (&x, &y) in a.iter().zip(&b) {
-        let d = (x as f64 - y as f64).abs();
-        num += d * d;
-        den += (y as f64) * (y as f64);
-        max_abs = max_abs.max(d);
-        max_ref = max_ref.max((y as f64).abs());
-    }
-    let rel_l2 = if den > 0.0 {
-        num.sqrt() / den.sqrt()
-    } else {
-        num.sqrt()
-    };
-    Ok(Stat {
-        rel_l2: if a.iter().any(|v| !v.is_finite()) {
-            f64::INFINITY
-        } else {
-            rel_l2
-        },
-        max_abs,
-        max_ref,
-    })
+    Ok(super::stat(&a, &b))
 }
 
 #[derive(Debug, Clone, serde::Serialize)]
@@ -197,7 +171,7 @@ pub fn network_case(engine: &Engine, f: &TensorFile) -> Result<Value> {
         pass &= st.rel_l2 <= tol;
         tensors.insert(
             name.to_string(),
-            serde_json::to_value(&st).unwrap_or(Value::Null),
+            serde_json::to_value(st).unwrap_or(Value::Null),
         );
     }
     let mut out = json!({ "tensors": tensors });

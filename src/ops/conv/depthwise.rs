@@ -1,21 +1,17 @@
 //! Depthwise 2-D convolution (groups == channels). Candle runs a grouped conv as one conv per
 //! group; this kernel runs each (image, channel) plane directly, in parallel.
 
-use super::conv::{Act, Pad};
-use super::f32_slice;
-use super::gemm_conv::activate_plane;
+use super::epilogue::activate_plane;
+use super::{Act, Pad};
+use crate::ops::f32_slice;
 use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor};
 use rayon::prelude::*;
-use std::sync::Arc;
 
 struct Depthwise {
     stride: usize,
     pad: Pad,
-    /// Host copy for the CPU kernel.
-    bias: Option<Arc<Vec<f32>>>,
-    /// Device tensor for `cuda_fwd`.
-    #[cfg_attr(not(feature = "cuda"), allow(dead_code))]
-    bias_t: Option<Tensor>,
+    /// On the op's device (the CPU kernel reads a host copy).
+    bias: Option<Tensor>,
     act: Act,
     /// Register-blocked kernels for 3x3 / 5x5 at stride 1 / 2 (off: the row-pass loop for
     /// all, the oracle).
@@ -28,18 +24,16 @@ pub fn depthwise_conv2d(
     stride: usize,
     pad: Pad,
 ) -> candle_core::Result<Tensor> {
-    depthwise_conv2d_fused(x, w, stride, pad, None, None, Act::None)
+    depthwise_conv2d_fused(x, w, stride, pad, None, Act::None)
 }
 
-/// Depthwise conv with the bias and activation applied as each plane is finished. The bias
-/// comes as a host copy (CPU) and as the tensor (CUDA); each device reads its own.
+/// Depthwise conv with the bias and activation applied as each plane is finished.
 pub fn depthwise_conv2d_fused(
     x: &Tensor,
     w: &Tensor,
     stride: usize,
     pad: Pad,
-    bias: Option<Arc<Vec<f32>>>,
-    bias_t: Option<&Tensor>,
+    bias: Option<&Tensor>,
     act: Act,
 ) -> candle_core::Result<Tensor> {
     let x = x.contiguous()?;
@@ -49,8 +43,7 @@ pub fn depthwise_conv2d_fused(
         &Depthwise {
             stride,
             pad,
-            bias,
-            bias_t: bias_t.cloned(),
+            bias: bias.cloned(),
             act,
             blocked: true,
         },
@@ -70,7 +63,6 @@ pub fn depthwise_conv2d_rows(
             stride,
             pad,
             bias: None,
-            bias_t: None,
             act: Act::None,
             blocked: false,
         },
@@ -279,12 +271,17 @@ impl CustomOp2 for Depthwise {
         if kc != c {
             candle_core::bail!("depthwise-conv2d: {c} channels but {kc} kernels");
         }
-        if self.bias.as_ref().is_some_and(|b| b.len() != c) {
+        let bias: Option<Vec<f32>> = self
+            .bias
+            .as_ref()
+            .map(|b| b.flatten_all()?.to_vec1::<f32>())
+            .transpose()?;
+        if bias.as_ref().is_some_and(|b| b.len() != c) {
             candle_core::bail!("depthwise-conv2d: bias length differs from {c} channels");
         }
         let [pt, _, pl, _] = self.pad;
         let s = self.stride;
-        let (oh, ow) = super::conv::out_size(self.name(), (h, w), (kh, kw), s, self.pad)?;
+        let (oh, ow) = super::out_size(self.name(), (h, w), (kh, kw), s, self.pad)?;
         let mut out = vec![0f32; n * c * oh * ow];
         let geo = PlaneGeo {
             h,
@@ -308,8 +305,8 @@ impl CustomOp2 for Depthwise {
                     (true, 5, 2) => plane_blocked::<5, 2>(plane, ker, &geo, o, scratch),
                     _ => plane_rows(plane, ker, (kh, kw), s, &geo, o),
                 }
-                if self.bias.is_some() || self.act != Act::None {
-                    let b = self.bias.as_ref().map_or(0.0, |b| b[ch]);
+                if bias.is_some() || self.act != Act::None {
+                    let b = bias.as_ref().map_or(0.0, |b| b[ch]);
                     activate_plane(o, b, self.act, None);
                 }
             });
@@ -324,7 +321,7 @@ impl CustomOp2 for Depthwise {
         s2: &candle_core::CudaStorage,
         l2: &Layout,
     ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
-        use super::cuda::{launch, view, with_held};
+        use crate::ops::cuda::{launch, view, with_held};
         use candle_core::backend::BackendStorage;
         let name = self.name();
         let dev = s1.device().clone();
@@ -337,12 +334,12 @@ impl CustomOp2 for Depthwise {
         }
         let [pt, _, pl, _] = self.pad;
         let s = self.stride;
-        let (oh, ow) = super::conv::out_size(name, (h, w), (kh, kw), s, self.pad)?;
+        let (oh, ow) = super::out_size(name, (h, w), (kh, kw), s, self.pad)?;
         let total = n * c * oh * ow;
-        let (act, slope) = super::conv::act_code(self.act);
+        let (act, slope) = super::act_code(self.act);
         // SAFETY: the kernel writes every element.
         let out = unsafe { dev.alloc::<f32>(total.max(1))? };
-        with_held(name, self.bias_t.as_ref(), |bias| {
+        with_held(name, self.bias.as_ref(), |bias| {
             if bias.as_ref().is_some_and(|b| b.len() != c) {
                 candle_core::bail!("{name}: bias length differs from {c} channels");
             }

@@ -1,0 +1,468 @@
+//! Convolutions as candle custom ops (`cpu_fwd`, `cuda_fwd` beside it), NCHW, with bias,
+//! activation and an optional residual fused into the epilogue.
+//!
+//! One op, [`ConvOp`], holds what a conv does (stride, padding, transposed or not, bias,
+//! activation, an optional per-image input scale); [`ConvAlgo::select`] picks how the CPU
+//! computes it from the geometry, owning the measured crossovers; each algorithm lives in its own
+//! file with one signature: `im2col` (1x1 straight from the input and k x k through an im2col
+//! scratch, in row bands), `winograd` (F(2x2, 3x3) and F(4x4, 3x3)), `transposed` (gemm then
+//! col2im), `depthwise` (its own op); `gemm` is the one matrix-product entry, `epilogue` the
+//! fused tail, `cuda` the device side. Candle's stock conv is the test oracle.
+
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor};
+use std::sync::Arc;
+
+#[cfg(feature = "cuda")]
+mod cuda;
+pub mod depthwise;
+pub mod epilogue;
+pub(crate) mod gemm;
+mod im2col;
+#[cfg(test)]
+mod tests;
+mod transposed;
+pub mod winograd;
+
+use epilogue::Epilogue;
+pub use epilogue::{act_code, apply_act};
+pub use winograd::Tile;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Act {
+    None,
+    Relu,
+    LeakyRelu(f32),
+    Swish,
+}
+
+/// Zero padding (top, bottom, left, right).
+pub type Pad = [usize; 4];
+
+/// Forward, or transposed with weights (in, out, kh, kw) and PyTorch's `output_padding`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    Forward,
+    Transposed { output_padding: usize },
+}
+
+/// A convolution: what it computes, not how (see [`ConvAlgo`]). Built with
+/// `ConvOp::new(stride, pad)` and the `with_*`-style setters below.
+#[derive(Clone, Debug)]
+pub struct ConvOp {
+    pub stride: usize,
+    pub pad: Pad,
+    pub kind: Kind,
+    pub act: Act,
+    /// Per output channel, on the op's device (the CPU kernels read a host copy).
+    pub bias: Option<Tensor>,
+    /// 1x1 only: per image and input channel (N x Cin) factors applied to the input, folded
+    /// into per-image weights (the squeeze-excitation gate).
+    pub in_scale: Option<Tensor>,
+    /// Allow the Winograd paths (off: im2col for every k x k conv, the oracle).
+    pub fast_paths: bool,
+    /// Where to keep the Winograd-transformed weights between calls (None: per call).
+    pub winograd: Option<Arc<WinogradCache>>,
+}
+
+impl ConvOp {
+    pub fn new(stride: usize, pad: Pad) -> Self {
+        ConvOp {
+            stride,
+            pad,
+            kind: Kind::Forward,
+            act: Act::None,
+            bias: None,
+            in_scale: None,
+            fast_paths: true,
+            winograd: None,
+        }
+    }
+
+    pub fn transposed(mut self, output_padding: usize) -> Self {
+        self.kind = Kind::Transposed { output_padding };
+        self
+    }
+
+    pub fn act(mut self, act: Act) -> Self {
+        self.act = act;
+        self
+    }
+
+    pub fn bias(mut self, bias: Option<Tensor>) -> Self {
+        self.bias = bias;
+        self
+    }
+
+    pub fn in_scale(mut self, scale: Option<Tensor>) -> Self {
+        self.in_scale = scale;
+        self
+    }
+
+    pub fn fast_paths(mut self, on: bool) -> Self {
+        self.fast_paths = on;
+        self
+    }
+
+    pub fn winograd_cache(mut self, cache: Option<Arc<WinogradCache>>) -> Self {
+        self.winograd = cache;
+        self
+    }
+}
+
+/// Transformed weights of one conv, per tile size, made once.
+#[derive(Default)]
+pub struct WinogradCache {
+    f2: std::sync::OnceLock<Vec<f32>>,
+    f4: std::sync::OnceLock<Vec<f32>>,
+}
+
+impl std::fmt::Debug for WinogradCache {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("WinogradCache")
+            .field("f2", &self.f2.get().is_some())
+            .field("f4", &self.f4.get().is_some())
+            .finish()
+    }
+}
+
+/// One conv's shapes: input (n, cin, h, w), kernel (cout, kh, kw), output (oh, ow).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Geometry {
+    pub n: usize,
+    pub cin: usize,
+    pub h: usize,
+    pub w: usize,
+    pub cout: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub stride: usize,
+    pub pad: Pad,
+    pub oh: usize,
+    pub ow: usize,
+}
+
+impl Geometry {
+    /// From the input and weight dims (weights (out, in, kh, kw), or (in, out, kh, kw) when
+    /// transposed); errors name `op`.
+    pub fn new(
+        op: &str,
+        (n, cin, h, w): (usize, usize, usize, usize),
+        wdims: (usize, usize, usize, usize),
+        stride: usize,
+        pad: Pad,
+        kind: Kind,
+    ) -> candle_core::Result<Geometry> {
+        let (cout, wcin, kh, kw) = match kind {
+            Kind::Forward => wdims,
+            Kind::Transposed { .. } => (wdims.1, wdims.0, wdims.2, wdims.3),
+        };
+        if wcin != cin {
+            candle_core::bail!("{op}: input has {cin} channels, kernel expects {wcin}");
+        }
+        let (oh, ow) = match kind {
+            Kind::Forward => out_size(op, (h, w), (kh, kw), stride, pad)?,
+            Kind::Transposed { output_padding } => (
+                ((h.max(1) - 1) * stride + kh + output_padding).saturating_sub(2 * pad[0]),
+                ((w.max(1) - 1) * stride + kw + output_padding).saturating_sub(2 * pad[2]),
+            ),
+        };
+        Ok(Geometry {
+            n,
+            cin,
+            h,
+            w,
+            cout,
+            kh,
+            kw,
+            stride,
+            pad,
+            oh,
+            ow,
+        })
+    }
+
+    /// 1x1, stride 1, no padding: a plain product per image.
+    pub fn is_pointwise(&self) -> bool {
+        self.kh == 1 && self.kw == 1 && self.stride == 1 && self.pad == [0; 4]
+    }
+
+    pub fn out_dims(&self) -> (usize, usize, usize, usize) {
+        (self.n, self.cout, self.oh, self.ow)
+    }
+}
+
+/// Output size of a (non-transposed) conv, or an error naming `op` when the padded input is
+/// smaller than the kernel.
+pub(crate) fn out_size(
+    op: &str,
+    (h, w): (usize, usize),
+    (kh, kw): (usize, usize),
+    stride: usize,
+    [pt, pb, pl, pr]: Pad,
+) -> candle_core::Result<(usize, usize)> {
+    if h + pt + pb < kh || w + pl + pr < kw || stride == 0 {
+        candle_core::bail!("{op}: input {h}x{w} smaller than the kernel");
+    }
+    Ok((
+        (h + pt + pb - kh) / stride + 1,
+        (w + pl + pr - kw) / stride + 1,
+    ))
+}
+
+/// How the CPU computes a conv.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ConvAlgo {
+    /// 1x1 on 1x1 maps: (N, Cin) x (Cin, Cout), all images in one product.
+    PointwiseBatched,
+    /// 1x1 stride 1: products straight from the input planes, in row bands.
+    Pointwise,
+    /// k x k: im2col of a band of output rows, then a product.
+    Im2col,
+    Winograd(Tile),
+    Transposed,
+}
+
+// Measured Winograd crossovers (examples/opbench, 2 threads, ms, F(4x4) / F(2x2) / im2col):
+// 96->96 at 200x200 12.1 / 16.0 / 20.4, 48->48 at 200x200 4.5 / 6.6 / 6.6, 48->48 at 100x100
+// 1.3 / 1.6 / 1.7; at 50x50 F(2x2) wins (192->192 7.5 / 3.7 / 5.0), at 25x25 neither
+// (288->288 12.4 / 3.5 / 2.8), nor on the heads' few channels (16->8 x6 at 200x200
+// 6.2 / 7.2 / 3.9).
+const F4_MIN_CHANNEL_PAIRS: usize = 48 * 48;
+const F4_MIN_PIXELS: usize = 100 * 100;
+const F2_MIN_CHANNEL_PAIRS: usize = 96 * 96;
+const F2_MIN_PIXELS: usize = 50 * 50;
+
+impl ConvAlgo {
+    /// The algorithm for `op` on `g`: the one place the measured thresholds live.
+    pub fn select(op: &ConvOp, g: &Geometry) -> ConvAlgo {
+        if let Kind::Transposed { .. } = op.kind {
+            return ConvAlgo::Transposed;
+        }
+        if g.is_pointwise() {
+            return if g.h * g.w == 1 && op.in_scale.is_none() {
+                ConvAlgo::PointwiseBatched
+            } else {
+                ConvAlgo::Pointwise
+            };
+        }
+        let winograd_shape = op.fast_paths
+            && (g.kh, g.kw, g.stride) == (3, 3, 1)
+            && g.pad == [1; 4]
+            && op.in_scale.is_none();
+        let (pairs, pixels) = (g.cin * g.cout, g.h * g.w);
+        if winograd_shape && pairs >= F4_MIN_CHANNEL_PAIRS && pixels >= F4_MIN_PIXELS {
+            ConvAlgo::Winograd(Tile::F4)
+        } else if winograd_shape && pairs >= F2_MIN_CHANNEL_PAIRS && pixels >= F2_MIN_PIXELS {
+            ConvAlgo::Winograd(Tile::F2)
+        } else {
+            ConvAlgo::Im2col
+        }
+    }
+}
+
+/// conv(x, w) as `op` says.
+pub fn conv(x: &Tensor, w: &Tensor, op: &ConvOp) -> candle_core::Result<Tensor> {
+    let x = x.contiguous()?;
+    let w = w.contiguous()?;
+    x.apply_op2_no_bwd(&w, op)
+}
+
+/// act(conv(x) + bias) + residual, the residual of the output's shape.
+pub fn conv_residual(
+    x: &Tensor,
+    w: &Tensor,
+    residual: &Tensor,
+    op: &ConvOp,
+) -> candle_core::Result<Tensor> {
+    let x = x.contiguous()?;
+    let w = w.contiguous()?;
+    let r = residual.contiguous()?;
+    x.apply_op3_no_bwd(&w, &r, &ConvResidual(op))
+}
+
+const NAME: &str = "gemm-conv2d";
+
+impl CustomOp2 for ConvOp {
+    fn name(&self) -> &'static str {
+        NAME
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = super::f32_slice(NAME, s1, l1)?;
+        let w = super::f32_slice(NAME, s2, l2)?;
+        self.run(x, l1.shape().dims4()?, w, l2.shape().dims4()?, None)
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s1: &candle_core::CudaStorage,
+        l1: &Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
+        self.cuda_run(s1, l1, s2, l2, None)
+    }
+}
+
+/// A conv whose output gets a residual added after the activation: act(conv(x) + b) + r.
+struct ConvResidual<'a>(&'a ConvOp);
+
+impl CustomOp3 for ConvResidual<'_> {
+    fn name(&self) -> &'static str {
+        "gemm-conv2d-residual"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = super::f32_slice(self.name(), s1, l1)?;
+        let w = super::f32_slice(self.name(), s2, l2)?;
+        let r = super::f32_slice(self.name(), s3, l3)?;
+        let (xd, wd) = (l1.shape().dims4()?, l2.shape().dims4()?);
+        self.0.run(x, xd, w, wd, Some((r, l3.shape())))
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s1: &candle_core::CudaStorage,
+        l1: &Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &Layout,
+        s3: &candle_core::CudaStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
+        self.0.cuda_run(s1, l1, s2, l2, Some((s3, l3)))
+    }
+}
+
+/// A CPU tensor's values (bias, input scale) as the CPU kernels read them.
+fn host(t: &Option<Tensor>) -> candle_core::Result<Option<Vec<f32>>> {
+    t.as_ref()
+        .map(|t| t.flatten_all()?.to_vec1::<f32>())
+        .transpose()
+}
+
+impl ConvOp {
+    /// The CPU forward: geometry, algorithm, then that algorithm's kernel.
+    fn run(
+        &self,
+        x: &[f32],
+        xdims: (usize, usize, usize, usize),
+        w: &[f32],
+        wdims: (usize, usize, usize, usize),
+        residual: Option<(&[f32], &Shape)>,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let g = Geometry::new(NAME, xdims, wdims, self.stride, self.pad, self.kind)?;
+        let residual = check_residual(residual, g.out_dims())?;
+        let algo = ConvAlgo::select(self, &g);
+        let in_scale = host(&self.in_scale)?;
+        if let Some(sc) = &in_scale {
+            if algo != ConvAlgo::Pointwise || sc.len() != g.n * g.cin {
+                candle_core::bail!("{NAME}: input scaling needs a 1x1 conv and N x Cin factors");
+            }
+        }
+        let bias = host(&self.bias)?;
+        let epi = Epilogue {
+            bias: bias.as_deref(),
+            act: self.act,
+        };
+        let (n, cin, cout) = (g.n, g.cin, g.cout);
+        let shape = Shape::from(g.out_dims());
+        let out = match algo {
+            ConvAlgo::Transposed => transposed::transposed(x, &g, w, &epi, residual),
+            ConvAlgo::PointwiseBatched => {
+                let mut out = alloc_out(n * cout);
+                let wt = transpose(w, cout, cin);
+                let (lhs, rhs) = (gemm::View::rows(x, cin), gemm::View::rows(&wt, cout));
+                gemm::matmul_into((n, cout, cin), &mut out, cout, lhs, rhs, true);
+                epi.apply_planes(&mut out, 1, residual);
+                out
+            }
+            ConvAlgo::Pointwise | ConvAlgo::Im2col => {
+                let mut out = alloc_out(n * cout * g.oh * g.ow);
+                im2col::banded(x, &g, w, in_scale.as_deref(), &epi, residual, &mut out);
+                out
+            }
+            ConvAlgo::Winograd(tile) => {
+                let make = || match tile {
+                    Tile::F2 => winograd::transform_weights(w, cout, cin),
+                    Tile::F4 => winograd::transform_weights4(w, cout, cin),
+                };
+                let fresh;
+                let u: &[f32] = match &self.winograd {
+                    Some(c) => match tile {
+                        Tile::F2 => c.f2.get_or_init(make),
+                        Tile::F4 => c.f4.get_or_init(make),
+                    },
+                    None => {
+                        fresh = make();
+                        &fresh
+                    }
+                };
+                if u.len() != tile.transformed_len(cout, cin) {
+                    candle_core::bail!("{NAME}: cached Winograd weights do not fit this kernel");
+                }
+                let mut out = alloc_out(n * cout * g.oh * g.ow);
+                let xdims = (n, cin, g.h, g.w);
+                winograd::conv3x3(tile, x, xdims, u, cout, &mut out, &epi, residual);
+                out
+            }
+        };
+        Ok((CpuStorage::F32(out), shape))
+    }
+}
+
+fn check_residual<'a>(
+    r: Option<(&'a [f32], &Shape)>,
+    want: (usize, usize, usize, usize),
+) -> candle_core::Result<Option<&'a [f32]>> {
+    match r {
+        None => Ok(None),
+        Some((v, shape)) => {
+            if shape.dims4()? != want {
+                candle_core::bail!(
+                    "{NAME}: residual {:?} does not match output {want:?}",
+                    shape.dims()
+                );
+            }
+            Ok(Some(v))
+        }
+    }
+}
+
+fn transpose(w: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    let mut t = vec![0f32; rows * cols];
+    for r in 0..rows {
+        for c in 0..cols {
+            t[c * rows + r] = w[r * cols + c];
+        }
+    }
+    t
+}
+
+/// A buffer every element of which the caller writes before reading.
+pub(crate) fn alloc_out(n: usize) -> Vec<f32> {
+    let mut v = Vec::with_capacity(n);
+    // SAFETY: f32 has no invalid bit patterns and every caller overwrites all `n` elements
+    // (gemm with read_dst = false, or full copies) before any read; this skips a memset of
+    // tens of MB per layer.
+    #[allow(clippy::uninit_vec)]
+    unsafe {
+        v.set_len(n)
+    };
+    v
+}

@@ -1,0 +1,159 @@
+//! The conv algorithms against candle's stock conv2d / conv_transpose2d (the oracle), and
+//! Winograd against im2col.
+
+use super::*;
+use crate::diag::{max_abs_diff as max_diff, rnd};
+use candle_core::Device;
+#[test]
+fn winograd_matches_im2col() {
+    // Odd and even sizes (partial edge tiles), channel counts around the gemm blocking, and
+    // the fused epilogue after it; the im2col path is the oracle.
+    let d = Device::Cpu;
+    for &(n, cin, cout, h, w, tile) in &[
+        (1usize, 64usize, 64usize, 100usize, 100usize, Tile::F4),
+        (2, 65, 70, 101, 103, Tile::F4),
+        (1, 210, 48, 100, 105, Tile::F4),
+        (1, 96, 100, 50, 50, Tile::F2),
+        (2, 97, 101, 51, 53, Tile::F2),
+        (3, 100, 96, 50, 51, Tile::F2),
+    ] {
+        let x = Tensor::from_vec(rnd(n * cin * h * w, 5), (n, cin, h, w), &d).unwrap();
+        let wt = Tensor::from_vec(rnd(cout * 9 * cin, 6), (cout, cin, 3, 3), &d).unwrap();
+        let r = Tensor::from_vec(rnd(n * cout * h * w, 7), (n, cout, h, w), &d).unwrap();
+        let op = ConvOp::new(1, [1; 4])
+            .act(Act::LeakyRelu(0.01))
+            .bias(Some(Tensor::new(rnd(cout, 8), &d).unwrap()))
+            .fast_paths(false);
+        let g = Geometry::new(
+            "t",
+            (n, cin, h, w),
+            (cout, cin, 3, 3),
+            1,
+            [1; 4],
+            Kind::Forward,
+        )
+        .unwrap();
+        assert_eq!(ConvAlgo::select(&op, &g), ConvAlgo::Im2col);
+        let want = conv_residual(&x, &wt, &r, &op).unwrap();
+        let op = op.fast_paths(true);
+        assert_eq!(ConvAlgo::select(&op, &g), ConvAlgo::Winograd(tile));
+        let got = conv_residual(&x, &wt, &r, &op).unwrap();
+        let scale = want
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        let md = max_diff(&got, &want);
+        assert!(
+            md < 2e-6 * scale.max(1.0) * (cin as f32).sqrt(),
+            "{:?}: {md}",
+            (n, cin, cout, h, w)
+        );
+    }
+}
+
+#[test]
+fn matches_candle_conv() {
+    let d = Device::Cpu;
+    for &(n, cin, cout, h, w, k, s, p) in &[
+        (
+            2usize, 5usize, 7usize, 9usize, 11usize, 3usize, 1usize, 1usize,
+        ),
+        (1, 4, 6, 10, 7, 3, 2, 1),
+        (3, 8, 5, 6, 6, 1, 1, 0),
+        (4, 8, 5, 1, 1, 1, 1, 0),
+        (1, 3, 4, 13, 12, 5, 2, 2),
+        (5, 6, 4, 7, 9, 3, 1, 1),
+        (8, 6, 4, 7, 9, 1, 1, 0),
+    ] {
+        let x = Tensor::from_vec(rnd(n * cin * h * w, 1), (n, cin, h, w), &d).unwrap();
+        let wt = Tensor::from_vec(rnd(cout * cin * k * k, 2), (cout, cin, k, k), &d).unwrap();
+        let want = x.conv2d(&wt, p, s, 1, 1).unwrap();
+        let op = ConvOp::new(s, [p; 4]);
+        let got = conv(&x, &wt, &op).unwrap();
+        assert_eq!(got.dims(), want.dims());
+        assert!(
+            max_diff(&got, &want) < 1e-4,
+            "{:?}",
+            (n, cin, cout, h, w, k, s, p)
+        );
+    }
+    // Transposed (stride 2 or 3, kernel 3 or 4, padding 0-2, output_padding 0 or 1) against
+    // candle's, then a fused bias, activation and residual.
+    for &(n, cin, cout, h, w, k, s, p, op_) in &[
+        (
+            2usize, 6usize, 3usize, 5usize, 4usize, 3usize, 2usize, 1usize, 1usize,
+        ),
+        (1, 5, 4, 7, 9, 3, 2, 1, 0),
+        (1, 4, 5, 1, 1, 3, 2, 1, 1),
+        (2, 3, 2, 6, 5, 4, 2, 1, 0),
+        (1, 4, 3, 5, 6, 3, 3, 0, 1),
+        (1, 3, 3, 4, 4, 3, 2, 2, 1),
+        (1, 40, 24, 13, 11, 3, 2, 1, 1),
+    ] {
+        let x = Tensor::from_vec(rnd(n * cin * h * w, 3), (n, cin, h, w), &d).unwrap();
+        let wt = Tensor::from_vec(rnd(cin * cout * k * k, 4), (cin, cout, k, k), &d).unwrap();
+        let want = x.conv_transpose2d(&wt, p, op_, s, 1).unwrap();
+        {
+            let op = ConvOp::new(s, [p; 4]).transposed(op_);
+            let got = conv(&x, &wt, &op).unwrap();
+            assert_eq!(got.dims(), want.dims());
+            let md = max_diff(&got, &want);
+            assert!(md < 1e-4, "{:?}: {md}", (n, cin, cout, h, w, k, s, p, op_));
+        }
+    }
+    let x = Tensor::from_vec(rnd(2 * 6 * 5 * 4, 3), (2, 6, 5, 4), &d).unwrap();
+    let wt = Tensor::from_vec(rnd(6 * 3 * 9, 4), (6, 3, 3, 3), &d).unwrap();
+    let (oh, ow) = (10, 8);
+    let r = Tensor::from_vec(rnd(2 * 3 * oh * ow, 5), (2, 3, oh, ow), &d).unwrap();
+    let bias = vec![0.3f32, -0.1, 0.2];
+    let want = (x
+        .conv_transpose2d(&wt, 1, 1, 2, 1)
+        .unwrap()
+        .broadcast_add(&Tensor::from_vec(bias.clone(), (1, 3, 1, 1), &d).unwrap())
+        .unwrap()
+        .relu()
+        .unwrap()
+        + &r)
+        .unwrap();
+    let op = ConvOp::new(2, [1; 4])
+        .transposed(1)
+        .act(Act::Relu)
+        .bias(Some(Tensor::new(bias.as_slice(), &d).unwrap()));
+    let got = conv_residual(&x, &wt, &r, &op).unwrap();
+    assert!(max_diff(&got, &want) < 1e-4);
+}
+
+#[test]
+fn asymmetric_padding_and_fused_epilogue() {
+    let d = Device::Cpu;
+    let x = Tensor::from_vec(rnd(2 * 3 * 8 * 8, 5), (2, 3, 8, 8), &d).unwrap();
+    let wt = Tensor::from_vec(rnd(4 * 3 * 9, 6), (4, 3, 3, 3), &d).unwrap();
+    let bias = vec![0.1f32, -0.2, 0.3, 0.0];
+    let xp = x
+        .pad_with_zeros(2, 0, 1)
+        .unwrap()
+        .pad_with_zeros(3, 0, 1)
+        .unwrap();
+    let want = xp
+        .conv2d(&wt, 0, 2, 1, 1)
+        .unwrap()
+        .broadcast_add(&Tensor::from_vec(bias.clone(), (1, 4, 1, 1), &d).unwrap())
+        .unwrap()
+        .silu()
+        .unwrap();
+    let op = ConvOp::new(2, [0, 1, 0, 1])
+        .act(Act::Swish)
+        .bias(Some(Tensor::new(bias.as_slice(), &d).unwrap()));
+    let got = conv(&x, &wt, &op).unwrap();
+    assert!(max_diff(&got, &want) < 1e-5);
+    // Residual fused after the activation.
+    let r = Tensor::from_vec(rnd(2 * 4 * 4 * 4, 7), (2, 4, 4, 4), &d).unwrap();
+    let got = conv_residual(&x, &wt, &r, &op).unwrap();
+    assert!(max_diff(&got, &(want + &r).unwrap()) < 1e-5);
+    // A residual of the wrong shape is an error, not a panic.
+    let bad = Tensor::zeros((2, 4, 3, 4), candle_core::DType::F32, &d).unwrap();
+    assert!(conv_residual(&x, &wt, &bad, &op).is_err());
+}
