@@ -22,10 +22,6 @@ fn main() {
         } else {
             let x = powerbev::bench::synthetic_inputs(&cfg, 1, 1).unwrap();
             let imgs = x.image.get(0).unwrap().get(0).unwrap();
-            let cal = powerbev::engine::split_frames(&x).unwrap();
-            let _ = cal;
-            let k: Vec<f32> = x.intrinsics.flatten_all().unwrap().to_vec1().unwrap();
-            let _ = k;
             engine.model().encoder_only(&imgs).unwrap();
         }
     }

@@ -300,7 +300,7 @@ impl State {
 
     pub fn write(&self, path: &Path) -> Result<()> {
         let text = serde_json::to_string(self).map_err(|e| Error::Internal(e.to_string()))?;
-        crate::tensors::write_atomic(path, text.as_bytes())
+        crate::io::tensors::write_atomic(path, text.as_bytes())
     }
 }
 

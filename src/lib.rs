@@ -19,12 +19,13 @@ pub mod ops;
 pub mod postprocess;
 pub mod runtime;
 pub mod splits;
-pub mod tensors;
 pub mod weights;
 
 pub use config::Config;
 /// The parity check and the benchmark (in [`diag`]), at the paths they have always had.
 pub use diag::{bench, parity};
+/// Safetensors reading and atomic writing (in [`io`]).
+pub use io::tensors;
 
 /// Tunes glibc malloc for this workload: layer outputs (tens of MB) are allocated and freed every
 /// few milliseconds, and by default glibc serves them with mmap and unmaps them on free, so each

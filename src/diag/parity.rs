@@ -3,10 +3,10 @@
 
 use crate::engine::{Engine, Inputs};
 use crate::error::{Error, Result};
+use crate::io::tensors::TensorFile;
 use crate::metrics::{IouMetric, PanopticMetric};
 use crate::model::powerbev::Intermediates;
 use crate::postprocess::{self, PostParams};
-use crate::tensors::TensorFile;
 use candle_core::{DType, Tensor};
 use serde_json::{json, Value};
 use std::collections::BTreeMap;

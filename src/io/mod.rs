@@ -1,7 +1,9 @@
-//! Inputs from the outside world: images, nuScenes tables, rig files; outputs to files.
+//! Inputs from the outside world: images, nuScenes tables, rig files, raw frames, safetensors
+//! files; outputs to files.
 
 pub mod images;
 pub mod nuscenes;
 pub mod output;
 pub mod raw;
 pub mod rig;
+pub mod tensors;

@@ -350,7 +350,7 @@ pub fn write_prediction(
         ("instance", &ins),
     ];
     let p = st.path("prediction.safetensors");
-    crate::tensors::write_safetensors(&p, &tensors, None)?;
+    crate::io::tensors::write_safetensors(&p, &tensors, None)?;
     let instances: Vec<serde_json::Value> = trajs
         .iter()
         .map(|tr| {

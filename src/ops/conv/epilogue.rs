@@ -27,6 +27,7 @@ fn map_plane<F: Fn(f32) -> f32>(p: &mut [f32], b: f32, r: Option<&[f32]>, f: F) 
 /// act(p + b) (+ r) over one plane, the activation chosen outside the loop. Swish (exp and a
 /// division per element) runs 16 lanes wide where the CPU has AVX-512 (the build targets
 /// AVX2); the lanes do the same IEEE operations, so the result is the same bits.
+#[inline]
 pub(crate) fn activate_plane(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>) {
     #[cfg(target_arch = "x86_64")]
     if act == Act::Swish && std::arch::is_x86_feature_detected!("avx512f") {
