@@ -17,7 +17,7 @@ fn main() {
             let ego = Tensor::zeros((1, 3, 6), candle_core::DType::F32, &Device::Cpu).unwrap();
             engine
                 .model()
-                .predict_from_bev(&bev, &ego, None, &mut times)
+                .predict_from_bev(&bev, &ego, &mut times)
                 .unwrap();
         } else {
             let x = powerbev::bench::synthetic_inputs(&cfg, 1, 1).unwrap();

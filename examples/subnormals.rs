@@ -81,10 +81,8 @@ fn main() -> powerbev::Result<()> {
         }
         let r = powerbev::bench::run(&engine, &x, 3, 1)?;
         println!(
-            "  forward {:.0} ms, streaming {:.0} ms, stages {}",
-            r["forward_ms"]["median"].as_f64().unwrap_or(0.0),
-            r["streaming_frame_ms"].as_f64().unwrap_or(0.0),
-            r["stages_ms"]
+            "  forward {:.0} ms, streaming {:.0} ms, stages {:?}",
+            r.forward_ms.median, r.streaming_frame_ms, r.stages_ms
         );
     }
     Ok(())

@@ -3,6 +3,7 @@
 
 use crate::config::Config;
 use crate::error::{Error, Result};
+use crate::model::observe::Both;
 use crate::model::powerbev::{Calib, Intermediates, PowerBev, StageTimes};
 use crate::postprocess::{self, PostParams};
 use crate::runtime::{EngineOptions, Runtime};
@@ -275,7 +276,13 @@ impl Engine {
             .narrow(1, 0, s)?
             .to_device(&self.device)?;
         let mut times = StageTimes::default();
-        let (seg, flow) = self.model.forward(&image, &calib, &ego, keep, &mut times)?;
+        let (seg, flow) = match keep {
+            Some(k) => {
+                let mut both = Both(&mut times, k);
+                self.model.forward(&image, &calib, &ego, &mut both)?
+            }
+            None => self.model.forward(&image, &calib, &ego, &mut times)?,
+        };
         Ok((seg, flow, times))
     }
 
@@ -418,8 +425,7 @@ impl Engine {
         let bev = Tensor::stack(&frames, 1)?; // (1, S, C, X, Y)
         let ego: Vec<f32> = state.ego.iter().flat_map(|v| v.iter().copied()).collect();
         let ego = Tensor::from_vec(ego, (1, s, 6), &self.device)?;
-        let (segmentation, instance_flow) =
-            self.model.predict_from_bev(&bev, &ego, None, &mut stages)?;
+        let (segmentation, instance_flow) = self.model.predict_from_bev(&bev, &ego, &mut stages)?;
         let t1 = Instant::now();
         let instance =
             postprocess::predict_instance_tensor(&segmentation, &instance_flow, &self.post)?;
@@ -478,35 +484,6 @@ impl Engine {
             }
         }
         Ok(())
-    }
-
-    /// Median time of one streaming step (encode 6 images + predict + associate), in ms.
-    pub fn streaming_frame_ms(&self, x: &Inputs, runs: usize) -> Result<f64> {
-        Ok(self.streaming_profile(x, runs)?.0)
-    }
-
-    /// Streaming steps timed: the median total (ms) and the timings of the median step.
-    pub fn streaming_profile(&self, x: &Inputs, runs: usize) -> Result<(f64, Timings)> {
-        self.run(|| self.streaming_profile_here(x, runs))
-    }
-
-    fn streaming_profile_here(&self, x: &Inputs, runs: usize) -> Result<(f64, Timings)> {
-        let frames = split_frames(x)?;
-        let mut st = StreamState::new();
-        for f in &frames {
-            self.push_frame(&mut st, f)?;
-        }
-        let mut v = Vec::new();
-        for i in 0..runs.max(1) {
-            let f = &frames[i % frames.len()];
-            let t0 = Instant::now();
-            let p = self.push_frame(&mut st, f)?;
-            let ms = t0.elapsed().as_secs_f64() * 1e3;
-            v.push((ms, p.map(|p| p.times).unwrap_or_default()));
-        }
-        v.sort_by(|a, b| a.0.total_cmp(&b.0));
-        let mid = v.swap_remove(v.len() / 2);
-        Ok(mid)
     }
 }
 

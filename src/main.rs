@@ -370,90 +370,41 @@ fn run(cli: Cli) -> Result<u8> {
                 let f = TensorFile::read(&input)?;
                 powerbev::parity::metrics_case(&f)?["metrics"].clone()
             } else if let (Some(root), Some(w)) = (nuscenes, weights) {
-                let (name, scenes) = match (split, scene.is_empty()) {
-                    (Some(split), true) => {
-                        let scenes = powerbev::splits::scenes(&split).ok_or_else(|| {
-                            Error::input(
-                                format!("split {split}"),
-                                format!(
-                                    "unknown (one of {})",
-                                    powerbev::splits::names().join(", ")
-                                ),
-                            )
-                        })?;
-                        (split, scenes)
-                    }
-                    (None, false) => (format!("scenes:{}", scene.join(",")), scene),
-                    _ => {
-                        return Err(Error::input(
-                            "evaluate",
-                            "give one of --split NAME or --scene NAME...",
-                        )
-                        .into())
-                    }
-                };
                 let shard = match shard {
                     Some(s) => eval::Shard::parse(&s)?,
                     None => eval::Shard::from_env(&|k| std::env::var(k).ok(), num_shards)?
                         .unwrap_or_else(eval::Shard::all),
                 };
-                let state_path =
+                let state =
                     state.map(|s| PathBuf::from(s.replace("{shard}", &shard.index.to_string())));
-                if skip_existing && state_path.is_none() {
+                // Bad arguments fail before the weights are read.
+                eval::resolve_scenes(split.as_deref(), &scene)?;
+                if skip_existing && state.is_none() {
                     return Err(Error::input("--skip-existing", "needs --state FILE").into());
                 }
                 let engine = Engine::open(&w, None, &device, &opts)?;
-                let nusc = powerbev::io::nuscenes::NuScenes::open(&root, &version)?;
-                let explicit = name.starts_with("scenes:");
-                for s in scenes.iter().filter(|_| explicit) {
-                    if !nusc.scenes.iter().any(|r| &r.name == s) {
-                        return Err(Error::input(
-                            format!("scene {s}"),
-                            format!(
-                                "not in {}",
-                                root.join(&version).join("scene.json").display()
-                            ),
-                        )
-                        .into());
-                    }
-                }
-                let identity = eval::Identity::new(&w, engine.config(), &version, &name)?;
-                let resume = match &state_path {
-                    Some(p) if skip_existing && p.exists() => Some(eval::State::read(p)?),
-                    _ => None,
-                };
                 let t0 = std::time::Instant::now();
                 let mut progress = |done: usize, total: usize| {
-                    let el = t0.elapsed().as_secs_f64();
-                    let rate = done as f64 / el.max(1e-9);
+                    let rate = done as f64 / t0.elapsed().as_secs_f64().max(1e-9);
                     eprintln!(
                         "[{done}/{total}] {rate:.2} samples/s, ETA {:.0} s",
                         total.saturating_sub(done) as f64 / rate.max(1e-9)
                     );
                 };
-                let mut checkpoint = |s: &eval::State| match &state_path {
-                    Some(p) => s.write(p),
-                    None => Ok(()),
+                let run = eval::SplitRun {
+                    root: &root,
+                    version: &version,
+                    split: split.as_deref(),
+                    scenes: &scene,
+                    weights: &w,
+                    shard,
+                    state: state.as_deref(),
+                    skip_existing,
+                    save: save_predictions.as_deref(),
+                    per_window,
                 };
-                let st = eval::evaluate(
-                    &engine,
-                    &nusc,
-                    &scenes,
-                    eval::Run {
-                        identity,
-                        shard,
-                        save: save_predictions.as_deref(),
-                        resume,
-                        per_window,
-                        progress: &mut progress,
-                        checkpoint: &mut checkpoint,
-                    },
-                )?;
-                if let Some(p) = &state_path {
-                    st.write(p)?;
-                }
-                let mut v =
-                    serde_json::to_value(eval::Report::from_states(std::slice::from_ref(&st)))?;
+                let (st, report) = eval::evaluate_split(&engine, &run, &mut progress)?;
+                let mut v = serde_json::to_value(report)?;
                 if st.shard.count > 1 {
                     v["shard"] = serde_json::to_value(st.shard)?;
                 }
@@ -638,15 +589,24 @@ fn load_config(c: &str) -> Result<Config> {
 }
 
 fn cmd_predict(a: PredictArgs, device: &Device, opts: &powerbev::EngineOptions) -> Result<u8> {
-    use powerbev::io::{nuscenes::NuScenes, output, rig::Rig};
-    let sources = [a.nuscenes.is_some(), a.rig.is_some(), a.tensors.is_some()];
-    if sources.iter().filter(|&&x| x).count() != 1 {
-        return Err(Error::input(
-            "predict",
-            "give exactly one of --nuscenes, --rig, --tensors",
-        )
-        .into());
-    }
+    use powerbev::io::jobs;
+    let source = match (&a.nuscenes, &a.rig, &a.tensors) {
+        (Some(root), None, None) => jobs::Source::NuScenes {
+            root: root.clone(),
+            version: a.version.clone(),
+            sample: a.sample.clone(),
+            scene: a.scene.clone(),
+        },
+        (None, Some(r), None) => jobs::Source::Rig(r.clone()),
+        (None, None, Some(t)) => jobs::Source::Tensors(t.clone()),
+        _ => {
+            return Err(Error::input(
+                "predict",
+                "give exactly one of --nuscenes, --rig, --tensors",
+            )
+            .into())
+        }
+    };
     let cfg = a.config.as_deref().map(load_config).transpose()?;
     // Weights' own config wins when present; --config fills in when they carry none.
     let store = powerbev::weights::WeightStore::from_file(&a.weights, device)?;
@@ -668,140 +628,30 @@ fn cmd_predict(a: PredictArgs, device: &Device, opts: &powerbev::EngineOptions) 
         post.max_centres = m;
     }
     engine.set_post_params(post);
-    // (output folder, inputs, description, ground truth)
-    let mut jobs: Vec<(
-        PathBuf,
-        powerbev::Inputs,
-        serde_json::Value,
-        Option<powerbev::labels::Labels>,
-    )> = Vec::new();
-    if let Some(root) = &a.nuscenes {
-        let nusc = NuScenes::open(root, &a.version)?;
-        let tokens = match (&a.sample, &a.scene) {
-            (Some(t), None) => vec![t.clone()],
-            (None, Some(sc)) => nusc.valid_samples(Some(sc), cfg.time_receptive_field)?,
-            _ => {
-                return Err(Error::input(
-                    "predict",
-                    "with --nuscenes give --sample TOKEN or --scene NAME",
-                )
-                .into())
-            }
-        };
-        if tokens.is_empty() {
-            return Err(Error::input("scene", "has no sample with enough previous frames").into());
-        }
-        let many = tokens.len() > 1;
-        // Ground truth where the dataset has annotations (not the test split) and the sample's
-        // window has its future frames.
-        let has_table = root
-            .join(&a.version)
-            .join("sample_annotation.json")
-            .exists();
-        let anns = match has_table {
-            true => Some(powerbev::labels::Annotations::load(&nusc)?).filter(|a| !a.is_empty()),
-            false => None,
-        };
-        for t in tokens {
-            let (inputs, _) = nusc.inputs(&cfg, &t)?;
-            let dir = if many { a.out.join(&t) } else { a.out.clone() };
-            let gt = match &anns {
-                Some(anns)
-                    if nusc
-                        .window(&t, cfg.time_receptive_field - 1, cfg.n_future_frames)
-                        .is_ok() =>
-                {
-                    Some(powerbev::labels::labels(
-                        &nusc,
-                        anns,
-                        &cfg,
-                        &Default::default(),
-                        &t,
-                    )?)
-                }
-                _ => None,
-            };
-            jobs.push((
-                dir,
-                inputs,
-                serde_json::json!({"source": "nuscenes", "sample": t}),
-                gt,
-            ));
-        }
-    } else if let Some(r) = &a.rig {
-        let (rig, dir) = Rig::read(r)?;
-        let inputs = rig.inputs(&cfg, &dir)?;
-        jobs.push((
-            a.out.clone(),
-            inputs,
-            serde_json::json!({"source": "rig", "file": r}),
-            None,
-        ));
-    } else if let Some(t) = &a.tensors {
-        let f = TensorFile::read(t)?;
-        let inputs = parity::case_inputs(&f)?;
-        jobs.push((
-            a.out.clone(),
-            inputs,
-            serde_json::json!({"source": "tensors", "file": t}),
-            None,
-        ));
-    }
-    let n = jobs.len();
+    let todo = jobs::jobs(&cfg, &source, &a.out)?;
+    let opts = jobs::WriteOptions {
+        save_inputs: a.save_inputs,
+        with_cameras: a.with_cameras,
+    };
+    let n = todo.len();
     let mut summaries = Vec::new();
-    for (i, (dir, inputs, meta, gt)) in jobs.into_iter().enumerate() {
-        let pred = engine.predict(&inputs)?;
-        let b = inputs.image.dim(0)?;
-        for bi in 0..b {
-            let d = if b > 1 {
-                dir.join(format!("batch{bi}"))
-            } else {
-                dir.clone()
-            };
-            let (img, intr, extr, ego);
-            let mut extra: Vec<(&str, &candle_core::Tensor)> = Vec::new();
-            if a.save_inputs {
-                img = inputs.image.get(bi)?.unsqueeze(0)?;
-                intr = inputs.intrinsics.get(bi)?.unsqueeze(0)?;
-                extr = inputs.extrinsics.get(bi)?.unsqueeze(0)?;
-                ego = inputs.future_egomotion.get(bi)?.unsqueeze(0)?;
-                extra = vec![
-                    ("image", &img),
-                    ("intrinsics", &intr),
-                    ("extrinsics", &extr),
-                    ("future_egomotion", &ego),
-                ];
-            }
-            let s_last = inputs.image.dim(1)? - 1;
-            let cams = if a.with_cameras {
-                Some(inputs.image.get(bi)?.get(s_last)?)
-            } else {
-                None
-            };
-            let extras = output::Extras {
-                cameras: cams.as_ref(),
-                ground_truth: gt.as_ref(),
-            };
-            let (files, summary) =
-                output::write_prediction(&cfg, &pred, bi, &d, meta.clone(), extras)?;
-            if a.save_inputs {
-                let p = d.join("inputs.safetensors");
-                powerbev::tensors::write_safetensors(&p, &extra, None)?;
-            }
+    for (i, job) in todo.iter().enumerate() {
+        let pred = engine.predict(&job.inputs)?;
+        for w in jobs::write(&cfg, job, &pred, opts)? {
             if !a.quiet && !a.json {
                 eprintln!(
                     "[{}/{n}] {}: {} instances, forward {:.0} ms, post {:.1} ms -> {}",
                     i + 1,
-                    meta,
-                    summary["instances"].as_array().map_or(0, |v| v.len()),
+                    w.meta,
+                    w.instances,
                     pred.times.total_ms - pred.times.postprocess_ms,
                     pred.times.postprocess_ms,
-                    files
+                    w.files
                         .first()
                         .map_or(String::new(), |p| p.display().to_string())
                 );
             }
-            summaries.push(serde_json::json!({"out": d, "instances": summary["instances"].as_array().map_or(0, |v| v.len()), "meta": meta, "timings_ms": pred.times}));
+            summaries.push(w);
         }
     }
     if a.json {

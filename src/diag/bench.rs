@@ -1,11 +1,10 @@
 //! `powerbev bench`: warm-up, then timed runs; per-stage medians, post-processing, streaming
 //! per-frame time and peak RSS.
 
-use crate::engine::{Engine, Inputs};
+use crate::engine::{split_frames, Engine, Inputs, StreamState, Timings};
 use crate::error::Result;
 use crate::postprocess;
 use candle_core::{Device, Tensor};
-use serde_json::{json, Value};
 use std::time::Instant;
 
 /// Synthetic but plausible inputs for `cfg`: random images, a six-camera ring of pinhole
@@ -82,10 +81,71 @@ pub fn synthetic_inputs(cfg: &crate::Config, batch: usize, seed: u64) -> Result<
     })
 }
 
-fn stats(v: &mut [f64]) -> Value {
+/// Median, fastest and slowest of a set of runs, in ms.
+#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+pub struct Spread {
+    pub median: f64,
+    pub min: f64,
+    pub max: f64,
+}
+
+fn stats(v: &mut [f64]) -> Spread {
     v.sort_by(|a, b| a.total_cmp(b));
-    let med = if v.is_empty() { 0.0 } else { v[v.len() / 2] };
-    json!({ "median": med, "min": v.first().copied().unwrap_or(0.0), "max": v.last().copied().unwrap_or(0.0) })
+    Spread {
+        median: if v.is_empty() { 0.0 } else { v[v.len() / 2] },
+        min: v.first().copied().unwrap_or(0.0),
+        max: v.last().copied().unwrap_or(0.0),
+    }
+}
+
+/// Median ms per stage.
+#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+pub struct Stages {
+    pub encoder: f64,
+    pub lift_splat: f64,
+    pub warp: f64,
+    pub stconv_and_heads: f64,
+    /// Streaming step only.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub postprocess: Option<f64>,
+}
+
+/// What `powerbev bench` measures (its `--json`).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Report {
+    pub forward_ms: Spread,
+    pub stages_ms: Stages,
+    pub postprocess_ms: f64,
+    /// Median streaming step: 6 new images encoded, prediction, association.
+    pub streaming_frame_ms: f64,
+    /// The same from raw 8-bit frames (preprocessing included).
+    pub streaming_raw_frame_ms: f64,
+    /// The stages of the median streaming step.
+    pub streaming_stages_ms: Stages,
+    pub peak_rss_mb: Option<f64>,
+    pub threads: usize,
+    pub flush_denormals: bool,
+    pub runs: usize,
+}
+
+/// Streaming steps timed (after filling the window): the median total (ms) and the timings of
+/// the median step.
+pub fn streaming_profile(engine: &Engine, x: &Inputs, runs: usize) -> Result<(f64, Timings)> {
+    let frames = split_frames(x)?;
+    let mut st = StreamState::new();
+    for f in &frames {
+        engine.push_frame(&mut st, f)?;
+    }
+    let mut v = Vec::new();
+    for i in 0..runs.max(1) {
+        let f = &frames[i % frames.len()];
+        let t0 = Instant::now();
+        let p = engine.push_frame(&mut st, f)?;
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
+        v.push((ms, p.map(|p| p.times).unwrap_or_default()));
+    }
+    v.sort_by(|a, b| a.0.total_cmp(&b.0));
+    Ok(v.swap_remove(v.len() / 2))
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -178,11 +238,11 @@ pub fn raw_streaming_ms(engine: &Engine, runs: usize) -> Result<f64> {
 }
 
 /// Everything timed on the engine's workers (its thread count and FP mode), post-processing too.
-pub fn run(engine: &Engine, inputs: &Inputs, runs: usize, warmup: usize) -> Result<Value> {
+pub fn run(engine: &Engine, inputs: &Inputs, runs: usize, warmup: usize) -> Result<Report> {
     engine.run(|| run_here(engine, inputs, runs, warmup))
 }
 
-fn run_here(engine: &Engine, inputs: &Inputs, runs: usize, warmup: usize) -> Result<Value> {
+fn run_here(engine: &Engine, inputs: &Inputs, runs: usize, warmup: usize) -> Result<Report> {
     for _ in 0..warmup {
         engine.forward(inputs, None)?;
     }
@@ -200,25 +260,30 @@ fn run_here(engine: &Engine, inputs: &Inputs, runs: usize, warmup: usize) -> Res
         let _ = postprocess::predict_instance_tensor(&seg, &flow, engine.post_params())?;
         post.push(t1.elapsed().as_secs_f64() * 1e3);
     }
-    let (streaming, st) = engine.streaming_profile(inputs, runs.max(1))?;
+    let (streaming, st) = streaming_profile(engine, inputs, runs.max(1))?;
     let raw = raw_streaming_ms(engine, runs)?;
-    Ok(json!({
-        "forward_ms": stats(&mut total),
-        "stages_ms": {
-            "encoder": median(enc), "lift_splat": median(spl), "warp": median(wrp),
-            "stconv_and_heads": median(stc),
+    Ok(Report {
+        forward_ms: stats(&mut total),
+        stages_ms: Stages {
+            encoder: median(enc),
+            lift_splat: median(spl),
+            warp: median(wrp),
+            stconv_and_heads: median(stc),
+            postprocess: None,
         },
-        "postprocess_ms": median(post),
-        "streaming_frame_ms": streaming,
-        "streaming_raw_frame_ms": raw,
-        "streaming_stages_ms": {
-            "encoder": st.stages.encoder_ms, "lift_splat": st.stages.splat_ms,
-            "warp": st.stages.warp_ms, "stconv_and_heads": st.stages.stconv_ms,
-            "postprocess": st.postprocess_ms,
+        postprocess_ms: median(post),
+        streaming_frame_ms: streaming,
+        streaming_raw_frame_ms: raw,
+        streaming_stages_ms: Stages {
+            encoder: st.stages.encoder_ms,
+            lift_splat: st.stages.splat_ms,
+            warp: st.stages.warp_ms,
+            stconv_and_heads: st.stages.stconv_ms,
+            postprocess: Some(st.postprocess_ms),
         },
-        "peak_rss_mb": peak_rss_mb(),
-        "threads": engine.runtime().threads(),
-        "flush_denormals": engine.runtime().options().flush_denormals,
-        "runs": runs.max(1),
-    }))
+        peak_rss_mb: peak_rss_mb(),
+        threads: engine.runtime().threads(),
+        flush_denormals: engine.runtime().options().flush_denormals,
+        runs: runs.max(1),
+    })
 }

@@ -2,6 +2,7 @@
 //! files; outputs to files.
 
 pub mod images;
+pub mod jobs;
 pub mod nuscenes;
 pub mod output;
 pub mod raw;

@@ -2,12 +2,11 @@
 //! Everything is written into a staging folder and moved into place only when complete.
 
 use crate::config::Config;
-use crate::engine::Prediction;
+use crate::engine::{Prediction, Timings};
 use crate::error::{Error, Result};
 use crate::labels::Labels;
 use crate::postprocess::{self, Trajectory};
 use candle_core::Tensor;
-use serde_json::json;
 use std::path::{Path, PathBuf};
 
 /// A fixed palette (tab20-like), cycled by instance id.
@@ -249,6 +248,61 @@ pub struct Extras<'a> {
     /// The sample's ground truth (labels from the annotations): outlined in the pictures, and
     /// the sample's IoU / VPQ in `prediction.json`.
     pub ground_truth: Option<&'a Labels>,
+    /// Tensors for `inputs.safetensors` (none: no such file).
+    pub inputs: &'a [(&'a str, &'a Tensor)],
+}
+
+/// `prediction.json`.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Summary {
+    pub meta: serde_json::Value,
+    pub config: SummaryConfig,
+    pub instances: Vec<InstanceSummary>,
+    /// On an annotated sample: its own scores (else null).
+    pub ground_truth: Option<GroundTruth>,
+    pub timings_ms: Timings,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct SummaryConfig {
+    pub encoder: String,
+    pub image: [usize; 2],
+    pub bev_grid: [usize; 2],
+    pub x_bound: [f64; 3],
+    pub y_bound: [f64; 3],
+    pub frames: Frames,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Frames {
+    pub input: usize,
+    pub output: usize,
+    pub index_0: &'static str,
+    pub index_1: &'static str,
+}
+
+/// One instance present at t=0.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct InstanceSummary {
+    pub id: i64,
+    /// Cells at t=0.
+    pub cells: usize,
+    pub cells_per_frame: Vec<usize>,
+    /// Per frame: mean cell `[col, row]`.
+    pub centroid_cells: Vec<Option<[f64; 2]>>,
+    /// Per frame: `[x forward, y left]` in metres, ego frame.
+    pub centroid_m: Vec<Option<[f64; 2]>>,
+    /// The future frames' centroids in metres.
+    pub trajectory_m: Vec<[f64; 2]>,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct GroundTruth {
+    pub instances_t0: usize,
+    pub outline: &'static str,
+    pub metrics: crate::eval::Metrics,
+    pub vpq: Option<f64>,
+    pub vehicle_iou: Option<f64>,
 }
 
 /// Ground-truth outlines: a 1-pixel line on each side of a labelled cell that borders a cell
@@ -296,7 +350,7 @@ pub fn write_prediction(
     out: &Path,
     meta: serde_json::Value,
     extras: Extras<'_>,
-) -> Result<(Vec<PathBuf>, serde_json::Value)> {
+) -> Result<(Vec<PathBuf>, Summary)> {
     let cameras = extras.cameras;
     let (_, t, nx, ny) = pred.instance.dims4()?;
     let inst: Vec<i64> = pred.instance.get(b)?.flatten_all()?.to_vec1()?;
@@ -351,57 +405,65 @@ pub fn write_prediction(
     ];
     let p = st.path("prediction.safetensors");
     crate::io::tensors::write_safetensors(&p, &tensors, None)?;
-    let instances: Vec<serde_json::Value> = trajs
+    if !extras.inputs.is_empty() {
+        let p = st.path("inputs.safetensors");
+        crate::io::tensors::write_safetensors(&p, extras.inputs, None)?;
+    }
+    let instances = trajs
         .iter()
-        .map(|tr| {
-            json!({
-                "id": tr.id,
-                "cells": tr.counts.get(1).copied().unwrap_or(0),
-                "cells_per_frame": tr.counts,
-                "centroid_cells": tr.cells,
-                "centroid_m": tr.metres,
-                "trajectory_m": tr.metres.iter().skip(1).flatten().collect::<Vec<_>>(),
-            })
+        .map(|tr| InstanceSummary {
+            id: tr.id,
+            cells: tr.counts.get(1).copied().unwrap_or(0),
+            cells_per_frame: tr.counts.clone(),
+            centroid_cells: tr.cells.clone(),
+            centroid_m: tr.metres.clone(),
+            trajectory_m: tr.metres.iter().skip(1).flatten().copied().collect(),
         })
         .collect();
     let (gx, gy, _) = cfg.bev_dimension();
     let ground_truth = match gt {
         Some(l) => {
             let (iou, panoptic) = crate::eval::score_window(pred, b, l)?;
-            let m = crate::eval::fold(&[crate::eval::WindowScore {
+            let metrics = crate::eval::fold(&[crate::eval::WindowScore {
                 index: 0,
                 sample: String::new(),
                 iou,
                 panoptic,
             }]);
-            let n = l.instance[hw..2 * hw]
+            let ids: std::collections::BTreeSet<i64> = l.instance[hw..2 * hw]
                 .iter()
-                .filter(|&&v| v > 0)
-                .collect::<std::collections::BTreeSet<_>>()
-                .len();
-            json!({
-                "instances_t0": n,
-                "outline": "instances*.png: ground-truth instances outlined in yellow",
-                "metrics": m,
-                "vpq": m.pq.get(1),
-                "vehicle_iou": m.iou.get(1),
+                .copied()
+                .filter(|&v| v > 0)
+                .collect();
+            Some(GroundTruth {
+                instances_t0: ids.len(),
+                outline: "instances*.png: ground-truth instances outlined in yellow",
+                vpq: metrics.pq.get(1).copied(),
+                vehicle_iou: metrics.iou.get(1).copied(),
+                metrics,
             })
         }
-        None => serde_json::Value::Null,
+        None => None,
     };
-    let summary = json!({
-        "meta": meta,
-        "config": {
-            "encoder": cfg.encoder.name.as_str(),
-            "image": [cfg.image.final_dim.0, cfg.image.final_dim.1],
-            "bev_grid": [gx, gy],
-            "x_bound": cfg.lift.x_bound, "y_bound": cfg.lift.y_bound,
-            "frames": {"input": cfg.time_receptive_field, "output": t, "index_0": "t-1", "index_1": "t=0"},
+    let summary = Summary {
+        meta,
+        config: SummaryConfig {
+            encoder: cfg.encoder.name.as_str().to_string(),
+            image: [cfg.image.final_dim.0, cfg.image.final_dim.1],
+            bev_grid: [gx, gy],
+            x_bound: cfg.lift.x_bound,
+            y_bound: cfg.lift.y_bound,
+            frames: Frames {
+                input: cfg.time_receptive_field,
+                output: t,
+                index_0: "t-1",
+                index_1: "t=0",
+            },
         },
-        "instances": instances,
-        "ground_truth": ground_truth,
-        "timings_ms": pred.times,
-    });
+        instances,
+        ground_truth,
+        timings_ms: pred.times.clone(),
+    };
     let p = st.path("prediction.json");
     let text =
         serde_json::to_string_pretty(&summary).map_err(|e| Error::Internal(e.to_string()))?;

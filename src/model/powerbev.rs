@@ -1,14 +1,18 @@
-//! The whole network: lift, splat, warp, predict. Mirrors upstream `PowerBEV.forward`.
+//! The whole network: lift, splat, warp, predict. Mirrors upstream `PowerBEV.forward`. Stage
+//! timing and parity taps go to an [`Observer`] (see `observe`), not into this code.
 
 use crate::config::Config;
 use crate::error::{Error, Result};
-use crate::model::lift_splat::{self, Encoder};
+use crate::model::encoder::Encoder;
+use crate::model::lift_splat;
 use crate::model::stconv::MultiBranchSTconv;
 use crate::model::warp;
 use crate::ops::splat::{splat, SplatIndex};
 use crate::weights::Vb;
 use candle_core::Tensor;
-use std::time::Instant;
+
+pub use crate::model::observe::{Intermediates, Observer, StageTimes};
+use crate::model::observe::{Stage, Tap};
 
 pub struct PowerBev {
     pub cfg: Config,
@@ -23,23 +27,6 @@ pub struct Calib {
     pub intrinsics: Vec<[[f32; 3]; 3]>,
     /// (samples * cameras) camera-to-ego matrices.
     pub extrinsics: Vec<[[f32; 4]; 4]>,
-}
-
-/// Intermediates kept for parity checks.
-#[derive(Default)]
-pub struct Intermediates {
-    pub geometry: Vec<Tensor>,
-    pub encoder_features: Vec<Tensor>,
-    pub bev_features: Option<Tensor>,
-    pub bev_warped: Option<Tensor>,
-}
-
-#[derive(Debug, Clone, Default, serde::Serialize)]
-pub struct StageTimes {
-    pub encoder_ms: f64,
-    pub splat_ms: f64,
-    pub warp_ms: f64,
-    pub stconv_ms: f64,
 }
 
 impl PowerBev {
@@ -64,31 +51,16 @@ impl PowerBev {
         images: &Tensor,
         calib: &Calib,
         samples: usize,
-        keep: Option<&mut Intermediates>,
-        times: &mut StageTimes,
+        obs: &mut dyn Observer,
     ) -> Result<Tensor> {
         let cams = self.cfg.n_cameras();
-        let t0 = Instant::now();
         let geo = lift_splat::geometry(&self.cfg, &calib.intrinsics, &calib.extrinsics)?;
         let index = lift_splat::splat_index(&self.cfg, &geo, samples, cams);
-        let lifted = self.encoder.forward(images)?;
-        crate::sync(images.device())?;
-        let t1 = Instant::now();
-        times.encoder_ms += (t1 - t0).as_secs_f64() * 1e3;
-        let bev = splat(&lifted.depth, &lifted.context, &index)?;
-        crate::sync(images.device())?;
-        times.splat_ms += t1.elapsed().as_secs_f64() * 1e3;
-        if let Some(k) = keep {
-            let m = samples * cams;
-            k.geometry.push(lift_splat::geometry_tensor(
-                geo,
-                m,
-                &self.cfg,
-                images.device(),
-            )?);
-            k.encoder_features.push(lift_splat::outer_product(&lifted)?);
+        if obs.wants_taps() {
+            let g = lift_splat::geometry_tensor(geo, samples * cams, &self.cfg, images.device())?;
+            obs.tap(Tap::Geometry(&g))?;
         }
-        Ok(bev)
+        self.bev_frame_indexed(images, &index, obs)
     }
 
     /// The camera encoder alone (profiling): images (M, 3, H, W) -> (depth, context).
@@ -113,16 +85,18 @@ impl PowerBev {
         &self,
         images: &Tensor,
         index: &SplatIndex,
-        times: &mut StageTimes,
+        obs: &mut dyn Observer,
     ) -> Result<Tensor> {
-        let t0 = Instant::now();
+        let dev = images.device();
+        obs.enter(Stage::Encoder, dev)?;
         let lifted = self.encoder.forward(images)?;
-        crate::sync(images.device())?;
-        let t1 = Instant::now();
-        times.encoder_ms += (t1 - t0).as_secs_f64() * 1e3;
+        obs.leave(Stage::Encoder, dev)?;
+        obs.enter(Stage::Splat, dev)?;
         let bev = splat(&lifted.depth, &lifted.context, index)?;
-        crate::sync(images.device())?;
-        times.splat_ms += t1.elapsed().as_secs_f64() * 1e3;
+        obs.leave(Stage::Splat, dev)?;
+        if obs.wants_taps() {
+            obs.tap(Tap::EncoderFeatures(&lift_splat::outer_product(&lifted)?))?;
+        }
         Ok(bev)
     }
 
@@ -132,10 +106,10 @@ impl PowerBev {
         &self,
         bev: &Tensor,
         egomotion: &Tensor,
-        keep: Option<&mut Intermediates>,
-        times: &mut StageTimes,
+        obs: &mut dyn Observer,
     ) -> Result<(Tensor, Tensor)> {
-        let t0 = Instant::now();
+        let dev = bev.device();
+        obs.enter(Stage::Warp, dev)?;
         let ego = egomotion_rows(egomotion)?;
         let warped = warp::cumulative_warp(bev, &ego, self.cfg.spatial_extent())?;
         let x = if self.cfg.stconv.input_egopose {
@@ -143,15 +117,13 @@ impl PowerBev {
         } else {
             warped.clone()
         };
-        crate::sync(x.device())?;
-        let t1 = Instant::now();
-        times.warp_ms += (t1 - t0).as_secs_f64() * 1e3;
+        obs.leave(Stage::Warp, dev)?;
+        obs.enter(Stage::Stconv, dev)?;
         let out = self.stconv.forward(&x)?;
-        crate::sync(x.device())?;
-        times.stconv_ms += t1.elapsed().as_secs_f64() * 1e3;
-        if let Some(k) = keep {
-            k.bev_features = Some(bev.clone());
-            k.bev_warped = Some(warped);
+        obs.leave(Stage::Stconv, dev)?;
+        if obs.wants_taps() {
+            obs.tap(Tap::BevFeatures(bev))?;
+            obs.tap(Tap::BevWarped(&warped))?;
         }
         Ok(out)
     }
@@ -163,8 +135,7 @@ impl PowerBev {
         image: &Tensor,
         calib: &[Calib],
         egomotion: &Tensor,
-        mut keep: Option<&mut Intermediates>,
-        times: &mut StageTimes,
+        obs: &mut dyn Observer,
     ) -> Result<(Tensor, Tensor)> {
         let d = image.dims();
         if d.len() != 6 {
@@ -180,10 +151,10 @@ impl PowerBev {
         let mut frames = Vec::with_capacity(s);
         for (t, cal) in calib.iter().enumerate() {
             let imgs = image.narrow(1, t, 1)?.reshape((b * n, c, h, w))?;
-            frames.push(self.bev_frame(&imgs, cal, b, keep.as_deref_mut(), times)?);
+            frames.push(self.bev_frame(&imgs, cal, b, obs)?);
         }
         let bev = Tensor::stack(&frames, 1)?;
-        self.predict_from_bev(&bev, egomotion, keep, times)
+        self.predict_from_bev(&bev, egomotion, obs)
     }
 }
 
