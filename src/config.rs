@@ -168,72 +168,8 @@ impl Config {
         }
         let mut c = Config::long();
         let r = Reader(v);
-        if let Some(x) = r.usize("TIME_RECEPTIVE_FIELD")? {
-            c.time_receptive_field = x;
-        }
-        if let Some(x) = r.usize("N_FUTURE_FRAMES")? {
-            c.n_future_frames = x;
-        }
-        if let Some(x) = r.usize_vec("IMAGE.FINAL_DIM")? {
-            if x.len() != 2 {
-                return Err(Error::config("IMAGE.FINAL_DIM", "expected [height, width]"));
-            }
-            c.image.final_dim = (x[0], x[1]);
-        }
-        if let Some(x) = r.f64("IMAGE.RESIZE_SCALE")? {
-            c.image.resize_scale = x;
-        }
-        if let Some(x) = r.usize("IMAGE.TOP_CROP")? {
-            c.image.top_crop = x;
-        }
-        if let Some(x) = r.usize("IMAGE.ORIGINAL_HEIGHT")? {
-            c.image.original_height = x;
-        }
-        if let Some(x) = r.usize("IMAGE.ORIGINAL_WIDTH")? {
-            c.image.original_width = x;
-        }
-        if let Some(x) = r.str_vec("IMAGE.NAMES")? {
-            c.image.names = x;
-        }
-        for (key, slot) in [
-            ("LIFT.X_BOUND", &mut c.lift.x_bound),
-            ("LIFT.Y_BOUND", &mut c.lift.y_bound),
-            ("LIFT.Z_BOUND", &mut c.lift.z_bound),
-            ("LIFT.D_BOUND", &mut c.lift.d_bound),
-        ] {
-            if let Some(x) = r.f64_vec(key)? {
-                if x.len() != 3 {
-                    return Err(Error::config(key, "expected [start, end, step]"));
-                }
-                *slot = [x[0], x[1], x[2]];
-            }
-        }
-        if let Some(x) = r.str("MODEL.ENCODER.NAME")? {
-            c.encoder.name = EncoderName::parse(&x)?;
-        }
-        if let Some(x) = r.usize("MODEL.ENCODER.DOWNSAMPLE")? {
-            c.encoder.downsample = x;
-        }
-        if let Some(x) = r.usize("MODEL.ENCODER.OUT_CHANNELS")? {
-            c.encoder.out_channels = x;
-        }
-        if let Some(x) = r.bool("MODEL.ENCODER.USE_DEPTH_DISTRIBUTION")? {
-            c.encoder.use_depth_distribution = x;
-        }
-        if let Some(x) = r.usize("MODEL.STCONV.LATENT_DIM")? {
-            c.stconv.latent_dim = x;
-        }
-        if let Some(x) = r.usize_vec("MODEL.STCONV.NUM_FEATURES")? {
-            c.stconv.num_features = x;
-        }
-        if let Some(x) = r.usize("MODEL.STCONV.NUM_BLOCKS")? {
-            c.stconv.num_blocks = x;
-        }
-        if let Some(x) = r.bool("MODEL.STCONV.INPUT_EGOPOSE")? {
-            c.stconv.input_egopose = x;
-        }
-        if let Some(x) = r.f64_vec("SEMANTIC_SEG.WEIGHTS")? {
-            c.semantic_seg_weights = x;
+        for (key, slot) in c.slots() {
+            slot.read(&r, key)?;
         }
         if let Some(true) = r.bool("MODEL.SUBSAMPLE")? {
             return Err(Error::config(
@@ -404,39 +340,128 @@ impl Config {
 
     /// The configuration as upstream-style nested JSON (the keys this engine uses).
     pub fn to_json(&self) -> Value {
-        json!({
-            "TIME_RECEPTIVE_FIELD": self.time_receptive_field,
-            "N_FUTURE_FRAMES": self.n_future_frames,
-            "IMAGE": {
-                "FINAL_DIM": [self.image.final_dim.0, self.image.final_dim.1],
-                "RESIZE_SCALE": self.image.resize_scale,
-                "TOP_CROP": self.image.top_crop,
-                "ORIGINAL_HEIGHT": self.image.original_height,
-                "ORIGINAL_WIDTH": self.image.original_width,
-                "NAMES": self.image.names,
+        let mut c = self.clone();
+        let mut out = Value::Object(Default::default());
+        for (key, slot) in c.slots() {
+            let mut v = &mut out;
+            let mut parts = key.split('.').peekable();
+            while let Some(part) = parts.next() {
+                let obj = match v {
+                    Value::Object(m) => m,
+                    _ => break,
+                };
+                if parts.peek().is_none() {
+                    obj.insert(part.to_string(), slot.value());
+                    break;
+                }
+                v = obj
+                    .entry(part.to_string())
+                    .or_insert_with(|| Value::Object(Default::default()));
+            }
+        }
+        out
+    }
+
+    /// Every upstream key this engine reads or writes, with the field it maps to: the one list
+    /// both [`Config::from_json`] and [`Config::to_json`] go through.
+    fn slots(&mut self) -> [(&'static str, Slot<'_>); 21] {
+        [
+            ("TIME_RECEPTIVE_FIELD", Slot::Usize(&mut self.time_receptive_field)),
+            ("N_FUTURE_FRAMES", Slot::Usize(&mut self.n_future_frames)),
+            ("IMAGE.FINAL_DIM", Slot::Dim2(&mut self.image.final_dim)),
+            ("IMAGE.RESIZE_SCALE", Slot::F64(&mut self.image.resize_scale)),
+            ("IMAGE.TOP_CROP", Slot::Usize(&mut self.image.top_crop)),
+            ("IMAGE.ORIGINAL_HEIGHT", Slot::Usize(&mut self.image.original_height)),
+            ("IMAGE.ORIGINAL_WIDTH", Slot::Usize(&mut self.image.original_width)),
+            ("IMAGE.NAMES", Slot::Strs(&mut self.image.names)),
+            ("LIFT.X_BOUND", Slot::Bound(&mut self.lift.x_bound)),
+            ("LIFT.Y_BOUND", Slot::Bound(&mut self.lift.y_bound)),
+            ("LIFT.Z_BOUND", Slot::Bound(&mut self.lift.z_bound)),
+            ("LIFT.D_BOUND", Slot::Bound(&mut self.lift.d_bound)),
+            ("MODEL.ENCODER.NAME", Slot::Encoder(&mut self.encoder.name)),
+            ("MODEL.ENCODER.DOWNSAMPLE", Slot::Usize(&mut self.encoder.downsample)),
+            ("MODEL.ENCODER.OUT_CHANNELS", Slot::Usize(&mut self.encoder.out_channels)),
+            (
+                "MODEL.ENCODER.USE_DEPTH_DISTRIBUTION",
+                Slot::Bool(&mut self.encoder.use_depth_distribution),
+            ),
+            ("MODEL.STCONV.LATENT_DIM", Slot::Usize(&mut self.stconv.latent_dim)),
+            ("MODEL.STCONV.NUM_FEATURES", Slot::Usizes(&mut self.stconv.num_features)),
+            ("MODEL.STCONV.NUM_BLOCKS", Slot::Usize(&mut self.stconv.num_blocks)),
+            ("MODEL.STCONV.INPUT_EGOPOSE", Slot::Bool(&mut self.stconv.input_egopose)),
+            ("SEMANTIC_SEG.WEIGHTS", Slot::F64s(&mut self.semantic_seg_weights)),
+        ]
+    }
+}
+
+/// A config field, typed as its upstream key's value.
+enum Slot<'a> {
+    Usize(&'a mut usize),
+    F64(&'a mut f64),
+    Bool(&'a mut bool),
+    /// `[height, width]`.
+    Dim2(&'a mut (usize, usize)),
+    /// `[start, end, step]`.
+    Bound(&'a mut [f64; 3]),
+    Usizes(&'a mut Vec<usize>),
+    F64s(&'a mut Vec<f64>),
+    Strs(&'a mut Vec<String>),
+    Encoder(&'a mut EncoderName),
+}
+
+impl Slot<'_> {
+    /// Sets the field from `key` when present; a wrong type or length is an error naming it.
+    fn read(self, r: &Reader<'_>, key: &str) -> Result<()> {
+        match self {
+            Slot::Usize(f) => r.usize(key)?.map(|x| *f = x),
+            Slot::F64(f) => r.f64(key)?.map(|x| *f = x),
+            Slot::Bool(f) => r.bool(key)?.map(|x| *f = x),
+            Slot::Dim2(f) => match r.usize_vec(key)? {
+                Some(x) if x.len() != 2 => {
+                    return Err(Error::config(key, "expected [height, width]"))
+                }
+                Some(x) => {
+                    *f = (x[0], x[1]);
+                    Some(())
+                }
+                None => None,
             },
-            "LIFT": {
-                "X_BOUND": self.lift.x_bound,
-                "Y_BOUND": self.lift.y_bound,
-                "Z_BOUND": self.lift.z_bound,
-                "D_BOUND": self.lift.d_bound,
+            Slot::Bound(f) => match r.f64_vec(key)? {
+                Some(x) if x.len() != 3 => {
+                    return Err(Error::config(key, "expected [start, end, step]"))
+                }
+                Some(x) => {
+                    *f = [x[0], x[1], x[2]];
+                    Some(())
+                }
+                None => None,
             },
-            "MODEL": {
-                "ENCODER": {
-                    "NAME": self.encoder.name.as_str(),
-                    "DOWNSAMPLE": self.encoder.downsample,
-                    "OUT_CHANNELS": self.encoder.out_channels,
-                    "USE_DEPTH_DISTRIBUTION": self.encoder.use_depth_distribution,
-                },
-                "STCONV": {
-                    "LATENT_DIM": self.stconv.latent_dim,
-                    "NUM_FEATURES": self.stconv.num_features,
-                    "NUM_BLOCKS": self.stconv.num_blocks,
-                    "INPUT_EGOPOSE": self.stconv.input_egopose,
-                },
+            Slot::Usizes(f) => r.usize_vec(key)?.map(|x| *f = x),
+            Slot::F64s(f) => r.f64_vec(key)?.map(|x| *f = x),
+            Slot::Strs(f) => r.str_vec(key)?.map(|x| *f = x),
+            Slot::Encoder(f) => match r.str(key)? {
+                Some(x) => {
+                    *f = EncoderName::parse(&x)?;
+                    Some(())
+                }
+                None => None,
             },
-            "SEMANTIC_SEG": { "WEIGHTS": self.semantic_seg_weights },
-        })
+        };
+        Ok(())
+    }
+
+    fn value(&self) -> Value {
+        match self {
+            Slot::Usize(f) => json!(**f),
+            Slot::F64(f) => json!(**f),
+            Slot::Bool(f) => json!(**f),
+            Slot::Dim2(f) => json!([f.0, f.1]),
+            Slot::Bound(f) => json!(**f),
+            Slot::Usizes(f) => json!(**f),
+            Slot::F64s(f) => json!(**f),
+            Slot::Strs(f) => json!(**f),
+            Slot::Encoder(f) => json!(f.as_str()),
+        }
     }
 }
 
