@@ -366,30 +366,63 @@ impl Config {
     /// both [`Config::from_json`] and [`Config::to_json`] go through.
     fn slots(&mut self) -> [(&'static str, Slot<'_>); 21] {
         [
-            ("TIME_RECEPTIVE_FIELD", Slot::Usize(&mut self.time_receptive_field)),
+            (
+                "TIME_RECEPTIVE_FIELD",
+                Slot::Usize(&mut self.time_receptive_field),
+            ),
             ("N_FUTURE_FRAMES", Slot::Usize(&mut self.n_future_frames)),
             ("IMAGE.FINAL_DIM", Slot::Dim2(&mut self.image.final_dim)),
-            ("IMAGE.RESIZE_SCALE", Slot::F64(&mut self.image.resize_scale)),
+            (
+                "IMAGE.RESIZE_SCALE",
+                Slot::F64(&mut self.image.resize_scale),
+            ),
             ("IMAGE.TOP_CROP", Slot::Usize(&mut self.image.top_crop)),
-            ("IMAGE.ORIGINAL_HEIGHT", Slot::Usize(&mut self.image.original_height)),
-            ("IMAGE.ORIGINAL_WIDTH", Slot::Usize(&mut self.image.original_width)),
+            (
+                "IMAGE.ORIGINAL_HEIGHT",
+                Slot::Usize(&mut self.image.original_height),
+            ),
+            (
+                "IMAGE.ORIGINAL_WIDTH",
+                Slot::Usize(&mut self.image.original_width),
+            ),
             ("IMAGE.NAMES", Slot::Strs(&mut self.image.names)),
             ("LIFT.X_BOUND", Slot::Bound(&mut self.lift.x_bound)),
             ("LIFT.Y_BOUND", Slot::Bound(&mut self.lift.y_bound)),
             ("LIFT.Z_BOUND", Slot::Bound(&mut self.lift.z_bound)),
             ("LIFT.D_BOUND", Slot::Bound(&mut self.lift.d_bound)),
             ("MODEL.ENCODER.NAME", Slot::Encoder(&mut self.encoder.name)),
-            ("MODEL.ENCODER.DOWNSAMPLE", Slot::Usize(&mut self.encoder.downsample)),
-            ("MODEL.ENCODER.OUT_CHANNELS", Slot::Usize(&mut self.encoder.out_channels)),
+            (
+                "MODEL.ENCODER.DOWNSAMPLE",
+                Slot::Usize(&mut self.encoder.downsample),
+            ),
+            (
+                "MODEL.ENCODER.OUT_CHANNELS",
+                Slot::Usize(&mut self.encoder.out_channels),
+            ),
             (
                 "MODEL.ENCODER.USE_DEPTH_DISTRIBUTION",
                 Slot::Bool(&mut self.encoder.use_depth_distribution),
             ),
-            ("MODEL.STCONV.LATENT_DIM", Slot::Usize(&mut self.stconv.latent_dim)),
-            ("MODEL.STCONV.NUM_FEATURES", Slot::Usizes(&mut self.stconv.num_features)),
-            ("MODEL.STCONV.NUM_BLOCKS", Slot::Usize(&mut self.stconv.num_blocks)),
-            ("MODEL.STCONV.INPUT_EGOPOSE", Slot::Bool(&mut self.stconv.input_egopose)),
-            ("SEMANTIC_SEG.WEIGHTS", Slot::F64s(&mut self.semantic_seg_weights)),
+            (
+                "MODEL.STCONV.LATENT_DIM",
+                Slot::Usize(&mut self.stconv.latent_dim),
+            ),
+            (
+                "MODEL.STCONV.NUM_FEATURES",
+                Slot::Usizes(&mut self.stconv.num_features),
+            ),
+            (
+                "MODEL.STCONV.NUM_BLOCKS",
+                Slot::Usize(&mut self.stconv.num_blocks),
+            ),
+            (
+                "MODEL.STCONV.INPUT_EGOPOSE",
+                Slot::Bool(&mut self.stconv.input_egopose),
+            ),
+            (
+                "SEMANTIC_SEG.WEIGHTS",
+                Slot::F64s(&mut self.semantic_seg_weights),
+            ),
         ]
     }
 }
