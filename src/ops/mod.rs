@@ -4,6 +4,7 @@
 //! spatial mean.
 
 pub mod affine_warp;
+pub mod amx;
 pub mod conv;
 #[cfg(feature = "cuda")]
 pub(crate) mod cuda;
