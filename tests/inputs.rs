@@ -150,7 +150,7 @@ fn nuscenes_reader_matches_upstream_pipeline_case() {
 fn preprocess_case_is_exact() {
     let p = case("preprocess.case.safetensors");
     let f = TensorFile::read(&p).unwrap();
-    let r = powerbev::parity::preprocess_case(&f, &p).unwrap();
+    let r = serde_json::to_value(powerbev::parity::preprocess_case(&f, &p).unwrap()).unwrap();
     eprintln!("{r}");
     assert!(r["preprocess"]["max_abs"].as_f64().unwrap() <= 0.02);
     assert!(r["preprocess"]["mean_abs"].as_f64().unwrap() <= 0.002);

@@ -11,7 +11,7 @@ fn check_case(case_file: &str, weights: &str, expect: &[&str]) {
     let f = TensorFile::read(&case(case_file)).unwrap();
     let cfg = Config::from_json_str(f.meta("config").unwrap()).unwrap();
     let engine = Engine::from_file(&case(weights), Some(cfg), &Device::Cpu).unwrap();
-    let report = parity::network_case(&engine, &f).unwrap();
+    let report = serde_json::to_value(parity::network_case(&engine, &f).unwrap()).unwrap();
     eprintln!("{case_file}: {report}");
     for name in expect {
         let st = &report["tensors"][name];
@@ -165,7 +165,7 @@ fn own_golden_odd_shapes_every_stage() {
     )
     .unwrap();
     assert_eq!(engine.config().output_frames(), 5);
-    let report = parity::network_case(&engine, &f).unwrap();
+    let report = serde_json::to_value(parity::network_case(&engine, &f).unwrap()).unwrap();
     eprintln!("golden_odd: {report}");
     for name in ALL {
         let rel = report["tensors"][name]["rel_l2"].as_f64().unwrap();

@@ -17,7 +17,7 @@ fn upstream_post_cases_match_exactly() {
         "post_empty",
     ] {
         let f = TensorFile::read(&case(&format!("{name}.case.safetensors"))).unwrap();
-        let r = parity::post_case(&f).unwrap();
+        let r = serde_json::to_value(parity::post_case(&f).unwrap()).unwrap();
         eprintln!("{name}: {r}");
         assert_eq!(r["instance"]["mismatched_cells"], 0, "{name}");
         assert_eq!(r["trajectories"]["ids_match"], true, "{name}");
@@ -56,7 +56,7 @@ fn network_case_instances_from_reference_outputs() {
 #[test]
 fn metrics_case_within_1e6() {
     let f = TensorFile::read(&case("metrics.case.safetensors")).unwrap();
-    let r = parity::metrics_case(&f).unwrap();
+    let r = serde_json::to_value(parity::metrics_case(&f).unwrap()).unwrap();
     eprintln!("{r}");
     assert_eq!(r["pass"], true);
 }

@@ -406,8 +406,9 @@ fn parity<'py>(
             )
         })
         .map_err(err)?;
+    let text = serde_json::to_string(&report).map_err(|e| err(powerbev::Error::Internal(e.to_string())))?;
     let json = py.import("json")?;
-    json.call_method1("loads", (report.to_string(),))
+    json.call_method1("loads", (text,))
 }
 
 /// load_rig(path, engine) -> (inputs, frames)

@@ -8,7 +8,7 @@ use crate::metrics::{IouMetric, PanopticMetric};
 use crate::model::powerbev::Intermediates;
 use crate::postprocess::{self, PostParams};
 use candle_core::{DType, Tensor};
-use serde_json::{json, Value};
+use serde_json::Value;
 use std::collections::BTreeMap;
 use std::time::Instant;
 
@@ -86,6 +86,83 @@ pub fn default_weights(case: &std::path::Path) -> std::path::PathBuf {
     case.with_file_name(format!("{stem}.weights.safetensors"))
 }
 
+/// Trajectory agreement of a post-processing case.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct TrajectoryMatch {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_abs: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ids_match: Option<bool>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub count: Option<usize>,
+}
+
+/// A network case: every tensor the case holds, compared.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct NetworkReport {
+    pub tensors: BTreeMap<String, Stat>,
+    /// Association fed the reference network outputs (must be identical).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub instance: Option<InstanceMatch>,
+    /// Association on our own outputs (reported only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub instance_end_to_end: Option<InstanceMatch>,
+    pub forward_ms: f64,
+    pub stages_ms: crate::model::powerbev::StageTimes,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub upstream_forward_ms: Option<f64>,
+    pub pass: bool,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PostReport {
+    pub instance: InstanceMatch,
+    pub trajectories: TrajectoryMatch,
+    pub nms_kernel: usize,
+    pub postprocess_ms: f64,
+    pub pass: bool,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct MetricsReport {
+    pub metrics: crate::eval::Metrics,
+    pub pass: bool,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PreprocessStats {
+    pub max_abs: f64,
+    pub mean_abs: f64,
+    pub intrinsics_max_abs: f64,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PreprocessReport {
+    pub preprocess: PreprocessStats,
+    pub pass: bool,
+}
+
+/// `powerbev parity`'s report, by case kind (its JSON is the kind's report itself).
+#[derive(Debug, Clone, serde::Serialize)]
+#[serde(untagged)]
+pub enum Report {
+    Network(NetworkReport),
+    Post(PostReport),
+    Metrics(MetricsReport),
+    Preprocess(PreprocessReport),
+}
+
+impl Report {
+    pub fn pass(&self) -> bool {
+        match self {
+            Report::Network(r) => r.pass,
+            Report::Post(r) => r.pass,
+            Report::Metrics(r) => r.pass,
+            Report::Preprocess(r) => r.pass,
+        }
+    }
+}
+
 /// Runs any kind of case file (`powerbev parity`): network cases with `weights` (default
 /// [`default_weights`]) on `device`, post-processing, metrics and preprocessing cases.
 pub fn run_case(
@@ -93,7 +170,7 @@ pub fn run_case(
     weights: Option<&std::path::Path>,
     device: &candle_core::Device,
     options: &crate::EngineOptions,
-) -> Result<Value> {
+) -> Result<Report> {
     let f = TensorFile::read(case)?;
     match case_kind(&f)? {
         CaseKind::Network => {
@@ -105,11 +182,11 @@ pub fn run_case(
                 .map(crate::Config::from_json_str)
                 .transpose()?;
             let engine = Engine::open(&w, cfg, device, options)?;
-            network_case(&engine, &f)
+            network_case(&engine, &f).map(Report::Network)
         }
-        CaseKind::Post => post_case(&f),
-        CaseKind::Metrics => metrics_case(&f),
-        CaseKind::Preprocess => preprocess_case(&f, case),
+        CaseKind::Post => post_case(&f).map(Report::Post),
+        CaseKind::Metrics => metrics_case(&f).map(Report::Metrics),
+        CaseKind::Preprocess => preprocess_case(&f, case).map(Report::Preprocess),
     }
 }
 
@@ -123,7 +200,7 @@ pub fn case_inputs(f: &TensorFile) -> Result<Inputs> {
 }
 
 /// Runs the engine on a network case; compares every tensor the case holds.
-pub fn network_case(engine: &Engine, f: &TensorFile) -> Result<Value> {
+pub fn network_case(engine: &Engine, f: &TensorFile) -> Result<NetworkReport> {
     let inputs = case_inputs(f)?;
     let mut keep = Intermediates::default();
     let t0 = Instant::now();
@@ -156,7 +233,7 @@ pub fn network_case(engine: &Engine, f: &TensorFile) -> Result<Value> {
     }
     ours.insert("segmentation", seg.clone());
     ours.insert("instance_flow", flow.clone());
-    let mut tensors = serde_json::Map::new();
+    let mut tensors = BTreeMap::new();
     let mut pass = true;
     for (name, t) in &ours {
         if !f.has(name) {
@@ -169,12 +246,9 @@ pub fn network_case(engine: &Engine, f: &TensorFile) -> Result<Value> {
             TENSOR_TOL
         };
         pass &= st.rel_l2 <= tol;
-        tensors.insert(
-            name.to_string(),
-            serde_json::to_value(st).unwrap_or(Value::Null),
-        );
+        tensors.insert(name.to_string(), st);
     }
-    let mut out = json!({ "tensors": tensors });
+    let (mut instance, mut instance_end_to_end) = (None, None);
     if f.has("instance") {
         // The association itself, fed the reference network outputs: must be identical.
         let reference: Vec<i64> = f.get("instance")?.flatten_all()?.to_vec1()?;
@@ -190,19 +264,22 @@ pub fn network_case(engine: &Engine, f: &TensorFile) -> Result<Value> {
         // flip an argmax at a boundary.
         let e2e = postprocess::predict_instance_tensor(&seg, &flow, post)?;
         let m2 = compare_instance(&e2e.flatten_all()?.to_vec1()?, &reference);
-        out["instance"] = serde_json::to_value(&m).unwrap_or(Value::Null);
-        out["instance_end_to_end"] = serde_json::to_value(&m2).unwrap_or(Value::Null);
+        instance = Some(m);
+        instance_end_to_end = Some(m2);
     }
-    out["forward_ms"] = json!(forward_ms);
-    out["stages_ms"] = serde_json::to_value(&times).unwrap_or(Value::Null);
-    if let Some(up) = f
+    let upstream_forward_ms = f
         .meta("forward_seconds")
         .and_then(|s| s.parse::<f64>().ok())
-    {
-        out["upstream_forward_ms"] = json!(up * 1e3);
-    }
-    out["pass"] = json!(pass);
-    Ok(out)
+        .map(|up| up * 1e3);
+    Ok(NetworkReport {
+        tensors,
+        instance,
+        instance_end_to_end,
+        forward_ms,
+        stages_ms: times,
+        upstream_forward_ms,
+        pass,
+    })
 }
 
 /// Parameters of a post-processing case: its metadata's spatial extent.
@@ -218,7 +295,7 @@ pub fn post_params_for_case(f: &TensorFile) -> Result<PostParams> {
     Ok(PostParams::for_extent(x))
 }
 
-pub fn post_case(f: &TensorFile) -> Result<Value> {
+pub fn post_case(f: &TensorFile) -> Result<PostReport> {
     let p = post_params_for_case(f)?;
     let seg = f.f32("segmentation")?;
     let flow = f.f32("instance_flow")?;
@@ -230,7 +307,7 @@ pub fn post_case(f: &TensorFile) -> Result<Value> {
     let reference: Vec<i64> = f.get("instance")?.flatten_all()?.to_vec1()?;
     let m = compare_instance(&ours, &reference);
     let mut pass = m.mismatched_cells == 0;
-    let mut traj = json!({});
+    let mut traj = TrajectoryMatch::default();
     if f.has("trajectories") && f.has("trajectory_ids") {
         let ids: Vec<i64> = f.get("trajectory_ids")?.to_vec1()?;
         let rt = f.f32("trajectories")?; // (K, T, 2)
@@ -265,18 +342,22 @@ pub fn post_case(f: &TensorFile) -> Result<Value> {
             }
         }
         pass &= ok && max_abs <= 1e-4;
-        traj = json!({ "max_abs": max_abs, "ids_match": ok, "count": tr.len() });
+        traj = TrajectoryMatch {
+            max_abs: Some(max_abs),
+            ids_match: Some(ok),
+            count: Some(tr.len()),
+        };
     }
-    Ok(json!({
-        "instance": m,
-        "trajectories": traj,
-        "nms_kernel": p.effective_kernel(),
-        "postprocess_ms": ms,
-        "pass": pass,
-    }))
+    Ok(PostReport {
+        instance: m,
+        trajectories: traj,
+        nms_kernel: p.effective_kernel(),
+        postprocess_ms: ms,
+        pass,
+    })
 }
 
-pub fn metrics_case(f: &TensorFile) -> Result<Value> {
+pub fn metrics_case(f: &TensorFile) -> Result<MetricsReport> {
     // Batches `pred_instance_0..` / `gt_instance_0..` in order, or one unsuffixed pair.
     let mut names: Vec<(String, String)> = (0..)
         .map(|i| (format!("pred_instance_{i}"), format!("gt_instance_{i}")))
@@ -340,18 +421,21 @@ pub fn metrics_case(f: &TensorFile) -> Result<Value> {
         pass &= check("rq", &scores.rq);
         pass &= check("denominator", &scores.denominator);
     }
-    Ok(json!({
-        "metrics": {
-            "iou": ious, "pq": scores.pq, "sq": scores.sq, "rq": scores.rq,
-            "denominator": scores.denominator,
+    Ok(MetricsReport {
+        metrics: crate::eval::Metrics {
+            iou: ious,
+            pq: scores.pq,
+            sq: scores.sq,
+            rq: scores.rq,
+            denominator: scores.denominator,
         },
-        "pass": pass,
-    }))
+        pass,
+    })
 }
 
 /// The preprocessing case: the frame named in its `frame` metadata (beside the case file)
 /// resized, cropped and normalised, and its intrinsics updated.
-pub fn preprocess_case(f: &TensorFile, case_path: &std::path::Path) -> Result<Value> {
+pub fn preprocess_case(f: &TensorFile, case_path: &std::path::Path) -> Result<PreprocessReport> {
     use crate::io::images;
     let frame = f
         .meta("frame")
@@ -386,8 +470,12 @@ pub fn preprocess_case(f: &TensorFile, case_path: &std::path::Path) -> Result<Va
         .map(|(a, b)| (*a as f64 - *b as f64).abs())
         .fold(0f64, f64::max);
     let pass = max_abs <= 0.02 && mean_abs <= 0.002 && kmax <= 1e-4;
-    Ok(json!({
-        "preprocess": {"max_abs": max_abs, "mean_abs": mean_abs, "intrinsics_max_abs": kmax},
-        "pass": pass,
-    }))
+    Ok(PreprocessReport {
+        preprocess: PreprocessStats {
+            max_abs,
+            mean_abs,
+            intrinsics_max_abs: kmax,
+        },
+        pass,
+    })
 }

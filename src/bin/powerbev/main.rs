@@ -194,7 +194,7 @@ fn run(cli: Cli) -> Result<u8> {
                     .into());
                 }
                 let f = TensorFile::read(&input)?;
-                powerbev::parity::metrics_case(&f)?["metrics"].clone()
+                serde_json::to_value(powerbev::parity::metrics_case(&f)?.metrics)?
             } else if let (Some(root), Some(w)) = (nuscenes, weights) {
                 let shard = match shard {
                     Some(s) => eval::Shard::parse(&s)?,
@@ -346,7 +346,7 @@ fn cmd_parity(
     opts: &powerbev::EngineOptions,
 ) -> Result<u8> {
     let report = parity::run_case(case, weights, device, opts)?;
-    let pass = report["pass"].as_bool().unwrap_or(false);
+    let pass = report.pass();
     if json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
