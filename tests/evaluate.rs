@@ -7,6 +7,36 @@ use common::{case, tmpdir};
 use powerbev::metrics::{IouMetric, PanopticMetric};
 use powerbev::tensors::TensorFile;
 
+/// Upstream's metrics (the crate's, checked against upstream on the metrics case) of the saved
+/// prediction in `dir` against the shared case's labels of window `k`, frames 1.. as upstream's
+/// trainer scores them, added to `iou` / `pan`.
+fn score_saved(
+    f: &TensorFile,
+    k: usize,
+    dir: &std::path::Path,
+    iou: &mut IouMetric,
+    pan: &mut PanopticMetric,
+) {
+    let p = TensorFile::read(&dir.join("prediction.safetensors")).unwrap();
+    let seg = p.get("segmentation").unwrap();
+    let (_, t, c, x, y) = seg.dims5().unwrap();
+    let hw = x * y;
+    let s: Vec<f32> = seg.flatten_all().unwrap().to_vec1().unwrap();
+    let inst = common::i64s(&p, "instance");
+    let gs = common::i64s(f, &format!("label_segmentation_{k}"));
+    let gi = common::i64s(f, &format!("label_instance_{k}"));
+    let (mut pf, mut gf) = (vec![], vec![]);
+    for fr in 1..t {
+        let cls: Vec<i64> = (0..hw)
+            .map(|i| (s[(fr * c + 1) * hw + i] > s[(fr * c) * hw + i]) as i64)
+            .collect();
+        iou.update(&cls, &gs[fr * hw..(fr + 1) * hw]);
+        pf.push(inst[fr * hw..(fr + 1) * hw].to_vec());
+        gf.push(gi[fr * hw..(fr + 1) * hw].to_vec());
+    }
+    pan.update_sequence(&pf, &gf);
+}
+
 #[test]
 fn mini_val_evaluates_its_five_windows_and_scores_them_as_upstream() {
     let f = TensorFile::read(&case("nusc_eval/eval.case.safetensors")).unwrap();
@@ -35,24 +65,7 @@ fn mini_val_evaluates_its_five_windows_and_scores_them_as_upstream() {
     // Recompute from the saved predictions and upstream's labels.
     let (mut iou, mut pan) = (IouMetric::new(2), PanopticMetric::new(2));
     for (k, tok) in samples.iter().enumerate() {
-        let p = TensorFile::read(&out.join(tok).join("prediction.safetensors")).unwrap();
-        let seg = p.get("segmentation").unwrap();
-        let (_, t, c, x, y) = seg.dims5().unwrap();
-        let hw = x * y;
-        let s: Vec<f32> = seg.flatten_all().unwrap().to_vec1().unwrap();
-        let inst = common::i64s(&p, "instance");
-        let gs = common::i64s(&f, &format!("label_segmentation_{k}"));
-        let gi = common::i64s(&f, &format!("label_instance_{k}"));
-        let (mut pf, mut gf) = (vec![], vec![]);
-        for fr in 1..t {
-            let cls: Vec<i64> = (0..hw)
-                .map(|i| (s[(fr * c + 1) * hw + i] > s[(fr * c) * hw + i]) as i64)
-                .collect();
-            iou.update(&cls, &gs[fr * hw..(fr + 1) * hw]);
-            pf.push(inst[fr * hw..(fr + 1) * hw].to_vec());
-            gf.push(gi[fr * hw..(fr + 1) * hw].to_vec());
-        }
-        pan.update_sequence(&pf, &gf);
+        score_saved(&f, k, &out.join(tok), &mut iou, &mut pan);
     }
     let want = pan.compute();
     let m = &rep["metrics"];
@@ -293,25 +306,11 @@ fn saved_predictions_carry_ground_truth_metrics_and_outlines() {
     let mut outlined = 0;
     for (k, tok) in samples.iter().enumerate() {
         let d = dir.join("pred").join(tok);
-        let p = TensorFile::read(&d.join("prediction.safetensors")).unwrap();
-        let seg = p.get("segmentation").unwrap();
-        let (_, t, c, x, y) = seg.dims5().unwrap();
-        let hw = x * y;
-        let s: Vec<f32> = seg.flatten_all().unwrap().to_vec1().unwrap();
-        let inst = common::i64s(&p, "instance");
-        let gs = common::i64s(&f, &format!("label_segmentation_{k}"));
-        let gi = common::i64s(&f, &format!("label_instance_{k}"));
         let (mut iou, mut pan) = (IouMetric::new(2), PanopticMetric::new(2));
-        let (mut pf, mut gf) = (vec![], vec![]);
-        for fr in 1..t {
-            let cls: Vec<i64> = (0..hw)
-                .map(|i| (s[(fr * c + 1) * hw + i] > s[(fr * c) * hw + i]) as i64)
-                .collect();
-            iou.update(&cls, &gs[fr * hw..(fr + 1) * hw]);
-            pf.push(inst[fr * hw..(fr + 1) * hw].to_vec());
-            gf.push(gi[fr * hw..(fr + 1) * hw].to_vec());
-        }
-        pan.update_sequence(&pf, &gf);
+        score_saved(&f, k, &d, &mut iou, &mut pan);
+        let label = format!("label_instance_{k}");
+        let (_, _, x, y) = f.get(&label).unwrap().dims4().unwrap();
+        let (hw, gi) = (x * y, common::i64s(&f, &label));
         let j: serde_json::Value =
             serde_json::from_slice(&std::fs::read(d.join("prediction.json")).unwrap()).unwrap();
         let m = &j["ground_truth"]["metrics"];

@@ -16,6 +16,7 @@ pub enum Stage {
 }
 
 /// Intermediate tensors the parity check compares with upstream's.
+#[derive(Clone, Copy)]
 pub enum Tap<'a> {
     /// The frustum's ego-frame points of one timestep (B*N, D, H, W, 3).
     Geometry(&'a Tensor),
@@ -121,13 +122,7 @@ impl Observer for Both<'_> {
         self.0.wants_taps() || self.1.wants_taps()
     }
     fn tap(&mut self, tap: Tap<'_>) -> Result<()> {
-        let again = match &tap {
-            Tap::Geometry(t) => Tap::Geometry(t),
-            Tap::EncoderFeatures(t) => Tap::EncoderFeatures(t),
-            Tap::BevFeatures(t) => Tap::BevFeatures(t),
-            Tap::BevWarped(t) => Tap::BevWarped(t),
-        };
         self.0.tap(tap)?;
-        self.1.tap(again)
+        self.1.tap(tap)
     }
 }

@@ -271,11 +271,7 @@ impl CustomOp2 for Depthwise {
         if kc != c {
             candle_core::bail!("depthwise-conv2d: {c} channels but {kc} kernels");
         }
-        let bias: Option<Vec<f32>> = self
-            .bias
-            .as_ref()
-            .map(|b| b.flatten_all()?.to_vec1::<f32>())
-            .transpose()?;
+        let bias = super::host(&self.bias)?;
         if bias.as_ref().is_some_and(|b| b.len() != c) {
             candle_core::bail!("depthwise-conv2d: bias length differs from {c} channels");
         }

@@ -350,7 +350,7 @@ impl CustomOp3 for ConvResidual<'_> {
 }
 
 /// A CPU tensor's values (bias, input scale) as the CPU kernels read them.
-fn host(t: &Option<Tensor>) -> candle_core::Result<Option<Vec<f32>>> {
+pub(super) fn host(t: &Option<Tensor>) -> candle_core::Result<Option<Vec<f32>>> {
     t.as_ref()
         .map(|t| t.flatten_all()?.to_vec1::<f32>())
         .transpose()
