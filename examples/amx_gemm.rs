@@ -1,7 +1,7 @@
 //! AMX bf16 product (`ops::amx`, one thread) against the f32 gemm the conv paths use (one
 //! thread), on conv-shaped products: m = output channels, k = input channels x 9, n = pixels of
-//! a band. Medians of 5 runs; packing of the weights (B) excluded, as at load time; packing of
-//! the activations (A) included.
+//! a band. Medians of 5 runs; packing of the weights (A) excluded, as at load time; packing of
+//! the activations (B, vectorised where the CPU has AVX512-BF16) included.
 use powerbev::bench::median_ms as med;
 use powerbev::diag::rnd;
 use powerbev::ops::amx;
@@ -16,24 +16,25 @@ fn main() {
         (48, 4096, 432),
         (192, 1024, 1728),
     ] {
-        // Activations as A (pixels x k), weights as B (k x channels): C = pixels x channels.
-        let (a, b) = (rnd(n * k, 1), rnd(k * m, 2));
-        let mut c = vec![0f32; n * m];
+        // Weights as A (channels x k, packed once, as at load time), activations as B
+        // (k x pixels, packed per call, as per band): C = channels x pixels, NCHW.
+        let (w, x) = (rnd(m * k, 2), rnd(k * n, 1));
+        let mut c = vec![0f32; m * n];
         let f32_ms = med(|| unsafe {
             gemm::gemm(
-                n,
                 m,
+                n,
                 k,
                 c.as_mut_ptr(),
                 1,
-                m as isize,
+                n as isize,
                 false,
-                a.as_ptr(),
+                w.as_ptr(),
                 1,
                 k as isize,
-                b.as_ptr(),
+                x.as_ptr(),
                 1,
-                m as isize,
+                n as isize,
                 0.0,
                 1.0,
                 false,
@@ -42,18 +43,19 @@ fn main() {
                 gemm::Parallelism::None,
             )
         });
-        let pb = amx::pack_b(&b, k, m, m);
+        let pa = amx::pack_a(&w, m, k, k);
+        let mut buf = Vec::new();
         let amx_ms = med(|| {
-            let pa = amx::pack_a(&a, n, k, k);
-            amx::gemm(&pa, &pb, &mut c, m).unwrap();
+            let pb = amx::pack_b(&x, (k, n, n), None, &mut buf);
+            amx::gemm(&pa, pb, &mut c, n).unwrap();
         });
-        let pa = amx::pack_a(&a, n, k, k);
+        let pb = amx::pack_b(&x, (k, n, n), None, &mut buf);
         let core_ms = med(|| {
-            amx::gemm(&pa, &pb, &mut c, m).unwrap();
+            amx::gemm(&pa, pb, &mut c, n).unwrap();
         });
         let gflop = 2.0 * (m * n * k) as f64 / 1e9;
         println!(
-            "{n}x{m}x{k}: f32 {f32_ms:.2} ms ({:.0} GFLOP/s), amx bf16 {amx_ms:.2} ms incl. packing A \
+            "{m}x{n}x{k}: f32 {f32_ms:.2} ms ({:.0} GFLOP/s), amx bf16 {amx_ms:.2} ms incl. packing B \
              ({:.0} GFLOP/s), {core_ms:.2} ms without ({:.0} GFLOP/s)",
             gflop / f32_ms * 1e3,
             gflop / amx_ms * 1e3,

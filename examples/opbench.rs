@@ -1,7 +1,7 @@
 //! Micro-benchmark of the conv kernels against candle's stock ops (medians of 5 runs).
 use candle_core::{Device, Tensor};
 use powerbev::bench::median_ms as med;
-use powerbev::ops::conv::{conv, ConvOp};
+use powerbev::ops::conv::{conv, ConvOp, Precision};
 
 fn main() {
     let d = Device::Cpu;
@@ -38,9 +38,12 @@ fn main() {
         let stock = med(|| {
             x.conv2d(&wt, p, s, 1, 1).unwrap();
         });
+        let bf16 = med(|| {
+            conv(&x, &wt, &op.clone().precision(Precision::Bf16)).unwrap();
+        });
         let gflop = 2.0 * (n * cin * cout * h * w * k * k) as f64 / 1e9;
         println!(
-            "conv n{n} {cin}->{cout} {h}x{w} k{k}: ours {ours:.1} ms ({:.0} GFLOP/s eff.), im2col {im2col:.1} ms, candle {stock:.1} ms",
+            "conv n{n} {cin}->{cout} {h}x{w} k{k}: ours {ours:.1} ms ({:.0} GFLOP/s eff.), im2col {im2col:.1} ms, candle {stock:.1} ms, bf16 {bf16:.1} ms",
             gflop / ours * 1e3
         );
     }

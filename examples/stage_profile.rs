@@ -1,30 +1,42 @@
-//! Runs one stage of the full-size model repeatedly (for perf): `stconv` or `encoder`.
+//! Runs one stage of the full-size model repeatedly (for perf): `stconv` or `encoder`, then
+//! optionally a precision (`f32`, `bf16`).
 use candle_core::{Device, Tensor};
 use powerbev::model::powerbev::StageTimes;
-use powerbev::{weights::WeightStore, Config, Engine};
+use powerbev::runtime::Precision;
+use powerbev::{weights::WeightStore, Config, Engine, EngineOptions};
 
 fn main() {
     powerbev::keep_freed_memory();
     let stage = std::env::args().nth(1).unwrap_or_else(|| "stconv".into());
     let cfg = Config::long();
-    let engine =
-        Engine::from_store(WeightStore::random(7, &Device::Cpu), Some(cfg.clone())).unwrap();
+    let precision = std::env::args()
+        .nth(2)
+        .map_or(Ok(Precision::F32), |p| p.parse())
+        .unwrap();
+    let engine = Engine::from_store_with(
+        WeightStore::random(7, &Device::Cpu),
+        Some(cfg.clone()),
+        &EngineOptions::default().precision(precision),
+    )
+    .unwrap();
     let mut times = StageTimes::default();
     let t0 = std::time::Instant::now();
-    for _ in 0..3 {
-        if stage == "stconv" {
-            let bev = Tensor::randn(0f32, 1.0, (1, 3, 64, 200, 200), &Device::Cpu).unwrap();
-            let ego = Tensor::zeros((1, 3, 6), candle_core::DType::F32, &Device::Cpu).unwrap();
-            engine
-                .model()
-                .predict_from_bev(&bev, &ego, &mut times)
-                .unwrap();
-        } else {
-            let x = powerbev::bench::synthetic_inputs(&cfg, 1, 1).unwrap();
-            let imgs = x.image.get(0).unwrap().get(0).unwrap();
-            engine.model().encoder_only(&imgs).unwrap();
+    engine.run(|| {
+        for _ in 0..3 {
+            if stage == "stconv" {
+                let bev = Tensor::randn(0f32, 1.0, (1, 3, 64, 200, 200), &Device::Cpu).unwrap();
+                let ego = Tensor::zeros((1, 3, 6), candle_core::DType::F32, &Device::Cpu).unwrap();
+                engine
+                    .model()
+                    .predict_from_bev(&bev, &ego, &mut times)
+                    .unwrap();
+            } else {
+                let x = powerbev::bench::synthetic_inputs(&cfg, 1, 1).unwrap();
+                let imgs = x.image.get(0).unwrap().get(0).unwrap();
+                engine.model().encoder_only(&imgs).unwrap();
+            }
         }
-    }
+    });
     println!(
         "{stage}: {:.0} ms per run; {times:?}",
         t0.elapsed().as_secs_f64() * 1e3 / 3.0

@@ -8,7 +8,24 @@
 //! the caller's floating-point mode is the same before and after (a library must not change it
 //! behind the host's back). Results differ from IEEE-with-subnormals only by values below 1.2e-38.
 
+//!
+//! The workers also carry the products' [`Precision`] (f32, or bf16 on AMX tiles): a
+//! per-thread mode like MXCSR's, set when a worker starts, read by the conv layers when they
+//! build their op ([`precision`]). Two engines with different precisions have different pools
+//! and do not see each other's mode; code outside a runtime computes in f32.
+
 use crate::error::{Error, Result};
+pub use crate::ops::conv::Precision;
+use std::cell::Cell;
+
+thread_local! {
+    static PRECISION: Cell<Precision> = const { Cell::new(Precision::F32) };
+}
+
+/// The products' precision on this thread: the runtime's on its workers, f32 elsewhere.
+pub fn precision() -> Precision {
+    PRECISION.with(|p| p.get())
+}
 
 /// How an engine's compute threads are set up.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -18,6 +35,9 @@ pub struct EngineOptions {
     /// Run with subnormals flushed to zero (FTZ + DAZ). On by default: speed then does not depend
     /// on the weights' values. Off reproduces IEEE subnormal arithmetic (and its slowness).
     pub flush_denormals: bool,
+    /// The matrix products' precision. `Bf16` runs them on AMX tiles where the CPU has
+    /// AMX-BF16 (f32 elsewhere: [`Precision::effective`]); element-wise work stays f32.
+    pub precision: Precision,
 }
 
 impl Default for EngineOptions {
@@ -25,6 +45,7 @@ impl Default for EngineOptions {
         EngineOptions {
             threads: 0,
             flush_denormals: true,
+            precision: Precision::F32,
         }
     }
 }
@@ -36,6 +57,10 @@ impl EngineOptions {
     }
     pub fn flush_denormals(mut self, on: bool) -> Self {
         self.flush_denormals = on;
+        self
+    }
+    pub fn precision(mut self, precision: Precision) -> Self {
+        self.precision = precision;
         self
     }
 }
@@ -57,7 +82,7 @@ impl std::fmt::Debug for Runtime {
 
 impl Runtime {
     pub fn new(options: &EngineOptions) -> Result<Runtime> {
-        let flush = options.flush_denormals;
+        let (flush, precision) = (options.flush_denormals, options.precision);
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(options.threads)
             .thread_name(|i| format!("powerbev-{i}"))
@@ -65,6 +90,7 @@ impl Runtime {
                 if flush {
                     mxcsr::set(mxcsr::get() | mxcsr::FLUSH);
                 }
+                PRECISION.with(|p| p.set(precision));
             })
             .build()
             .map_err(|e| Error::Internal(format!("cannot start the worker threads: {e}")))?;

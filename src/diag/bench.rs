@@ -125,6 +125,8 @@ pub struct Report {
     pub peak_rss_mb: Option<f64>,
     pub threads: usize,
     pub flush_denormals: bool,
+    /// The products' precision as run (bf16 asked for on a CPU without AMX reads f32).
+    pub precision: String,
     pub runs: usize,
 }
 
@@ -284,6 +286,13 @@ fn run_here(engine: &Engine, inputs: &Inputs, runs: usize, warmup: usize) -> Res
         peak_rss_mb: peak_rss_mb(),
         threads: engine.runtime().threads(),
         flush_denormals: engine.runtime().options().flush_denormals,
+        precision: engine
+            .runtime()
+            .options()
+            .precision
+            .effective()
+            .name()
+            .into(),
         runs: runs.max(1),
     })
 }

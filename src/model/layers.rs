@@ -3,7 +3,7 @@
 //! (`ConvSpec::k3().stride(2).act(Act::LeakyRelu(0.01))`), computed by `ops::conv`.
 
 use crate::error::Result;
-use crate::ops::conv::{self, depthwise, ConvOp, WinogradCache};
+use crate::ops::conv::{self, depthwise, ConvOp, WeightCache};
 use crate::weights::Vb;
 use candle_core::{DType, Tensor};
 use std::sync::Arc;
@@ -76,8 +76,8 @@ pub struct Conv {
     pub groups: usize,
     pub transpose: bool,
     pub act: Act,
-    /// Winograd-transformed weights, made on first use (the weights never change).
-    pub winograd: Arc<WinogradCache>,
+    /// Transformed weights (Winograd, AMX-packed), made on first use (the weights never change).
+    pub cache: Arc<WeightCache>,
 }
 
 /// Batch norm parameters as upstream stores them, read and folded into a scale and shift.
@@ -119,7 +119,7 @@ impl Conv {
             groups: spec.groups,
             transpose: spec.transpose,
             act: spec.act,
-            winograd: Default::default(),
+            cache: Default::default(),
         }
     }
 
@@ -154,7 +154,8 @@ impl Conv {
         let op = ConvOp::new(self.stride, self.pad)
             .act(self.act)
             .bias(self.bias.clone())
-            .winograd_cache(Some(self.winograd.clone()));
+            .precision(crate::runtime::precision())
+            .cache(Some(self.cache.clone()));
         // Upstream's transposed convs (residual upsampling) all have output_padding 1.
         if self.transpose {
             op.transposed(1)

@@ -301,7 +301,7 @@ fn stack_blocks(a: &Residual, b: &Residual) -> Result<Option<(Residual, usize)>>
         Ok(Conv {
             weight: Tensor::cat(&[&x.weight, &y.weight], 0)?,
             bias,
-            winograd: Default::default(),
+            cache: Default::default(),
             ..x.clone()
         })
     };

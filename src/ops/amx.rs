@@ -1,21 +1,30 @@
-//! A bf16 matrix product on Intel AMX tiles (`tdpbf16ps`, f32 accumulation): the first piece
-//! of the bf16 path (issue 13). Not wired into the conv algorithms yet; tested against an f32
-//! product of the same bf16-rounded operands, and timed by `examples/amx_gemm`.
+//! bf16 matrix products on Intel AMX tiles (`tdpbf16ps`, f32 accumulation): the kernel of the
+//! bf16 conv paths (`ops::conv`, `Precision::Bf16`).
 //!
-//! Layout: A (m x k) is packed into 16 x 32 bf16 blocks (tile rows of 64 bytes), B (k x n)
-//! into 32 x 16 blocks in the VNNI order `tdpbf16ps` reads (16 rows of k pairs, each row
-//! n0 k0, n0 k1, n1 k0, ...), both zero-padded, so every tile load reads a full, owned block.
-//! One 16 x 16 f32 accumulator tile per output block (tmm0), A in tmm1, B in tmm2.
+//! C (m x n) = A (m x k) B (k x n), with A the conv's weights (cout x cin*kh*kw, packed once per
+//! conv) and B the activations of one band (cin*kh*kw x pixels, packed per band from the
+//! input or its im2col). Layout: A in 16 x 32 bf16 blocks [mb][kb] (tile rows of 64 bytes),
+//! B in 32 x 16 blocks [nb][kb] in the VNNI order `tdpbf16ps` reads (16 rows of k pairs, each
+//! row n0 k0, n0 k1, n1 k0, ...), both zero-padded, so every tile load reads a whole owned
+//! block and one block's k sweep is contiguous. Four accumulator tiles (a 32 x 32 output
+//! block: two A tiles times two B tiles per k step) halve the tile loads per product.
+//!
+//! Rounding f32 -> bf16 is to nearest even with subnormal inputs read as zero: what
+//! `vcvtne2ps2bf16` does (the vector packing) and what [`to_bf16`] reproduces (the scalar
+//! packing and the tests' oracle), so both packings give the same bits.
 //!
 //! Linux hands out the tile-data state only on request: `arch_prctl(ARCH_REQ_XCOMP_PERM,
 //! XFEATURE_XTILEDATA)` once per process ([`available`] does it). Stable Rust reaches the
-//! instructions through `asm!` (the `core::arch` AMX intrinsics are unstable).
+//! tile instructions through `asm!` (the `core::arch` AMX intrinsics are unstable).
 
-/// bf16 of `x`, rounded to nearest even (NaN stays NaN).
+/// bf16 of `x`: nearest, ties to even; subnormals read as (signed) zero; NaN stays NaN.
 pub fn to_bf16(x: f32) -> u16 {
     let b = x.to_bits();
     if x.is_nan() {
         return ((b >> 16) as u16) | 0x40;
+    }
+    if b & 0x7f80_0000 == 0 {
+        return ((b >> 16) & 0x8000) as u16;
     }
     ((b + 0x7fff + ((b >> 16) & 1)) >> 16) as u16
 }
@@ -24,10 +33,23 @@ pub fn from_bf16(h: u16) -> f32 {
     f32::from_bits((h as u32) << 16)
 }
 
-/// Whether this CPU has AMX-BF16 and the OS granted this process the tile state.
+/// `x` rounded to bf16 and back: the value the AMX products use.
+pub fn round_bf16(x: f32) -> f32 {
+    from_bf16(to_bf16(x))
+}
+
+/// Set (to anything but 0) to keep AMX off in this process: `Precision::Bf16` then computes
+/// in f32, as on a CPU without AMX (the fallback, testable on any machine).
+pub const DISABLE_ENV: &str = "POWERBEV_DISABLE_AMX";
+
+/// Whether this CPU has AMX-BF16, the OS granted this process the tile state, and
+/// [`DISABLE_ENV`] does not turn it off. Checked once per process.
 pub fn available() -> bool {
     static OK: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *OK.get_or_init(|| {
+        if std::env::var(DISABLE_ENV).is_ok_and(|v| !v.is_empty() && v != "0") {
+            return false;
+        }
         #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
         {
             let l7 = core::arch::x86_64::__cpuid_count(7, 0);
@@ -54,35 +76,63 @@ pub fn available() -> bool {
     })
 }
 
+/// Whether the vector f32 -> bf16 packing (AVX512-BF16) runs here.
+fn vector_packing() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512bf16")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 const TM: usize = 16; // rows of A / C per tile
 const TN: usize = 16; // columns of C per tile
 const TK: usize = 32; // bf16 k per tile
+const BLOCK: usize = TM * TK; // u16 per A or B block (1 KB)
 
-/// A (m x k, row stride `lda`) packed: blocks [mb][kb] of TM x TK bf16.
+/// A (m x k) packed: blocks [mb][kb] of TM x TK bf16. Weights are packed once per conv.
 pub struct PackedA {
     m: usize,
     k: usize,
     data: Vec<u16>,
 }
 
-/// B (k x n, row stride `ldb`) packed: blocks [nb][kb] of TK/2 rows x TN pairs, VNNI order.
-/// Weights are packed once (at load time in the bf16 path).
-pub struct PackedB {
+impl PackedA {
+    pub fn dims(&self) -> (usize, usize) {
+        (self.m, self.k)
+    }
+}
+
+impl std::fmt::Debug for PackedA {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "PackedA({}x{})", self.m, self.k)
+    }
+}
+
+/// B (k x n) packed: blocks [nb][kb] of TK/2 rows x TN pairs, VNNI order; borrowed from a
+/// scratch buffer (the conv paths pack one band at a time into a per-thread buffer).
+#[derive(Clone, Copy)]
+pub struct PackedB<'a> {
     k: usize,
     n: usize,
-    data: Vec<u16>,
+    data: &'a [u16],
 }
 
 fn blocks(x: usize, t: usize) -> usize {
     x.div_ceil(t)
 }
 
+/// A (m x k, row stride `lda`) packed.
 pub fn pack_a(a: &[f32], m: usize, k: usize, lda: usize) -> PackedA {
     let (mbs, kbs) = (blocks(m, TM), blocks(k, TK));
-    let mut data = vec![0u16; mbs * kbs * TM * TK];
+    let mut data = vec![0u16; mbs * kbs * BLOCK];
     for mb in 0..mbs {
         for kb in 0..kbs {
-            let blk = &mut data[(mb * kbs + kb) * TM * TK..][..TM * TK];
+            let blk = &mut data[(mb * kbs + kb) * BLOCK..][..BLOCK];
             for r in 0..TM.min(m - mb * TM) {
                 let row = &a[(mb * TM + r) * lda..];
                 for c in 0..TK.min(k - kb * TK) {
@@ -94,22 +144,106 @@ pub fn pack_a(a: &[f32], m: usize, k: usize, lda: usize) -> PackedA {
     PackedA { m, k, data }
 }
 
-pub fn pack_b(b: &[f32], k: usize, n: usize, ldb: usize) -> PackedB {
+/// B (k x n, row stride `ldb`; row i scaled by `row_scale[i]` in f32 first, when given)
+/// packed into `buf` (resized; every element written, padding as zeros).
+pub fn pack_b<'a>(
+    b: &[f32],
+    (k, n, ldb): (usize, usize, usize),
+    row_scale: Option<&[f32]>,
+    buf: &'a mut Vec<u16>,
+) -> PackedB<'a> {
     let (nbs, kbs) = (blocks(n, TN), blocks(k, TK));
-    let mut data = vec![0u16; nbs * kbs * TK * TN];
+    assert!(
+        k == 0 || n == 0 || b.len() >= (k - 1) * ldb + n,
+        "pack_b: source too short"
+    );
+    assert!(
+        row_scale.is_none_or(|s| s.len() >= k),
+        "pack_b: too few row scales"
+    );
+    buf.resize(nbs * kbs * BLOCK, 0);
+    #[cfg(target_arch = "x86_64")]
+    if vector_packing() {
+        // SAFETY: the CPU has AVX512-BF16 and AVX512-BW (checked); the bounds are checked above.
+        unsafe { pack_b_avx512(b, (k, n, ldb), row_scale, buf) };
+        return PackedB { k, n, data: buf };
+    }
+    pack_b_scalar(b, (k, n, ldb), row_scale, buf);
+    PackedB { k, n, data: buf }
+}
+
+/// The packing's portable form (and the oracle of the vector one).
+fn pack_b_scalar(
+    b: &[f32],
+    (k, n, ldb): (usize, usize, usize),
+    row_scale: Option<&[f32]>,
+    out: &mut [u16],
+) {
+    let (nbs, kbs) = (blocks(n, TN), blocks(k, TK));
+    out.fill(0);
     for nb in 0..nbs {
         for kb in 0..kbs {
-            let blk = &mut data[(nb * kbs + kb) * TK * TN..][..TK * TN];
+            let blk = &mut out[(nb * kbs + kb) * BLOCK..][..BLOCK];
             for kk in 0..TK.min(k - kb * TK) {
-                let row = &b[(kb * TK + kk) * ldb..];
+                let i = kb * TK + kk;
+                let (row, s) = (&b[i * ldb..], row_scale.map_or(1.0, |s| s[i]));
                 for j in 0..TN.min(n - nb * TN) {
                     // Row kk/2 of the tile, element (j, kk % 2).
-                    blk[(kk / 2) * (2 * TN) + 2 * j + kk % 2] = to_bf16(row[nb * TN + j]);
+                    let v = row[nb * TN + j];
+                    let v = if row_scale.is_some() { v * s } else { v };
+                    blk[(kk / 2) * (2 * TN) + 2 * j + kk % 2] = to_bf16(v);
                 }
             }
         }
     }
-    PackedB { k, n, data }
+}
+
+/// Two source rows (k, k+1) x 16 columns per step: both converted by one `vcvtne2ps2bf16`,
+/// then interleaved into VNNI pairs by one word permutation.
+///
+/// # Safety
+/// The CPU must support AVX512-F, -BW and -BF16; `b`, `row_scale` and `out` as `pack_b` checks.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+unsafe fn pack_b_avx512(
+    b: &[f32],
+    (k, n, ldb): (usize, usize, usize),
+    row_scale: Option<&[f32]>,
+    out: &mut [u16],
+) {
+    use std::arch::x86_64::*;
+    let (nbs, kbs) = (blocks(n, TN), blocks(k, TK));
+    // Word j of the result takes word idx[j]: low half = row k, high half = row k+1.
+    let idx = _mm512_set_epi16(
+        31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20, 4,
+        19, 3, 18, 2, 17, 1, 16, 0,
+    );
+    let load = |i: usize, nb: usize, mask: __mmask16| -> __m512 {
+        if i >= k {
+            return _mm512_setzero_ps();
+        }
+        // SAFETY: row i < k, columns nb*16 .. nb*16 + popcount(mask) <= n: inside `b`.
+        let v = unsafe { _mm512_maskz_loadu_ps(mask, b.as_ptr().add(i * ldb + nb * TN)) };
+        match row_scale {
+            // Masked: padding columns stay +0 whatever the scale's sign.
+            Some(s) => _mm512_maskz_mul_ps(mask, v, _mm512_set1_ps(s[i])),
+            None => v,
+        }
+    };
+    // Column blocks outer: the writes run contiguously through one nb's k sweep; the reads
+    // (64 bytes of each of k rows) come back from L1/L2 for the next nb.
+    for nb in 0..nbs {
+        let cols = TN.min(n - nb * TN);
+        let mask: __mmask16 = if cols == TN { 0xffff } else { (1 << cols) - 1 };
+        let dst = out.as_mut_ptr().add(nb * kbs * BLOCK);
+        for kp in 0..kbs * TK / 2 {
+            let (lo, hi) = (load(2 * kp, nb, mask), load(2 * kp + 1, nb, mask));
+            let r: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+            let p = _mm512_permutexvar_epi16(idx, r);
+            // Pair row kp of this nb's sweep: block kp / 16, row kp % 16, i.e. kp * 32 words.
+            _mm512_storeu_si512(dst.add(kp * 2 * TN) as *mut _, p);
+        }
+    }
 }
 
 #[repr(C, align(64))]
@@ -121,20 +255,8 @@ struct TileConfig {
     rows: [u8; 16],
 }
 
-/// c (m x n, row stride `ldc`) = a b, on AMX. None when AMX is not available (or the shapes
-/// of `a` and `b` do not chain); the caller then runs the f32 path.
-pub fn gemm(a: &PackedA, b: &PackedB, c: &mut [f32], ldc: usize) -> Option<()> {
-    if !available() || a.k != b.k {
-        return None;
-    }
-    let (m, n, k) = (a.m, b.n, a.k);
-    if m == 0 || n == 0 {
-        return Some(());
-    }
-    if c.len() < (m - 1) * ldc + n {
-        return None;
-    }
-    let kbs = blocks(k, TK);
+/// Eight tiles of 16 rows x 64 bytes: tmm0-3 accumulators, tmm4-5 A, tmm6-7 B.
+fn load_config() {
     let mut cfg = TileConfig {
         palette: 1,
         start_row: 0,
@@ -142,48 +264,179 @@ pub fn gemm(a: &PackedA, b: &PackedB, c: &mut [f32], ldc: usize) -> Option<()> {
         colsb: [0; 16],
         rows: [0; 16],
     };
-    for t in 0..3 {
+    for t in 0..8 {
         cfg.rows[t] = 16;
         cfg.colsb[t] = 64;
     }
-    let mut acc = [0f32; TM * TN];
-    // SAFETY: AMX is available and permitted (checked above); the config is 64 aligned bytes;
-    // every tile load reads one whole 1 KB block of the packed buffers (16 rows of 64 bytes,
-    // in bounds by construction), the store writes `acc` (16 rows of 64 bytes).
+    // SAFETY: called only when AMX is available and permitted; the config is 64 aligned bytes.
+    unsafe { std::arch::asm!("ldtilecfg [{}]", in(reg) &cfg, options(nostack, readonly)) };
+}
+
+/// The k sweep of one output block of `rows` x `cols` tiles (1 or 2 each), accumulators
+/// stored to `acc` (tile t at acc[t * 256], t = 2 * row + col).
+///
+/// # Safety
+/// Tiles configured by `load_config`; `a0`/`a1` and `b0`/`b1` point at `kbs` consecutive
+/// 1 KB blocks each (a1 / b1 read only when rows / cols is 2).
+unsafe fn block_sweep(
+    (rows, cols): (usize, usize),
+    [a0, a1]: [*const u16; 2],
+    [b0, b1]: [*const u16; 2],
+    kbs: usize,
+    acc: &mut [f32; 4 * TM * TN],
+) {
+    use std::arch::asm;
+    let s = 64usize;
+    let c = acc.as_mut_ptr();
+    // One asm block per shape: tile register names must be literal.
     unsafe {
-        std::arch::asm!("ldtilecfg [{}]", in(reg) &cfg, options(nostack, readonly));
-        for mb in 0..blocks(m, TM) {
-            for nb in 0..blocks(n, TN) {
-                std::arch::asm!("tilezero tmm0", options(nostack, nomem));
-                for kb in 0..kbs {
-                    let pa = a.data.as_ptr().add((mb * kbs + kb) * TM * TK);
-                    let pb = b.data.as_ptr().add((nb * kbs + kb) * TK * TN);
-                    std::arch::asm!(
-                        "tileloadd tmm1, [{a} + {s}*1]",
-                        "tileloadd tmm2, [{b} + {s}*1]",
-                        "tdpbf16ps tmm0, tmm1, tmm2",
-                        a = in(reg) pa,
-                        b = in(reg) pb,
-                        s = in(reg) 64usize,
-                        options(nostack, readonly),
-                    );
-                }
-                std::arch::asm!(
-                    "tilestored [{c} + {s}*1], tmm0",
-                    c = in(reg) acc.as_mut_ptr(),
-                    s = in(reg) 64usize,
-                    options(nostack),
-                );
-                for r in 0..TM.min(m - mb * TM) {
-                    let cols = TN.min(n - nb * TN);
-                    let dst = &mut c[(mb * TM + r) * ldc + nb * TN..][..cols];
-                    dst.copy_from_slice(&acc[r * TN..r * TN + cols]);
+        asm!(
+            "tilezero tmm0",
+            "tilezero tmm1",
+            "tilezero tmm2",
+            "tilezero tmm3",
+            options(nostack, nomem)
+        );
+        match (rows, cols) {
+            (2, 2) => asm!(
+                "2:",
+                "tileloadd tmm4, [{a0} + {s}*1]",
+                "tileloadd tmm6, [{b0} + {s}*1]",
+                "tileloadd tmm7, [{b1} + {s}*1]",
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tileloadd tmm5, [{a1} + {s}*1]",
+                "tdpbf16ps tmm1, tmm4, tmm7",
+                "tdpbf16ps tmm2, tmm5, tmm6",
+                "tdpbf16ps tmm3, tmm5, tmm7",
+                "add {a0}, 1024", "add {a1}, 1024", "add {b0}, 1024", "add {b1}, 1024",
+                "dec {n}", "jnz 2b",
+                a0 = inout(reg) a0 => _, a1 = inout(reg) a1 => _,
+                b0 = inout(reg) b0 => _, b1 = inout(reg) b1 => _,
+                n = inout(reg) kbs => _, s = in(reg) s,
+                options(nostack, readonly),
+            ),
+            (2, 1) => asm!(
+                "2:",
+                "tileloadd tmm4, [{a0} + {s}*1]",
+                "tileloadd tmm6, [{b0} + {s}*1]",
+                "tileloadd tmm5, [{a1} + {s}*1]",
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tdpbf16ps tmm2, tmm5, tmm6",
+                "add {a0}, 1024", "add {a1}, 1024", "add {b0}, 1024",
+                "dec {n}", "jnz 2b",
+                a0 = inout(reg) a0 => _, a1 = inout(reg) a1 => _, b0 = inout(reg) b0 => _,
+                n = inout(reg) kbs => _, s = in(reg) s,
+                options(nostack, readonly),
+            ),
+            (1, 2) => asm!(
+                "2:",
+                "tileloadd tmm4, [{a0} + {s}*1]",
+                "tileloadd tmm6, [{b0} + {s}*1]",
+                "tileloadd tmm7, [{b1} + {s}*1]",
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tdpbf16ps tmm1, tmm4, tmm7",
+                "add {a0}, 1024", "add {b0}, 1024", "add {b1}, 1024",
+                "dec {n}", "jnz 2b",
+                a0 = inout(reg) a0 => _, b0 = inout(reg) b0 => _, b1 = inout(reg) b1 => _,
+                n = inout(reg) kbs => _, s = in(reg) s,
+                options(nostack, readonly),
+            ),
+            _ => asm!(
+                "2:",
+                "tileloadd tmm4, [{a0} + {s}*1]",
+                "tileloadd tmm6, [{b0} + {s}*1]",
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "add {a0}, 1024", "add {b0}, 1024",
+                "dec {n}", "jnz 2b",
+                a0 = inout(reg) a0 => _, b0 = inout(reg) b0 => _,
+                n = inout(reg) kbs => _, s = in(reg) s,
+                options(nostack, readonly),
+            ),
+        }
+        asm!(
+            "tilestored [{c} + {s}*1], tmm0",
+            "tilestored [{c1} + {s}*1], tmm1",
+            "tilestored [{c2} + {s}*1], tmm2",
+            "tilestored [{c3} + {s}*1], tmm3",
+            c = in(reg) c, c1 = in(reg) c.add(TM * TN), c2 = in(reg) c.add(2 * TM * TN),
+            c3 = in(reg) c.add(3 * TM * TN), s = in(reg) s,
+            options(nostack),
+        );
+    }
+}
+
+/// dst (m x n at `dst + i * ldc + j`) = a b on AMX, each stored row segment then handed to
+/// `tail(i, j0, segment)` while it is in L1 (the conv epilogue: bias, activation, residual,
+/// fused into the store instead of another pass over the output). False (nothing written)
+/// when AMX is not available or the operands do not chain; the caller then runs the f32 path.
+///
+/// # Safety
+/// `dst` must be valid for writes of the m x n elements, and no one else may access them
+/// during the call.
+pub unsafe fn gemm_raw<T: Fn(usize, usize, &mut [f32])>(
+    a: &PackedA,
+    b: PackedB<'_>,
+    dst: *mut f32,
+    ldc: usize,
+    tail: &T,
+) -> bool {
+    if !available() || a.k != b.k {
+        return false;
+    }
+    let (m, n, k) = (a.m, b.n, a.k);
+    if m == 0 || n == 0 {
+        return true;
+    }
+    if k == 0 {
+        for i in 0..m {
+            // SAFETY: row i of the destination, the caller's promise.
+            unsafe { std::slice::from_raw_parts_mut(dst.add(i * ldc), n).fill(0.0) };
+        }
+        return true;
+    }
+    let (mbs, nbs, kbs) = (blocks(m, TM), blocks(n, TN), blocks(k, TK));
+    let mut acc = [0f32; 4 * TM * TN];
+    load_config();
+    for nb in (0..nbs).step_by(2) {
+        let cols = 2.min(nbs - nb);
+        for mb in (0..mbs).step_by(2) {
+            let rows = 2.min(mbs - mb);
+            let pa = |r: usize| a.data[((mb + r.min(rows - 1)) * kbs) * BLOCK..].as_ptr();
+            let pb = |c: usize| b.data[((nb + c.min(cols - 1)) * kbs) * BLOCK..].as_ptr();
+            // SAFETY: tiles configured above; each pointer starts kbs whole blocks of its
+            // packed operand (mb + r < mbs, nb + c < nbs).
+            unsafe { block_sweep((rows, cols), [pa(0), pa(1)], [pb(0), pb(1)], kbs, &mut acc) };
+            for r in 0..rows {
+                for c in 0..cols {
+                    let (i0, j0) = ((mb + r) * TM, (nb + c) * TN);
+                    let w = TN.min(n - j0);
+                    let t = &acc[(2 * r + c) * TM * TN..][..TM * TN];
+                    for i in 0..TM.min(m - i0) {
+                        // SAFETY: (i0 + i, j0 .. j0 + w) is inside the m x n destination.
+                        let d = unsafe {
+                            std::slice::from_raw_parts_mut(dst.add((i0 + i) * ldc + j0), w)
+                        };
+                        d.copy_from_slice(&t[i * TN..i * TN + w]);
+                        tail(i0 + i, j0, d);
+                    }
                 }
             }
         }
-        std::arch::asm!("tilerelease", options(nostack, nomem));
     }
-    Some(())
+    // SAFETY: AMX is in use on this thread (configured above).
+    unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) };
+    true
+}
+
+/// `gemm_raw` into a slice (m x n, row stride `ldc`), bounds-checked; None when AMX is absent
+/// or the operands do not chain.
+pub fn gemm(a: &PackedA, b: PackedB<'_>, c: &mut [f32], ldc: usize) -> Option<()> {
+    let (m, n) = (a.m, b.n);
+    if m > 0 && n > 0 && c.len() < (m - 1) * ldc + n {
+        return None;
+    }
+    // SAFETY: the check above keeps the writes inside the exclusively borrowed slice.
+    unsafe { gemm_raw(a, b, c.as_mut_ptr(), ldc, &|_, _, _| {}) }.then_some(())
 }
 
 #[cfg(test)]
@@ -201,6 +454,49 @@ mod tests {
         assert_eq!(to_bf16(-2.5), 0xc020);
         assert!(from_bf16(to_bf16(f32::NAN)).is_nan());
         assert_eq!(from_bf16(to_bf16(f32::INFINITY)), f32::INFINITY);
+        // Subnormals read as zero, keeping the sign (as vcvtne2ps2bf16 does).
+        assert_eq!(to_bf16(1e-39), 0);
+        assert_eq!(to_bf16(-1e-39), 0x8000);
+        assert_eq!(to_bf16(f32::MIN_POSITIVE), 0x0080);
+    }
+
+    /// The vector packing gives the scalar packing's bits: values across the range
+    /// (subnormals, ties, large), every tail of k and n, with and without row scales.
+    #[test]
+    fn vector_packing_equals_scalar() {
+        if !vector_packing() {
+            eprintln!("no AVX512-BF16: only the scalar packing runs here");
+            return;
+        }
+        for &(k, n, ldb) in &[
+            (1usize, 1usize, 1usize),
+            (33, 17, 20),
+            (64, 32, 32),
+            (7, 40, 41),
+        ] {
+            let mut b = rnd(k * ldb, 3);
+            for (i, v) in b.iter_mut().enumerate() {
+                match i % 5 {
+                    0 => *v *= 1e-39,                       // subnormal
+                    1 => *v = 1.0 + (i % 4) as f32 / 256.0, // ties and neighbours
+                    2 => *v *= 1e30,
+                    _ => {}
+                }
+            }
+            let scale = rnd(k, 4);
+            for sc in [None, Some(&scale[..])] {
+                let mut vbuf = vec![0xdead; 3];
+                let vec_bits = pack_b(&b, (k, n, ldb), sc, &mut vbuf).data.to_vec();
+                let mut sbuf = vec![0u16; vec_bits.len()];
+                pack_b_scalar(&b, (k, n, ldb), sc, &mut sbuf);
+                assert_eq!(
+                    vec_bits,
+                    sbuf,
+                    "{k}x{n} (ldb {ldb}) scaled {}",
+                    sc.is_some()
+                );
+            }
+        }
     }
 
     /// Against an f64 product of the same bf16-rounded operands: only the summation order
@@ -209,8 +505,12 @@ mod tests {
     fn amx_gemm_matches_f32_on_bf16_rounded_operands() {
         if !available() {
             // No AMX here: the bf16 path must then fall back, which this asserts.
-            let (pa, pb) = (pack_a(&[1.0], 1, 1, 1), pack_b(&[1.0], 1, 1, 1));
-            assert!(gemm(&pa, &pb, &mut [0.0], 1).is_none());
+            let mut buf = Vec::new();
+            let (pa, pb) = (
+                pack_a(&[1.0], 1, 1, 1),
+                pack_b(&[1.0], (1, 1, 1), None, &mut buf),
+            );
+            assert!(gemm(&pa, pb, &mut [0.0], 1).is_none());
             eprintln!("AMX not available: only the fallback was checked");
             return;
         }
@@ -221,13 +521,17 @@ mod tests {
             (40, 70, 100),
             (96, 250, 864),
             (5, 300, 7),
+            (64, 64, 64),
+            (33, 33, 1),
         ] {
             let a = rnd(m * k, 11);
             let b = rnd(k * n, 12);
             let ldc = n + 3;
             let mut c = vec![f32::NAN; m * ldc];
-            gemm(&pack_a(&a, m, k, k), &pack_b(&b, k, n, n), &mut c, ldc).unwrap();
-            let r = |x: f32| from_bf16(to_bf16(x)) as f64;
+            let mut buf = Vec::new();
+            let pb = pack_b(&b, (k, n, n), None, &mut buf);
+            gemm(&pack_a(&a, m, k, k), pb, &mut c, ldc).unwrap();
+            let r = |x: f32| round_bf16(x) as f64;
             for i in 0..m {
                 for j in 0..n {
                     let (mut want, mut mag) = (0f64, 0f64);
@@ -249,7 +553,11 @@ mod tests {
             }
         }
         // Mismatched inner dimensions are refused, not read out of bounds.
-        let (pa, pb) = (pack_a(&[1.0; 4], 2, 2, 2), pack_b(&[1.0; 6], 3, 2, 2));
-        assert!(gemm(&pa, &pb, &mut [0.0; 4], 2).is_none());
+        let mut buf = Vec::new();
+        let (pa, pb) = (
+            pack_a(&[1.0; 4], 2, 2, 2),
+            pack_b(&[1.0; 6], (3, 2, 2), None, &mut buf),
+        );
+        assert!(gemm(&pa, pb, &mut [0.0; 4], 2).is_none());
     }
 }

@@ -45,7 +45,8 @@ fn run(cli: Cli) -> Result<u8> {
     let device = powerbev::parse_device(&cli.device)?;
     let opts = powerbev::EngineOptions::default()
         .threads(cli.threads.unwrap_or(0))
-        .flush_denormals(!cli.keep_subnormals);
+        .flush_denormals(!cli.keep_subnormals)
+        .precision(cli.precision);
     match cli.cmd {
         Cmd::Parity {
             case,

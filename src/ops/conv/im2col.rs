@@ -5,6 +5,7 @@
 use super::epilogue::Epilogue;
 use super::gemm::{matmul, Dst, View};
 use super::{alloc_out, Geometry};
+use crate::ops::amx;
 use crate::ops::OutPtr;
 use rayon::prelude::*;
 
@@ -17,16 +18,30 @@ const DIRECT_BAND_FLOATS: usize = 1 << 17;
 thread_local! {
     /// Per-thread im2col scratch, grown on demand and reused across layers.
     static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// Per-thread bf16 scratch: one band's activations in AMX tile blocks.
+    static PACKED: std::cell::RefCell<Vec<u16>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// The weights and how the band products run: f32 gemm, or bf16 on AMX tiles with the
+/// weights packed once (`f32` kept for the fallback should AMX refuse).
+#[derive(Clone, Copy)]
+pub(super) enum Product<'a> {
+    F32(&'a [f32]),
+    Amx {
+        f32: &'a [f32],
+        packed: &'a amx::PackedA,
+    },
 }
 
 /// The gemm paths (1x1 straight from the input, k x k through an im2col scratch) in bands of
 /// output rows, one band per task: each band is multiplied into its place in `out` and gets its
 /// epilogue (bias, activation, residual) while still in cache. `in_scale` (1x1 only): per image
-/// and input channel factors folded into per-image weights (squeeze-excitation).
+/// and input channel factors folded into per-image weights (squeeze-excitation; on AMX they
+/// scale the activations as they are packed, so the packed weights stay shared).
 pub(super) fn banded(
     x: &[f32],
     g: &Geometry,
-    w: &[f32],
+    prod: Product<'_>,
     in_scale: Option<&[f32]>,
     epi: &Epilogue<'_>,
     residual: Option<&[f32]>,
@@ -70,8 +85,17 @@ pub(super) fn banded(
                     .map(move |r0| (img, r0, band_rows.min(oh - r0)))
             })
             .collect();
+        let w = match prod {
+            Product::F32(w) | Product::Amx { f32: w, .. } => w,
+        };
+        // AMX's preconditions checked once here, so a band's product cannot be refused.
+        let packed = match prod {
+            Product::Amx { packed, .. } => Some(packed),
+            Product::F32(_) => None,
+        }
+        .filter(|pa| amx::available() && pa.dims() == (cout, k));
         // Squeeze-excitation: the per-image input scale folded into per-image weights.
-        let scaled: Option<Vec<f32>> = in_scale.map(|sc| {
+        let scaled: Option<Vec<f32>> = in_scale.filter(|_| packed.is_none()).map(|sc| {
             let mut v = alloc_out(n * cout * cin);
             for (img, vi) in v.chunks_exact_mut(cout * cin).enumerate() {
                 let sc = &sc[img * cin..(img + 1) * cin];
@@ -92,7 +116,33 @@ pub(super) fn banded(
             // r0 * ow .. r0 * ow + bw of the image's `cout` rows of length p, inside `out`
             // (r0 + rows <= oh); no other band has any of them.
             let d = unsafe { dst.at(base) };
-            if direct {
+            if let Some(pa) = packed {
+                PACKED.with(|buf| {
+                    let mut buf = buf.borrow_mut();
+                    let pb = if direct {
+                        let sc = in_scale.map(|sc| &sc[img * cin..(img + 1) * cin]);
+                        amx::pack_b(&xi[r0 * ow..], (cin, bw, h * wd), sc, &mut buf)
+                    } else {
+                        SCRATCH.with(|scratch| {
+                            let mut scratch = scratch.borrow_mut();
+                            if scratch.len() < k * bw {
+                                scratch.resize(k * bw, 0.0);
+                            }
+                            let col = &mut scratch[..k * bw];
+                            im2col(xi, (h, wd), (kh, kw), s, (pt, pl), (r0, rows, ow), col);
+                            amx::pack_b(col, (k, bw, bw), None, &mut buf)
+                        })
+                    };
+                    // The epilogue rides on the tile stores (the band's output is written once).
+                    let tail = |co: usize, j: usize, seg: &mut [f32]| {
+                        let r = residual.map(|r| &r[base + co * p + j..][..seg.len()]);
+                        epi.apply(seg, co, r);
+                    };
+                    let done = unsafe { amx::gemm_raw(pa, pb, d, p, &tail) };
+                    debug_assert!(done, "AMX refused a product it was checked for");
+                });
+                return;
+            } else if direct {
                 let wts = scaled
                     .as_ref()
                     .map_or(w, |v| &v[img * cout * cin..(img + 1) * cout * cin]);

@@ -60,8 +60,50 @@ pub struct ConvOp {
     pub in_scale: Option<Tensor>,
     /// Allow the Winograd paths (off: im2col for every k x k conv, the oracle).
     pub fast_paths: bool,
-    /// Where to keep the Winograd-transformed weights between calls (None: per call).
-    pub winograd: Option<Arc<WinogradCache>>,
+    /// The products' precision (bf16 runs on AMX where the CPU has it, else f32).
+    pub precision: Precision,
+    /// Where to keep transformed weights (Winograd, AMX-packed) between calls (None: per call).
+    pub cache: Option<Arc<WeightCache>>,
+}
+
+/// What the matrix products compute in. Element-wise work (bias, activation, residual) is
+/// f32 either way.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Precision {
+    /// f32 products: the parity path.
+    #[default]
+    F32,
+    /// Operands rounded to bf16, products accumulated in f32 on AMX tiles, where the CPU has
+    /// AMX-BF16 (and the OS grants it); f32 elsewhere.
+    Bf16,
+}
+
+impl Precision {
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        }
+    }
+
+    /// The precision the CPU products will actually run in: bf16 only where AMX is usable.
+    pub fn effective(self) -> Precision {
+        match self {
+            Precision::Bf16 if crate::ops::amx::available() => Precision::Bf16,
+            _ => Precision::F32,
+        }
+    }
+}
+
+impl std::str::FromStr for Precision {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "f32" | "fp32" => Ok(Precision::F32),
+            "bf16" => Ok(Precision::Bf16),
+            _ => Err(format!("unknown precision {s:?} (f32 or bf16)")),
+        }
+    }
 }
 
 impl ConvOp {
@@ -74,7 +116,8 @@ impl ConvOp {
             bias: None,
             in_scale: None,
             fast_paths: true,
-            winograd: None,
+            precision: Precision::F32,
+            cache: None,
         }
     }
 
@@ -103,24 +146,32 @@ impl ConvOp {
         self
     }
 
-    pub fn winograd_cache(mut self, cache: Option<Arc<WinogradCache>>) -> Self {
-        self.winograd = cache;
+    pub fn precision(mut self, precision: Precision) -> Self {
+        self.precision = precision;
+        self
+    }
+
+    pub fn cache(mut self, cache: Option<Arc<WeightCache>>) -> Self {
+        self.cache = cache;
         self
     }
 }
 
-/// Transformed weights of one conv, per tile size, made once.
+/// One conv's weights in the forms the fast paths read (Winograd-transformed per tile size,
+/// packed into AMX tile blocks), each made on first use: the weights never change.
 #[derive(Default)]
-pub struct WinogradCache {
+pub struct WeightCache {
     f2: std::sync::OnceLock<Vec<f32>>,
     f4: std::sync::OnceLock<Vec<f32>>,
+    amx: std::sync::OnceLock<crate::ops::amx::PackedA>,
 }
 
-impl std::fmt::Debug for WinogradCache {
+impl std::fmt::Debug for WeightCache {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("WinogradCache")
+        f.debug_struct("WeightCache")
             .field("f2", &self.f2.get().is_some())
             .field("f4", &self.f4.get().is_some())
+            .field("amx", &self.amx.get().is_some())
             .finish()
     }
 }
@@ -218,6 +269,9 @@ pub enum ConvAlgo {
     Pointwise,
     /// k x k: im2col of a band of output rows, then a product.
     Im2col,
+    /// `Pointwise` and `Im2col` with bf16 products on AMX tiles (`Precision::Bf16`).
+    PointwiseAmx,
+    Im2colAmx,
     Winograd(Tile),
     Transposed,
 }
@@ -238,12 +292,18 @@ impl ConvAlgo {
         if let Kind::Transposed { .. } = op.kind {
             return ConvAlgo::Transposed;
         }
+        let amx = op.precision.effective() == Precision::Bf16;
         if g.is_pointwise() {
             return if g.h * g.w == 1 && op.in_scale.is_none() {
                 ConvAlgo::PointwiseBatched
+            } else if amx {
+                ConvAlgo::PointwiseAmx
             } else {
                 ConvAlgo::Pointwise
             };
+        }
+        if amx {
+            return ConvAlgo::Im2colAmx;
         }
         let winograd_shape = op.fast_paths
             && (g.kh, g.kw, g.stride) == (3, 3, 1)
@@ -371,7 +431,8 @@ impl ConvOp {
         let algo = ConvAlgo::select(self, &g);
         let in_scale = host(&self.in_scale)?;
         if let Some(sc) = &in_scale {
-            if algo != ConvAlgo::Pointwise || sc.len() != g.n * g.cin {
+            let pointwise = matches!(algo, ConvAlgo::Pointwise | ConvAlgo::PointwiseAmx);
+            if !pointwise || sc.len() != g.n * g.cin {
                 candle_core::bail!("{NAME}: input scaling needs a 1x1 conv and N x Cin factors");
             }
         }
@@ -394,7 +455,27 @@ impl ConvOp {
             }
             ConvAlgo::Pointwise | ConvAlgo::Im2col => {
                 let mut out = alloc_out(n * cout * g.oh * g.ow);
-                im2col::banded(x, &g, w, in_scale.as_deref(), &epi, residual, &mut out);
+                let prod = im2col::Product::F32(w);
+                im2col::banded(x, &g, prod, in_scale.as_deref(), &epi, residual, &mut out);
+                out
+            }
+            ConvAlgo::PointwiseAmx | ConvAlgo::Im2colAmx => {
+                let k = cin * g.kh * g.kw;
+                let make = || crate::ops::amx::pack_a(w, cout, k, k);
+                let fresh;
+                let packed = match &self.cache {
+                    Some(c) => c.amx.get_or_init(make),
+                    None => {
+                        fresh = make();
+                        &fresh
+                    }
+                };
+                if packed.dims() != (cout, k) {
+                    candle_core::bail!("{NAME}: cached AMX weights do not fit this kernel");
+                }
+                let mut out = alloc_out(n * cout * g.oh * g.ow);
+                let prod = im2col::Product::Amx { f32: w, packed };
+                im2col::banded(x, &g, prod, in_scale.as_deref(), &epi, residual, &mut out);
                 out
             }
             ConvAlgo::Winograd(tile) => {
@@ -403,7 +484,7 @@ impl ConvOp {
                     Tile::F4 => winograd::transform_weights4(w, cout, cin),
                 };
                 let fresh;
-                let u: &[f32] = match &self.winograd {
+                let u: &[f32] = match &self.cache {
                     Some(c) => match tile {
                         Tile::F2 => c.f2.get_or_init(make),
                         Tile::F4 => c.f4.get_or_init(make),

@@ -157,3 +157,93 @@ fn asymmetric_padding_and_fused_epilogue() {
     let bad = Tensor::zeros((2, 4, 3, 4), candle_core::DType::F32, &d).unwrap();
     assert!(conv_residual(&x, &wt, &bad, &op).is_err());
 }
+
+/// The bf16 paths (AMX) against the f32 im2col path fed the same bf16-rounded operands: only
+/// the summation order differs, so the bound is tight. Pointwise (with and without the SE input
+/// scale, which the bf16 path applies to the activations before rounding), 3x3 stride 1 and 2
+/// (asymmetric padding), 5x5, several bands, bias + activation + residual fused on the tile
+/// stores. Without AMX, `Precision::Bf16` must select the f32 algorithms.
+#[test]
+fn bf16_matches_f32_on_rounded_operands() {
+    use crate::ops::amx::{self, round_bf16};
+    let d = Device::Cpu;
+    let t = |v: Vec<f32>, s: (usize, usize, usize, usize)| Tensor::from_vec(v, s, &d).unwrap();
+    let rounded = |x: &Tensor| x.to_dtype(candle_core::DType::BF16).unwrap();
+    for &(n, cin, cout, h, w, k, s, pad, scaled) in &[
+        (
+            2usize,
+            37usize,
+            50usize,
+            9usize,
+            13usize,
+            1usize,
+            1usize,
+            [0usize; 4],
+            false,
+        ),
+        (3, 40, 33, 7, 11, 1, 1, [0; 4], true),
+        (1, 40, 33, 21, 19, 3, 1, [1; 4], false),
+        (2, 24, 70, 17, 16, 3, 2, [0, 1, 0, 1], false),
+        (1, 9, 18, 15, 14, 5, 2, [2; 4], false),
+        (1, 64, 48, 60, 70, 3, 1, [1; 4], false),
+        (6, 144, 24, 20, 30, 1, 1, [0; 4], true),
+    ] {
+        let x = t(rnd(n * cin * h * w, 21), (n, cin, h, w));
+        let wt = t(rnd(cout * cin * k * k, 22), (cout, cin, k, k));
+        let sc = Tensor::new(rnd(n * cin, 23), &d).unwrap();
+        let bias = Tensor::new(rnd(cout, 24), &d).unwrap();
+        let op = ConvOp::new(s, pad)
+            .act(Act::LeakyRelu(0.1))
+            .bias(Some(bias))
+            .in_scale(scaled.then(|| sc.clone()));
+        let g = Geometry::new(
+            "t",
+            (n, cin, h, w),
+            (cout, cin, k, k),
+            s,
+            pad,
+            Kind::Forward,
+        )
+        .unwrap();
+        let bf = op.clone().precision(Precision::Bf16);
+        let algo = ConvAlgo::select(&bf, &g);
+        if !amx::available() {
+            assert_eq!(algo, ConvAlgo::select(&op, &g), "no AMX: the f32 algorithm");
+            continue;
+        }
+        assert!(matches!(algo, ConvAlgo::PointwiseAmx | ConvAlgo::Im2colAmx));
+        // The oracle's input: x (times the scale, in f32) rounded to bf16, as the packing does.
+        let xin = if scaled {
+            x.broadcast_mul(&sc.reshape((n, cin, 1, 1)).unwrap())
+                .unwrap()
+        } else {
+            x.clone()
+        };
+        let xr = rounded(&xin).to_dtype(candle_core::DType::F32).unwrap();
+        let wr = rounded(&wt).to_dtype(candle_core::DType::F32).unwrap();
+        assert_eq!(
+            round_bf16(xin.flatten_all().unwrap().to_vec1::<f32>().unwrap()[1]),
+            xr.flatten_all().unwrap().to_vec1::<f32>().unwrap()[1]
+        );
+        let oracle_op = op.clone().in_scale(None).fast_paths(false);
+        let (oh, ow) = (g.oh, g.ow);
+        let r = t(rnd(n * cout * oh * ow, 25), (n, cout, oh, ow));
+        let want = conv_residual(&xr, &wr, &r, &oracle_op).unwrap();
+        let got = conv_residual(&x, &wt, &r, &bf).unwrap();
+        let exact = conv_residual(&xin, &wt, &r, &oracle_op).unwrap();
+        let kk = (cin * k * k) as f32;
+        let scale = want
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        let tol = 4.0 * f32::EPSILON * kk.sqrt() * scale.max(1.0);
+        let (md, off) = (max_diff(&got, &want), max_diff(&got, &exact));
+        let case = (n, cin, cout, h, w, k, s, scaled);
+        assert!(md <= tol, "{case:?}: {md} > {tol}");
+        // And the rounding happened: the unrounded f32 result is much further away.
+        assert!(off > 20.0 * tol, "{case:?}: bf16 result equals f32 ({off})");
+    }
+}
