@@ -58,6 +58,11 @@ fn main() {
         let stock = med(|| {
             x.conv_transpose2d(&wt, 1, 1, 2, 1).unwrap();
         });
-        println!("tconv {cin}->{cout} {h}x{h} -> x2: ours {ours:.1} ms, candle {stock:.1} ms");
+        let bf16 = med(|| {
+            conv(&x, &wt, &op.clone().precision(Precision::Bf16)).unwrap();
+        });
+        println!(
+            "tconv {cin}->{cout} {h}x{h} -> x2: ours {ours:.1} ms, candle {stock:.1} ms, bf16 {bf16:.1} ms"
+        );
     }
 }

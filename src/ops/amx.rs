@@ -122,6 +122,28 @@ pub struct PackedB<'a> {
     data: &'a [u16],
 }
 
+/// Where the packed B's columns go in the destination: `Dense` (column j is column j), or
+/// `Rows` (a band of output rows, each padded to `ow_pad`, a multiple of 16, columns in B, so
+/// no tile spans two rows: column j is row j / ow_pad, x j % ow_pad, dropped past `ow`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Cols {
+    Dense,
+    Rows { ow: usize, ow_pad: usize },
+}
+
+impl Cols {
+    /// The destination column and width of the tile at packed column j0 (of n).
+    fn place(self, j0: usize, n: usize) -> (usize, usize) {
+        match self {
+            Cols::Dense => (j0, TN.min(n - j0)),
+            Cols::Rows { ow, ow_pad } => {
+                let (r, x) = (j0 / ow_pad, j0 % ow_pad);
+                (r * ow + x, TN.min(ow.saturating_sub(x)))
+            }
+        }
+    }
+}
+
 fn blocks(x: usize, t: usize) -> usize {
     x.div_ceil(t)
 }
@@ -246,6 +268,138 @@ unsafe fn pack_b_avx512(
     }
 }
 
+/// A stride-1 convolution's unfolded input for output rows r0 .. r0 + rows, packed straight
+/// from the input planes (no f32 im2col in between): B is (cin*kh*kw) x (rows * ow_pad), in
+/// `Cols::Rows` order. Row (ci, ky, kx), column (r, x) holds x[ci][r0 + r + ky - pt][x + kx - pl]
+/// (zero outside the input).
+pub fn pack_conv_rows<'a>(
+    xi: &[f32],
+    (cin, h, wd): (usize, usize, usize),
+    (kh, kw): (usize, usize),
+    (pt, pl): (usize, usize),
+    (r0, rows, ow): (usize, usize, usize),
+    buf: &'a mut Vec<u16>,
+) -> (PackedB<'a>, Cols) {
+    assert!(xi.len() >= cin * h * wd, "pack_conv_rows: input too short");
+    let ow_pad = ow.div_ceil(TN) * TN;
+    let (k, n) = (cin * kh * kw, rows * ow_pad);
+    buf.resize(blocks(n, TN) * blocks(k, TK) * BLOCK, 0);
+    let geo = ((cin, h, wd), (kh, kw), (pt, pl), (r0, rows, ow));
+    #[cfg(target_arch = "x86_64")]
+    if vector_packing() {
+        // SAFETY: the CPU has AVX512-BF16 and -BW (checked); the input holds cin planes.
+        unsafe { pack_conv_rows_avx512(xi, geo.0, geo.1, geo.2, geo.3, buf) };
+        return (PackedB { k, n, data: buf }, Cols::Rows { ow, ow_pad });
+    }
+    pack_conv_rows_scalar(xi, geo, buf);
+    (PackedB { k, n, data: buf }, Cols::Rows { ow, ow_pad })
+}
+
+/// The fused packing's portable form (and the oracle of the vector one).
+#[allow(clippy::type_complexity)]
+fn pack_conv_rows_scalar(
+    xi: &[f32],
+    ((cin, h, wd), (kh, kw), (pt, pl), (r0, rows, ow)): (
+        (usize, usize, usize),
+        (usize, usize),
+        (usize, usize),
+        (usize, usize, usize),
+    ),
+    out: &mut [u16],
+) {
+    let (k, ow_pad) = (cin * kh * kw, ow.div_ceil(TN) * TN);
+    let kbs = blocks(k, TK);
+    out.fill(0);
+    for kr in 0..k {
+        let (ci, ky, kx) = (kr / (kh * kw), (kr / kw) % kh, kr % kw);
+        for r in 0..rows {
+            let iy = (r0 + r + ky) as isize - pt as isize;
+            if iy < 0 || iy as usize >= h {
+                continue;
+            }
+            for x in 0..ow {
+                let ix = (x + kx) as isize - pl as isize;
+                if ix < 0 || ix as usize >= wd {
+                    continue;
+                }
+                let j = r * ow_pad + x;
+                let (nb, jj) = (j / TN, j % TN);
+                let (kb, kk) = (kr / TK, kr % TK);
+                let v = xi[ci * h * wd + iy as usize * wd + ix as usize];
+                out[(nb * kbs + kb) * BLOCK + (kk / 2) * (2 * TN) + 2 * jj + kk % 2] = to_bf16(v);
+            }
+        }
+    }
+}
+
+/// # Safety
+/// AVX512-F/-BW/-BF16; `xi` holds cin planes of h x wd; `out` has room for the packed B.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+unsafe fn pack_conv_rows_avx512(
+    xi: &[f32],
+    (cin, h, wd): (usize, usize, usize),
+    (kh, kw): (usize, usize),
+    (pt, pl): (usize, usize),
+    (r0, rows, ow): (usize, usize, usize),
+    out: &mut [u16],
+) {
+    use std::arch::x86_64::*;
+    let k = cin * kh * kw;
+    let kbs = blocks(k, TK);
+    let nbr = ow.div_ceil(TN); // column blocks per output row
+    let idx = _mm512_set_epi16(
+        31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20, 4,
+        19, 3, 18, 2, 17, 1, 16, 0,
+    );
+    // Per unfolded row: its plane's offset and the kernel tap's offsets (no divisions in the
+    // loop below); rows past k (the zero padding of the last k block) read nothing.
+    let taps: Vec<(usize, isize, isize)> = (0..kbs * TK)
+        .map(|kr| {
+            let (ci, ky, kx) = (kr / (kh * kw), (kr / kw) % kh, kr % kw);
+            (
+                ci * h * wd,
+                ky as isize - pt as isize,
+                kx as isize - pl as isize,
+            )
+        })
+        .collect();
+    // 16 lanes of unfolded row kr at output row oy, columns x0 .. x0 + 16.
+    let load = |kr: usize, oy: usize, x0: usize| -> __m512 {
+        let (plane, dy, dx) = taps[kr];
+        let iy = oy as isize + dy;
+        if kr >= k || iy < 0 || iy as usize >= h {
+            return _mm512_setzero_ps();
+        }
+        // Lane l reads ix = x0 + l + dx: valid for 0 <= ix < wd and x0 + l < ow.
+        let shift = x0 as isize + dx;
+        let lo = (-shift).clamp(0, TN as isize) as u32;
+        let hi = ((wd as isize - shift).min((ow - x0) as isize)).clamp(0, TN as isize) as u32;
+        if hi <= lo {
+            return _mm512_setzero_ps();
+        }
+        let mask = (((1u32 << hi) - 1) & !((1u32 << lo) - 1)) as __mmask16;
+        let row = xi.as_ptr().wrapping_add(plane + iy as usize * wd);
+        // SAFETY: only lanes in [lo, hi) are read, and those are inside row iy of the plane.
+        unsafe { _mm512_maskz_loadu_ps(mask, row.wrapping_offset(shift)) }
+    };
+    for r in 0..rows {
+        for c in 0..nbr {
+            let nb = r * nbr + c;
+            let dst = out.as_mut_ptr().add(nb * kbs * BLOCK);
+            for kp in 0..kbs * TK / 2 {
+                let lo = load(2 * kp, r0 + r, c * TN);
+                let hi = load(2 * kp + 1, r0 + r, c * TN);
+                let v: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+                _mm512_storeu_si512(
+                    dst.add(kp * 2 * TN) as *mut _,
+                    _mm512_permutexvar_epi16(idx, v),
+                );
+            }
+        }
+    }
+}
+
 #[repr(C, align(64))]
 struct TileConfig {
     palette: u8,
@@ -365,19 +519,267 @@ unsafe fn block_sweep(
     }
 }
 
-/// dst (m x n at `dst + i * ldc + j`) = a b on AMX, each stored row segment then handed to
+/// Stores the accumulators of one output block (`rows` tiles from tile row mb, `cols` tiles
+/// from packed column j0) into the m x n destination, each row segment then given to `tail`.
+///
+/// # Safety
+/// As `gemm_raw`'s destination.
+unsafe fn store_block<T: Fn(usize, usize, &mut [f32])>(
+    acc: &[f32; 4 * TM * TN],
+    (mb, rows): (usize, usize),
+    (j0, cols): (usize, usize),
+    (m, n): (usize, usize),
+    (dst, ldc, cols_map): (*mut f32, usize, Cols),
+    tail: &T,
+) {
+    for r in 0..rows {
+        for c in 0..cols {
+            let i0 = (mb + r) * TM;
+            let (j, w) = cols_map.place(j0 + c * TN, n);
+            let t = &acc[(2 * r + c) * TM * TN..][..TM * TN];
+            for i in 0..TM.min(m - i0) {
+                // SAFETY: (i0 + i, j .. j + w) is inside the destination (caller's promise).
+                let d = unsafe { std::slice::from_raw_parts_mut(dst.add((i0 + i) * ldc + j), w) };
+                d.copy_from_slice(&t[i * TN..i * TN + w]);
+                tail(i0 + i, j, d);
+            }
+        }
+    }
+}
+
+/// An input in the layout the in-place (implicit-GEMM) conv reads: bf16 channel pairs
+/// [pair][y][x][2] of the zero-padded image (pad + `slack` zero words at the end), so the B
+/// tile of kernel tap (ky, kx), 16 channel pairs and 16 output pixels is 16 rows of 64
+/// contiguous bytes, one plane apart: loaded straight into a tile, no unfolding.
+pub struct PairPlanes {
+    pub hp: usize,
+    pub wp: usize,
+    pub pairs: usize,
+    pub data: Vec<u16>,
+}
+
+impl PairPlanes {
+    /// Bytes between two channel pairs' planes (the B tiles' row stride).
+    pub fn plane_bytes(&self) -> usize {
+        self.hp * self.wp * 4
+    }
+}
+
+/// `x` (cin planes of h x wd) zero-padded by `pad` (top, bottom, left, right) into pair planes,
+/// the channel count rounded up to `pairs` pairs (zero planes); extra rows at the bottom so
+/// reads past the last pixel (a row's tail tile) stay inside. Planes converted in parallel.
+pub fn pair_planes(
+    x: &[f32],
+    (cin, h, wd): (usize, usize, usize),
+    [pt, pb, pl, pr]: [usize; 4],
+    pairs: usize,
+    buf: Vec<u16>,
+) -> PairPlanes {
+    use rayon::prelude::*;
+    let wp = wd + pl + pr;
+    // Slack rows: a row's last tile may read up to 15 pixels past its end.
+    let hp = h + pt + pb + TN.div_ceil(wp.max(1));
+    let mut data = buf;
+    data.clear();
+    data.resize(pairs * hp * wp * 2, 0);
+    let used = pairs.min(cin.div_ceil(2));
+    data[..used * hp * wp * 2]
+        .par_chunks_mut(hp * wp * 2)
+        .enumerate()
+        .for_each(|(cp, plane)| {
+            for y in 0..h {
+                let row = &mut plane[((y + pt) * wp + pl) * 2..((y + pt) * wp + pl + wd) * 2];
+                let c0 = &x[(2 * cp) * h * wd + y * wd..][..wd];
+                let c1 = (2 * cp + 1 < cin).then(|| &x[(2 * cp + 1) * h * wd + y * wd..][..wd]);
+                for (ix, pair) in row.chunks_exact_mut(2).enumerate() {
+                    pair[0] = to_bf16(c0[ix]);
+                    pair[1] = c1.map_or(0, |c1| to_bf16(c1[ix]));
+                }
+            }
+        });
+    PairPlanes {
+        hp,
+        wp,
+        pairs,
+        data,
+    }
+}
+
+/// Weights (cout, cin, kh, kw) packed for the in-place conv: k ordered (tap, channel), the
+/// channels of each tap zero-padded to `cin_pad` (a multiple of 32).
+pub fn pack_a_taps(
+    w: &[f32],
+    (cout, cin, kh, kw): (usize, usize, usize, usize),
+    cin_pad: usize,
+) -> PackedA {
+    let k = kh * kw * cin_pad;
+    let mut wt = vec![0f32; cout * k];
+    for co in 0..cout {
+        for ci in 0..cin {
+            for t in 0..kh * kw {
+                wt[co * k + t * cin_pad + ci] = w[((co * cin + ci) * kh * kw) + t];
+            }
+        }
+    }
+    pack_a(&wt, cout, k, k)
+}
+
+/// One output row's product of the in-place conv: dst row segment (all cout channels, columns
+/// 0 .. ow of output row `oy`) = A (taps) x the pair planes' tiles. `dst` points at column 0
+/// of channel 0 of that row, channels `ldc` apart; `tail(co, x0, seg)` gets each stored segment.
+///
+/// # Safety
+/// AMX available; `x` padded for this conv (every tap's tile in bounds, as `pair_planes`
+/// lays it out: hp >= oy + kh, wp >= ow + kw - 1, one slack row); `dst` valid for the row's
+/// cout x ow elements, no one else accessing them.
+pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
+    a: &PackedA,
+    x: &PairPlanes,
+    (kh, kw, oy, ow): (usize, usize, usize, usize),
+    (dst, ldc): (*mut f32, usize),
+    tail: &T,
+) {
+    let m = a.m;
+    let cbs = x.pairs / (TK / 2);
+    let kbs = kh * kw * cbs;
+    debug_assert_eq!(a.k, kbs * TK);
+    let (mbs, nbs) = (blocks(m, TM), blocks(ow, TN));
+    let base = x.data.as_ptr() as *const u8;
+    let stride = x.plane_bytes();
+    // Byte offset of each k block's B tile relative to the row's first pixel.
+    let offs: Vec<usize> = (0..kh * kw)
+        .flat_map(|t| {
+            let (ky, kx) = (t / kw, t % kw);
+            (0..cbs).map(move |cb| cb * (TK / 2) * stride + ((oy + ky) * x.wp + kx) * 4)
+        })
+        .collect();
+    let mut acc = [0f32; 4 * TM * TN];
+    load_config();
+    for nb in (0..nbs).step_by(2) {
+        let cols = 2.min(nbs - nb);
+        for mb in (0..mbs).step_by(2) {
+            let rows = 2.min(mbs - mb);
+            let pa = |r: usize| a.data[((mb + r.min(rows - 1)) * kbs) * BLOCK..].as_ptr();
+            let (px0, px1) = (nb * TN * 4, (nb + cols - 1) * TN * 4);
+            // SAFETY: tiles configured; A pointers start kbs whole blocks; the B tiles lie in
+            // the padded planes (the caller's promise).
+            unsafe {
+                sweep_in_place(
+                    (rows, cols),
+                    [pa(0), pa(1)],
+                    base,
+                    [px0, px1],
+                    &offs,
+                    stride,
+                    &mut acc,
+                );
+                store_block(
+                    &acc,
+                    (mb, rows),
+                    (nb * TN, cols),
+                    (m, ow),
+                    (dst, ldc, Cols::Dense),
+                    tail,
+                );
+            }
+        }
+    }
+    // SAFETY: AMX is in use on this thread (configured above).
+    unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) };
+}
+
+/// `block_sweep` with B tiles read in place: k step i reads B tile c at
+/// `base + px[c] + offs[i]`, rows `stride` bytes apart.
+///
+/// # Safety
+/// As `block_sweep`, every B tile (16 rows of 64 bytes) in bounds.
+unsafe fn sweep_in_place(
+    (rows, cols): (usize, usize),
+    [a0, a1]: [*const u16; 2],
+    base: *const u8,
+    [px0, px1]: [usize; 2],
+    offs: &[usize],
+    stride: usize,
+    acc: &mut [f32; 4 * TM * TN],
+) {
+    use std::arch::asm;
+    let s = 64usize;
+    let c = acc.as_mut_ptr();
+    unsafe {
+        asm!(
+            "tilezero tmm0",
+            "tilezero tmm1",
+            "tilezero tmm2",
+            "tilezero tmm3",
+            options(nostack, nomem)
+        );
+        for (i, &o) in offs.iter().enumerate() {
+            let (pa0, pa1) = (a0.add(i * BLOCK), a1.add(i * BLOCK));
+            let (pb0, pb1) = (base.add(px0 + o), base.add(px1 + o));
+            match (rows, cols) {
+                (2, 2) => asm!(
+                    "tileloadd tmm4, [{a0} + {s}*1]",
+                    "tileloadd tmm6, [{b0} + {st}*1]",
+                    "tileloadd tmm7, [{b1} + {st}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tileloadd tmm5, [{a1} + {s}*1]",
+                    "tdpbf16ps tmm1, tmm4, tmm7",
+                    "tdpbf16ps tmm2, tmm5, tmm6",
+                    "tdpbf16ps tmm3, tmm5, tmm7",
+                    a0 = in(reg) pa0, a1 = in(reg) pa1, b0 = in(reg) pb0, b1 = in(reg) pb1,
+                    s = in(reg) s, st = in(reg) stride, options(nostack, readonly),
+                ),
+                (2, 1) => asm!(
+                    "tileloadd tmm4, [{a0} + {s}*1]",
+                    "tileloadd tmm6, [{b0} + {st}*1]",
+                    "tileloadd tmm5, [{a1} + {s}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tdpbf16ps tmm2, tmm5, tmm6",
+                    a0 = in(reg) pa0, a1 = in(reg) pa1, b0 = in(reg) pb0,
+                    s = in(reg) s, st = in(reg) stride, options(nostack, readonly),
+                ),
+                (1, 2) => asm!(
+                    "tileloadd tmm4, [{a0} + {s}*1]",
+                    "tileloadd tmm6, [{b0} + {st}*1]",
+                    "tileloadd tmm7, [{b1} + {st}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tdpbf16ps tmm1, tmm4, tmm7",
+                    a0 = in(reg) pa0, b0 = in(reg) pb0, b1 = in(reg) pb1,
+                    s = in(reg) s, st = in(reg) stride, options(nostack, readonly),
+                ),
+                _ => asm!(
+                    "tileloadd tmm4, [{a0} + {s}*1]",
+                    "tileloadd tmm6, [{b0} + {st}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    a0 = in(reg) pa0, b0 = in(reg) pb0,
+                    s = in(reg) s, st = in(reg) stride, options(nostack, readonly),
+                ),
+            }
+        }
+        asm!(
+            "tilestored [{c} + {s}*1], tmm0",
+            "tilestored [{c1} + {s}*1], tmm1",
+            "tilestored [{c2} + {s}*1], tmm2",
+            "tilestored [{c3} + {s}*1], tmm3",
+            c = in(reg) c, c1 = in(reg) c.add(TM * TN), c2 = in(reg) c.add(2 * TM * TN),
+            c3 = in(reg) c.add(3 * TM * TN), s = in(reg) s,
+            options(nostack),
+        );
+    }
+}
+
+/// dst (m x n at `dst + i * ldc + j`, columns placed by `cols_map`) = a b on AMX, each stored row segment then handed to
 /// `tail(i, j0, segment)` while it is in L1 (the conv epilogue: bias, activation, residual,
 /// fused into the store instead of another pass over the output). False (nothing written)
 /// when AMX is not available or the operands do not chain; the caller then runs the f32 path.
 ///
 /// # Safety
-/// `dst` must be valid for writes of the m x n elements, and no one else may access them
-/// during the call.
+/// `dst` must be valid for writes of the m x n elements (as placed), and no one else may
+/// access them during the call.
 pub unsafe fn gemm_raw<T: Fn(usize, usize, &mut [f32])>(
     a: &PackedA,
     b: PackedB<'_>,
-    dst: *mut f32,
-    ldc: usize,
+    (dst, ldc, cols_map): (*mut f32, usize, Cols),
     tail: &T,
 ) -> bool {
     if !available() || a.k != b.k {
@@ -388,9 +790,15 @@ pub unsafe fn gemm_raw<T: Fn(usize, usize, &mut [f32])>(
         return true;
     }
     if k == 0 {
+        // Nothing to multiply: zeros (through the tail, as any product).
         for i in 0..m {
-            // SAFETY: row i of the destination, the caller's promise.
-            unsafe { std::slice::from_raw_parts_mut(dst.add(i * ldc), n).fill(0.0) };
+            for j0 in (0..n).step_by(TN) {
+                let (j, w) = cols_map.place(j0, n);
+                // SAFETY: (i, j .. j + w) is inside the destination, the caller's promise.
+                let d = unsafe { std::slice::from_raw_parts_mut(dst.add(i * ldc + j), w) };
+                d.fill(0.0);
+                tail(i, j, d);
+            }
         }
         return true;
     }
@@ -406,21 +814,17 @@ pub unsafe fn gemm_raw<T: Fn(usize, usize, &mut [f32])>(
             // SAFETY: tiles configured above; each pointer starts kbs whole blocks of its
             // packed operand (mb + r < mbs, nb + c < nbs).
             unsafe { block_sweep((rows, cols), [pa(0), pa(1)], [pb(0), pb(1)], kbs, &mut acc) };
-            for r in 0..rows {
-                for c in 0..cols {
-                    let (i0, j0) = ((mb + r) * TM, (nb + c) * TN);
-                    let w = TN.min(n - j0);
-                    let t = &acc[(2 * r + c) * TM * TN..][..TM * TN];
-                    for i in 0..TM.min(m - i0) {
-                        // SAFETY: (i0 + i, j0 .. j0 + w) is inside the m x n destination.
-                        let d = unsafe {
-                            std::slice::from_raw_parts_mut(dst.add((i0 + i) * ldc + j0), w)
-                        };
-                        d.copy_from_slice(&t[i * TN..i * TN + w]);
-                        tail(i0 + i, j0, d);
-                    }
-                }
-            }
+            // SAFETY: the block's destination elements, the caller's promise.
+            unsafe {
+                store_block(
+                    &acc,
+                    (mb, rows),
+                    (nb * TN, cols),
+                    (m, n),
+                    (dst, ldc, cols_map),
+                    tail,
+                )
+            };
         }
     }
     // SAFETY: AMX is in use on this thread (configured above).
@@ -436,7 +840,7 @@ pub fn gemm(a: &PackedA, b: PackedB<'_>, c: &mut [f32], ldc: usize) -> Option<()
         return None;
     }
     // SAFETY: the check above keeps the writes inside the exclusively borrowed slice.
-    unsafe { gemm_raw(a, b, c.as_mut_ptr(), ldc, &|_, _, _| {}) }.then_some(())
+    unsafe { gemm_raw(a, b, (c.as_mut_ptr(), ldc, Cols::Dense), &|_, _, _| {}) }.then_some(())
 }
 
 #[cfg(test)]
@@ -496,6 +900,42 @@ mod tests {
                     sc.is_some()
                 );
             }
+        }
+    }
+
+    /// The fused stride-1 unfold-and-pack gives the scalar form's bits: kernels 1, 3, 5,
+    /// paddings up to 2, widths below, at and above a tile, bands at the edges.
+    #[test]
+    fn fused_conv_packing_equals_scalar() {
+        if !vector_packing() {
+            eprintln!("no AVX512-BF16: only the scalar packing runs here");
+            return;
+        }
+        for &(cin, h, wd, kh, kw, pt, pl, r0, rows) in &[
+            (
+                3usize, 5usize, 7usize, 3usize, 3usize, 1usize, 1usize, 0usize, 5usize,
+            ),
+            (5, 9, 16, 3, 3, 1, 1, 2, 3),
+            (2, 6, 33, 5, 5, 2, 2, 4, 2),
+            (17, 4, 20, 1, 3, 0, 1, 1, 2),
+            (4, 8, 40, 3, 3, 0, 0, 0, 6),
+        ] {
+            let xi = rnd(cin * h * wd, 9);
+            let ow = wd + 2 * pl + 1 - kw;
+            let geo = ((cin, h, wd), (kh, kw), (pt, pl), (r0, rows, ow));
+            let mut vbuf = vec![0xbeef; 5];
+            let (pb, cols) = pack_conv_rows(&xi, geo.0, geo.1, geo.2, geo.3, &mut vbuf);
+            assert_eq!(
+                cols,
+                Cols::Rows {
+                    ow,
+                    ow_pad: ow.div_ceil(16) * 16
+                }
+            );
+            let vec_bits = pb.data.to_vec();
+            let mut sbuf = vec![0u16; vec_bits.len()];
+            pack_conv_rows_scalar(&xi, geo, &mut sbuf);
+            assert_eq!(vec_bits, sbuf, "{geo:?}");
         }
     }
 

@@ -18,6 +18,7 @@ pub mod depthwise;
 pub mod epilogue;
 pub(crate) mod gemm;
 mod im2col;
+mod in_place;
 #[cfg(test)]
 mod tests;
 mod transposed;
@@ -164,6 +165,8 @@ pub struct WeightCache {
     f2: std::sync::OnceLock<Vec<f32>>,
     f4: std::sync::OnceLock<Vec<f32>>,
     amx: std::sync::OnceLock<crate::ops::amx::PackedA>,
+    amx_taps: std::sync::OnceLock<crate::ops::amx::PackedA>,
+    amx_transposed: std::sync::OnceLock<crate::ops::amx::PackedA>,
 }
 
 impl std::fmt::Debug for WeightCache {
@@ -172,6 +175,8 @@ impl std::fmt::Debug for WeightCache {
             .field("f2", &self.f2.get().is_some())
             .field("f4", &self.f4.get().is_some())
             .field("amx", &self.amx.get().is_some())
+            .field("amx_taps", &self.amx_taps.get().is_some())
+            .field("amx_transposed", &self.amx_transposed.get().is_some())
             .finish()
     }
 }
@@ -272,6 +277,11 @@ pub enum ConvAlgo {
     /// `Pointwise` and `Im2col` with bf16 products on AMX tiles (`Precision::Bf16`).
     PointwiseAmx,
     Im2colAmx,
+    /// Stride-1 k x k with bf16 products on AMX, the tiles read in place from the input in
+    /// channel-pair planes (implicit GEMM: no unfolding).
+    InPlaceAmx,
+    /// `Transposed` with its product in bf16 on AMX.
+    TransposedAmx,
     Winograd(Tile),
     Transposed,
 }
@@ -285,14 +295,20 @@ const F4_MIN_CHANNEL_PAIRS: usize = 48 * 48;
 const F4_MIN_PIXELS: usize = 100 * 100;
 const F2_MIN_CHANNEL_PAIRS: usize = 96 * 96;
 const F2_MIN_PIXELS: usize = 50 * 50;
+/// Input channels from which a k x k conv runs on AMX in bf16 (one tile's k is 32).
+const AMX_MIN_CHANNELS: usize = 32;
 
 impl ConvAlgo {
     /// The algorithm for `op` on `g`: the one place the measured thresholds live.
     pub fn select(op: &ConvOp, g: &Geometry) -> ConvAlgo {
-        if let Kind::Transposed { .. } = op.kind {
-            return ConvAlgo::Transposed;
-        }
         let amx = op.precision.effective() == Precision::Bf16;
+        if let Kind::Transposed { .. } = op.kind {
+            return if amx && g.cin >= AMX_MIN_CHANNELS {
+                ConvAlgo::TransposedAmx
+            } else {
+                ConvAlgo::Transposed
+            };
+        }
         if g.is_pointwise() {
             return if g.h * g.w == 1 && op.in_scale.is_none() {
                 ConvAlgo::PointwiseBatched
@@ -302,8 +318,14 @@ impl ConvAlgo {
                 ConvAlgo::Pointwise
             };
         }
-        if amx {
-            return ConvAlgo::Im2colAmx;
+        // Under 32 input channels a k x k conv's AMX tiles are mostly padding (the heads'
+        // 16->8 at 200x200: 7.9 ms bf16 vs 5.7 f32; 32->16: 9.8 vs 18.4): f32 there.
+        if amx && g.cin >= AMX_MIN_CHANNELS {
+            return if g.stride == 1 {
+                ConvAlgo::InPlaceAmx
+            } else {
+                ConvAlgo::Im2colAmx
+            };
         }
         let winograd_shape = op.fast_paths
             && (g.kh, g.kw, g.stride) == (3, 3, 1)
@@ -409,6 +431,18 @@ impl CustomOp3 for ConvResidual<'_> {
     }
 }
 
+/// A conv's transformed weights: from its cache (made on first use), or made now into `fresh`.
+fn cached<'a, T>(
+    slot: Option<&'a std::sync::OnceLock<T>>,
+    fresh: &'a mut Option<T>,
+    make: impl FnOnce() -> T,
+) -> &'a T {
+    match slot {
+        Some(c) => c.get_or_init(make),
+        None => fresh.insert(make()),
+    }
+}
+
 /// A CPU tensor's values (bias, input scale) as the CPU kernels read them.
 pub(super) fn host(t: &Option<Tensor>) -> candle_core::Result<Option<Vec<f32>>> {
     t.as_ref()
@@ -444,7 +478,21 @@ impl ConvOp {
         let (n, cin, cout) = (g.n, g.cin, g.cout);
         let shape = Shape::from(g.out_dims());
         let out = match algo {
-            ConvAlgo::Transposed => transposed::transposed(x, &g, w, &epi, residual),
+            ConvAlgo::Transposed => transposed::transposed(x, &g, w, None, &epi, residual),
+            ConvAlgo::TransposedAmx => {
+                let m = cout * g.kh * g.kw;
+                let make = || transposed::pack_weights(w, cin, m);
+                let mut fresh = None;
+                let packed = cached(
+                    self.cache.as_ref().map(|c| &c.amx_transposed),
+                    &mut fresh,
+                    make,
+                );
+                if packed.dims() != (m, cin) {
+                    candle_core::bail!("{NAME}: cached AMX weights do not fit this kernel");
+                }
+                transposed::transposed(x, &g, w, Some(packed), &epi, residual)
+            }
             ConvAlgo::PointwiseBatched => {
                 let mut out = alloc_out(n * cout);
                 let wt = transpose(w, cout, cin);
@@ -462,14 +510,8 @@ impl ConvOp {
             ConvAlgo::PointwiseAmx | ConvAlgo::Im2colAmx => {
                 let k = cin * g.kh * g.kw;
                 let make = || crate::ops::amx::pack_a(w, cout, k, k);
-                let fresh;
-                let packed = match &self.cache {
-                    Some(c) => c.amx.get_or_init(make),
-                    None => {
-                        fresh = make();
-                        &fresh
-                    }
-                };
+                let mut fresh = None;
+                let packed = cached(self.cache.as_ref().map(|c| &c.amx), &mut fresh, make);
                 if packed.dims() != (cout, k) {
                     candle_core::bail!("{NAME}: cached AMX weights do not fit this kernel");
                 }
@@ -478,22 +520,33 @@ impl ConvOp {
                 im2col::banded(x, &g, prod, in_scale.as_deref(), &epi, residual, &mut out);
                 out
             }
+            ConvAlgo::InPlaceAmx => {
+                let cin_pad = cin.div_ceil(32) * 32;
+                let wdims = (cout, cin, g.kh, g.kw);
+                let make = || crate::ops::amx::pack_a_taps(w, wdims, cin_pad);
+                let mut fresh = None;
+                let packed = cached(self.cache.as_ref().map(|c| &c.amx_taps), &mut fresh, make);
+                if packed.dims() != (cout, g.kh * g.kw * cin_pad) {
+                    candle_core::bail!("{NAME}: cached AMX weights do not fit this kernel");
+                }
+                let mut out = alloc_out(n * cout * g.oh * g.ow);
+                in_place::conv(x, &g, packed, &epi, residual, &mut out);
+                out
+            }
             ConvAlgo::Winograd(tile) => {
                 let make = || match tile {
                     Tile::F2 => winograd::transform_weights(w, cout, cin),
                     Tile::F4 => winograd::transform_weights4(w, cout, cin),
                 };
-                let fresh;
-                let u: &[f32] = match &self.cache {
-                    Some(c) => match tile {
-                        Tile::F2 => c.f2.get_or_init(make),
-                        Tile::F4 => c.f4.get_or_init(make),
-                    },
-                    None => {
-                        fresh = make();
-                        &fresh
-                    }
-                };
+                let mut fresh = None;
+                let u = cached(
+                    self.cache.as_ref().map(|c| match tile {
+                        Tile::F2 => &c.f2,
+                        Tile::F4 => &c.f4,
+                    }),
+                    &mut fresh,
+                    make,
+                );
                 if u.len() != tile.transformed_len(cout, cin) {
                     candle_core::bail!("{NAME}: cached Winograd weights do not fit this kernel");
                 }

@@ -183,10 +183,13 @@ fn bf16_matches_f32_on_rounded_operands() {
         ),
         (3, 40, 33, 7, 11, 1, 1, [0; 4], true),
         (1, 40, 33, 21, 19, 3, 1, [1; 4], false),
-        (2, 24, 70, 17, 16, 3, 2, [0, 1, 0, 1], false),
-        (1, 9, 18, 15, 14, 5, 2, [2; 4], false),
+        (2, 40, 70, 17, 16, 3, 2, [0, 1, 0, 1], false),
+        (1, 33, 18, 15, 14, 5, 2, [2; 4], false),
         (1, 64, 48, 60, 70, 3, 1, [1; 4], false),
         (6, 144, 24, 20, 30, 1, 1, [0; 4], true),
+        (1, 32, 20, 10, 32, 5, 1, [2; 4], false),
+        (1, 130, 7, 5, 3, 3, 1, [1; 4], false),
+        (2, 36, 17, 6, 48, 3, 1, [0, 1, 0, 1], false),
     ] {
         let x = t(rnd(n * cin * h * w, 21), (n, cin, h, w));
         let wt = t(rnd(cout * cin * k * k, 22), (cout, cin, k, k));
@@ -207,11 +210,19 @@ fn bf16_matches_f32_on_rounded_operands() {
         .unwrap();
         let bf = op.clone().precision(Precision::Bf16);
         let algo = ConvAlgo::select(&bf, &g);
+        // Few input channels: a k x k conv stays f32 (its tiles would be mostly padding).
+        let few = Geometry { cin: 16, ..g };
+        if k > 1 {
+            assert_eq!(ConvAlgo::select(&bf, &few), ConvAlgo::select(&op, &few));
+        }
         if !amx::available() {
             assert_eq!(algo, ConvAlgo::select(&op, &g), "no AMX: the f32 algorithm");
             continue;
         }
-        assert!(matches!(algo, ConvAlgo::PointwiseAmx | ConvAlgo::Im2colAmx));
+        assert!(matches!(
+            algo,
+            ConvAlgo::PointwiseAmx | ConvAlgo::Im2colAmx | ConvAlgo::InPlaceAmx
+        ));
         // The oracle's input: x (times the scale, in f32) rounded to bf16, as the packing does.
         let xin = if scaled {
             x.broadcast_mul(&sc.reshape((n, cin, 1, 1)).unwrap())
@@ -245,5 +256,50 @@ fn bf16_matches_f32_on_rounded_operands() {
         assert!(md <= tol, "{case:?}: {md} > {tol}");
         // And the rounding happened: the unrounded f32 result is much further away.
         assert!(off > 20.0 * tol, "{case:?}: bf16 result equals f32 ({off})");
+    }
+}
+
+/// The transposed conv's bf16 product (AMX) against the f32 path on bf16-rounded operands.
+#[test]
+fn transposed_bf16_matches_f32_on_rounded_operands() {
+    use crate::ops::amx;
+    let d = Device::Cpu;
+    let bf = |t: &Tensor| {
+        t.to_dtype(candle_core::DType::BF16)
+            .unwrap()
+            .to_dtype(candle_core::DType::F32)
+            .unwrap()
+    };
+    for &(n, cin, cout, h, w) in &[
+        (1usize, 40usize, 24usize, 13usize, 11usize),
+        (2, 64, 16, 30, 40),
+    ] {
+        let x = Tensor::from_vec(rnd(n * cin * h * w, 31), (n, cin, h, w), &d).unwrap();
+        let wt = Tensor::from_vec(rnd(cin * cout * 9, 32), (cin, cout, 3, 3), &d).unwrap();
+        let op = ConvOp::new(2, [1; 4])
+            .transposed(1)
+            .act(Act::Relu)
+            .bias(Some(Tensor::new(rnd(cout, 33), &d).unwrap()));
+        let g = Geometry::new("t", (n, cin, h, w), (cin, cout, 3, 3), 2, [1; 4], op.kind).unwrap();
+        let b16 = op.clone().precision(Precision::Bf16);
+        if !amx::available() {
+            assert_eq!(ConvAlgo::select(&b16, &g), ConvAlgo::Transposed);
+            continue;
+        }
+        assert_eq!(ConvAlgo::select(&b16, &g), ConvAlgo::TransposedAmx);
+        let want = conv(&bf(&x), &bf(&wt), &op).unwrap();
+        let got = conv(&x, &wt, &b16).unwrap();
+        let exact = conv(&x, &wt, &op).unwrap();
+        let scale = want
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        let tol = 4.0 * f32::EPSILON * (cin as f32 * 4.0).sqrt() * scale.max(1.0);
+        let (md, off) = (max_diff(&got, &want), max_diff(&got, &exact));
+        assert!(md <= tol, "{:?}: {md} > {tol}", (n, cin, cout, h, w));
+        assert!(off > 20.0 * tol, "bf16 result equals f32 ({off})");
     }
 }
