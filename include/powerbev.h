@@ -93,6 +93,12 @@ const char *powerbev_last_error(void);
  */
 int powerbev_engine_open(const char *weights_path, const char *device, uint32_t threads, PowerbevEngine **out);
 
+/**
+ * `powerbev_engine_open` with the products' precision: NULL or "f32" (exact to upstream), or
+ * "bf16" (bf16 operands, f32 accumulation, on AMX tiles where the CPU has them; f32 elsewhere).
+ */
+int powerbev_engine_open_with(const char *weights_path, const char *device, uint32_t threads, const char *precision, PowerbevEngine **out);
+
 void powerbev_engine_free(PowerbevEngine *e);
 
 /**

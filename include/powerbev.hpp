@@ -139,9 +139,11 @@ class Stream {
 class Engine {
  public:
   /// weights: .safetensors or .ckpt; device: "cpu", "cuda", "cuda:N"; threads 0 = all cores.
+  /// precision: "f32" (exact to upstream) or "bf16" (AMX where the CPU has it).
   explicit Engine(const std::string &weights, const std::string &device = "cpu",
-                  uint32_t threads = 0) {
-    check(powerbev_engine_open(weights.c_str(), device.c_str(), threads, &e_));
+                  uint32_t threads = 0, const std::string &precision = "f32") {
+    check(powerbev_engine_open_with(weights.c_str(), device.c_str(), threads,
+                                    precision.c_str(), &e_));
   }
   Engine(Engine &&o) noexcept : e_(std::exchange(o.e_, nullptr)) {}
   Engine &operator=(Engine &&o) noexcept {

@@ -48,6 +48,7 @@ class Engine:
         device: str = "cpu",
         threads: int = 0,
         config: Union[str, os.PathLike[str], dict, None] = None,
+        precision: str = "f32",
     ) -> None: ...
     @property
     def config(self) -> dict[str, Any]:

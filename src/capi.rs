@@ -157,6 +157,20 @@ pub unsafe extern "C" fn powerbev_engine_open(
     threads: u32,
     out: *mut *mut PowerbevEngine,
 ) -> c_int {
+    // SAFETY: the caller's pointers, passed on unchanged.
+    unsafe { powerbev_engine_open_with(weights_path, device, threads, std::ptr::null(), out) }
+}
+
+/// `powerbev_engine_open` with the products' precision: NULL or "f32" (exact to upstream), or
+/// "bf16" (bf16 operands, f32 accumulation, on AMX tiles where the CPU has them; f32 elsewhere).
+#[no_mangle]
+pub unsafe extern "C" fn powerbev_engine_open_with(
+    weights_path: *const c_char,
+    device: *const c_char,
+    threads: u32,
+    precision: *const c_char,
+    out: *mut *mut PowerbevEngine,
+) -> c_int {
     guard(|| {
         let out = unsafe { out_ptr(out, "out") }?;
         *out = std::ptr::null_mut();
@@ -166,7 +180,16 @@ pub unsafe extern "C" fn powerbev_engine_open(
         } else {
             crate::parse_device(unsafe { c_str(device, "device") }?)?
         };
-        let opts = EngineOptions::default().threads(threads as usize);
+        let precision = if precision.is_null() {
+            crate::runtime::Precision::F32
+        } else {
+            let p = unsafe { c_str(precision, "precision") }?;
+            p.parse()
+                .map_err(|e: String| Error::input("precision", e))?
+        };
+        let opts = EngineOptions::default()
+            .threads(threads as usize)
+            .precision(precision);
         let engine = Engine::open(path.as_ref(), None, &dev, &opts)?;
         let names = engine
             .config()

@@ -264,6 +264,8 @@ fn every_bad_argument_and_two_threads_from_c() {
         "ok misaligned frame",
         "ok stride below 3 * width",
         "ok NaN ego pose",
+        "ok unknown precision",
+        "ok open bf16",
         "ok threaded result equals the single-threaded one",
     ] {
         assert!(out.contains(case), "missing: {case}\n{out}");

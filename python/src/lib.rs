@@ -134,20 +134,24 @@ struct Engine {
 
 #[pymethods]
 impl Engine {
-    /// Engine(weights, device="cpu", threads=0, config=None)
+    /// Engine(weights, device="cpu", threads=0, config=None, precision="f32")
     ///
     /// weights: a .safetensors or Lightning .ckpt path; device: "cpu", "cuda", "cuda:N";
     /// threads: worker threads (0 = all cores); config: overrides the weights' own config, as a
-    /// path to a JSON file, "long"/"short", or a dict with the upstream keys.
+    /// path to a JSON file, "long"/"short", or a dict with the upstream keys; precision: "f32"
+    /// (exact to upstream) or "bf16" (bf16 products on AMX where the CPU has it, else f32).
     #[new]
-    #[pyo3(signature = (weights, device = "cpu", threads = 0, config = None))]
+    #[pyo3(signature = (weights, device = "cpu", threads = 0, config = None, precision = "f32"))]
     fn new(
         py: Python<'_>,
         weights: std::path::PathBuf,
         device: &str,
         threads: usize,
         config: Option<&Bound<'_, PyAny>>,
+        precision: &str,
     ) -> PyResult<Self> {
+        let precision: powerbev::runtime::Precision =
+            precision.parse().map_err(|e: String| value_err("precision", e))?;
         let cfg = match config {
             None => None,
             Some(c) if c.is_instance_of::<PyDict>() => {
@@ -170,7 +174,9 @@ impl Engine {
             }
         };
         let dev = powerbev::parse_device(device).map_err(err)?;
-        let opts = EngineOptions::default().threads(threads);
+        let opts = EngineOptions::default()
+            .threads(threads)
+            .precision(precision);
         let engine = py
             .detach(|| powerbev::Engine::open(&weights, cfg, &dev, &opts))
             .map_err(err)?;

@@ -154,3 +154,18 @@ def test_two_threads_share_one_engine_and_the_gil_is_released(engine, case):
     # (a handful of steps); released, it steps about once per millisecond throughout.
     print(f"main thread made {ticks} steps in {busy_ms:.0f} ms of compute")
     assert ticks >= busy_ms / 4, f"main thread made {ticks} steps in {busy_ms:.0f} ms of compute"
+
+
+def test_bf16_precision_option(engine, case):
+    """precision="bf16": outputs within the stated bf16 bound of upstream's f32 (and not the
+    f32 bits where the CPU has AMX); a bad precision names the argument."""
+    out32 = engine.predict(*inputs(case))
+    bf = powerbev.Engine(WEIGHTS, threads=2, precision="bf16")
+    out = bf.predict(*inputs(case))
+    for k in ("segmentation", "instance_flow"):
+        assert rel_l2(out[k], case[k]) <= 0.05  # parity::BF16_OUTPUT_TOL
+    amx = "amx_bf16" in pathlib.Path("/proc/cpuinfo").read_text()
+    if amx and not os.environ.get("POWERBEV_DISABLE_AMX"):
+        assert not np.array_equal(out["segmentation"], out32["segmentation"])
+    with pytest.raises(ValueError, match="precision"):
+        powerbev.Engine(WEIGHTS, precision="f8")

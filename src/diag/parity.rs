@@ -15,6 +15,11 @@ use std::time::Instant;
 /// Tolerances (relative L2) of the core issue.
 pub const GEOMETRY_TOL: f64 = 1e-5;
 pub const TENSOR_TOL: f64 = 1e-4;
+/// With bf16 products (`--precision bf16`): the network outputs' (segmentation, flow) rel_l2
+/// bound against upstream's f32; the intermediates are reported only. bf16 keeps 8 bits of
+/// mantissa (rounding error 2^-9 per operand) and a random-weight network amplifies it layer
+/// by layer: the shared cases measure 0.015-0.04 (docs/performance.md).
+pub const BF16_OUTPUT_TOL: f64 = 0.05;
 
 pub use super::Stat;
 
@@ -111,6 +116,8 @@ pub struct NetworkReport {
     pub stages_ms: crate::model::powerbev::StageTimes,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub upstream_forward_ms: Option<f64>,
+    /// The products' precision as run; bf16 is judged on the outputs (`BF16_OUTPUT_TOL`).
+    pub precision: String,
     pub pass: bool,
 }
 
@@ -235,17 +242,20 @@ pub fn network_case(engine: &Engine, f: &TensorFile) -> Result<NetworkReport> {
     ours.insert("instance_flow", flow.clone());
     let mut tensors = BTreeMap::new();
     let mut pass = true;
+    let precision = engine.runtime().options().precision.effective();
+    let bf16 = precision == crate::runtime::Precision::Bf16;
     for (name, t) in &ours {
         if !f.has(name) {
             continue;
         }
         let st = compare(t, &f.f32(name)?)?;
-        let tol = if *name == "geometry" {
-            GEOMETRY_TOL
-        } else {
-            TENSOR_TOL
+        let tol = match (*name, bf16) {
+            ("geometry", _) => Some(GEOMETRY_TOL),
+            ("segmentation" | "instance_flow", true) => Some(BF16_OUTPUT_TOL),
+            (_, true) => None,
+            (_, false) => Some(TENSOR_TOL),
         };
-        pass &= st.rel_l2 <= tol;
+        pass &= tol.is_none_or(|tol| st.rel_l2 <= tol);
         tensors.insert(name.to_string(), st);
     }
     let (mut instance, mut instance_end_to_end) = (None, None);
@@ -272,6 +282,7 @@ pub fn network_case(engine: &Engine, f: &TensorFile) -> Result<NetworkReport> {
         .and_then(|s| s.parse::<f64>().ok())
         .map(|up| up * 1e3);
     Ok(NetworkReport {
+        precision: precision.name().into(),
         tensors,
         instance,
         instance_end_to_end,

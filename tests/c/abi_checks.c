@@ -52,6 +52,14 @@ int main(int argc, char **argv) {
          "/nonexistent/w.safetensors", "missing weights file");
   expect(e == NULL, 1, NULL, "no engine on failure");
   expect(powerbev_engine_open(argv[1], "tpu:3", 0, &e), 2, "tpu:3", "unknown device");
+  expect(powerbev_engine_open_with(argv[1], NULL, 0, "f8", &e), 2, "precision",
+         "unknown precision");
+  expect(e == NULL, 1, NULL, "no engine on a bad precision");
+  {
+    PowerbevEngine *b = NULL;
+    expect(powerbev_engine_open_with(argv[1], NULL, 1, "bf16", &b), 0, NULL, "open bf16");
+    powerbev_engine_free(b);
+  }
   expect(powerbev_engine_open(argv[1], "cpu", 2, &e), 0, NULL, "open");
   if (!e) return 1;
   powerbev_engine_free(NULL);

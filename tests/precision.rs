@@ -1,0 +1,109 @@
+//! `--precision bf16`: bf16 products (AMX) within the stated bound of upstream's f32 on the
+//! shared cases, the per-worker mode, and the run-time fallback (AMX off: the f32 path, bit
+//! for bit).
+
+mod common;
+use candle_core::Device;
+use common::{bin, case};
+use powerbev::parity::{self, BF16_OUTPUT_TOL};
+use powerbev::runtime::{self, Precision};
+use powerbev::tensors::TensorFile;
+use powerbev::{Engine, EngineOptions};
+
+fn engine(name: &str, precision: Precision) -> Engine {
+    let opts = EngineOptions::default().threads(2).precision(precision);
+    Engine::open(
+        &case(&format!("{name}.weights.safetensors")),
+        None,
+        &Device::Cpu,
+        &opts,
+    )
+    .unwrap()
+}
+
+#[test]
+fn bf16_outputs_are_within_the_stated_bound_of_upstream() {
+    let amx = Precision::Bf16.effective() == Precision::Bf16;
+    for name in ["small_b0", "small_b4"] {
+        let f = TensorFile::read(&case(&format!("{name}.case.safetensors"))).unwrap();
+        let e = engine(name, Precision::Bf16);
+        let r = parity::network_case(&e, &f).unwrap();
+        assert_eq!(r.precision, if amx { "bf16" } else { "f32" });
+        assert!(r.pass, "{name}: {r:?}");
+        for t in ["segmentation", "instance_flow"] {
+            let rel = r.tensors[t].rel_l2;
+            assert!(rel <= BF16_OUTPUT_TOL, "{name} {t}: {rel}");
+            if amx {
+                // Really bf16: f32 lands within 1e-4 (parity::TENSOR_TOL), bf16 well outside.
+                assert!(rel > 1e-3, "{name} {t}: {rel} looks like f32");
+            }
+        }
+        // The association fed upstream's outputs is unaffected by the precision.
+        assert_eq!(r.instance.as_ref().unwrap().mismatched_cells, 0);
+        // The camera geometry never goes through a product: f32 exact.
+        assert!(r.tensors["geometry"].rel_l2 <= parity::GEOMETRY_TOL);
+    }
+}
+
+#[test]
+fn the_precision_is_the_workers_mode_not_the_callers() {
+    let e = engine("small_b0", Precision::Bf16);
+    assert_eq!(e.run(runtime::precision), Precision::Bf16);
+    assert_eq!(runtime::precision(), Precision::F32);
+    let f32_engine = engine("small_b0", Precision::F32);
+    assert_eq!(f32_engine.run(runtime::precision), Precision::F32);
+    assert_eq!("bf16".parse::<Precision>(), Ok(Precision::Bf16));
+    assert!("f8".parse::<Precision>().unwrap_err().contains("f8"));
+}
+
+fn parity_json(precision: &str, disable_amx: bool) -> serde_json::Value {
+    let mut cmd = bin();
+    cmd.args([
+        "parity",
+        "--json",
+        "--threads",
+        "2",
+        "--precision",
+        precision,
+    ])
+    .arg("--case")
+    .arg(case("small_b0.case.safetensors"));
+    if disable_amx {
+        cmd.env(powerbev::ops::amx::DISABLE_ENV, "1");
+    } else {
+        cmd.env_remove(powerbev::ops::amx::DISABLE_ENV);
+    }
+    let out = cmd.output().unwrap();
+    assert!(out.status.code().is_some_and(|c| c <= 1), "{out:?}");
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// AMX forced off at run time: bf16 asked for, f32 computed, the same numbers as f32 exactly.
+#[test]
+fn without_amx_bf16_falls_back_to_the_f32_path_exactly() {
+    let f32_run = parity_json("f32", false);
+    let fallback = parity_json("bf16", true);
+    assert_eq!(fallback["precision"], "f32");
+    assert_eq!(fallback["pass"], true);
+    assert_eq!(fallback["tensors"], f32_run["tensors"]);
+    assert_eq!(
+        fallback["instance_end_to_end"],
+        f32_run["instance_end_to_end"]
+    );
+    if Precision::Bf16.effective() == Precision::Bf16 {
+        let bf16 = parity_json("bf16", false);
+        assert_eq!(bf16["precision"], "bf16");
+        assert_ne!(bf16["tensors"], f32_run["tensors"]);
+    }
+}
+
+#[test]
+fn an_unknown_precision_is_a_usage_error() {
+    let out = bin()
+        .args(["bench", "--random-weights", "--precision", "f8"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("precision") && err.contains("f8"), "{err}");
+}
