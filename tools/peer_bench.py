@@ -6,6 +6,11 @@ features -> segmentation + flow), in torch eager, ONNX Runtime and OpenVINO (f32
 INFERENCE_PRECISION_HINT), with the output error of each against torch f32. Prints one JSON line.
 
   tools/peer_bench.py --upstream PATH/TO/PowerBEV --weights W.safetensors [--runs 3] [--threads 2]
+                      [--save-io STAGES.safetensors]
+
+--save-io: the stages' inputs and every runtime's outputs (torch f32 and bf16 autocast, ONNX
+Runtime, OpenVINO f32 and bf16), for `cargo run --release --example stage_accuracy -- W STAGES`,
+which runs powerbev's f32 and bf16 on the same inputs and compares all of them to torch f32.
 
 --weights: the file `powerbev bench --weights` times too (e.g. target/bench-weights/*.safetensors
 from scripts/bench-side-by-side.sh), so both sides run the same network. Needs torch,
@@ -47,6 +52,7 @@ def main():
     ap.add_argument("--weights", required=True)
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--save-io")
     a = ap.parse_args()
     use_upstream_package(a.upstream)
     stub_missing()
@@ -92,10 +98,24 @@ def main():
     core = ov.Core()
     report = {"threads": a.threads, "runs": a.runs, "weights": a.weights, "torch": torch.__version__,
               "onnxruntime": ort.__version__, "openvino": ov.__version__, "stages": {}}
+    io = {}
     with tempfile.TemporaryDirectory() as d, torch.no_grad():
         for name, (mod, x) in stages.items():
             ref = [t.numpy() for t in mod(x)]
+            io[f"{name}.input"] = x.numpy()
+            for i, t in enumerate(ref):
+                io[f"{name}.torch_f32.{i}"] = t
             r = {"torch_f32_ms": median_ms(lambda: mod(x), a.runs)}
+
+            def autocast():
+                with torch.autocast("cpu", dtype=torch.bfloat16):
+                    return [t.float().numpy() for t in mod(x)]
+
+            out = autocast()
+            r["torch_bf16_autocast_ms"] = median_ms(autocast, a.runs)
+            r["torch_bf16_autocast_rel_l2"] = max(rel_l2(o, g) for o, g in zip(out, ref))
+            for i, t in enumerate(out):
+                io[f"{name}.torch_bf16_autocast.{i}"] = t
             path = os.path.join(d, f"{name}.onnx")
             torch.onnx.export(mod, (x,), path, opset_version=17, dynamo=False,
                               input_names=["x"], output_names=["a", "b"])
@@ -107,6 +127,8 @@ def main():
             out = sess.run(None, {"x": xn})
             r["onnxruntime_f32_ms"] = median_ms(lambda: sess.run(None, {"x": xn}), a.runs)
             r["onnxruntime_f32_rel_l2"] = max(rel_l2(o, g) for o, g in zip(out, ref))
+            for i, t in enumerate(out):
+                io[f"{name}.onnxruntime_f32.{i}"] = t
             for prec in ["f32", "bf16"]:
                 cm = core.compile_model(path, "CPU", {"INFERENCE_NUM_THREADS": a.threads,
                                                      "INFERENCE_PRECISION_HINT": prec})
@@ -115,8 +137,14 @@ def main():
                 out = [req.get_output_tensor(i).data.copy() for i in range(2)]
                 r[f"openvino_{prec}_ms"] = median_ms(lambda: req.infer({0: xn}), a.runs)
                 r[f"openvino_{prec}_rel_l2"] = max(rel_l2(o, g) for o, g in zip(out, ref))
+                for i, t in enumerate(out):
+                    io[f"{name}.openvino_{prec}.{i}"] = t
             report["stages"][name] = r
             print(name, r, file=sys.stderr, flush=True)
+    if a.save_io:
+        from safetensors.numpy import save_file
+
+        save_file({k: np.ascontiguousarray(v, np.float32) for k, v in io.items()}, a.save_io)
     print(json.dumps(report))
 
 

@@ -69,6 +69,12 @@ impl PowerBev {
         Ok((l.depth, l.context))
     }
 
+    /// The STconv and heads alone (profiling, stage comparisons): x (B, S, C (+6 ego-pose
+    /// channels), X, Y), the warped BEV frames as upstream's `stconv` takes them -> (seg, flow).
+    pub fn stconv_only(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        self.stconv.forward(x)
+    }
+
     /// The splat index of a rig (reusable while intrinsics and extrinsics are unchanged).
     pub fn splat_index(&self, calib: &Calib, samples: usize) -> Result<SplatIndex> {
         let geo = lift_splat::geometry(&self.cfg, &calib.intrinsics, &calib.extrinsics)?;
