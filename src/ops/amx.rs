@@ -426,8 +426,8 @@ fn load_config() {
     unsafe { std::arch::asm!("ldtilecfg [{}]", in(reg) &cfg, options(nostack, readonly)) };
 }
 
-/// The k sweep of one output block of `rows` x `cols` tiles (1 or 2 each), accumulators
-/// stored to `acc` (tile t at acc[t * 256], t = 2 * row + col).
+/// The k sweep of one output block of `rows` x `cols` tiles (1 or 2 each), left in the
+/// accumulators tmm0-3 (tile t = 2 * row + col) for `store_block`.
 ///
 /// # Safety
 /// Tiles configured by `load_config`; `a0`/`a1` and `b0`/`b1` point at `kbs` consecutive
@@ -437,11 +437,9 @@ unsafe fn block_sweep(
     [a0, a1]: [*const u16; 2],
     [b0, b1]: [*const u16; 2],
     kbs: usize,
-    acc: &mut [f32; 4 * TM * TN],
 ) {
     use std::arch::asm;
     let s = 64usize;
-    let c = acc.as_mut_ptr();
     // One asm block per shape: tile register names must be literal.
     unsafe {
         asm!(
@@ -507,42 +505,88 @@ unsafe fn block_sweep(
                 options(nostack, readonly),
             ),
         }
-        asm!(
-            "tilestored [{c} + {s}*1], tmm0",
-            "tilestored [{c1} + {s}*1], tmm1",
-            "tilestored [{c2} + {s}*1], tmm2",
-            "tilestored [{c3} + {s}*1], tmm3",
-            c = in(reg) c, c1 = in(reg) c.add(TM * TN), c2 = in(reg) c.add(2 * TM * TN),
-            c3 = in(reg) c.add(3 * TM * TN), s = in(reg) s,
-            options(nostack),
-        );
     }
 }
 
-/// Stores the accumulators of one output block (`rows` tiles from tile row mb, `cols` tiles
-/// from packed column j0) into the m x n destination, each row segment then given to `tail`.
+/// Stores the accumulators (tmm0-3) of one output block (`rows` tiles from tile row mb,
+/// `cols` tiles from packed column j0) into the m x n destination: whole tiles straight from
+/// the tile registers (row stride ldc), partial ones through `acc`.
 ///
 /// # Safety
-/// As `gemm_raw`'s destination.
-unsafe fn store_block<T: Fn(usize, usize, &mut [f32])>(
-    acc: &[f32; 4 * TM * TN],
+/// After a sweep of this block; as `gemm_raw`'s destination.
+unsafe fn store_block(
+    acc: &mut [f32; 4 * TM * TN],
     (mb, rows): (usize, usize),
     (j0, cols): (usize, usize),
     (m, n): (usize, usize),
     (dst, ldc, cols_map): (*mut f32, usize, Cols),
-    tail: &T,
 ) {
+    let spare = acc.as_mut_ptr();
+    // Per tile: where it goes and with which row stride (bytes); unused tiles to their slot
+    // of the spare buffer.
+    // SAFETY: slots 0-3 of the 4-tile spare buffer.
+    let mut to: [(*mut f32, usize); 4] =
+        std::array::from_fn(|t| (unsafe { spare.add(t * TM * TN) }, 64));
+    let mut partial = [None; 4];
     for r in 0..rows {
         for c in 0..cols {
+            let t = 2 * r + c;
             let i0 = (mb + r) * TM;
             let (j, w) = cols_map.place(j0 + c * TN, n);
-            let t = &acc[(2 * r + c) * TM * TN..][..TM * TN];
-            for i in 0..TM.min(m - i0) {
-                // SAFETY: (i0 + i, j .. j + w) is inside the destination (caller's promise).
-                let d = unsafe { std::slice::from_raw_parts_mut(dst.add((i0 + i) * ldc + j), w) };
-                d.copy_from_slice(&t[i * TN..i * TN + w]);
-                tail(i0 + i, j, d);
+            if i0 + TM <= m && w == TN {
+                // SAFETY: the whole 16 x 16 tile lies inside the destination.
+                to[t] = (unsafe { dst.add(i0 * ldc + j) }, ldc * 4);
+            } else {
+                // SAFETY: slot t of the 4-tile spare buffer.
+                to[t] = (unsafe { spare.add(t * TM * TN) }, 64);
+                partial[t] = Some((i0, j, w));
             }
+        }
+    }
+    // SAFETY: each target holds 16 rows of 64 bytes at its stride (whole tiles in the
+    // destination, or the spare buffer's slots).
+    unsafe {
+        std::arch::asm!(
+            "tilestored [{p0} + {s0}*1], tmm0",
+            "tilestored [{p1} + {s1}*1], tmm1",
+            "tilestored [{p2} + {s2}*1], tmm2",
+            "tilestored [{p3} + {s3}*1], tmm3",
+            p0 = in(reg) to[0].0, s0 = in(reg) to[0].1, p1 = in(reg) to[1].0, s1 = in(reg) to[1].1,
+            p2 = in(reg) to[2].0, s2 = in(reg) to[2].1, p3 = in(reg) to[3].0, s3 = in(reg) to[3].1,
+            options(nostack),
+        );
+    }
+    for (t, part) in partial.iter().enumerate() {
+        let Some((i0, j, w)) = *part else { continue };
+        let tile = &acc[t * TM * TN..][..TM * TN];
+        for i in 0..TM.min(m - i0) {
+            // SAFETY: (i0 + i, j .. j + w) is inside the destination (caller's promise).
+            let d = unsafe { std::slice::from_raw_parts_mut(dst.add((i0 + i) * ldc + j), w) };
+            d.copy_from_slice(&tile[i * TN..i * TN + w]);
+        }
+    }
+}
+
+/// `tail(i, j, row segment)` over destination rows i0 .. i1, whole rows as placed (`Dense`:
+/// one segment of n; `Rows`: one per output row of ow), once their products are stored.
+///
+/// # Safety
+/// As `gemm_raw`'s destination.
+unsafe fn tail_rows<T: Fn(usize, usize, &mut [f32])>(
+    (i0, i1, n): (usize, usize, usize),
+    (dst, ldc, cols_map): (*mut f32, usize, Cols),
+    tail: &T,
+) {
+    let segs: Vec<(usize, usize)> = match cols_map {
+        Cols::Dense => vec![(0, n)],
+        Cols::Rows { ow, ow_pad } => (0..n / ow_pad).map(|r| (r * ow, ow)).collect(),
+    };
+    for i in i0..i1 {
+        for &(j, w) in &segs {
+            // SAFETY: row i's placed columns j .. j + w are inside the destination.
+            tail(i, j, unsafe {
+                std::slice::from_raw_parts_mut(dst.add(i * ldc + j), w)
+            });
         }
     }
 }
@@ -591,6 +635,12 @@ pub fn pair_planes(
                 let row = &mut plane[((y + pt) * wp + pl) * 2..((y + pt) * wp + pl + wd) * 2];
                 let c0 = &x[(2 * cp) * h * wd + y * wd..][..wd];
                 let c1 = (2 * cp + 1 < cin).then(|| &x[(2 * cp + 1) * h * wd + y * wd..][..wd]);
+                #[cfg(target_arch = "x86_64")]
+                if vector_packing() {
+                    // SAFETY: AVX512-BF16/-BW checked; the rows hold wd values, `row` 2 * wd.
+                    unsafe { interleave_avx512(c0, c1, row) };
+                    continue;
+                }
                 for (ix, pair) in row.chunks_exact_mut(2).enumerate() {
                     pair[0] = to_bf16(c0[ix]);
                     pair[1] = c1.map_or(0, |c1| to_bf16(c1[ix]));
@@ -602,6 +652,38 @@ pub fn pair_planes(
         wp,
         pairs,
         data,
+    }
+}
+
+/// out[2 i] = bf16(c0[i]), out[2 i + 1] = bf16(c1[i]) (0 without c1), 16 pixels per step.
+///
+/// # Safety
+/// AVX512-F/-BW/-BF16; c0 (and c1) of length n, out of length 2 n.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+unsafe fn interleave_avx512(c0: &[f32], c1: Option<&[f32]>, out: &mut [u16]) {
+    use std::arch::x86_64::*;
+    let n = c0.len();
+    let idx = _mm512_set_epi16(
+        31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20, 4,
+        19, 3, 18, 2, 17, 1, 16, 0,
+    );
+    for i0 in (0..n).step_by(TN) {
+        let w = TN.min(n - i0);
+        let mask: __mmask16 = if w == TN { 0xffff } else { (1 << w) - 1 };
+        let lo = _mm512_maskz_loadu_ps(mask, c0.as_ptr().add(i0));
+        let hi = match c1 {
+            Some(c1) => _mm512_maskz_loadu_ps(mask, c1.as_ptr().add(i0)),
+            None => _mm512_setzero_ps(),
+        };
+        let v: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+        let p = _mm512_permutexvar_epi16(idx, v);
+        let wmask: __mmask32 = if w == TN {
+            u32::MAX
+        } else {
+            (1u32 << (2 * w)) - 1
+        };
+        _mm512_mask_storeu_epi16(out.as_mut_ptr().add(2 * i0) as *mut _, wmask, p);
     }
 }
 
@@ -655,14 +737,14 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
         .collect();
     let mut acc = [0f32; 4 * TM * TN];
     load_config();
-    for nb in (0..nbs).step_by(2) {
-        let cols = 2.min(nbs - nb);
-        for mb in (0..mbs).step_by(2) {
-            let rows = 2.min(mbs - mb);
-            let pa = |r: usize| a.data[((mb + r.min(rows - 1)) * kbs) * BLOCK..].as_ptr();
+    for mb in (0..mbs).step_by(2) {
+        let rows = 2.min(mbs - mb);
+        let pa = |r: usize| a.data[((mb + r.min(rows - 1)) * kbs) * BLOCK..].as_ptr();
+        for nb in (0..nbs).step_by(2) {
+            let cols = 2.min(nbs - nb);
             let (px0, px1) = (nb * TN * 4, (nb + cols - 1) * TN * 4);
             // SAFETY: tiles configured; A pointers start kbs whole blocks; the B tiles lie in
-            // the padded planes (the caller's promise).
+            // the padded planes and the block's destination is the row's (caller's promise).
             unsafe {
                 sweep_in_place(
                     (rows, cols),
@@ -671,18 +753,14 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
                     [px0, px1],
                     &offs,
                     stride,
-                    &mut acc,
                 );
-                store_block(
-                    &acc,
-                    (mb, rows),
-                    (nb * TN, cols),
-                    (m, ow),
-                    (dst, ldc, Cols::Dense),
-                    tail,
-                );
+                let place = (dst, ldc, Cols::Dense);
+                store_block(&mut acc, (mb, rows), (nb * TN, cols), (m, ow), place);
             }
         }
+        let i1 = ((mb + rows) * TM).min(m);
+        // SAFETY: this channel pair's rows of the output row, all stored above.
+        unsafe { tail_rows((mb * TM, i1, ow), (dst, ldc, Cols::Dense), tail) };
     }
     // SAFETY: AMX is in use on this thread (configured above).
     unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) };
@@ -700,11 +778,9 @@ unsafe fn sweep_in_place(
     [px0, px1]: [usize; 2],
     offs: &[usize],
     stride: usize,
-    acc: &mut [f32; 4 * TM * TN],
 ) {
     use std::arch::asm;
     let s = 64usize;
-    let c = acc.as_mut_ptr();
     unsafe {
         asm!(
             "tilezero tmm0",
@@ -756,15 +832,6 @@ unsafe fn sweep_in_place(
                 ),
             }
         }
-        asm!(
-            "tilestored [{c} + {s}*1], tmm0",
-            "tilestored [{c1} + {s}*1], tmm1",
-            "tilestored [{c2} + {s}*1], tmm2",
-            "tilestored [{c3} + {s}*1], tmm3",
-            c = in(reg) c, c1 = in(reg) c.add(TM * TN), c2 = in(reg) c.add(2 * TM * TN),
-            c3 = in(reg) c.add(3 * TM * TN), s = in(reg) s,
-            options(nostack),
-        );
     }
 }
 
@@ -805,27 +872,26 @@ pub unsafe fn gemm_raw<T: Fn(usize, usize, &mut [f32])>(
     let (mbs, nbs, kbs) = (blocks(m, TM), blocks(n, TN), blocks(k, TK));
     let mut acc = [0f32; 4 * TM * TN];
     load_config();
-    for nb in (0..nbs).step_by(2) {
-        let cols = 2.min(nbs - nb);
-        for mb in (0..mbs).step_by(2) {
-            let rows = 2.min(mbs - mb);
-            let pa = |r: usize| a.data[((mb + r.min(rows - 1)) * kbs) * BLOCK..].as_ptr();
+    // Channel pairs outer: the A tiles of a pair are reused across all the columns, and the
+    // pair's output rows are complete (and still in cache) for their tail.
+    for mb in (0..mbs).step_by(2) {
+        let rows = 2.min(mbs - mb);
+        let pa = |r: usize| a.data[((mb + r.min(rows - 1)) * kbs) * BLOCK..].as_ptr();
+        for nb in (0..nbs).step_by(2) {
+            let cols = 2.min(nbs - nb);
             let pb = |c: usize| b.data[((nb + c.min(cols - 1)) * kbs) * BLOCK..].as_ptr();
             // SAFETY: tiles configured above; each pointer starts kbs whole blocks of its
-            // packed operand (mb + r < mbs, nb + c < nbs).
-            unsafe { block_sweep((rows, cols), [pa(0), pa(1)], [pb(0), pb(1)], kbs, &mut acc) };
-            // SAFETY: the block's destination elements, the caller's promise.
+            // packed operand (mb + r < mbs, nb + c < nbs); the block's destination elements
+            // are the caller's promise.
             unsafe {
-                store_block(
-                    &acc,
-                    (mb, rows),
-                    (nb * TN, cols),
-                    (m, n),
-                    (dst, ldc, cols_map),
-                    tail,
-                )
-            };
+                block_sweep((rows, cols), [pa(0), pa(1)], [pb(0), pb(1)], kbs);
+                let place = (dst, ldc, cols_map);
+                store_block(&mut acc, (mb, rows), (nb * TN, cols), (m, n), place);
+            }
         }
+        // SAFETY: rows of this channel pair, all stored above.
+        let i1 = ((mb + rows) * TM).min(m);
+        unsafe { tail_rows((mb * TM, i1, n), (dst, ldc, cols_map), tail) };
     }
     // SAFETY: AMX is in use on this thread (configured above).
     unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) };
