@@ -24,26 +24,69 @@ fn map_plane<F: Fn(f32) -> f32>(p: &mut [f32], b: f32, r: Option<&[f32]>, f: F) 
     }
 }
 
-/// act(p + b) (+ r) over one plane, the activation chosen outside the loop. Swish (exp and a
-/// division per element) runs 16 lanes wide where the CPU has AVX-512 (the build targets
-/// AVX2); the lanes do the same IEEE operations, so the result is the same bits.
+/// act(p + b) (+ r) over one plane, the activation chosen outside the loop. Swish runs as
+/// explicit AVX-512 where the CPU has it (the build targets AVX2): exp by FMA polynomial and
+/// `vscalefps`, the division by `vrcp14ps` and one Newton step, about 4x the portable loop's
+/// speed (examples/swish_bench), within a few ulp of the exact value (tested against f64).
 #[inline]
 pub(crate) fn activate_plane(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>) {
     #[cfg(target_arch = "x86_64")]
     if act == Act::Swish && std::arch::is_x86_feature_detected!("avx512f") {
         // SAFETY: the CPU has AVX-512F (checked just above).
-        unsafe { activate_plane_avx512(p, b, act, r) };
+        unsafe { swish_avx512(p, b, r) };
         return;
     }
     activate_plane_portable(p, b, act, r)
 }
 
+/// p = swish(p + b) (+ r), 16 lanes per step (masked tail).
+///
 /// # Safety
-/// The CPU must support AVX-512F.
+/// The CPU must support AVX-512F; `r`, when given, at least as long as `p`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn activate_plane_avx512(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>) {
-    activate_plane_portable(p, b, act, r)
+unsafe fn swish_avx512(p: &mut [f32], b: f32, r: Option<&[f32]>) {
+    use std::arch::x86_64::*;
+    let n = p.len();
+    if let Some(r) = r {
+        assert!(r.len() >= n);
+    }
+    let bias = _mm512_set1_ps(b);
+    let one = _mm512_set1_ps(1.0);
+    let two = _mm512_set1_ps(2.0);
+    let log2e = _mm512_set1_ps(std::f32::consts::LOG2_E);
+    let (ln2_hi, ln2_lo) = (_mm512_set1_ps(0.693_145_75), _mm512_set1_ps(1.428_606_8e-6));
+    let c: [__m512; 6] =
+        [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0].map(|v| _mm512_set1_ps(v));
+    // The portable exp's clamp ([-87, 88] there): e stays finite, so 1 / (1 + e) is never
+    // 1 / inf (whose Newton step would give NaN).
+    let (lo_clamp, hi_clamp) = (_mm512_set1_ps(-100.0), _mm512_set1_ps(88.0));
+    for i in (0..n).step_by(16) {
+        let w = 16.min(n - i);
+        let mask: __mmask16 = if w == 16 { 0xffff } else { (1 << w) - 1 };
+        let x = _mm512_add_ps(_mm512_maskz_loadu_ps(mask, p.as_ptr().add(i)), bias);
+        // e = exp(-x) = 2^k * exp(t), k = round(-x log2 e), t = -x - k ln 2 (two-part ln 2).
+        let nx = _mm512_sub_ps(_mm512_setzero_ps(), x);
+        let nx = _mm512_min_ps(_mm512_max_ps(nx, lo_clamp), hi_clamp);
+        let k = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
+            _mm512_mul_ps(nx, log2e),
+        );
+        let t = _mm512_fnmadd_ps(k, ln2_lo, _mm512_fnmadd_ps(k, ln2_hi, nx));
+        let mut q = c[0];
+        for &ci in &c[1..] {
+            q = _mm512_fmadd_ps(q, t, ci);
+        }
+        let e = _mm512_scalef_ps(_mm512_fmadd_ps(q, t, one), k);
+        // x / (1 + e): reciprocal estimate (14 bits) and one Newton step (about 28 bits).
+        let d = _mm512_add_ps(one, e);
+        let y0 = _mm512_rcp14_ps(d);
+        let y = _mm512_mul_ps(y0, _mm512_fnmadd_ps(d, y0, two));
+        let mut s = _mm512_mul_ps(x, y);
+        if let Some(r) = r {
+            s = _mm512_add_ps(s, _mm512_maskz_loadu_ps(mask, r.as_ptr().add(i)));
+        }
+        _mm512_mask_storeu_ps(p.as_mut_ptr().add(i), mask, s);
+    }
 }
 
 #[inline(always)]
@@ -118,18 +161,48 @@ pub fn apply_act(y: &Tensor, act: Act) -> Result<Tensor> {
 mod tests {
     use super::*;
 
+    /// Whatever path `activate_plane` takes on this CPU, swish is within a few ulp of the
+    /// exact value (f64), over exp's whole range and past it, the vector tail included; the
+    /// portable loop too; and the residual is added after the activation.
     #[test]
-    fn swish_dispatch_gives_the_portable_bits() {
-        // Whatever path `activate_plane` takes on this CPU, it equals the portable loop bit
-        // for bit (odd length: vector remainder; values across exp's clamping range).
-        let xs: Vec<f32> = (0..1001).map(|i| (i as f32 - 500.0) * 0.37).collect();
-        let res: Vec<f32> = (0..1001).map(|i| (i % 7) as f32 * 0.5).collect();
-        for r in [None, Some(&res[..])] {
-            let mut a = xs.clone();
-            let mut b = xs.clone();
-            activate_plane(&mut a, 0.25, Act::Swish, r);
-            activate_plane_portable(&mut b, 0.25, Act::Swish, r);
-            assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
+    fn swish_is_accurate_on_every_path() {
+        let xs: Vec<f32> = (0..2001).map(|i| (i as f32 - 1000.0) * 0.137).collect();
+        let res: Vec<f32> = (0..2001).map(|i| (i % 7) as f32 * 0.5).collect();
+        let exact = |v: f32| {
+            let v = v as f64 + 0.25;
+            v / (1.0 + (-v).exp())
+        };
+        let mut dispatched = xs.clone();
+        let mut portable = xs.clone();
+        activate_plane(&mut dispatched, 0.25, Act::Swish, None);
+        activate_plane_portable(&mut portable, 0.25, Act::Swish, None);
+        for (i, (&a, &b)) in dispatched.iter().zip(&portable).enumerate() {
+            let want = exact(xs[i]);
+            for got in [a, b] {
+                let err = (got as f64 - want).abs();
+                // Below x = -88 both clamp exp's argument (as upstream's f32 exp underflows):
+                // a value under 1e-35 where the exact one is smaller still.
+                let bound = 4.0 * f32::EPSILON as f64 * want.abs() + 1e-35;
+                assert!(err <= bound, "x {}: {got} vs {want}", xs[i]);
+            }
+        }
+        let mut with_r = xs.clone();
+        activate_plane(&mut with_r, 0.25, Act::Swish, Some(&res));
+        for i in 0..xs.len() {
+            assert_eq!(with_r[i], dispatched[i] + res[i]);
+        }
+        // Non-finite inputs: swish(+inf) = inf, NaN stays NaN, on both paths.
+        for f in [activate_plane, activate_plane_portable] {
+            let mut odd = vec![f32::INFINITY, f32::NAN];
+            f(&mut odd, 0.0, Act::Swish, None);
+            assert_eq!(odd[0], f32::INFINITY);
+            assert!(odd[1].is_nan());
         }
     }
+}
+
+/// `activate_plane` for benchmarks (examples/swish_bench).
+#[doc(hidden)]
+pub fn activate_plane_pub(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>) {
+    activate_plane(p, b, act, r)
 }
