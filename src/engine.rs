@@ -122,6 +122,15 @@ impl Engine {
         self
     }
 
+    /// The precision the network's products run in: the runtime's where it takes effect (bf16
+    /// on a CPU with AMX), f32 otherwise (the CUDA kernels are f32 for now).
+    pub fn precision(&self) -> crate::runtime::Precision {
+        match self.device {
+            Device::Cpu => self.runtime.options().precision.effective(),
+            _ => crate::runtime::Precision::F32,
+        }
+    }
+
     pub fn runtime(&self) -> &Arc<Runtime> {
         &self.runtime
     }

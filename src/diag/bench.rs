@@ -286,13 +286,7 @@ fn run_here(engine: &Engine, inputs: &Inputs, runs: usize, warmup: usize) -> Res
         peak_rss_mb: peak_rss_mb(),
         threads: engine.runtime().threads(),
         flush_denormals: engine.runtime().options().flush_denormals,
-        precision: engine
-            .runtime()
-            .options()
-            .precision
-            .effective()
-            .name()
-            .into(),
+        precision: engine.precision().name().into(),
         runs: runs.max(1),
     })
 }

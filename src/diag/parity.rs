@@ -242,7 +242,7 @@ pub fn network_case(engine: &Engine, f: &TensorFile) -> Result<NetworkReport> {
     ours.insert("instance_flow", flow.clone());
     let mut tensors = BTreeMap::new();
     let mut pass = true;
-    let precision = engine.runtime().options().precision.effective();
+    let precision = engine.precision();
     let bf16 = precision == crate::runtime::Precision::Bf16;
     for (name, t) in &ours {
         if !f.has(name) {
