@@ -25,7 +25,7 @@ pub(super) fn pack_weights(w: &[f32], cin: usize, m: usize) -> amx::PackedA {
 }
 
 /// Transposed conv (weights (in, out, kh, kw)): cols (Cout*kh*kw x HW) = W^T x per image,
-/// then a scatter-add (col2im) into the output, then the epilogue. `packed`: W^T for bf16
+/// then per output channel a scatter-add (col2im) into the plane and the epilogue on it. `packed`: W^T for bf16
 /// products on AMX (`pack_weights`; checked by the caller), else f32.
 pub(super) fn transposed(
     x: &[f32],
@@ -44,16 +44,14 @@ pub(super) fn transposed(
             cout,
             kh,
             kw,
-            stride: s,
             oh,
             ow,
             ..
         } = *g;
-        let (pt, pl) = (g.pad[0], g.pad[2]);
         let hw = h * wd;
         let m = cout * kh * kw;
         let mut cols = alloc_out(m * hw);
-        let mut out = vec![0f32; n * cout * oh * ow];
+        let mut out = alloc_out(n * cout * oh * ow);
         for img in 0..n {
             let xi = &x[img * cin * hw..(img + 1) * cin * hw];
             if let Some(pa) = packed.filter(|pa| amx::available() && pa.dims() == (m, cin)) {
@@ -85,31 +83,67 @@ pub(super) fn transposed(
                 );
             }
             let oi = &mut out[img * cout * oh * ow..(img + 1) * cout * oh * ow];
-            oi.par_chunks_mut(oh * ow)
-                .enumerate()
-                .for_each(|(co, plane)| {
-                    for ky in 0..kh {
-                        for kx in 0..kw {
-                            let src = &cols[((co * kh + ky) * kw + kx) * hw..][..hw];
-                            for iy in 0..h {
-                                let oy = (iy * s + ky) as isize - pt as isize;
-                                if oy < 0 || oy as usize >= oh {
-                                    continue;
-                                }
-                                let prow = &mut plane[oy as usize * ow..(oy as usize + 1) * ow];
-                                let srow = &src[iy * wd..(iy + 1) * wd];
-                                for (ix, &v) in srow.iter().enumerate() {
-                                    let ox = (ix * s + kx) as isize - pl as isize;
-                                    if ox >= 0 && (ox as usize) < ow {
-                                        prow[ox as usize] += v;
-                                    }
-                                }
-                            }
-                        }
+            let ri = residual.map(|r| &r[img * cout * oh * ow..(img + 1) * cout * oh * ow]);
+            oi.par_chunks_mut(oh * ow).enumerate().for_each_init(
+                Vec::new,
+                |phases, (co, plane)| {
+                    let taps = &cols[co * kh * kw * hw..(co + 1) * kh * kw * hw];
+                    let r = ri.map(|r| &r[co * oh * ow..(co + 1) * oh * ow]);
+                    col2im_plane(taps, g, phases, plane);
+                    for (oy, row) in plane.chunks_exact_mut(ow).enumerate() {
+                        epi.apply(row, co, r.map(|r| &r[oy * ow..(oy + 1) * ow]));
                     }
-                });
+                },
+            );
         }
-        epi.apply_planes(&mut out, oh * ow, residual);
         out
+    }
+}
+
+/// One output channel's scatter-add (col2im) of its kh*kw tap rows (`taps`, each h*w), through
+/// stride phases: output pixel (oy, ox) is phase (oy % s, ox % s) at (oy / s, ox / s), and a tap
+/// lands in one phase with a fixed shift, so every add runs over contiguous rows (vectorised);
+/// then the phases are interleaved into `plane`. Each output element receives the taps in the
+/// same order as a direct scatter (kernel row-major, from zero): the same bits.
+fn col2im_plane(taps: &[f32], g: &Geometry, phases: &mut Vec<f32>, plane: &mut [f32]) {
+    let (h, wd, kh, kw, s, oh, ow) = (g.h, g.w, g.kh, g.kw, g.stride, g.oh, g.ow);
+    let (pt, pl) = (g.pad[0] as isize, g.pad[2] as isize);
+    let (qh, qw) = (oh.div_ceil(s), ow.div_ceil(s));
+    phases.clear();
+    phases.resize(s * s * qh * qw, 0.0);
+    let si = s as isize;
+    for ky in 0..kh {
+        let dy = ky as isize - pt;
+        let (py, sy) = (dy.rem_euclid(si) as usize, dy.div_euclid(si));
+        for kx in 0..kw {
+            let dx = kx as isize - pl;
+            let (px, sx) = (dx.rem_euclid(si) as usize, dx.div_euclid(si));
+            // Input columns ix with 0 <= ix * s + dx < ow, i.e. 0 <= ix + sx, phase column
+            // ix + sx < (ow - px).div_ceil(s) (the columns of phase px).
+            let cols_px = (ow - px.min(ow)).div_ceil(s) as isize;
+            let lo = (-sx).clamp(0, wd as isize) as usize;
+            let hi = (cols_px - sx).clamp(lo as isize, wd as isize) as usize;
+            let rows_py = (oh - py.min(oh)).div_ceil(s) as isize;
+            let src = &taps[(ky * kw + kx) * h * wd..][..h * wd];
+            let phase = &mut phases[(py * s + px) * qh * qw..][..qh * qw];
+            for iy in 0..h {
+                let qy = iy as isize + sy;
+                if qy < 0 || qy >= rows_py || lo >= hi {
+                    continue;
+                }
+                let drow = &mut phase[qy as usize * qw..][..qw];
+                let d0 = (lo as isize + sx) as usize;
+                let srow = &src[iy * wd + lo..iy * wd + hi];
+                for (d, &v) in drow[d0..d0 + (hi - lo)].iter_mut().zip(srow) {
+                    *d += v;
+                }
+            }
+        }
+    }
+    for (oy, row) in plane.chunks_exact_mut(ow).enumerate() {
+        let (py, qy) = (oy % s, oy / s);
+        for (ox, o) in row.iter_mut().enumerate() {
+            *o = phases[((py * s + ox % s) * qh + qy) * qw + ox / s];
+        }
     }
 }
