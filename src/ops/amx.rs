@@ -122,28 +122,6 @@ pub struct PackedB<'a> {
     data: &'a [u16],
 }
 
-/// Where the packed B's columns go in the destination: `Dense` (column j is column j), or
-/// `Rows` (a band of output rows, each padded to `ow_pad`, a multiple of 16, columns in B, so
-/// no tile spans two rows: column j is row j / ow_pad, x j % ow_pad, dropped past `ow`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Cols {
-    Dense,
-    Rows { ow: usize, ow_pad: usize },
-}
-
-impl Cols {
-    /// The destination column and width of the tile at packed column j0 (of n).
-    fn place(self, j0: usize, n: usize) -> (usize, usize) {
-        match self {
-            Cols::Dense => (j0, TN.min(n - j0)),
-            Cols::Rows { ow, ow_pad } => {
-                let (r, x) = (j0 / ow_pad, j0 % ow_pad);
-                (r * ow + x, TN.min(ow.saturating_sub(x)))
-            }
-        }
-    }
-}
-
 fn blocks(x: usize, t: usize) -> usize {
     x.div_ceil(t)
 }
@@ -268,138 +246,6 @@ unsafe fn pack_b_avx512(
     }
 }
 
-/// A stride-1 convolution's unfolded input for output rows r0 .. r0 + rows, packed straight
-/// from the input planes (no f32 im2col in between): B is (cin*kh*kw) x (rows * ow_pad), in
-/// `Cols::Rows` order. Row (ci, ky, kx), column (r, x) holds x[ci][r0 + r + ky - pt][x + kx - pl]
-/// (zero outside the input).
-pub fn pack_conv_rows<'a>(
-    xi: &[f32],
-    (cin, h, wd): (usize, usize, usize),
-    (kh, kw): (usize, usize),
-    (pt, pl): (usize, usize),
-    (r0, rows, ow): (usize, usize, usize),
-    buf: &'a mut Vec<u16>,
-) -> (PackedB<'a>, Cols) {
-    assert!(xi.len() >= cin * h * wd, "pack_conv_rows: input too short");
-    let ow_pad = ow.div_ceil(TN) * TN;
-    let (k, n) = (cin * kh * kw, rows * ow_pad);
-    buf.resize(blocks(n, TN) * blocks(k, TK) * BLOCK, 0);
-    let geo = ((cin, h, wd), (kh, kw), (pt, pl), (r0, rows, ow));
-    #[cfg(target_arch = "x86_64")]
-    if vector_packing() {
-        // SAFETY: the CPU has AVX512-BF16 and -BW (checked); the input holds cin planes.
-        unsafe { pack_conv_rows_avx512(xi, geo.0, geo.1, geo.2, geo.3, buf) };
-        return (PackedB { k, n, data: buf }, Cols::Rows { ow, ow_pad });
-    }
-    pack_conv_rows_scalar(xi, geo, buf);
-    (PackedB { k, n, data: buf }, Cols::Rows { ow, ow_pad })
-}
-
-/// The fused packing's portable form (and the oracle of the vector one).
-#[allow(clippy::type_complexity)]
-fn pack_conv_rows_scalar(
-    xi: &[f32],
-    ((cin, h, wd), (kh, kw), (pt, pl), (r0, rows, ow)): (
-        (usize, usize, usize),
-        (usize, usize),
-        (usize, usize),
-        (usize, usize, usize),
-    ),
-    out: &mut [u16],
-) {
-    let (k, ow_pad) = (cin * kh * kw, ow.div_ceil(TN) * TN);
-    let kbs = blocks(k, TK);
-    out.fill(0);
-    for kr in 0..k {
-        let (ci, ky, kx) = (kr / (kh * kw), (kr / kw) % kh, kr % kw);
-        for r in 0..rows {
-            let iy = (r0 + r + ky) as isize - pt as isize;
-            if iy < 0 || iy as usize >= h {
-                continue;
-            }
-            for x in 0..ow {
-                let ix = (x + kx) as isize - pl as isize;
-                if ix < 0 || ix as usize >= wd {
-                    continue;
-                }
-                let j = r * ow_pad + x;
-                let (nb, jj) = (j / TN, j % TN);
-                let (kb, kk) = (kr / TK, kr % TK);
-                let v = xi[ci * h * wd + iy as usize * wd + ix as usize];
-                out[(nb * kbs + kb) * BLOCK + (kk / 2) * (2 * TN) + 2 * jj + kk % 2] = to_bf16(v);
-            }
-        }
-    }
-}
-
-/// # Safety
-/// AVX512-F/-BW/-BF16; `xi` holds cin planes of h x wd; `out` has room for the packed B.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
-unsafe fn pack_conv_rows_avx512(
-    xi: &[f32],
-    (cin, h, wd): (usize, usize, usize),
-    (kh, kw): (usize, usize),
-    (pt, pl): (usize, usize),
-    (r0, rows, ow): (usize, usize, usize),
-    out: &mut [u16],
-) {
-    use std::arch::x86_64::*;
-    let k = cin * kh * kw;
-    let kbs = blocks(k, TK);
-    let nbr = ow.div_ceil(TN); // column blocks per output row
-    let idx = _mm512_set_epi16(
-        31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20, 4,
-        19, 3, 18, 2, 17, 1, 16, 0,
-    );
-    // Per unfolded row: its plane's offset and the kernel tap's offsets (no divisions in the
-    // loop below); rows past k (the zero padding of the last k block) read nothing.
-    let taps: Vec<(usize, isize, isize)> = (0..kbs * TK)
-        .map(|kr| {
-            let (ci, ky, kx) = (kr / (kh * kw), (kr / kw) % kh, kr % kw);
-            (
-                ci * h * wd,
-                ky as isize - pt as isize,
-                kx as isize - pl as isize,
-            )
-        })
-        .collect();
-    // 16 lanes of unfolded row kr at output row oy, columns x0 .. x0 + 16.
-    let load = |kr: usize, oy: usize, x0: usize| -> __m512 {
-        let (plane, dy, dx) = taps[kr];
-        let iy = oy as isize + dy;
-        if kr >= k || iy < 0 || iy as usize >= h {
-            return _mm512_setzero_ps();
-        }
-        // Lane l reads ix = x0 + l + dx: valid for 0 <= ix < wd and x0 + l < ow.
-        let shift = x0 as isize + dx;
-        let lo = (-shift).clamp(0, TN as isize) as u32;
-        let hi = ((wd as isize - shift).min((ow - x0) as isize)).clamp(0, TN as isize) as u32;
-        if hi <= lo {
-            return _mm512_setzero_ps();
-        }
-        let mask = (((1u32 << hi) - 1) & !((1u32 << lo) - 1)) as __mmask16;
-        let row = xi.as_ptr().wrapping_add(plane + iy as usize * wd);
-        // SAFETY: only lanes in [lo, hi) are read, and those are inside row iy of the plane.
-        unsafe { _mm512_maskz_loadu_ps(mask, row.wrapping_offset(shift)) }
-    };
-    for r in 0..rows {
-        for c in 0..nbr {
-            let nb = r * nbr + c;
-            let dst = out.as_mut_ptr().add(nb * kbs * BLOCK);
-            for kp in 0..kbs * TK / 2 {
-                let lo = load(2 * kp, r0 + r, c * TN);
-                let hi = load(2 * kp + 1, r0 + r, c * TN);
-                let v: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
-                _mm512_storeu_si512(
-                    dst.add(kp * 2 * TN) as *mut _,
-                    _mm512_permutexvar_epi16(idx, v),
-                );
-            }
-        }
-    }
-}
-
 #[repr(C, align(64))]
 struct TileConfig {
     palette: u8,
@@ -519,7 +365,7 @@ unsafe fn store_block(
     (mb, rows): (usize, usize),
     (j0, cols): (usize, usize),
     (m, n): (usize, usize),
-    (dst, ldc, cols_map): (*mut f32, usize, Cols),
+    (dst, ldc): (*mut f32, usize),
 ) {
     let spare = acc.as_mut_ptr();
     // Per tile: where it goes and with which row stride (bytes); unused tiles to their slot
@@ -532,7 +378,7 @@ unsafe fn store_block(
         for c in 0..cols {
             let t = 2 * r + c;
             let i0 = (mb + r) * TM;
-            let (j, w) = cols_map.place(j0 + c * TN, n);
+            let (j, w) = (j0 + c * TN, TN.min(n - j0 - c * TN));
             if i0 + TM <= m && w == TN {
                 // SAFETY: the whole 16 x 16 tile lies inside the destination.
                 to[t] = (unsafe { dst.add(i0 * ldc + j) }, ldc * 4);
@@ -567,27 +413,21 @@ unsafe fn store_block(
     }
 }
 
-/// `tail(i, j, row segment)` over destination rows i0 .. i1, whole rows as placed (`Dense`:
-/// one segment of n; `Rows`: one per output row of ow), once their products are stored.
+/// `tail(i, 0, row)` over destination rows i0 .. i1 (n columns each), once their products
+/// are stored.
 ///
 /// # Safety
 /// As `gemm_raw`'s destination.
 unsafe fn tail_rows<T: Fn(usize, usize, &mut [f32])>(
     (i0, i1, n): (usize, usize, usize),
-    (dst, ldc, cols_map): (*mut f32, usize, Cols),
+    (dst, ldc): (*mut f32, usize),
     tail: &T,
 ) {
-    let segs: Vec<(usize, usize)> = match cols_map {
-        Cols::Dense => vec![(0, n)],
-        Cols::Rows { ow, ow_pad } => (0..n / ow_pad).map(|r| (r * ow, ow)).collect(),
-    };
     for i in i0..i1 {
-        for &(j, w) in &segs {
-            // SAFETY: row i's placed columns j .. j + w are inside the destination.
-            tail(i, j, unsafe {
-                std::slice::from_raw_parts_mut(dst.add(i * ldc + j), w)
-            });
-        }
+        // SAFETY: row i's n columns are inside the destination.
+        tail(i, 0, unsafe {
+            std::slice::from_raw_parts_mut(dst.add(i * ldc), n)
+        });
     }
 }
 
@@ -754,13 +594,13 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
                     &offs,
                     stride,
                 );
-                let place = (dst, ldc, Cols::Dense);
+                let place = (dst, ldc);
                 store_block(&mut acc, (mb, rows), (nb * TN, cols), (m, ow), place);
             }
         }
         let i1 = ((mb + rows) * TM).min(m);
         // SAFETY: this channel pair's rows of the output row, all stored above.
-        unsafe { tail_rows((mb * TM, i1, ow), (dst, ldc, Cols::Dense), tail) };
+        unsafe { tail_rows((mb * TM, i1, ow), (dst, ldc), tail) };
     }
     // SAFETY: AMX is in use on this thread (configured above).
     unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) };
@@ -835,7 +675,7 @@ unsafe fn sweep_in_place(
     }
 }
 
-/// dst (m x n at `dst + i * ldc + j`, columns placed by `cols_map`) = a b on AMX, each stored row segment then handed to
+/// dst (m x n at `dst + i * ldc + j`) = a b on AMX, each stored row segment then handed to
 /// `tail(i, j0, segment)` while it is in L1 (the conv epilogue: bias, activation, residual,
 /// fused into the store instead of another pass over the output). False (nothing written)
 /// when AMX is not available or the operands do not chain; the caller then runs the f32 path.
@@ -846,7 +686,7 @@ unsafe fn sweep_in_place(
 pub unsafe fn gemm_raw<T: Fn(usize, usize, &mut [f32])>(
     a: &PackedA,
     b: PackedB<'_>,
-    (dst, ldc, cols_map): (*mut f32, usize, Cols),
+    (dst, ldc): (*mut f32, usize),
     tail: &T,
 ) -> bool {
     if !available() || a.k != b.k {
@@ -860,7 +700,7 @@ pub unsafe fn gemm_raw<T: Fn(usize, usize, &mut [f32])>(
         // Nothing to multiply: zeros (through the tail, as any product).
         for i in 0..m {
             for j0 in (0..n).step_by(TN) {
-                let (j, w) = cols_map.place(j0, n);
+                let (j, w) = (j0, TN.min(n - j0));
                 // SAFETY: (i, j .. j + w) is inside the destination, the caller's promise.
                 let d = unsafe { std::slice::from_raw_parts_mut(dst.add(i * ldc + j), w) };
                 d.fill(0.0);
@@ -885,13 +725,13 @@ pub unsafe fn gemm_raw<T: Fn(usize, usize, &mut [f32])>(
             // are the caller's promise.
             unsafe {
                 block_sweep((rows, cols), [pa(0), pa(1)], [pb(0), pb(1)], kbs);
-                let place = (dst, ldc, cols_map);
+                let place = (dst, ldc);
                 store_block(&mut acc, (mb, rows), (nb * TN, cols), (m, n), place);
             }
         }
         // SAFETY: rows of this channel pair, all stored above.
         let i1 = ((mb + rows) * TM).min(m);
-        unsafe { tail_rows((mb * TM, i1, n), (dst, ldc, cols_map), tail) };
+        unsafe { tail_rows((mb * TM, i1, n), (dst, ldc), tail) };
     }
     // SAFETY: AMX is in use on this thread (configured above).
     unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) };
@@ -906,7 +746,7 @@ pub fn gemm(a: &PackedA, b: PackedB<'_>, c: &mut [f32], ldc: usize) -> Option<()
         return None;
     }
     // SAFETY: the check above keeps the writes inside the exclusively borrowed slice.
-    unsafe { gemm_raw(a, b, (c.as_mut_ptr(), ldc, Cols::Dense), &|_, _, _| {}) }.then_some(())
+    unsafe { gemm_raw(a, b, (c.as_mut_ptr(), ldc), &|_, _, _| {}) }.then_some(())
 }
 
 #[cfg(test)]
@@ -966,42 +806,6 @@ mod tests {
                     sc.is_some()
                 );
             }
-        }
-    }
-
-    /// The fused stride-1 unfold-and-pack gives the scalar form's bits: kernels 1, 3, 5,
-    /// paddings up to 2, widths below, at and above a tile, bands at the edges.
-    #[test]
-    fn fused_conv_packing_equals_scalar() {
-        if !vector_packing() {
-            eprintln!("no AVX512-BF16: only the scalar packing runs here");
-            return;
-        }
-        for &(cin, h, wd, kh, kw, pt, pl, r0, rows) in &[
-            (
-                3usize, 5usize, 7usize, 3usize, 3usize, 1usize, 1usize, 0usize, 5usize,
-            ),
-            (5, 9, 16, 3, 3, 1, 1, 2, 3),
-            (2, 6, 33, 5, 5, 2, 2, 4, 2),
-            (17, 4, 20, 1, 3, 0, 1, 1, 2),
-            (4, 8, 40, 3, 3, 0, 0, 0, 6),
-        ] {
-            let xi = rnd(cin * h * wd, 9);
-            let ow = wd + 2 * pl + 1 - kw;
-            let geo = ((cin, h, wd), (kh, kw), (pt, pl), (r0, rows, ow));
-            let mut vbuf = vec![0xbeef; 5];
-            let (pb, cols) = pack_conv_rows(&xi, geo.0, geo.1, geo.2, geo.3, &mut vbuf);
-            assert_eq!(
-                cols,
-                Cols::Rows {
-                    ow,
-                    ow_pad: ow.div_ceil(16) * 16
-                }
-            );
-            let vec_bits = pb.data.to_vec();
-            let mut sbuf = vec![0u16; vec_bits.len()];
-            pack_conv_rows_scalar(&xi, geo, &mut sbuf);
-            assert_eq!(vec_bits, sbuf, "{geo:?}");
         }
     }
 

@@ -157,6 +157,12 @@ pub fn apply_act(y: &Tensor, act: Act) -> Result<Tensor> {
     })
 }
 
+/// `activate_plane` for benchmarks (examples/swish_bench).
+#[doc(hidden)]
+pub fn activate_plane_pub(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>) {
+    activate_plane(p, b, act, r)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -199,10 +205,4 @@ mod tests {
             assert!(odd[1].is_nan());
         }
     }
-}
-
-/// `activate_plane` for benchmarks (examples/swish_bench).
-#[doc(hidden)]
-pub fn activate_plane_pub(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>) {
-    activate_plane(p, b, act, r)
 }

@@ -120,14 +120,10 @@ pub(super) fn banded(
                 PACKED.with(|buf| {
                     let mut buf = buf.borrow_mut();
                     let buf = &mut *buf;
-                    let (pb, cols) = if direct {
+                    let pb = if direct {
                         let sc = in_scale.map(|sc| &sc[img * cin..(img + 1) * cin]);
                         let pb = amx::pack_b(&xi[r0 * ow..], (cin, bw, h * wd), sc, buf);
-                        (pb, amx::Cols::Dense)
-                    } else if s == 1 {
-                        // Stride 1: unfolded and packed in one pass from the input planes.
-                        let geo = ((cin, h, wd), (kh, kw), (pt, pl), (r0, rows, ow));
-                        amx::pack_conv_rows(xi, geo.0, geo.1, geo.2, geo.3, buf)
+                        pb
                     } else {
                         SCRATCH.with(|scratch| {
                             let mut scratch = scratch.borrow_mut();
@@ -136,7 +132,7 @@ pub(super) fn banded(
                             }
                             let col = &mut scratch[..k * bw];
                             im2col(xi, (h, wd), (kh, kw), s, (pt, pl), (r0, rows, ow), col);
-                            (amx::pack_b(col, (k, bw, bw), None, buf), amx::Cols::Dense)
+                            amx::pack_b(col, (k, bw, bw), None, buf)
                         })
                     };
                     // The epilogue rides on the tile stores (the band's output is written once).
@@ -144,7 +140,7 @@ pub(super) fn banded(
                         let r = residual.map(|r| &r[base + co * p + j..][..seg.len()]);
                         epi.apply(seg, co, r);
                     };
-                    let done = unsafe { amx::gemm_raw(pa, pb, (d, p, cols), &tail) };
+                    let done = unsafe { amx::gemm_raw(pa, pb, (d, p), &tail) };
                     debug_assert!(done, "AMX refused a product it was checked for");
                 });
                 return;

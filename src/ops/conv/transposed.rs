@@ -66,7 +66,7 @@ pub(super) fn transposed(
                             let pb = amx::pack_b(&xi[j0..], (cin, bw, hw), None, &mut buf);
                             // SAFETY: AMX checked above; this task alone writes columns
                             // j0 .. j0 + bw of the m rows of `cols` (row stride hw).
-                            let place = (unsafe { dst.at(j0) }, hw, amx::Cols::Dense);
+                            let place = (unsafe { dst.at(j0) }, hw);
                             let done = unsafe { amx::gemm_raw(pa, pb, place, &|_, _, _| {}) };
                             debug_assert!(done);
                         });
