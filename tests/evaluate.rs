@@ -219,6 +219,17 @@ fn shards_merge_into_one_run_and_bad_merges_are_refused() {
     std::fs::write(dir.join("cfg.json"), cfg.to_string()).unwrap();
     let e = refused(&merge(&["s0.json", "cfg.json"], &dir), "other config");
     assert!(e.contains("another config"), "{e}");
+    // Shards computed in another precision (bf16) do not merge with f32 ones.
+    let mut prec: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("s1.json")).unwrap()).unwrap();
+    assert_eq!(prec["precision"], "f32");
+    prec["precision"] = serde_json::json!("bf16");
+    std::fs::write(dir.join("prec.json"), prec.to_string()).unwrap();
+    let e = refused(&merge(&["s0.json", "prec.json"], &dir), "other precision");
+    assert!(
+        e.contains("precision f32 vs bf16") || e.contains("precision bf16 vs f32"),
+        "{e}"
+    );
     std::fs::write(dir.join("junk.json"), "{\"format\": 3}").unwrap();
     let e = refused(&merge(&["s0.json", "junk.json"], &dir), "junk");
     assert!(e.contains("junk.json"), "{e}");

@@ -350,7 +350,12 @@ pub fn evaluate_split(
             }
         }
     }
-    let identity = Identity::new(r.weights, engine.config(), r.version, &name)?;
+    let identity = Identity::new(
+        r.weights,
+        engine.config(),
+        (r.version, &name),
+        engine.precision(),
+    )?;
     let resume = match r.state {
         Some(p) if r.skip_existing && p.exists() => Some(State::read(p)?),
         _ => None,

@@ -111,16 +111,30 @@ pub struct Identity {
     pub version: String,
     /// The split's name, or `scenes:<names>` for an explicit scene list.
     pub split: String,
+    /// The products' precision as run (`f32`, `bf16`): bf16 numbers differ, so shards of
+    /// different precisions do not merge. States written before it existed were f32.
+    #[serde(default = "f32_name")]
+    pub precision: String,
+}
+
+fn f32_name() -> String {
+    "f32".into()
 }
 
 impl Identity {
-    pub fn new(weights: &Path, cfg: &Config, version: &str, split: &str) -> Result<Identity> {
+    pub fn new(
+        weights: &Path,
+        cfg: &Config,
+        (version, split): (&str, &str),
+        precision: crate::runtime::Precision,
+    ) -> Result<Identity> {
         let bytes = std::fs::read(weights).map_err(|e| Error::io(weights, e))?;
         Ok(Identity {
             weights_sha256: sha256_hex(&bytes),
             config_sha256: sha256_hex(cfg.to_json().to_string().as_bytes()),
             version: version.into(),
             split: split.into(),
+            precision: precision.name().into(),
         })
     }
 }
@@ -218,6 +232,9 @@ fn mismatch(a: &Identity, b: &Identity) -> String {
     }
     if a.config_sha256 != b.config_sha256 {
         d.push("another config".into());
+    }
+    if a.precision != b.precision {
+        d.push(format!("precision {} vs {}", a.precision, b.precision));
     }
     if a.version != b.version || a.split != b.split {
         d.push(format!(
