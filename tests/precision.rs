@@ -56,7 +56,9 @@ fn the_precision_is_the_workers_mode_not_the_callers() {
     assert!("f8".parse::<Precision>().unwrap_err().contains("f8"));
 }
 
-fn parity_json(precision: &str, disable_amx: bool) -> serde_json::Value {
+/// `parity --json` on small_b0, AMX turned off or not, the AVX512-BF16 tier asked for or not.
+fn parity_json(precision: &str, (no_amx, dp): (bool, bool)) -> serde_json::Value {
+    use powerbev::ops::amx::{DISABLE_ENV, ENABLE_DP_ENV};
     let mut cmd = bin();
     cmd.args([
         "parity",
@@ -68,10 +70,12 @@ fn parity_json(precision: &str, disable_amx: bool) -> serde_json::Value {
     ])
     .arg("--case")
     .arg(case("small_b0.case.safetensors"));
-    if disable_amx {
-        cmd.env(powerbev::ops::amx::DISABLE_ENV, "1");
-    } else {
-        cmd.env_remove(powerbev::ops::amx::DISABLE_ENV);
+    for (var, set) in [(DISABLE_ENV, no_amx), (ENABLE_DP_ENV, dp)] {
+        if set {
+            cmd.env(var, "1");
+        } else {
+            cmd.env_remove(var);
+        }
     }
     let out = cmd.output().unwrap();
     assert!(out.status.code().is_some_and(|c| c <= 1), "{out:?}");
@@ -79,10 +83,12 @@ fn parity_json(precision: &str, disable_amx: bool) -> serde_json::Value {
 }
 
 /// AMX forced off at run time: bf16 asked for, f32 computed, the same numbers as f32 exactly.
+/// AMX off and the AVX512-BF16 tier asked for (where the CPU has it): bf16 numbers within the
+/// bound, neither f32's nor the tiles' bits.
 #[test]
-fn without_amx_bf16_falls_back_to_the_f32_path_exactly() {
-    let f32_run = parity_json("f32", false);
-    let fallback = parity_json("bf16", true);
+fn without_bf16_kernels_bf16_falls_back_to_the_f32_path_exactly() {
+    let f32_run = parity_json("f32", (false, false));
+    let fallback = parity_json("bf16", (true, false));
     assert_eq!(fallback["precision"], "f32");
     assert_eq!(fallback["pass"], true);
     assert_eq!(fallback["tensors"], f32_run["tensors"]);
@@ -90,10 +96,25 @@ fn without_amx_bf16_falls_back_to_the_f32_path_exactly() {
         fallback["instance_end_to_end"],
         f32_run["instance_end_to_end"]
     );
+    let best = parity_json("bf16", (false, false));
     if Precision::Bf16.effective() == Precision::Bf16 {
-        let bf16 = parity_json("bf16", false);
-        assert_eq!(bf16["precision"], "bf16");
-        assert_ne!(bf16["tensors"], f32_run["tensors"]);
+        assert_eq!(best["precision"], "bf16");
+        assert_ne!(best["tensors"], f32_run["tensors"]);
+    }
+    let cpu = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    if cpu.contains("avx512_bf16") {
+        let dp = parity_json("bf16", (true, true));
+        assert_eq!(dp["precision"], "bf16", "{dp}");
+        assert_eq!(dp["pass"], true, "{dp}");
+        for t in ["segmentation", "instance_flow"] {
+            let rel = dp["tensors"][t]["rel_l2"].as_f64().unwrap();
+            assert!(rel > 1e-3 && rel <= BF16_OUTPUT_TOL, "{t}: {rel}");
+        }
+        assert_ne!(dp["tensors"], f32_run["tensors"]);
+        if cpu.contains("amx_bf16") {
+            // Another summation order than the tiles': other bits, same bound.
+            assert_ne!(dp["tensors"], best["tensors"]);
+        }
     }
 }
 

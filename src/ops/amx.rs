@@ -47,7 +47,7 @@ pub const DISABLE_ENV: &str = "POWERBEV_DISABLE_AMX";
 pub fn available() -> bool {
     static OK: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *OK.get_or_init(|| {
-        if std::env::var(DISABLE_ENV).is_ok_and(|v| !v.is_empty() && v != "0") {
+        if env_set(DISABLE_ENV) {
             return false;
         }
         #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
@@ -72,6 +72,49 @@ pub fn available() -> bool {
         #[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
         {
             false
+        }
+    })
+}
+
+/// Set (to anything but 0) to run the bf16 products with AVX512-BF16 (`vdpbf16ps`) where AMX
+/// is not available. Opt-in: on this project's Sapphire Rapids machines it measured slower
+/// than the f32 path (streaming step 1295 ms vs 813 ms f32, AMX off), since `vdpbf16ps` does
+/// no more multiply-adds per cycle there than f32 FMAs; it is kept, tested, for CPUs where it
+/// does twice as many (Cooper Lake, Zen 4), where it has not been measured.
+pub const ENABLE_DP_ENV: &str = "POWERBEV_AVX512BF16";
+
+/// How the bf16 products run: AMX tiles, or (opt-in, [`ENABLE_DP_ENV`]) `vdpbf16ps` on AVX-512
+/// registers for CPUs with AVX512-BF16 but no AMX. Same packed operands either way.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kernel {
+    Amx,
+    Avx512Bf16,
+}
+
+impl Kernel {
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernel::Amx => "amx",
+            Kernel::Avx512Bf16 => "avx512bf16",
+        }
+    }
+}
+
+fn env_set(name: &str) -> bool {
+    std::env::var(name).is_ok_and(|v| !v.is_empty() && v != "0")
+}
+
+/// The bf16 product this process runs (checked once): AMX, else AVX512-BF16 when asked for
+/// by [`ENABLE_DP_ENV`], else None (f32).
+pub fn kernel() -> Option<Kernel> {
+    static K: std::sync::OnceLock<Option<Kernel>> = std::sync::OnceLock::new();
+    *K.get_or_init(|| {
+        if available() {
+            Some(Kernel::Amx)
+        } else if vector_packing() && env_set(ENABLE_DP_ENV) {
+            Some(Kernel::Avx512Bf16)
+        } else {
+            None
         }
     })
 }
@@ -402,7 +445,20 @@ unsafe fn store_block(
             options(nostack),
         );
     }
-    for (t, part) in partial.iter().enumerate() {
+    // SAFETY: the partial tiles' destinations, the caller's promise.
+    unsafe { copy_tiles(acc, &partial, (m, dst, ldc)) };
+}
+
+/// Copies accumulator slots t (16 x 16 at acc[t * 256]) to their destinations (i0, j, w).
+///
+/// # Safety
+/// As `gemm_raw`'s destination.
+unsafe fn copy_tiles(
+    acc: &[f32; 4 * TM * TN],
+    tiles: &[Option<(usize, usize, usize)>; 4],
+    (m, dst, ldc): (usize, *mut f32, usize),
+) {
+    for (t, part) in tiles.iter().enumerate() {
         let Some((i0, j, w)) = *part else { continue };
         let tile = &acc[t * TM * TN..][..TM * TN];
         for i in 0..TM.min(m - i0) {
@@ -411,6 +467,73 @@ unsafe fn store_block(
             d.copy_from_slice(&tile[i * TN..i * TN + w]);
         }
     }
+}
+
+/// One output block on AVX512-BF16: each of its `rows` x `cols` tiles computed into acc slot
+/// 2 r + c by `dp_tile` (A block step i at a[r] + i * BLOCK; B tile c at step i at
+/// `b[c] + offs[i]`, rows `b_stride` bytes apart), then copied to the destination.
+///
+/// # Safety
+/// AVX512-BF16 available; pointers as `block_sweep` / `sweep_in_place` read them; the
+/// destination as `gemm_raw`'s.
+#[allow(clippy::too_many_arguments)]
+unsafe fn dp_block(
+    acc: &mut [f32; 4 * TM * TN],
+    (mb, rows, a): (usize, usize, [*const u16; 2]),
+    (j0, cols, b): (usize, usize, [*const u8; 2]),
+    (offs, b_stride): (&[usize], usize),
+    (m, n): (usize, usize),
+    (dst, ldc): (*mut f32, usize),
+) {
+    let mut tiles = [None; 4];
+    for r in 0..rows {
+        for c in 0..cols {
+            let t = 2 * r + c;
+            let out = &mut acc[t * TM * TN..][..TM * TN];
+            // SAFETY: the caller's promise on the operands; `out` holds 256 floats.
+            unsafe { dp_tile(a[r], b[c], offs, b_stride, out.as_mut_ptr()) };
+            let (j, w) = (j0 + c * TN, TN.min(n - j0 - c * TN));
+            tiles[t] = Some(((mb + r) * TM, j, w));
+        }
+    }
+    // SAFETY: the block's destination, the caller's promise.
+    unsafe { copy_tiles(acc, &tiles, (m, dst, ldc)) };
+}
+
+/// A 16 x 16 f32 tile = sum over the k steps of A block (16 rows x 16 bf16 pairs) times B tile
+/// (16 pair rows x 16 columns, VNNI), with `vdpbf16ps`: per pair row, one B row load and 16
+/// multiply-adds with the row's A pair broadcast (the AMX product's arithmetic on 512-bit
+/// registers).
+///
+/// # Safety
+/// AVX512-F and -BF16; `a` starts offs.len() whole A blocks, `b + offs[i] + p * b_stride` 64
+/// readable bytes for every step i and pair row p < 16; `out` 256 writable floats.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn dp_tile(a: *const u16, b: *const u8, offs: &[usize], b_stride: usize, out: *mut f32) {
+    use std::arch::x86_64::*;
+    let mut acc = [_mm512_setzero_ps(); TM];
+    for (i, &o) in offs.iter().enumerate() {
+        let pa = a.add(i * BLOCK);
+        let pb = b.add(o);
+        for p in 0..TK / 2 {
+            let bv: __m512bh =
+                std::mem::transmute(_mm512_loadu_si512(pb.add(p * b_stride) as *const _));
+            for (r, acc_r) in acc.iter_mut().enumerate() {
+                let pair = (pa.add(r * TK + 2 * p) as *const i32).read_unaligned();
+                let av: __m512bh = std::mem::transmute(_mm512_set1_epi32(pair));
+                *acc_r = _mm512_dpbf16_ps(*acc_r, av, bv);
+            }
+        }
+    }
+    for (r, acc_r) in acc.iter().enumerate() {
+        _mm512_storeu_ps(out.add(r * TN), *acc_r);
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn dp_tile(_: *const u16, _: *const u8, _: &[usize], _: usize, _: *mut f32) {
+    unreachable!("AVX512-BF16 is x86-64 only")
 }
 
 /// `tail(i, 0, row)` over destination rows i0 .. i1 (n columns each), once their products
@@ -551,10 +674,11 @@ pub fn pack_a_taps(
 /// of channel 0 of that row, channels `ldc` apart; `tail(co, x0, seg)` gets each stored segment.
 ///
 /// # Safety
-/// AMX available; `x` padded for this conv (every tap's tile in bounds, as `pair_planes`
+/// `kern` available; `x` padded for this conv (every tap's tile in bounds, as `pair_planes`
 /// lays it out: hp >= oy + kh, wp >= ow + kw - 1, one slack row); `dst` valid for the row's
 /// cout x ow elements, no one else accessing them.
 pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
+    kern: Kernel,
     a: &PackedA,
     x: &PairPlanes,
     (kh, kw, oy, ow): (usize, usize, usize, usize),
@@ -576,34 +700,45 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
         })
         .collect();
     let mut acc = [0f32; 4 * TM * TN];
-    load_config();
+    if kern == Kernel::Amx {
+        load_config();
+    }
     for mb in (0..mbs).step_by(2) {
         let rows = 2.min(mbs - mb);
         let pa = |r: usize| a.data[((mb + r.min(rows - 1)) * kbs) * BLOCK..].as_ptr();
         for nb in (0..nbs).step_by(2) {
             let cols = 2.min(nbs - nb);
             let (px0, px1) = (nb * TN * 4, (nb + cols - 1) * TN * 4);
-            // SAFETY: tiles configured; A pointers start kbs whole blocks; the B tiles lie in
-            // the padded planes and the block's destination is the row's (caller's promise).
+            let place = (dst, ldc);
+            // SAFETY: the kernel is available (the caller's promise); A pointers start kbs
+            // whole blocks; the B tiles lie in the padded planes and the block's destination
+            // is the row's (caller's promise).
             unsafe {
-                sweep_in_place(
-                    (rows, cols),
-                    [pa(0), pa(1)],
-                    base,
-                    [px0, px1],
-                    &offs,
-                    stride,
-                );
-                let place = (dst, ldc);
-                store_block(&mut acc, (mb, rows), (nb * TN, cols), (m, ow), place);
+                match kern {
+                    Kernel::Amx => {
+                        let pas = [pa(0), pa(1)];
+                        sweep_in_place((rows, cols), pas, base, [px0, px1], &offs, stride);
+                        store_block(&mut acc, (mb, rows), (nb * TN, cols), (m, ow), place);
+                    }
+                    Kernel::Avx512Bf16 => dp_block(
+                        &mut acc,
+                        (mb, rows, [pa(0), pa(1)]),
+                        (nb * TN, cols, [base.add(px0), base.add(px1)]),
+                        (&offs, stride),
+                        (m, ow),
+                        place,
+                    ),
+                }
             }
         }
         let i1 = ((mb + rows) * TM).min(m);
         // SAFETY: this channel pair's rows of the output row, all stored above.
         unsafe { tail_rows((mb * TM, i1, ow), (dst, ldc), tail) };
     }
-    // SAFETY: AMX is in use on this thread (configured above).
-    unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) };
+    if kern == Kernel::Amx {
+        // SAFETY: AMX is in use on this thread (configured above).
+        unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) };
+    }
 }
 
 /// `block_sweep` with B tiles read in place: k step i reads B tile c at
@@ -689,7 +824,25 @@ pub unsafe fn gemm_raw<T: Fn(usize, usize, &mut [f32])>(
     (dst, ldc): (*mut f32, usize),
     tail: &T,
 ) -> bool {
-    if !available() || a.k != b.k {
+    match kernel() {
+        // SAFETY: the kernel is available (kernel() checked it); the rest is the caller's.
+        Some(kern) => unsafe { gemm_with(kern, a, b, (dst, ldc), tail) },
+        None => false,
+    }
+}
+
+/// `gemm_raw` on a given kernel (tests compare the two).
+///
+/// # Safety
+/// `kern` available on this CPU; the destination as `gemm_raw`'s.
+pub unsafe fn gemm_with<T: Fn(usize, usize, &mut [f32])>(
+    kern: Kernel,
+    a: &PackedA,
+    b: PackedB<'_>,
+    (dst, ldc): (*mut f32, usize),
+    tail: &T,
+) -> bool {
+    if a.k != b.k {
         return false;
     }
     let (m, n, k) = (a.m, b.n, a.k);
@@ -711,7 +864,14 @@ pub unsafe fn gemm_raw<T: Fn(usize, usize, &mut [f32])>(
     }
     let (mbs, nbs, kbs) = (blocks(m, TM), blocks(n, TN), blocks(k, TK));
     let mut acc = [0f32; 4 * TM * TN];
-    load_config();
+    // AVX512-BF16: B blocks of one column block follow each other, rows 64 bytes apart.
+    let dp_offs: Vec<usize> = match kern {
+        Kernel::Amx => Vec::new(),
+        Kernel::Avx512Bf16 => (0..kbs).map(|i| i * BLOCK * 2).collect(),
+    };
+    if kern == Kernel::Amx {
+        load_config();
+    }
     // Channel pairs outer: the A tiles of a pair are reused across all the columns, and the
     // pair's output rows are complete (and still in cache) for their tail.
     for mb in (0..mbs).step_by(2) {
@@ -720,21 +880,35 @@ pub unsafe fn gemm_raw<T: Fn(usize, usize, &mut [f32])>(
         for nb in (0..nbs).step_by(2) {
             let cols = 2.min(nbs - nb);
             let pb = |c: usize| b.data[((nb + c.min(cols - 1)) * kbs) * BLOCK..].as_ptr();
-            // SAFETY: tiles configured above; each pointer starts kbs whole blocks of its
-            // packed operand (mb + r < mbs, nb + c < nbs); the block's destination elements
-            // are the caller's promise.
+            let place = (dst, ldc);
+            // SAFETY: the kernel is available (the caller's promise); each pointer starts kbs
+            // whole blocks of its packed operand (mb + r < mbs, nb + c < nbs); the block's
+            // destination elements are the caller's promise.
             unsafe {
-                block_sweep((rows, cols), [pa(0), pa(1)], [pb(0), pb(1)], kbs);
-                let place = (dst, ldc);
-                store_block(&mut acc, (mb, rows), (nb * TN, cols), (m, n), place);
+                match kern {
+                    Kernel::Amx => {
+                        block_sweep((rows, cols), [pa(0), pa(1)], [pb(0), pb(1)], kbs);
+                        store_block(&mut acc, (mb, rows), (nb * TN, cols), (m, n), place);
+                    }
+                    Kernel::Avx512Bf16 => dp_block(
+                        &mut acc,
+                        (mb, rows, [pa(0), pa(1)]),
+                        (nb * TN, cols, [pb(0) as *const u8, pb(1) as *const u8]),
+                        (&dp_offs, 64),
+                        (m, n),
+                        place,
+                    ),
+                }
             }
         }
         // SAFETY: rows of this channel pair, all stored above.
         let i1 = ((mb + rows) * TM).min(m);
         unsafe { tail_rows((mb * TM, i1, n), (dst, ldc), tail) };
     }
-    // SAFETY: AMX is in use on this thread (configured above).
-    unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) };
+    if kern == Kernel::Amx {
+        // SAFETY: AMX is in use on this thread (configured above).
+        unsafe { std::arch::asm!("tilerelease", options(nostack, nomem)) };
+    }
     true
 }
 
@@ -747,6 +921,25 @@ pub fn gemm(a: &PackedA, b: PackedB<'_>, c: &mut [f32], ldc: usize) -> Option<()
     }
     // SAFETY: the check above keeps the writes inside the exclusively borrowed slice.
     unsafe { gemm_raw(a, b, (c.as_mut_ptr(), ldc), &|_, _, _| {}) }.then_some(())
+}
+
+/// `gemm` on the AVX512-BF16 kernel whatever the CPU's best (None without AVX512-BF16).
+pub fn gemm_avx512bf16(a: &PackedA, b: PackedB<'_>, c: &mut [f32], ldc: usize) -> Option<()> {
+    let (m, n) = (a.m, b.n);
+    if !vector_packing() || (m > 0 && n > 0 && c.len() < (m - 1) * ldc + n) {
+        return None;
+    }
+    // SAFETY: AVX512-BF16 checked; the bounds check keeps the writes inside `c`.
+    unsafe {
+        gemm_with(
+            Kernel::Avx512Bf16,
+            a,
+            b,
+            (c.as_mut_ptr(), ldc),
+            &|_, _, _| {},
+        )
+    }
+    .then_some(())
 }
 
 #[cfg(test)]
@@ -813,53 +1006,61 @@ mod tests {
     /// and f32 accumulation differ. Shapes cover tails of every tile dimension.
     #[test]
     fn amx_gemm_matches_f32_on_bf16_rounded_operands() {
-        if !available() {
-            // No AMX here: the bf16 path must then fall back, which this asserts.
+        if kernel().is_none() {
+            // No bf16 kernel here: the bf16 path must then fall back, which this asserts.
             let mut buf = Vec::new();
             let (pa, pb) = (
                 pack_a(&[1.0], 1, 1, 1),
                 pack_b(&[1.0], (1, 1, 1), None, &mut buf),
             );
             assert!(gemm(&pa, pb, &mut [0.0], 1).is_none());
-            eprintln!("AMX not available: only the fallback was checked");
+            eprintln!("no bf16 kernel available: only the fallback was checked");
             return;
         }
-        for &(m, n, k) in &[
-            (16usize, 16usize, 32usize),
-            (1, 1, 1),
-            (17, 15, 33),
-            (40, 70, 100),
-            (96, 250, 864),
-            (5, 300, 7),
-            (64, 64, 64),
-            (33, 33, 1),
-        ] {
-            let a = rnd(m * k, 11);
-            let b = rnd(k * n, 12);
-            let ldc = n + 3;
-            let mut c = vec![f32::NAN; m * ldc];
-            let mut buf = Vec::new();
-            let pb = pack_b(&b, (k, n, n), None, &mut buf);
-            gemm(&pack_a(&a, m, k, k), pb, &mut c, ldc).unwrap();
-            let r = |x: f32| round_bf16(x) as f64;
-            for i in 0..m {
-                for j in 0..n {
-                    let (mut want, mut mag) = (0f64, 0f64);
-                    for p in 0..k {
-                        let t = r(a[i * k + p]) * r(b[p * n + j]);
-                        want += t;
-                        mag += t.abs();
+        type Gemm = fn(&PackedA, PackedB<'_>, &mut [f32], usize) -> Option<()>;
+        // The process's best kernel (AMX here when present) and the AVX512-BF16 one.
+        let mut kernels: Vec<(&str, Gemm)> = vec![("best", gemm)];
+        if vector_packing() {
+            kernels.push(("avx512bf16", gemm_avx512bf16));
+        }
+        for (name, run) in kernels {
+            for &(m, n, k) in &[
+                (16usize, 16usize, 32usize),
+                (1, 1, 1),
+                (17, 15, 33),
+                (40, 70, 100),
+                (96, 250, 864),
+                (5, 300, 7),
+                (64, 64, 64),
+                (33, 33, 1),
+            ] {
+                let a = rnd(m * k, 11);
+                let b = rnd(k * n, 12);
+                let ldc = n + 3;
+                let mut c = vec![f32::NAN; m * ldc];
+                let mut buf = Vec::new();
+                let pb = pack_b(&b, (k, n, n), None, &mut buf);
+                run(&pack_a(&a, m, k, k), pb, &mut c, ldc).unwrap();
+                let r = |x: f32| round_bf16(x) as f64;
+                for i in 0..m {
+                    for j in 0..n {
+                        let (mut want, mut mag) = (0f64, 0f64);
+                        for p in 0..k {
+                            let t = r(a[i * k + p]) * r(b[p * n + j]);
+                            want += t;
+                            mag += t.abs();
+                        }
+                        let got = c[i * ldc + j] as f64;
+                        // f32 summation of k exact products: |error| <= k * eps * sum |terms|.
+                        let bound = k as f64 * f32::EPSILON as f64 * mag + 1e-30;
+                        assert!(
+                            (got - want).abs() <= bound,
+                            "{name} {m}x{n}x{k} at ({i}, {j}): {got} vs {want}"
+                        );
                     }
-                    let got = c[i * ldc + j] as f64;
-                    // f32 summation of k exact products: |error| <= k * eps * sum |terms|.
-                    let bound = k as f64 * f32::EPSILON as f64 * mag + 1e-30;
-                    assert!(
-                        (got - want).abs() <= bound,
-                        "{m}x{n}x{k} at ({i}, {j}): {got} vs {want}"
-                    );
+                    // The padding columns of C are not written.
+                    assert!(c[i * ldc + n..(i + 1) * ldc].iter().all(|v| v.is_nan()));
                 }
-                // The padding columns of C are not written.
-                assert!(c[i * ldc + n..(i + 1) * ldc].iter().all(|v| v.is_nan()));
             }
         }
         // Mismatched inner dimensions are refused, not read out of bounds.

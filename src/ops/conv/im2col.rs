@@ -93,7 +93,7 @@ pub(super) fn banded(
             Product::Amx { packed, .. } => Some(packed),
             Product::F32(_) => None,
         }
-        .filter(|pa| amx::available() && pa.dims() == (cout, k));
+        .filter(|pa| amx::kernel().is_some() && pa.dims() == (cout, k));
         // Squeeze-excitation: the per-image input scale folded into per-image weights.
         let scaled: Option<Vec<f32>> = in_scale.filter(|_| packed.is_none()).map(|sc| {
             let mut v = alloc_out(n * cout * cin);

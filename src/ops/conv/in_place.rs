@@ -9,8 +9,10 @@ use crate::ops::amx::{self, PackedA};
 use crate::ops::OutPtr;
 use rayon::prelude::*;
 
-/// out = epilogue(conv(x, w)) (+ residual); `packed`: the weights by `amx::pack_a_taps`.
+/// out = epilogue(conv(x, w)) (+ residual) on `kern` (this CPU's bf16 kernel); `packed`: the
+/// weights by `amx::pack_a_taps`.
 pub(super) fn conv(
+    kern: amx::Kernel,
     x: &[f32],
     g: &Geometry,
     packed: &PackedA,
@@ -45,10 +47,19 @@ pub(super) fn conv(
                 let r = residual.map(|r| &r[base + co * p + x0..][..seg.len()]);
                 epi.apply(seg, co, r);
             };
-            // SAFETY: AMX was checked when this algorithm was chosen; `planes` is padded for
+            // SAFETY: `kern` is this CPU's bf16 kernel; `planes` is padded for
             // this conv (pair_planes with the conv's padding); this task alone writes output
             // row oy of every channel of image img (columns 0 .. ow, channels p apart).
-            unsafe { amx::conv_row(packed, &planes, (kh, kw, oy, ow), (dst.at(base), p), &tail) };
+            unsafe {
+                amx::conv_row(
+                    kern,
+                    packed,
+                    &planes,
+                    (kh, kw, oy, ow),
+                    (dst.at(base), p),
+                    &tail,
+                )
+            };
         });
         buf = planes.data;
     }

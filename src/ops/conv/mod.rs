@@ -74,8 +74,8 @@ pub enum Precision {
     /// f32 products: the parity path.
     #[default]
     F32,
-    /// Operands rounded to bf16, products accumulated in f32 on AMX tiles, where the CPU has
-    /// AMX-BF16 (and the OS grants it); f32 elsewhere.
+    /// Operands rounded to bf16, products accumulated in f32 on AMX tiles where the CPU has
+    /// AMX-BF16 (and the OS grants it), else with AVX512-BF16 `vdpbf16ps`; f32 elsewhere.
     Bf16,
 }
 
@@ -87,10 +87,11 @@ impl Precision {
         }
     }
 
-    /// The precision the CPU products will actually run in: bf16 only where AMX is usable.
+    /// The precision the CPU products will actually run in: bf16 where AMX or AVX512-BF16 is
+    /// usable.
     pub fn effective(self) -> Precision {
         match self {
-            Precision::Bf16 if crate::ops::amx::available() => Precision::Bf16,
+            Precision::Bf16 if crate::ops::amx::kernel().is_some() => Precision::Bf16,
             _ => Precision::F32,
         }
     }
@@ -529,8 +530,11 @@ impl ConvOp {
                 if packed.dims() != (cout, g.kh * g.kw * cin_pad) {
                     candle_core::bail!("{NAME}: cached AMX weights do not fit this kernel");
                 }
+                let Some(kern) = crate::ops::amx::kernel() else {
+                    candle_core::bail!("{NAME}: no bf16 kernel on this CPU");
+                };
                 let mut out = alloc_out(n * cout * g.oh * g.ow);
-                in_place::conv(x, &g, packed, &epi, residual, &mut out);
+                in_place::conv(kern, x, &g, packed, &epi, residual, &mut out);
                 out
             }
             ConvAlgo::Winograd(tile) => {

@@ -215,7 +215,7 @@ fn bf16_matches_f32_on_rounded_operands() {
         if k > 1 {
             assert_eq!(ConvAlgo::select(&bf, &few), ConvAlgo::select(&op, &few));
         }
-        if !amx::available() {
+        if amx::kernel().is_none() {
             assert_eq!(algo, ConvAlgo::select(&op, &g), "no AMX: the f32 algorithm");
             continue;
         }
@@ -282,7 +282,7 @@ fn transposed_bf16_matches_f32_on_rounded_operands() {
             .bias(Some(Tensor::new(rnd(cout, 33), &d).unwrap()));
         let g = Geometry::new("t", (n, cin, h, w), (cin, cout, 3, 3), 2, [1; 4], op.kind).unwrap();
         let b16 = op.clone().precision(Precision::Bf16);
-        if !amx::available() {
+        if amx::kernel().is_none() {
             assert_eq!(ConvAlgo::select(&b16, &g), ConvAlgo::Transposed);
             continue;
         }

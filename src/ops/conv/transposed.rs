@@ -54,7 +54,7 @@ pub(super) fn transposed(
         let mut out = alloc_out(n * cout * oh * ow);
         for img in 0..n {
             let xi = &x[img * cin * hw..(img + 1) * cin * hw];
-            if let Some(pa) = packed.filter(|pa| amx::available() && pa.dims() == (m, cin)) {
+            if let Some(pa) = packed.filter(|pa| amx::kernel().is_some() && pa.dims() == (m, cin)) {
                 let dst = OutPtr(cols.as_mut_ptr());
                 (0..hw)
                     .into_par_iter()
