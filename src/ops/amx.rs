@@ -486,12 +486,12 @@ unsafe fn dp_block(
     (dst, ldc): (*mut f32, usize),
 ) {
     let mut tiles = [None; 4];
-    for r in 0..rows {
-        for c in 0..cols {
+    for (r, &ar) in a.iter().enumerate().take(rows) {
+        for (c, &bc) in b.iter().enumerate().take(cols) {
             let t = 2 * r + c;
             let out = &mut acc[t * TM * TN..][..TM * TN];
             // SAFETY: the caller's promise on the operands; `out` holds 256 floats.
-            unsafe { dp_tile(a[r], b[c], offs, b_stride, out.as_mut_ptr()) };
+            unsafe { dp_tile(ar, bc, offs, b_stride, out.as_mut_ptr()) };
             let (j, w) = (j0 + c * TN, TN.min(n - j0 - c * TN));
             tiles[t] = Some(((mb + r) * TM, j, w));
         }
