@@ -560,7 +560,12 @@ unsafe fn tail_rows<T: Fn(usize, usize, &mut [f32])>(
 /// contiguous bytes, one plane apart: loaded straight into a tile, no unfolding.
 pub struct PairPlanes {
     pub hp: usize,
+    /// Pixels per stored row: `stride` phases of `half` pixels each.
     pub wp: usize,
+    /// Pixels per phase: padded column c is stored at (c % stride) * half + c / stride, so a
+    /// stride-2 conv's tap reads contiguous pixels too (stride 1: the row as it is).
+    pub half: usize,
+    pub stride: usize,
     pub pairs: usize,
     pub data: Vec<u16>,
 }
@@ -572,18 +577,21 @@ impl PairPlanes {
     }
 }
 
-/// `x` (cin planes of h x wd) zero-padded by `pad` (top, bottom, left, right) into pair planes,
-/// the channel count rounded up to `pairs` pairs (zero planes); extra rows at the bottom so
-/// reads past the last pixel (a row's tail tile) stay inside. Planes converted in parallel.
+/// `x` (cin planes of h x wd) zero-padded by `pad` (top, bottom, left, right) into pair planes
+/// for a conv of `stride` (1 or 2: columns split by phase), the channel count rounded up to
+/// `pairs` pairs (zero planes); extra rows at the bottom so reads past the last pixel (a row's
+/// tail tile) stay inside. Planes converted in parallel.
 pub fn pair_planes(
     x: &[f32],
     (cin, h, wd): (usize, usize, usize),
     [pt, pb, pl, pr]: [usize; 4],
-    pairs: usize,
+    (pairs, stride): (usize, usize),
     buf: Vec<u16>,
 ) -> PairPlanes {
     use rayon::prelude::*;
-    let wp = wd + pl + pr;
+    let stride = stride.max(1);
+    let half = (wd + pl + pr).div_ceil(stride);
+    let wp = stride * half;
     // Slack rows: a row's last tile may read up to 15 pixels past its end.
     let hp = h + pt + pb + TN.div_ceil(wp.max(1));
     let mut data = buf;
@@ -593,26 +601,46 @@ pub fn pair_planes(
     data[..used * hp * wp * 2]
         .par_chunks_mut(hp * wp * 2)
         .enumerate()
-        .for_each(|(cp, plane)| {
+        .for_each_init(Vec::new, |tmp: &mut Vec<u16>, (cp, plane)| {
             for y in 0..h {
-                let row = &mut plane[((y + pt) * wp + pl) * 2..((y + pt) * wp + pl + wd) * 2];
                 let c0 = &x[(2 * cp) * h * wd + y * wd..][..wd];
                 let c1 = (2 * cp + 1 < cin).then(|| &x[(2 * cp + 1) * h * wd + y * wd..][..wd]);
+                let prow = &mut plane[(y + pt) * wp * 2..(y + pt + 1) * wp * 2];
+                // Stride 1: straight into place; else into a scratch row, then by phase.
+                let row: &mut [u16] = if stride == 1 {
+                    &mut prow[pl * 2..(pl + wd) * 2]
+                } else {
+                    tmp.resize(wd * 2, 0);
+                    &mut tmp[..]
+                };
                 #[cfg(target_arch = "x86_64")]
-                if vector_packing() {
+                let done = vector_packing() && {
                     // SAFETY: AVX512-BF16/-BW checked; the rows hold wd values, `row` 2 * wd.
                     unsafe { interleave_avx512(c0, c1, row) };
-                    continue;
+                    true
+                };
+                #[cfg(not(target_arch = "x86_64"))]
+                let done = false;
+                if !done {
+                    for (ix, pair) in row.chunks_exact_mut(2).enumerate() {
+                        pair[0] = to_bf16(c0[ix]);
+                        pair[1] = c1.map_or(0, |c1| to_bf16(c1[ix]));
+                    }
                 }
-                for (ix, pair) in row.chunks_exact_mut(2).enumerate() {
-                    pair[0] = to_bf16(c0[ix]);
-                    pair[1] = c1.map_or(0, |c1| to_bf16(c1[ix]));
+                if stride > 1 {
+                    for (ix, pair) in tmp.chunks_exact(2).enumerate() {
+                        let c = ix + pl;
+                        let at = (c % stride) * half + c / stride;
+                        prow[at * 2..at * 2 + 2].copy_from_slice(pair);
+                    }
                 }
             }
         });
     PairPlanes {
         hp,
         wp,
+        half,
+        stride,
         pairs,
         data,
     }
@@ -696,7 +724,11 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
     let offs: Vec<usize> = (0..kh * kw)
         .flat_map(|t| {
             let (ky, kx) = (t / kw, t % kw);
-            (0..cbs).map(move |cb| cb * (TK / 2) * stride + ((oy + ky) * x.wp + kx) * 4)
+            // Tap (ky, kx) of output pixel ox: padded row oy * s + ky, column ox * s + kx,
+            // stored in phase kx % s at ox + kx / s.
+            let (s, half) = (x.stride, x.half);
+            let col = (kx % s) * half + kx / s;
+            (0..cbs).map(move |cb| cb * (TK / 2) * stride + ((oy * s + ky) * x.wp + col) * 4)
         })
         .collect();
     let mut acc = [0f32; 4 * TM * TN];

@@ -1,7 +1,8 @@
-//! Stride-1 k x k convolutions with bf16 products on AMX tiles, read in place (implicit GEMM):
-//! each image is converted once into bf16 channel-pair planes (`amx::pair_planes`), and every
-//! kernel tap's B tile is a strided view of them, so nothing is unfolded (im2col would write
-//! the input kh*kw times). One task per output row; the epilogue rides on the tile stores.
+//! k x k convolutions (stride 1 or 2) with bf16 products on AMX tiles, read in place (implicit
+//! GEMM): each image is converted once into bf16 channel-pair planes (`amx::pair_planes`, for
+//! stride 2 with the columns split by phase), and every kernel tap's B tile is a strided view
+//! of them, so nothing is unfolded (im2col would write the input kh*kw times). One task per
+//! output row; the epilogue runs on each finished row.
 
 use super::epilogue::Epilogue;
 use super::Geometry;
@@ -32,7 +33,6 @@ pub(super) fn conv(
         ow,
         ..
     } = *g;
-    assert_eq!(g.stride, 1, "in-place AMX conv: stride 1 only");
     assert_eq!(out.len(), n * cout * oh * ow);
     let pairs = cin.div_ceil(32) * 16;
     let p = oh * ow;
@@ -40,7 +40,13 @@ pub(super) fn conv(
     let mut buf = Vec::new();
     for img in 0..n {
         let xi = &x[img * cin * h * w..(img + 1) * cin * h * w];
-        let planes = amx::pair_planes(xi, (cin, h, w), g.pad, pairs, std::mem::take(&mut buf));
+        let planes = amx::pair_planes(
+            xi,
+            (cin, h, w),
+            g.pad,
+            (pairs, g.stride),
+            std::mem::take(&mut buf),
+        );
         (0..oh).into_par_iter().for_each(|oy| {
             let base = img * cout * p + oy * ow;
             let tail = |co: usize, x0: usize, seg: &mut [f32]| {

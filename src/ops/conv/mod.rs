@@ -278,8 +278,8 @@ pub enum ConvAlgo {
     /// `Pointwise` and `Im2col` with bf16 products on AMX tiles (`Precision::Bf16`).
     PointwiseAmx,
     Im2colAmx,
-    /// Stride-1 k x k with bf16 products on AMX, the tiles read in place from the input in
-    /// channel-pair planes (implicit GEMM: no unfolding).
+    /// k x k of stride 1 or 2 with bf16 products on AMX, the tiles read in place from the
+    /// input in channel-pair planes (implicit GEMM: no unfolding).
     InPlaceAmx,
     /// `Transposed` with its product in bf16 on AMX.
     TransposedAmx,
@@ -322,7 +322,7 @@ impl ConvAlgo {
         // Under 32 input channels a k x k conv's AMX tiles are mostly padding (the heads'
         // 16->8 at 200x200: 7.9 ms bf16 vs 5.7 f32; 32->16: 9.8 vs 18.4): f32 there.
         if amx && g.cin >= AMX_MIN_CHANNELS {
-            return if g.stride == 1 {
+            return if g.stride <= 2 {
                 ConvAlgo::InPlaceAmx
             } else {
                 ConvAlgo::Im2colAmx

@@ -190,6 +190,8 @@ fn bf16_matches_f32_on_rounded_operands() {
         (1, 32, 20, 10, 32, 5, 1, [2; 4], false),
         (1, 130, 7, 5, 3, 3, 1, [1; 4], false),
         (2, 36, 17, 6, 48, 3, 1, [0, 1, 0, 1], false),
+        (1, 48, 20, 9, 5, 3, 2, [1; 4], false),
+        (2, 64, 33, 40, 47, 3, 2, [0, 1, 0, 1], false),
     ] {
         let x = t(rnd(n * cin * h * w, 21), (n, cin, h, w));
         let wt = t(rnd(cout * cin * k * k, 22), (cout, cin, k, k));
@@ -219,10 +221,13 @@ fn bf16_matches_f32_on_rounded_operands() {
             assert_eq!(algo, ConvAlgo::select(&op, &g), "no AMX: the f32 algorithm");
             continue;
         }
-        assert!(matches!(
-            algo,
-            ConvAlgo::PointwiseAmx | ConvAlgo::Im2colAmx | ConvAlgo::InPlaceAmx
-        ));
+        // 1x1 on AMX straight from the input; k x k of stride 1 and 2 read in place.
+        let want_algo = if k == 1 {
+            ConvAlgo::PointwiseAmx
+        } else {
+            ConvAlgo::InPlaceAmx
+        };
+        assert_eq!(algo, want_algo);
         // The oracle's input: x (times the scale, in f32) rounded to bf16, as the packing does.
         let xin = if scaled {
             x.broadcast_mul(&sc.reshape((n, cin, 1, 1)).unwrap())
