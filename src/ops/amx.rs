@@ -702,7 +702,7 @@ pub fn pack_a_taps(
 /// of channel 0 of that row, channels `ldc` apart; `tail(co, x0, seg)` gets each stored segment.
 ///
 /// # Safety
-/// `kern` available; `x` padded for this conv (every tap's tile in bounds, as `pair_planes`
+/// `kern` available; `tail` runs no rayon work (as `gemm_raw`'s); `x` padded for this conv (every tap's tile in bounds, as `pair_planes`
 /// lays it out: hp >= oy + kh, wp >= ow + kw - 1, one slack row); `dst` valid for the row's
 /// cout x ow elements, no one else accessing them.
 pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
@@ -850,6 +850,8 @@ unsafe fn sweep_in_place(
 /// # Safety
 /// `dst` must be valid for writes of the m x n elements (as placed), and no one else may
 /// access them during the call.
+/// `tail` must not run rayon work: a task stolen onto this thread in the middle would load its
+/// own tile configuration over this one's.
 pub unsafe fn gemm_raw<T: Fn(usize, usize, &mut [f32])>(
     a: &PackedA,
     b: PackedB<'_>,
