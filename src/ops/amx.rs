@@ -842,14 +842,14 @@ unsafe fn sweep_in_place(
     }
 }
 
-/// dst (m x n at `dst + i * ldc + j`) = a b on AMX, each stored row segment then handed to
-/// `tail(i, j0, segment)` while it is in L1 (the conv epilogue: bias, activation, residual,
-/// fused into the store instead of another pass over the output). False (nothing written)
-/// when AMX is not available or the operands do not chain; the caller then runs the f32 path.
+/// dst (m x n at `dst + i * ldc + j`) = a b with this process's bf16 kernel (`kernel()`), each
+/// finished row of 16-channel blocks then handed to `tail(i, 0, row)` while it is in cache (the
+/// conv epilogue: bias, activation, residual). False (nothing written) when no bf16 kernel runs
+/// here or the operands do not chain; the caller then runs the f32 path.
 ///
 /// # Safety
-/// `dst` must be valid for writes of the m x n elements (as placed), and no one else may
-/// access them during the call.
+/// `dst` must be valid for writes of the m x n elements, and no one else may access them
+/// during the call.
 /// `tail` must not run rayon work: a task stolen onto this thread in the middle would load its
 /// own tile configuration over this one's.
 pub unsafe fn gemm_raw<T: Fn(usize, usize, &mut [f32])>(
