@@ -18,7 +18,7 @@ pub const TENSOR_TOL: f64 = 1e-4;
 /// With bf16 products (`--precision bf16`): the network outputs' (segmentation, flow) rel_l2
 /// bound against upstream's f32; the intermediates are reported only. bf16 keeps 8 bits of
 /// mantissa (rounding error 2^-9 per operand) and a random-weight network amplifies it layer
-/// by layer: the shared cases measure 0.015-0.04 (docs/performance.md).
+/// by layer: the shared cases measure 0.009-0.04 (torch's bf16 autocast: 0.04-0.10).
 pub const BF16_OUTPUT_TOL: f64 = 0.05;
 
 pub use super::Stat;
