@@ -122,15 +122,9 @@ pub(super) fn banded(
                     let buf = &mut *buf;
                     let pb = if direct {
                         let sc = in_scale.map(|sc| &sc[img * cin..(img + 1) * cin]);
-                        let pb = amx::pack_b(&xi[r0 * ow..], (cin, bw, h * wd), sc, buf);
-                        pb
+                        amx::pack_b(&xi[r0 * ow..], (cin, bw, h * wd), sc, buf)
                     } else {
-                        SCRATCH.with(|scratch| {
-                            let mut scratch = scratch.borrow_mut();
-                            if scratch.len() < k * bw {
-                                scratch.resize(k * bw, 0.0);
-                            }
-                            let col = &mut scratch[..k * bw];
+                        with_scratch(k * bw, |col| {
                             im2col(xi, (h, wd), (kh, kw), s, (pt, pl), (r0, rows, ow), col);
                             amx::pack_b(col, (k, bw, bw), None, buf)
                         })
@@ -151,12 +145,7 @@ pub(super) fn banded(
                 let (lhs, rhs) = (View::rows(wts, cin), View::rows(&xi[r0 * ow..], h * wd));
                 unsafe { matmul((cout, bw, cin), Dst { ptr: d, rs: p }, lhs, rhs, false) };
             } else {
-                SCRATCH.with(|scratch| {
-                    let mut scratch = scratch.borrow_mut();
-                    if scratch.len() < k * bw {
-                        scratch.resize(k * bw, 0.0);
-                    }
-                    let col = &mut scratch[..k * bw];
+                with_scratch(k * bw, |col| {
                     im2col(xi, (h, wd), (kh, kw), s, (pt, pl), (r0, rows, ow), col);
                     let (lhs, rhs) = (View::rows(w, k), View::rows(col, bw));
                     unsafe { matmul((cout, bw, k), Dst { ptr: d, rs: p }, lhs, rhs, false) };
@@ -175,6 +164,17 @@ pub(super) fn banded(
             }
         });
     }
+}
+
+/// `f` on the first `len` floats of this thread's im2col scratch (grown on demand).
+fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    SCRATCH.with(|scratch| {
+        let mut scratch = scratch.borrow_mut();
+        if scratch.len() < len {
+            scratch.resize(len, 0.0);
+        }
+        f(&mut scratch[..len])
+    })
 }
 
 /// Unfold output rows r0 .. r0 + rows of one image into `col` ((cin * kh * kw) x (rows * ow)).
