@@ -315,88 +315,6 @@ fn load_config() {
     unsafe { std::arch::asm!("ldtilecfg [{}]", in(reg) &cfg, options(nostack, readonly)) };
 }
 
-/// The k sweep of one output block of `rows` x `cols` tiles (1 or 2 each), left in the
-/// accumulators tmm0-3 (tile t = 2 * row + col) for `store_block`.
-///
-/// # Safety
-/// Tiles configured by `load_config`; `a0`/`a1` and `b0`/`b1` point at `kbs` consecutive
-/// 1 KB blocks each (a1 / b1 read only when rows / cols is 2).
-unsafe fn block_sweep(
-    (rows, cols): (usize, usize),
-    [a0, a1]: [*const u16; 2],
-    [b0, b1]: [*const u16; 2],
-    kbs: usize,
-) {
-    use std::arch::asm;
-    let s = 64usize;
-    // One asm block per shape: tile register names must be literal.
-    unsafe {
-        asm!(
-            "tilezero tmm0",
-            "tilezero tmm1",
-            "tilezero tmm2",
-            "tilezero tmm3",
-            options(nostack, nomem)
-        );
-        match (rows, cols) {
-            (2, 2) => asm!(
-                "2:",
-                "tileloadd tmm4, [{a0} + {s}*1]",
-                "tileloadd tmm6, [{b0} + {s}*1]",
-                "tileloadd tmm7, [{b1} + {s}*1]",
-                "tdpbf16ps tmm0, tmm4, tmm6",
-                "tileloadd tmm5, [{a1} + {s}*1]",
-                "tdpbf16ps tmm1, tmm4, tmm7",
-                "tdpbf16ps tmm2, tmm5, tmm6",
-                "tdpbf16ps tmm3, tmm5, tmm7",
-                "add {a0}, 1024", "add {a1}, 1024", "add {b0}, 1024", "add {b1}, 1024",
-                "dec {n}", "jnz 2b",
-                a0 = inout(reg) a0 => _, a1 = inout(reg) a1 => _,
-                b0 = inout(reg) b0 => _, b1 = inout(reg) b1 => _,
-                n = inout(reg) kbs => _, s = in(reg) s,
-                options(nostack, readonly),
-            ),
-            (2, 1) => asm!(
-                "2:",
-                "tileloadd tmm4, [{a0} + {s}*1]",
-                "tileloadd tmm6, [{b0} + {s}*1]",
-                "tileloadd tmm5, [{a1} + {s}*1]",
-                "tdpbf16ps tmm0, tmm4, tmm6",
-                "tdpbf16ps tmm2, tmm5, tmm6",
-                "add {a0}, 1024", "add {a1}, 1024", "add {b0}, 1024",
-                "dec {n}", "jnz 2b",
-                a0 = inout(reg) a0 => _, a1 = inout(reg) a1 => _, b0 = inout(reg) b0 => _,
-                n = inout(reg) kbs => _, s = in(reg) s,
-                options(nostack, readonly),
-            ),
-            (1, 2) => asm!(
-                "2:",
-                "tileloadd tmm4, [{a0} + {s}*1]",
-                "tileloadd tmm6, [{b0} + {s}*1]",
-                "tileloadd tmm7, [{b1} + {s}*1]",
-                "tdpbf16ps tmm0, tmm4, tmm6",
-                "tdpbf16ps tmm1, tmm4, tmm7",
-                "add {a0}, 1024", "add {b0}, 1024", "add {b1}, 1024",
-                "dec {n}", "jnz 2b",
-                a0 = inout(reg) a0 => _, b0 = inout(reg) b0 => _, b1 = inout(reg) b1 => _,
-                n = inout(reg) kbs => _, s = in(reg) s,
-                options(nostack, readonly),
-            ),
-            _ => asm!(
-                "2:",
-                "tileloadd tmm4, [{a0} + {s}*1]",
-                "tileloadd tmm6, [{b0} + {s}*1]",
-                "tdpbf16ps tmm0, tmm4, tmm6",
-                "add {a0}, 1024", "add {b0}, 1024",
-                "dec {n}", "jnz 2b",
-                a0 = inout(reg) a0 => _, b0 = inout(reg) b0 => _,
-                n = inout(reg) kbs => _, s = in(reg) s,
-                options(nostack, readonly),
-            ),
-        }
-    }
-}
-
 /// Stores the accumulators (tmm0-3) of one output block (`rows` tiles from tile row mb,
 /// `cols` tiles from packed column j0) into the m x n destination: whole tiles straight from
 /// the tile registers (row stride ldc), partial ones through `acc`.
@@ -474,7 +392,7 @@ unsafe fn copy_tiles(
 /// `b[c] + offs[i]`, rows `b_stride` bytes apart), then copied to the destination.
 ///
 /// # Safety
-/// AVX512-BF16 available; pointers as `block_sweep` / `sweep_in_place` read them; the
+/// AVX512-BF16 available; pointers as `sweep_in_place` reads them; the
 /// destination as `gemm_raw`'s.
 #[allow(clippy::too_many_arguments)]
 unsafe fn dp_block(
@@ -773,11 +691,14 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
     }
 }
 
-/// `block_sweep` with B tiles read in place: k step i reads B tile c at
-/// `base + px[c] + offs[i]`, rows `stride` bytes apart.
+/// The k sweep of one output block of `rows` x `cols` tiles (1 or 2 each), left in the
+/// accumulators tmm0-3 (tile t = 2 * row + col) for `store_block`: k step i reads A tile r at
+/// `a[r] + i * BLOCK` and B tile c at `base + px[c] + offs[i]`, rows `stride` bytes apart
+/// (packed B: consecutive 1 KB blocks, rows 64 bytes apart; in-place convs: pair planes).
 ///
 /// # Safety
-/// As `block_sweep`, every B tile (16 rows of 64 bytes) in bounds.
+/// Tiles configured by `load_config`; every tile read (16 rows of 64 bytes) in bounds (a[1] /
+/// px[1] read only when rows / cols is 2).
 unsafe fn sweep_in_place(
     (rows, cols): (usize, usize),
     [a0, a1]: [*const u16; 2],
@@ -898,11 +819,9 @@ pub unsafe fn gemm_with<T: Fn(usize, usize, &mut [f32])>(
     }
     let (mbs, nbs, kbs) = (blocks(m, TM), blocks(n, TN), blocks(k, TK));
     let mut acc = [0f32; 4 * TM * TN];
-    // AVX512-BF16: B blocks of one column block follow each other, rows 64 bytes apart.
-    let dp_offs: Vec<usize> = match kern {
-        Kernel::Amx => Vec::new(),
-        Kernel::Avx512Bf16 => (0..kbs).map(|i| i * BLOCK * 2).collect(),
-    };
+    // B's k blocks of one column block follow each other (1 KB), rows 64 bytes apart.
+    let offs: Vec<usize> = (0..kbs).map(|i| i * BLOCK * 2).collect();
+    let base = b.data.as_ptr() as *const u8;
     if kern == Kernel::Amx {
         load_config();
     }
@@ -913,7 +832,8 @@ pub unsafe fn gemm_with<T: Fn(usize, usize, &mut [f32])>(
         let pa = |r: usize| a.data[((mb + r.min(rows - 1)) * kbs) * BLOCK..].as_ptr();
         for nb in (0..nbs).step_by(2) {
             let cols = 2.min(nbs - nb);
-            let pb = |c: usize| b.data[((nb + c.min(cols - 1)) * kbs) * BLOCK..].as_ptr();
+            // Byte offset of column block nb + c's first k block.
+            let px = |c: usize| (nb + c.min(cols - 1)) * kbs * BLOCK * 2;
             let place = (dst, ldc);
             // SAFETY: the kernel is available (the caller's promise); each pointer starts kbs
             // whole blocks of its packed operand (mb + r < mbs, nb + c < nbs); the block's
@@ -921,14 +841,15 @@ pub unsafe fn gemm_with<T: Fn(usize, usize, &mut [f32])>(
             unsafe {
                 match kern {
                     Kernel::Amx => {
-                        block_sweep((rows, cols), [pa(0), pa(1)], [pb(0), pb(1)], kbs);
+                        let pas = [pa(0), pa(1)];
+                        sweep_in_place((rows, cols), pas, base, [px(0), px(1)], &offs, 64);
                         store_block(&mut acc, (mb, rows), (nb * TN, cols), (m, n), place);
                     }
                     Kernel::Avx512Bf16 => dp_block(
                         &mut acc,
                         (mb, rows, [pa(0), pa(1)]),
-                        (nb * TN, cols, [pb(0) as *const u8, pb(1) as *const u8]),
-                        (&dp_offs, 64),
+                        (nb * TN, cols, [base.add(px(0)), base.add(px(1))]),
+                        (&offs, 64),
                         (m, n),
                         place,
                     ),
