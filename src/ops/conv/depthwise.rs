@@ -13,9 +13,7 @@ struct Depthwise {
     /// On the op's device (the CPU kernel reads a host copy).
     bias: Option<Tensor>,
     act: Act,
-    /// Register-blocked kernels for 3x3 / 5x5 at stride 1 / 2 (off: the row-pass loop for
-    /// all, the oracle).
-    blocked: bool,
+    kernel: DwKernel,
 }
 
 pub fn depthwise_conv2d(
@@ -45,17 +43,19 @@ pub fn depthwise_conv2d_fused(
             pad,
             bias: bias.cloned(),
             act,
-            blocked: true,
+            kernel: DwKernel::Avx512,
         },
     )
 }
 
-/// The row-pass kernel for every shape (the oracle of the blocked kernels).
-pub fn depthwise_conv2d_rows(
+/// The depthwise conv on a given per-plane kernel (tests and benchmarks compare them;
+/// `DwKernel::Rows` is the oracle of the blocked ones).
+pub fn depthwise_conv2d_with(
     x: &Tensor,
     w: &Tensor,
     stride: usize,
     pad: Pad,
+    kernel: DwKernel,
 ) -> candle_core::Result<Tensor> {
     x.contiguous()?.apply_op2_no_bwd(
         &w.contiguous()?,
@@ -64,7 +64,7 @@ pub fn depthwise_conv2d_rows(
             pad,
             bias: None,
             act: Act::None,
-            blocked: false,
+            kernel,
         },
     )
 }
@@ -164,21 +164,22 @@ fn plane_rows(
     }
 }
 
-/// Output columns computed together, one vector register of accumulators.
+/// Output columns computed together by the portable kernel, one vector register of
+/// accumulators (AVX2).
 const LANES: usize = 8;
+/// The AVX-512 kernel's vector width; the padded scratch rows are laid out for it (a multiple
+/// of both).
+const LANES_512: usize = 16;
 
-/// K x K, stride S (1 or 2): the plane is first copied into a zero-padded scratch (for stride 2
-/// with even and odd columns split, so every tap reads contiguous memory); then each block of
-/// `LANES` output columns sums its K*K taps in registers and is stored once. The taps are added
-/// in the same order as `plane_rows` (row-major over the kernel, from zero; padding adds exact
-/// zeros), so both give the same bits.
-fn plane_blocked<const K: usize, const S: usize>(
+/// Copies the plane into a zero-padded scratch (for stride 2 with even and odd columns split, so
+/// every tap reads contiguous memory), each row with room for whole `LANES_512` vectors; gives
+/// (row width, half width). Tap (ky, kx) of output (oy, ox) is then at row oy * S + ky, column
+/// ox + kx (S == 1) or (kx % 2) * half + ox + kx / 2 (S == 2).
+fn pad_plane<const K: usize, const S: usize>(
     plane: &[f32],
-    ker: &[f32],
     g: &PlaneGeo,
-    o: &mut [f32],
     scratch: &mut Vec<f32>,
-) {
+) -> (usize, usize) {
     let PlaneGeo {
         h,
         w,
@@ -187,7 +188,7 @@ fn plane_blocked<const K: usize, const S: usize>(
         oh,
         ow,
     } = *g;
-    let owp = ow.div_ceil(LANES) * LANES;
+    let owp = ow.div_ceil(LANES_512) * LANES_512;
     // One padded row: S == 1: owp + K - 1 columns; S == 2: even half then odd half, each
     // owp + K / 2 columns (tap kx reads half kx % 2 from column kx / 2 on).
     let half = owp + K / 2;
@@ -221,6 +222,22 @@ fn plane_blocked<const K: usize, const S: usize>(
             }
         }
     }
+    (rw, half)
+}
+
+/// K x K, stride S (1 or 2), portable: the plane padded (`pad_plane`), then each block of
+/// `LANES` output columns sums its K*K taps in registers and is stored once. The taps are added
+/// in the same order as `plane_rows` (row-major over the kernel, from zero, a product then a
+/// sum; padding adds exact zeros), so both give the same bits.
+fn plane_blocked<const K: usize, const S: usize>(
+    plane: &[f32],
+    ker: &[f32],
+    g: &PlaneGeo,
+    o: &mut [f32],
+    scratch: &mut Vec<f32>,
+) {
+    let (oh, ow) = (g.oh, g.ow);
+    let (rw, half) = pad_plane::<K, S>(plane, g, scratch);
     let mut taps = [0f32; 25];
     taps[..K * K].copy_from_slice(&ker[..K * K]);
     for oy in 0..oh {
@@ -250,6 +267,112 @@ fn plane_blocked<const K: usize, const S: usize>(
             orow[xb..xb + n].copy_from_slice(&acc[..n]);
         }
     }
+}
+
+/// `plane_blocked` on AVX-512, the same bits: R output rows x C vectors of 16 columns at a time,
+/// so R * C independent sums are in flight (one sum's K*K dependent additions made the
+/// portable kernel latency-bound: 4 cycles per tap).
+///
+/// # Safety
+/// The CPU must support AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn plane_blocked_avx512<const K: usize, const S: usize>(
+    plane: &[f32],
+    ker: &[f32],
+    g: &PlaneGeo,
+    o: &mut [f32],
+    scratch: &mut Vec<f32>,
+) {
+    let (oh, ow) = (g.oh, g.ow);
+    let (rw, half) = pad_plane::<K, S>(plane, g, scratch);
+    let mut taps = [0f32; 25];
+    taps[..K * K].copy_from_slice(&ker[..K * K]);
+    let sc = &scratch[..];
+    let mut oy = 0;
+    while oy < oh {
+        let r = 4.min(oh - oy);
+        let mut xb = 0;
+        while xb < ow {
+            let c = if ow - xb > LANES_512 { 2 } else { 1 };
+            let at = (oy, xb, rw, half, ow);
+            // SAFETY: AVX-512F (the caller's promise); rows oy .. oy + r and columns
+            // xb .. xb + 16c of the padded plane exist (pad_plane) and the stores are masked
+            // to the output's columns.
+            unsafe {
+                match (r, c) {
+                    (4, 2) => block_avx512::<K, S, 4, 2>(sc, &taps, at, o),
+                    (4, _) => block_avx512::<K, S, 4, 1>(sc, &taps, at, o),
+                    (3, 2) => block_avx512::<K, S, 3, 2>(sc, &taps, at, o),
+                    (3, _) => block_avx512::<K, S, 3, 1>(sc, &taps, at, o),
+                    (2, 2) => block_avx512::<K, S, 2, 2>(sc, &taps, at, o),
+                    (2, _) => block_avx512::<K, S, 2, 1>(sc, &taps, at, o),
+                    (_, 2) => block_avx512::<K, S, 1, 2>(sc, &taps, at, o),
+                    _ => block_avx512::<K, S, 1, 1>(sc, &taps, at, o),
+                }
+            }
+            xb += c * LANES_512;
+        }
+        oy += r;
+    }
+}
+
+/// Output rows oy .. oy + R, columns xb .. xb + 16 C (masked to ow) of `plane_blocked_avx512`.
+///
+/// # Safety
+/// AVX-512F; the padded plane `sc` holds every row and column read; `o` holds rows oy + R - 1.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn block_avx512<const K: usize, const S: usize, const R: usize, const C: usize>(
+    sc: &[f32],
+    taps: &[f32; 25],
+    (oy, xb, rw, half, ow): (usize, usize, usize, usize, usize),
+    o: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let mut acc = [[_mm512_setzero_ps(); C]; R];
+    for ky in 0..K {
+        for kx in 0..K {
+            let wv = _mm512_set1_ps(taps[ky * K + kx]);
+            let off = if S == 1 {
+                xb + kx
+            } else {
+                (kx % 2) * half + xb + kx / 2
+            };
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let row = ((oy + r) * S + ky) * rw + off;
+                for (c, a) in acc.iter_mut().enumerate() {
+                    let i = row + c * LANES_512;
+                    debug_assert!(i + LANES_512 <= sc.len());
+                    // SAFETY: in the padded plane (the caller's promise).
+                    let v = unsafe { _mm512_loadu_ps(sc.as_ptr().add(i)) };
+                    *a = _mm512_add_ps(*a, _mm512_mul_ps(wv, v));
+                }
+            }
+        }
+    }
+    for (r, acc) in acc.iter().enumerate() {
+        for (c, a) in acc.iter().enumerate() {
+            let x0 = xb + c * LANES_512;
+            let n = LANES_512.min(ow - x0);
+            let mask: __mmask16 = if n == LANES_512 { !0 } else { (1 << n) - 1 };
+            debug_assert!((oy + r) * ow + x0 + n <= o.len());
+            // SAFETY: the masked lanes are columns x0 .. x0 + n of output row oy + r.
+            unsafe { _mm512_mask_storeu_ps(o.as_mut_ptr().add((oy + r) * ow + x0), mask, *a) };
+        }
+    }
+}
+
+/// Which per-plane kernel runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DwKernel {
+    /// One pass per output row and tap (any shape): the oracle.
+    Rows,
+    /// Register-blocked 3x3 / 5x5 at stride 1 / 2, 8 lanes (AVX2).
+    Blocked,
+    /// `Blocked` on AVX-512 with several sums in flight, where the CPU has it (else `Blocked`).
+    Avx512,
 }
 
 impl CustomOp2 for Depthwise {
@@ -287,13 +410,33 @@ impl CustomOp2 for Depthwise {
             oh,
             ow,
         };
-        let blocked = self.blocked && s <= 2 && kh == kw && (kh == 3 || kh == 5);
+        let blocked = self.kernel != DwKernel::Rows && s <= 2 && kh == kw && (kh == 3 || kh == 5);
+        #[cfg(target_arch = "x86_64")]
+        let wide =
+            self.kernel == DwKernel::Avx512 && std::arch::is_x86_feature_detected!("avx512f");
         out.par_chunks_mut(oh * ow)
             .enumerate()
             .for_each_init(Vec::new, |scratch, (i, o)| {
                 let ch = i % c;
                 let plane = &x[i * h * w..(i + 1) * h * w];
                 let ker = &k[ch * kh * kw..(ch + 1) * kh * kw];
+                #[cfg(target_arch = "x86_64")]
+                if blocked && wide {
+                    // SAFETY: the CPU has AVX-512F (checked above).
+                    unsafe {
+                        match (kh, s) {
+                            (3, 1) => plane_blocked_avx512::<3, 1>(plane, ker, &geo, o, scratch),
+                            (3, _) => plane_blocked_avx512::<3, 2>(plane, ker, &geo, o, scratch),
+                            (5, 1) => plane_blocked_avx512::<5, 1>(plane, ker, &geo, o, scratch),
+                            _ => plane_blocked_avx512::<5, 2>(plane, ker, &geo, o, scratch),
+                        }
+                    }
+                    if bias.is_some() || self.act != Act::None {
+                        let b = bias.as_ref().map_or(0.0, |b| b[ch]);
+                        activate_plane(o, b, self.act, None);
+                    }
+                    return;
+                }
                 match (blocked, kh, s) {
                     (true, 3, 1) => plane_blocked::<3, 1>(plane, ker, &geo, o, scratch),
                     (true, 3, 2) => plane_blocked::<3, 2>(plane, ker, &geo, o, scratch),
@@ -380,6 +523,12 @@ mod tests {
             (5, 9, 5, 2, [2, 2, 2, 2]),
             (1, 1, 3, 1, [1, 1, 1, 1]),
             (2, 3, 3, 2, [1, 1, 1, 1]),
+            // The AVX-512 kernel's row groups (4, then 1-3) and column pairs (32, then 16)
+            // with masked tails.
+            (13, 45, 3, 1, [1, 1, 1, 1]),
+            (11, 70, 5, 2, [1, 2, 1, 2]),
+            (10, 33, 5, 1, [2, 2, 2, 2]),
+            (15, 96, 3, 2, [0, 1, 0, 1]),
         ] {
             let (n, c) = (2, 3);
             let xs: Vec<f32> = (0..n * c * h * w)
@@ -397,15 +546,25 @@ mod tests {
             for (a, b) in got.iter().zip(&r) {
                 assert!((a - b).abs() < 1e-5, "{a} vs {b}");
             }
-            // The register-blocked kernel adds the same products in the same order as the
+            // The register-blocked kernels add the same products in the same order as the
             // row-pass kernel: the same bits.
-            let rows = depthwise_conv2d_rows(&x, &kt, s, pad).unwrap();
-            let rows: Vec<f32> = rows.flatten_all().unwrap().to_vec1().unwrap();
-            assert!(
-                got.iter()
-                    .zip(&rows)
-                    .all(|(a, b)| a.to_bits() == b.to_bits()),
-                "blocked and row-pass kernels differ for {h}x{w} k{k} s{s} {pad:?}"
+            let bits = |kernel| -> Vec<u32> {
+                let y = depthwise_conv2d_with(&x, &kt, s, pad, kernel).unwrap();
+                let y: Vec<f32> = y.flatten_all().unwrap().to_vec1().unwrap();
+                y.iter().map(|v| v.to_bits()).collect()
+            };
+            let rows = bits(DwKernel::Rows);
+            for kernel in [DwKernel::Blocked, DwKernel::Avx512] {
+                assert_eq!(
+                    bits(kernel),
+                    rows,
+                    "{kernel:?} and row-pass kernels differ for {h}x{w} k{k} s{s} {pad:?}"
+                );
+            }
+            let got_bits: Vec<u32> = got.iter().map(|v| v.to_bits()).collect();
+            assert_eq!(
+                got_bits, rows,
+                "the default kernel differs from the row pass"
             );
         }
     }

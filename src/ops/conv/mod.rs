@@ -15,6 +15,7 @@ use std::sync::Arc;
 #[cfg(feature = "cuda")]
 mod cuda;
 pub mod depthwise;
+mod direct;
 pub mod epilogue;
 pub(crate) mod gemm;
 mod im2col;
@@ -285,6 +286,8 @@ pub enum ConvAlgo {
     TransposedAmx,
     Winograd(Tile),
     Transposed,
+    /// Stride 1 with few channels (the heads), directly on AVX-512 (`direct`).
+    Direct,
 }
 
 // Measured Winograd crossovers (examples/opbench, 2 threads, ms, F(4x4) / F(2x2) / im2col):
@@ -309,6 +312,20 @@ impl ConvAlgo {
             } else {
                 ConvAlgo::Transposed
             };
+        }
+        // The heads' convs (16 -> 8 at 6 x 200 x 200 and smaller), f32 at either precision
+        // (under 32 input channels AMX tiles are mostly padding); examples/opbench, 2 threads:
+        // 16->8 3x3 im2col 3.9-5.7 ms.
+        if op.fast_paths
+            && g.stride == 1
+            && op.in_scale.is_none()
+            && g.h * g.w > 1
+            && g.cin <= direct::MAX_CIN
+            && g.cout <= direct::MAX_COUT
+            && g.kw <= direct::MAX_K
+            && direct::available()
+        {
+            return ConvAlgo::Direct;
         }
         if g.is_pointwise() {
             return if g.h * g.w == 1 && op.in_scale.is_none() {
@@ -500,6 +517,11 @@ impl ConvOp {
                 let (lhs, rhs) = (gemm::View::rows(x, cin), gemm::View::rows(&wt, cout));
                 gemm::matmul_into((n, cout, cin), &mut out, cout, lhs, rhs, true);
                 epi.apply_planes(&mut out, 1, residual);
+                out
+            }
+            ConvAlgo::Direct => {
+                let mut out = alloc_out(n * cout * g.oh * g.ow);
+                direct::conv(x, &g, w, &epi, residual, &mut out);
                 out
             }
             ConvAlgo::Pointwise | ConvAlgo::Im2col => {

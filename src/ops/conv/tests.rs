@@ -308,3 +308,65 @@ fn transposed_bf16_matches_f32_on_rounded_operands() {
         assert!(off > 20.0 * tol, "bf16 result equals f32 ({off})");
     }
 }
+
+#[test]
+fn direct_matches_im2col() {
+    // The heads' few-channel convs: every output-channel group (8, 4, 2, 1), column tails,
+    // kernel sizes 1 / 3 / 5, asymmetric padding, and the fused epilogue with a residual;
+    // the im2col path (tested against candle above) is the oracle.
+    let d = Device::Cpu;
+    for &(n, cin, cout, h, w, k, pad) in &[
+        (
+            2usize,
+            16usize,
+            8usize,
+            13usize,
+            37usize,
+            3usize,
+            [1usize; 4],
+        ),
+        (1, 8, 15, 9, 50, 3, [1; 4]),
+        (3, 4, 2, 7, 20, 1, [0; 4]),
+        (1, 3, 16, 10, 33, 5, [2; 4]),
+        (1, 31, 3, 6, 17, 3, [1, 0, 2, 1]),
+        (2, 8, 4, 5, 130, 3, [1; 4]),
+        (1, 2, 1, 4, 3, 3, [1; 4]),
+    ] {
+        let x = Tensor::from_vec(rnd(n * cin * h * w, 31), (n, cin, h, w), &d).unwrap();
+        let wt = Tensor::from_vec(rnd(cout * cin * k * k, 32), (cout, cin, k, k), &d).unwrap();
+        let g = Geometry::new(
+            "t",
+            (n, cin, h, w),
+            (cout, cin, k, k),
+            1,
+            pad,
+            Kind::Forward,
+        )
+        .unwrap();
+        let r = Tensor::from_vec(rnd(n * cout * g.oh * g.ow, 33), g.out_dims(), &d).unwrap();
+        let op = ConvOp::new(1, pad)
+            .act(Act::LeakyRelu(0.01))
+            .bias(Some(Tensor::new(rnd(cout, 34), &d).unwrap()));
+        if !direct::available() {
+            continue;
+        }
+        assert_eq!(
+            ConvAlgo::select(&op, &g),
+            ConvAlgo::Direct,
+            "{:?}",
+            (cin, cout, k)
+        );
+        let got = conv_residual(&x, &wt, &r, &op).unwrap();
+        let plain = op.clone().fast_paths(false);
+        assert_ne!(ConvAlgo::select(&plain, &g), ConvAlgo::Direct);
+        let want = conv_residual(&x, &wt, &r, &plain).unwrap();
+        assert_eq!(got.dims(), want.dims());
+        let md = max_diff(&got, &want);
+        assert!(md < 1e-5, "{:?}: {md}", (n, cin, cout, h, w, k, pad));
+        // Without a residual or epilogue too (the plain store).
+        let bare = ConvOp::new(1, pad);
+        let got = conv(&x, &wt, &bare).unwrap();
+        let want = conv(&x, &wt, &bare.fast_paths(false)).unwrap();
+        assert!(max_diff(&got, &want) < 1e-5);
+    }
+}
