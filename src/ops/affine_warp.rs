@@ -87,18 +87,28 @@ impl CustomOp1 for AffineWarp {
                 taps
             })
             .collect();
-        let mut out = vec![0f32; b * c * hw];
-        out.par_chunks_mut(hw).enumerate().for_each(|(plane, dst)| {
-            let src = &x[plane * hw..(plane + 1) * hw];
-            for (o, (offs, ws)) in dst.iter_mut().zip(&taps[plane / c]) {
-                // Same accumulation order as torch: nw, ne, sw, se. Corners outside the map
-                // carry weight 0 at offset 0, so the loop has no branches; adding 0 * v (v
-                // finite) leaves the sum unchanged.
-                let mut v = 0f32;
-                for k in 0..4 {
-                    v += src[offs[k]] * ws[k];
+        // One task per (item, output row), all channels: the row's taps stay in L1 across the
+        // channels (per plane, the whole tap table was re-read from memory for every channel).
+        let mut out = crate::ops::conv::alloc_out(b * c * hw);
+        let dst = super::OutPtr(out.as_mut_ptr());
+        (0..b * h).into_par_iter().for_each(|t| {
+            let (item, y) = (t / h, t % h);
+            let row_taps = &taps[item][y * w..(y + 1) * w];
+            for ch in 0..c {
+                let plane = (item * c + ch) * hw;
+                let src = &x[plane..plane + hw];
+                // SAFETY: this task alone writes row y of each of item's planes.
+                let row = unsafe { std::slice::from_raw_parts_mut(dst.at(plane + y * w), w) };
+                for (o, (offs, ws)) in row.iter_mut().zip(row_taps) {
+                    // Same accumulation order as torch: nw, ne, sw, se. Corners outside the
+                    // map carry weight 0 at offset 0, so the loop has no branches; adding
+                    // 0 * v (v finite) leaves the sum unchanged.
+                    let mut v = 0f32;
+                    for k in 0..4 {
+                        v += src[offs[k]] * ws[k];
+                    }
+                    *o = v;
                 }
-                *o = v;
             }
         });
         Ok((CpuStorage::F32(out), Shape::from((b, c, h, w))))

@@ -401,7 +401,13 @@ impl CustomOp2 for Depthwise {
         let [pt, _, pl, _] = self.pad;
         let s = self.stride;
         let (oh, ow) = super::out_size(self.name(), (h, w), (kh, kw), s, self.pad)?;
-        let mut out = vec![0f32; n * c * oh * ow];
+        let blocked = self.kernel != DwKernel::Rows && s <= 2 && kh == kw && (kh == 3 || kh == 5);
+        // The blocked kernels write every output element; the row pass adds into zeros.
+        let mut out = if blocked {
+            super::alloc_out(n * c * oh * ow)
+        } else {
+            vec![0f32; n * c * oh * ow]
+        };
         let geo = PlaneGeo {
             h,
             w,
@@ -410,7 +416,6 @@ impl CustomOp2 for Depthwise {
             oh,
             ow,
         };
-        let blocked = self.kernel != DwKernel::Rows && s <= 2 && kh == kw && (kh == 3 || kh == 5);
         #[cfg(target_arch = "x86_64")]
         let wide =
             self.kernel == DwKernel::Avx512 && std::arch::is_x86_feature_detected!("avx512f");
