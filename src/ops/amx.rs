@@ -514,7 +514,12 @@ pub fn pair_planes(
     let hp = h + pt + pb + TN.div_ceil(wp.max(1));
     let mut data = buf;
     data.clear();
-    data.resize(pairs * hp * wp * 2, 0);
+    let len = pairs * hp * wp * 2;
+    if data.capacity() < len {
+        data = Vec::with_capacity(len);
+        crate::ops::advise_huge_pages(data.as_ptr() as *const u8, len * 2);
+    }
+    data.resize(len, 0);
     let used = pairs.min(cin.div_ceil(2));
     data[..used * hp * wp * 2]
         .par_chunks_mut(hp * wp * 2)

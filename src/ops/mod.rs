@@ -31,6 +31,30 @@ impl OutPtr {
     }
 }
 
+/// Asks the kernel to back the whole 2 MB pages inside `bytes` bytes at `ptr` with
+/// transparent huge pages (`madvise(MADV_HUGEPAGE)`; the default THP mode "madvise" gives
+/// none otherwise). For large buffers whose kernels touch many rows far apart at once — AMX
+/// tile loads and stores read and write 16 channel planes per instruction, so with 4 KB pages
+/// nearly every row is a TLB miss. Takes effect for pages not yet touched; a hint only, so
+/// failure is ignored.
+pub(crate) fn advise_huge_pages(ptr: *const u8, bytes: usize) {
+    const HUGE: usize = 2 << 20;
+    #[cfg(target_os = "linux")]
+    {
+        let start = (ptr as usize).next_multiple_of(HUGE);
+        let end = (ptr as usize + bytes) / HUGE * HUGE;
+        if end > start {
+            // SAFETY: madvise with MADV_HUGEPAGE changes no contents and the range lies
+            // inside the caller's allocation.
+            unsafe {
+                libc::madvise(start as *mut libc::c_void, end - start, libc::MADV_HUGEPAGE);
+            }
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = (ptr, bytes, HUGE);
+}
+
 /// exp(x) in float32 without a libm call, so loops over it vectorise: range reduction by ln 2
 /// and a degree-6 Taylor polynomial on |r| <= ln2/2 (relative error about 2e-7, ~1-2 ulp).
 #[inline(always)]

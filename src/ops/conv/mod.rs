@@ -617,6 +617,7 @@ fn transpose(w: &[f32], rows: usize, cols: usize) -> Vec<f32> {
 /// A buffer every element of which the caller writes before reading.
 pub(crate) fn alloc_out(n: usize) -> Vec<f32> {
     let mut v = Vec::with_capacity(n);
+    crate::ops::advise_huge_pages(v.as_ptr() as *const u8, n * 4);
     // SAFETY: f32 has no invalid bit patterns and every caller overwrites all `n` elements
     // (gemm with read_dst = false, or full copies) before any read; this skips a memset of
     // tens of MB per layer.
