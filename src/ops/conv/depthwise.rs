@@ -216,13 +216,58 @@ fn pad_plane<const K: usize, const S: usize>(
                     continue;
                 }
                 let first = 2 * lo + parity - pl;
-                for (d, &v) in part[lo..hi].iter_mut().zip(src[first..].iter().step_by(2)) {
-                    *d = v;
-                }
+                every_other(&mut part[lo..hi], &src[first..]);
             }
         }
     }
     (rw, half)
+}
+
+/// dst[j] = src[2 j] (src at least 2 dst.len() - 1 long): a stride-2 plane's column phase.
+fn every_other(dst: &mut [f32], src: &[f32]) {
+    assert!(src.len() + 1 >= 2 * dst.len());
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: AVX-512F checked; lengths asserted above.
+        unsafe { every_other_avx512(dst, src) };
+        return;
+    }
+    for (d, &v) in dst.iter_mut().zip(src.iter().step_by(2)) {
+        *d = v;
+    }
+}
+
+/// `every_other`, 16 values per step from two (masked) loads and one two-source permute.
+///
+/// # Safety
+/// AVX-512F; src.len() + 1 >= 2 dst.len().
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn every_other_avx512(dst: &mut [f32], src: &[f32]) {
+    use std::arch::x86_64::*;
+    let evens = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+    let mask = |n: usize| -> __mmask16 {
+        if n >= 16 {
+            !0
+        } else {
+            (1u32 << n) as u16 - 1
+        }
+    };
+    for j in (0..dst.len()).step_by(16) {
+        let n = 16.min(dst.len() - j);
+        let avail = src.len() - 2 * j;
+        // SAFETY: the loads are masked to src's elements 2 j .. src.len(), the store to
+        // dst's j .. j + n.
+        unsafe {
+            let lo = _mm512_maskz_loadu_ps(mask(avail), src.as_ptr().add(2 * j));
+            let hi = _mm512_maskz_loadu_ps(
+                mask(avail.saturating_sub(16)),
+                src.as_ptr().add(2 * j + 16.min(avail)),
+            );
+            let v = _mm512_permutex2var_ps(lo, evens, hi);
+            _mm512_mask_storeu_ps(dst.as_mut_ptr().add(j), mask(n), v);
+        }
+    }
 }
 
 /// K x K, stride S (1 or 2), portable: the plane padded (`pad_plane`), then each block of
@@ -314,6 +359,129 @@ unsafe fn plane_blocked_avx512<const K: usize, const S: usize>(
             xb += c * LANES_512;
         }
         oy += r;
+    }
+}
+
+/// 3x3 stride 1 on AVX-512 without the padded copy: taps read the plane in place, the columns
+/// outside it masked off (masked loads give zeros and do not fault) and rows outside it read
+/// from a zero row, so the padding still adds exact zeros in the same order as
+/// `plane_blocked`: the same bits. R output rows x C vectors of 16 columns at a time, as
+/// `plane_blocked_avx512`.
+///
+/// # Safety
+/// The CPU must support AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn plane_in_place_avx512<const K: usize>(
+    plane: &[f32],
+    ker: &[f32],
+    g: &PlaneGeo,
+    o: &mut [f32],
+    zeros: &mut Vec<f32>,
+) {
+    let (oh, ow, w) = (g.oh, g.ow, g.w);
+    if zeros.len() < w {
+        zeros.resize(w, 0.0);
+    }
+    let mut taps = [0f32; 25];
+    taps[..K * K].copy_from_slice(&ker[..K * K]);
+    let src = Src {
+        plane,
+        zeros,
+        geo: g,
+    };
+    let mut oy = 0;
+    while oy < oh {
+        let r = 4.min(oh - oy);
+        let mut xb = 0;
+        while xb < ow {
+            let c = if ow - xb > LANES_512 { 2 } else { 1 };
+            // SAFETY: AVX-512F (the caller's promise); loads are masked to the plane's
+            // columns, rows outside it read the zero row, stores are masked to ow.
+            unsafe {
+                match (r, c) {
+                    (4, 2) => block_in_place::<K, 4, 2>(&src, &taps, (oy, xb), o),
+                    (4, _) => block_in_place::<K, 4, 1>(&src, &taps, (oy, xb), o),
+                    (3, 2) => block_in_place::<K, 3, 2>(&src, &taps, (oy, xb), o),
+                    (3, _) => block_in_place::<K, 3, 1>(&src, &taps, (oy, xb), o),
+                    (2, 2) => block_in_place::<K, 2, 2>(&src, &taps, (oy, xb), o),
+                    (2, _) => block_in_place::<K, 2, 1>(&src, &taps, (oy, xb), o),
+                    (_, 2) => block_in_place::<K, 1, 2>(&src, &taps, (oy, xb), o),
+                    _ => block_in_place::<K, 1, 1>(&src, &taps, (oy, xb), o),
+                }
+            }
+            xb += c * LANES_512;
+        }
+        oy += r;
+    }
+}
+
+/// The unpadded input of `plane_in_place_avx512`: the plane, a zero row (at least w long).
+struct Src<'a> {
+    plane: &'a [f32],
+    zeros: &'a [f32],
+    geo: &'a PlaneGeo,
+}
+
+/// Output rows oy .. oy + R, columns xb .. xb + 16 C (masked to ow) of
+/// `plane_in_place_avx512`.
+///
+/// # Safety
+/// AVX-512F; `o` holds the plane's oh x ow outputs.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn block_in_place<const K: usize, const R: usize, const C: usize>(
+    src: &Src<'_>,
+    taps: &[f32; 25],
+    (oy, xb): (usize, usize),
+    o: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let PlaneGeo {
+        h, w, pt, pl, ow, ..
+    } = *src.geo;
+    // Lanes of vector c at tap column kx that lie in the plane: input column
+    // xb + 16 c + lane + kx - pl in 0 .. w.
+    let mut masks = [[0u16; 5]; C];
+    for (c, m) in masks.iter_mut().enumerate() {
+        for (kx, m) in m.iter_mut().enumerate().take(K) {
+            let x0 = (xb + c * LANES_512 + kx) as isize - pl as isize;
+            let lo = (-x0).clamp(0, LANES_512 as isize) as u32;
+            let hi = (w as isize - x0).clamp(0, LANES_512 as isize) as u32;
+            *m = (((1u32 << hi) - 1) & !((1u32 << lo) - 1)) as u16;
+        }
+    }
+    let mut acc = [[_mm512_setzero_ps(); C]; R];
+    for ky in 0..K {
+        let mut rows = [src.zeros.as_ptr(); R];
+        for (r, row) in rows.iter_mut().enumerate() {
+            if let Some(iy) = (oy + r + ky).checked_sub(pt).filter(|&iy| iy < h) {
+                *row = src.plane[iy * w..].as_ptr();
+            }
+        }
+        for kx in 0..K {
+            let wv = _mm512_set1_ps(taps[ky * K + kx]);
+            for (acc, row) in acc.iter_mut().zip(&rows) {
+                for (c, a) in acc.iter_mut().enumerate() {
+                    let x0 = (xb + c * LANES_512 + kx) as isize - pl as isize;
+                    // SAFETY: the unmasked lanes are columns 0 .. w of a plane row or of the
+                    // zero row; masked-off lanes are not read, wherever they point.
+                    let v = unsafe { _mm512_maskz_loadu_ps(masks[c][kx], row.wrapping_offset(x0)) };
+                    *a = _mm512_add_ps(*a, _mm512_mul_ps(wv, v));
+                }
+            }
+        }
+    }
+    for (r, acc) in acc.iter().enumerate() {
+        for (c, a) in acc.iter().enumerate() {
+            let x0 = xb + c * LANES_512;
+            let n = LANES_512.min(ow - x0);
+            let mask: __mmask16 = if n == LANES_512 { !0 } else { (1 << n) - 1 };
+            debug_assert!((oy + r) * ow + x0 + n <= o.len());
+            // SAFETY: the masked lanes are columns x0 .. x0 + n of output row oy + r.
+            unsafe { _mm512_mask_storeu_ps(o.as_mut_ptr().add((oy + r) * ow + x0), mask, *a) };
+        }
     }
 }
 
@@ -430,8 +598,10 @@ impl CustomOp2 for Depthwise {
                     // SAFETY: the CPU has AVX-512F (checked above).
                     unsafe {
                         match (kh, s) {
-                            (3, 1) => plane_blocked_avx512::<3, 1>(plane, ker, &geo, o, scratch),
+                            (3, 1) => plane_in_place_avx512::<3>(plane, ker, &geo, o, scratch),
                             (3, _) => plane_blocked_avx512::<3, 2>(plane, ker, &geo, o, scratch),
+                            // 5x5 measured faster padded (dwbench: 0.93-1.27 ms in place vs
+                            // 0.96-1.0 padded on the 14x30 and 28x60 maps).
                             (5, 1) => plane_blocked_avx512::<5, 1>(plane, ker, &geo, o, scratch),
                             _ => plane_blocked_avx512::<5, 2>(plane, ker, &geo, o, scratch),
                         }
