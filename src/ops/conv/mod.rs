@@ -169,6 +169,7 @@ pub struct WeightCache {
     amx: std::sync::OnceLock<crate::ops::amx::PackedA>,
     amx_taps: std::sync::OnceLock<crate::ops::amx::PackedA>,
     amx_transposed: std::sync::OnceLock<crate::ops::amx::PackedA>,
+    amx_phases: std::sync::OnceLock<Vec<crate::ops::amx::PackedA>>,
 }
 
 impl std::fmt::Debug for WeightCache {
@@ -179,6 +180,7 @@ impl std::fmt::Debug for WeightCache {
             .field("amx", &self.amx.get().is_some())
             .field("amx_taps", &self.amx_taps.get().is_some())
             .field("amx_transposed", &self.amx_transposed.get().is_some())
+            .field("amx_phases", &self.amx_phases.get().is_some())
             .finish()
     }
 }
@@ -497,6 +499,22 @@ impl ConvOp {
         let shape = Shape::from(g.out_dims());
         let out = match algo {
             ConvAlgo::Transposed => transposed::transposed(x, &g, w, None, &epi, residual),
+            ConvAlgo::TransposedAmx if transposed::is_upsampling(&g) => {
+                let make = || transposed::pack_phases(w, cin, cout);
+                let mut fresh = None;
+                let packed = cached(self.cache.as_ref().map(|c| &c.amx_phases), &mut fresh, make);
+                let cin_pad = cin.div_ceil(32) * 32;
+                let fits = packed.len() == 4
+                    && (0..4).all(|p| packed[p].dims().0 == cout)
+                    && packed[3].dims() == (cout, 4 * cin_pad);
+                if !fits {
+                    candle_core::bail!("{NAME}: cached AMX weights do not fit this kernel");
+                }
+                let Some(kern) = crate::ops::amx::kernel() else {
+                    candle_core::bail!("{NAME}: no bf16 kernel on this CPU");
+                };
+                transposed::phases_amx(kern, x, &g, packed, &epi, residual)
+            }
             ConvAlgo::TransposedAmx => {
                 let m = cout * g.kh * g.kw;
                 let make = || transposed::pack_weights(w, cin, m);

@@ -278,6 +278,7 @@ fn transposed_bf16_matches_f32_on_rounded_operands() {
     for &(n, cin, cout, h, w) in &[
         (1usize, 40usize, 24usize, 13usize, 11usize),
         (2, 64, 16, 30, 40),
+        (1, 96, 40, 9, 50),
     ] {
         let x = Tensor::from_vec(rnd(n * cin * h * w, 31), (n, cin, h, w), &d).unwrap();
         let wt = Tensor::from_vec(rnd(cin * cout * 9, 32), (cin, cout, 3, 3), &d).unwrap();

@@ -13,6 +13,110 @@ thread_local! {
     static PACKED: std::cell::RefCell<Vec<u16>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
+/// Whether `g` is upstream's upsampling (kernel 3, stride 2, padding 1, output_padding 1: the
+/// output exactly twice the input), which `phases_amx` computes.
+pub(super) fn is_upsampling(g: &Geometry) -> bool {
+    (g.kh, g.kw, g.stride, g.pad) == (3, 3, 2, [1; 4]) && (g.oh, g.ow) == (2 * g.h, 2 * g.w)
+}
+
+/// The kernel taps of output phase p (0: even rows or columns, 1: odd) of the upsampling, by
+/// input offset: output 2a reads input a with tap 1; output 2a + 1 reads input a with tap 2
+/// and input a + 1 with tap 0 (oy = 2 iy - 1 + ky).
+const PHASE_TAPS: [&[usize]; 2] = [&[1], &[2, 0]];
+
+/// The upsampling's weights (in, out, 3, 3) as four forward convs, one per output phase
+/// (py, px), index 2 py + px: (out, in, taps_y, taps_x) by input offset, packed for AMX.
+pub(super) fn pack_phases(w: &[f32], cin: usize, cout: usize) -> Vec<amx::PackedA> {
+    let cin_pad = cin.div_ceil(32) * 32;
+    (0..4)
+        .map(|p| {
+            let (ty, tx) = (PHASE_TAPS[p / 2], PHASE_TAPS[p % 2]);
+            let (kh, kw) = (ty.len(), tx.len());
+            let mut wp = vec![0f32; cout * cin * kh * kw];
+            for co in 0..cout {
+                for ci in 0..cin {
+                    for (dy, &ky) in ty.iter().enumerate() {
+                        for (dx, &kx) in tx.iter().enumerate() {
+                            wp[((co * cin + ci) * kh + dy) * kw + dx] =
+                                w[((ci * cout + co) * 3 + ky) * 3 + kx];
+                        }
+                    }
+                }
+            }
+            amx::pack_a_taps(&wp, (cout, cin, kh, kw), cin_pad)
+        })
+        .collect()
+}
+
+/// The upsampling (`is_upsampling`) on AMX without a scatter: each output phase is a forward
+/// conv of the input (1x1, 1x2, 2x1, 2x2 taps: the 9 taps' products, no more), read in place
+/// from one set of pair planes (padded by one row and column at the bottom and right) into
+/// its own buffer; then the phases are interleaved into the output with the epilogue.
+/// `packed`: `pack_phases` (checked by the caller).
+pub(super) fn phases_amx(
+    kern: amx::Kernel,
+    x: &[f32],
+    g: &Geometry,
+    packed: &[amx::PackedA],
+    epi: &Epilogue<'_>,
+    residual: Option<&[f32]>,
+) -> Vec<f32> {
+    let Geometry {
+        n,
+        cin,
+        h,
+        w: wd,
+        cout,
+        oh,
+        ow,
+        ..
+    } = *g;
+    assert!(is_upsampling(g) && packed.len() == 4);
+    let (hw, op) = (h * wd, oh * ow);
+    let pairs = cin.div_ceil(32) * 16;
+    let mut phases = alloc_out(4 * cout * hw);
+    let mut out = alloc_out(n * cout * op);
+    let mut buf = Vec::new();
+    for img in 0..n {
+        let xi = &x[img * cin * hw..(img + 1) * cin * hw];
+        let planes = amx::pair_planes(xi, (cin, h, wd), [0, 1, 0, 1], (pairs, 1), buf);
+        let dst = OutPtr(phases.as_mut_ptr());
+        (0..4 * h).into_par_iter().for_each(|t| {
+            let (p, a) = (t / h, t % h);
+            let (kh, kw) = (PHASE_TAPS[p / 2].len(), PHASE_TAPS[p % 2].len());
+            // SAFETY: `kern` is this CPU's bf16 kernel (the caller's); the planes carry the
+            // bottom/right padding the 2-tap phases read (hp >= a + kh, wp >= wd + kw - 1);
+            // this task alone writes row a of every channel of phase p (channels hw apart).
+            unsafe {
+                amx::conv_row(
+                    kern,
+                    &packed[p],
+                    &planes,
+                    (kh, kw, a, wd),
+                    (dst.at(p * cout * hw + a * wd), hw),
+                    &|_, _, _| {},
+                )
+            };
+        });
+        buf = planes.data;
+        let oi = &mut out[img * cout * op..(img + 1) * cout * op];
+        let ri = residual.map(|r| &r[img * cout * op..(img + 1) * cout * op]);
+        let ph = &phases;
+        oi.par_chunks_mut(ow).enumerate().for_each(|(row, o)| {
+            let (co, oy) = (row / oh, row % oh);
+            let (py, a) = (oy % 2, oy / 2);
+            let even = &ph[((2 * py) * cout + co) * hw + a * wd..][..wd];
+            let odd = &ph[((2 * py + 1) * cout + co) * hw + a * wd..][..wd];
+            for ((pair, &e), &d) in o.chunks_exact_mut(2).zip(even).zip(odd) {
+                pair[0] = e;
+                pair[1] = d;
+            }
+            epi.apply(o, co, ri.map(|r| &r[row * ow..(row + 1) * ow]));
+        });
+    }
+    out
+}
+
 /// W^T (cout*kh*kw x cin) of transposed-conv weights (in, out, kh, kw), packed for AMX.
 pub(super) fn pack_weights(w: &[f32], cin: usize, m: usize) -> amx::PackedA {
     let mut wt = vec![0f32; m * cin];

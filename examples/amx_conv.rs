@@ -1,0 +1,48 @@
+//! The in-place AMX conv (bf16, `ConvAlgo::InPlaceAmx`) on the STconv's largest 3x3 shapes,
+//! against the f32 path: medians of 5 runs, the weights packed once beforehand (as at load
+//! time), GFLOP/s from 2 * cout * cin * 9 * pixels.
+use candle_core::{Device, Tensor};
+use powerbev::bench::median_ms as med;
+use powerbev::ops::conv::{conv, ConvOp, Precision, WeightCache};
+use std::sync::Arc;
+
+fn main() {
+    let d = Device::Cpu;
+    for &(cin, cout, hw) in &[
+        (96usize, 96usize, 200usize),
+        (96, 96, 100),
+        (48, 48, 200),
+        (144, 144, 50),
+        (210, 96, 200),
+    ] {
+        let x = Tensor::randn(0f32, 1.0, (1, cin, hw, hw), &d).unwrap();
+        let wt = Tensor::randn(0f32, 0.05, (cout, cin, 3, 3), &d).unwrap();
+        let cache = Arc::new(WeightCache::default());
+        let op = ConvOp::new(1, [1; 4]).cache(Some(cache));
+        let bf = op.clone().precision(Precision::Bf16);
+        conv(&x, &wt, &bf).unwrap();
+        let gflop = 2.0 * (cout * cin * 9 * hw * hw) as f64 / 1e9;
+        let f32_ms = med(|| drop(conv(&x, &wt, &op).unwrap()));
+        let bf16_ms = med(|| drop(conv(&x, &wt, &bf).unwrap()));
+        println!(
+            "{cin}->{cout} {hw}x{hw}: f32 {f32_ms:.2} ms, bf16 {bf16_ms:.2} ms ({:.0} GFLOP/s)",
+            gflop / bf16_ms * 1e3
+        );
+    }
+    // The decoder's upsampling (transposed 3x3, stride 2): input hw x hw -> 2hw x 2hw.
+    for &(cin, cout, hw) in &[(192usize, 96usize, 100usize), (288, 96, 50), (384, 144, 25)] {
+        let x = Tensor::randn(0f32, 1.0, (1, cin, hw, hw), &d).unwrap();
+        let wt = Tensor::randn(0f32, 0.05, (cin, cout, 3, 3), &d).unwrap();
+        let cache = Arc::new(WeightCache::default());
+        let op = ConvOp::new(2, [1; 4]).transposed(1).cache(Some(cache));
+        let bf = op.clone().precision(Precision::Bf16);
+        conv(&x, &wt, &bf).unwrap();
+        let gflop = 2.0 * (cout * cin * 9 * hw * hw) as f64 / 1e9;
+        let f32_ms = med(|| drop(conv(&x, &wt, &op).unwrap()));
+        let bf16_ms = med(|| drop(conv(&x, &wt, &bf).unwrap()));
+        println!(
+            "transposed {cin}->{cout} {hw}x{hw} -> x2: f32 {f32_ms:.2} ms, bf16 {bf16_ms:.2} ms ({:.0} GFLOP/s)",
+            gflop / bf16_ms * 1e3
+        );
+    }
+}
