@@ -170,6 +170,7 @@ pub struct WeightCache {
     amx_taps: std::sync::OnceLock<crate::ops::amx::PackedA>,
     amx_transposed: std::sync::OnceLock<crate::ops::amx::PackedA>,
     amx_phases: std::sync::OnceLock<Vec<crate::ops::amx::PackedA>>,
+    phases: std::sync::OnceLock<Vec<Vec<f32>>>,
 }
 
 impl std::fmt::Debug for WeightCache {
@@ -181,6 +182,7 @@ impl std::fmt::Debug for WeightCache {
             .field("amx_taps", &self.amx_taps.get().is_some())
             .field("amx_transposed", &self.amx_transposed.get().is_some())
             .field("amx_phases", &self.amx_phases.get().is_some())
+            .field("phases", &self.phases.get().is_some())
             .finish()
     }
 }
@@ -498,6 +500,16 @@ impl ConvOp {
         let (n, cin, cout) = (g.n, g.cin, g.cout);
         let shape = Shape::from(g.out_dims());
         let out = match algo {
+            ConvAlgo::Transposed if transposed::is_upsampling(&g) => {
+                let make = || transposed::phase_weights(w, cin, cout);
+                let mut fresh = None;
+                let wts = cached(self.cache.as_ref().map(|c| &c.phases), &mut fresh, make);
+                let fits = wts.len() == 4 && wts[3].len() == 4 * cout * cin;
+                if !fits {
+                    candle_core::bail!("{NAME}: cached phase weights do not fit this kernel");
+                }
+                transposed::phases_f32(x, &g, wts, &epi, residual)
+            }
             ConvAlgo::Transposed => transposed::transposed(x, &g, w, None, &epi, residual),
             ConvAlgo::TransposedAmx if transposed::is_upsampling(&g) => {
                 let make = || transposed::pack_phases(w, cin, cout);

@@ -25,9 +25,8 @@ pub(super) fn is_upsampling(g: &Geometry) -> bool {
 const PHASE_TAPS: [&[usize]; 2] = [&[1], &[2, 0]];
 
 /// The upsampling's weights (in, out, 3, 3) as four forward convs, one per output phase
-/// (py, px), index 2 py + px: (out, in, taps_y, taps_x) by input offset, packed for AMX.
-pub(super) fn pack_phases(w: &[f32], cin: usize, cout: usize) -> Vec<amx::PackedA> {
-    let cin_pad = cin.div_ceil(32) * 32;
+/// (py, px), index 2 py + px: (out, in, taps_y, taps_x) by input offset.
+pub(super) fn phase_weights(w: &[f32], cin: usize, cout: usize) -> Vec<Vec<f32>> {
     (0..4)
         .map(|p| {
             let (ty, tx) = (PHASE_TAPS[p / 2], PHASE_TAPS[p % 2]);
@@ -43,9 +42,101 @@ pub(super) fn pack_phases(w: &[f32], cin: usize, cout: usize) -> Vec<amx::Packed
                     }
                 }
             }
-            amx::pack_a_taps(&wp, (cout, cin, kh, kw), cin_pad)
+            wp
         })
         .collect()
+}
+
+/// `phase_weights` packed for AMX.
+pub(super) fn pack_phases(w: &[f32], cin: usize, cout: usize) -> Vec<amx::PackedA> {
+    let cin_pad = cin.div_ceil(32) * 32;
+    phase_weights(w, cin, cout)
+        .iter()
+        .enumerate()
+        .map(|(p, wp)| {
+            let (kh, kw) = (PHASE_TAPS[p / 2].len(), PHASE_TAPS[p % 2].len());
+            amx::pack_a_taps(wp, (cout, cin, kh, kw), cin_pad)
+        })
+        .collect()
+}
+
+/// The f32 upsampling without a scatter: each output phase a forward conv of the input (the
+/// 1x1 phase straight from the input, the others through im2col, 9 taps' products in all),
+/// then the phases interleaved into the output with the epilogue. `wts`: `phase_weights`.
+pub(super) fn phases_f32(
+    x: &[f32],
+    g: &Geometry,
+    wts: &[Vec<f32>],
+    epi: &Epilogue<'_>,
+    residual: Option<&[f32]>,
+) -> Vec<f32> {
+    let Geometry {
+        n,
+        cin,
+        h,
+        w: wd,
+        cout,
+        ..
+    } = *g;
+    assert!(is_upsampling(g) && wts.len() == 4);
+    let hw = h * wd;
+    let mut phases = alloc_out(4 * cout * hw);
+    let mut out = alloc_out(n * cout * g.oh * g.ow);
+    let none = Epilogue {
+        bias: None,
+        act: super::Act::None,
+    };
+    for img in 0..n {
+        let xi = &x[img * cin * hw..(img + 1) * cin * hw];
+        for (p, (wp, ph)) in wts
+            .iter()
+            .zip(phases.chunks_exact_mut(cout * hw))
+            .enumerate()
+        {
+            let (kh, kw) = (PHASE_TAPS[p / 2].len(), PHASE_TAPS[p % 2].len());
+            let gp = Geometry {
+                n: 1,
+                kh,
+                kw,
+                stride: 1,
+                pad: [0, kh - 1, 0, kw - 1],
+                oh: h,
+                ow: wd,
+                ..*g
+            };
+            let prod = super::im2col::Product::F32(wp);
+            super::im2col::banded(xi, &gp, prod, None, &none, None, ph);
+        }
+        interleave_phases(&phases, g, img, &mut out, epi, residual);
+    }
+    out
+}
+
+/// Output image `img` of the upsampling from its four phases (`phases`: [phase][co][h][w]),
+/// with the epilogue on each finished row.
+fn interleave_phases(
+    phases: &[f32],
+    g: &Geometry,
+    img: usize,
+    out: &mut [f32],
+    epi: &Epilogue<'_>,
+    residual: Option<&[f32]>,
+) {
+    let (cout, wd, oh, ow) = (g.cout, g.w, g.oh, g.ow);
+    let (hw, op) = (g.h * wd, oh * ow);
+    let oi = &mut out[img * cout * op..(img + 1) * cout * op];
+    let ri = residual.map(|r| &r[img * cout * op..(img + 1) * cout * op]);
+    oi.par_chunks_mut(ow).enumerate().for_each(|(row, o)| {
+        let (co, oy) = (row / oh, row % oh);
+        let (py, a) = (oy % 2, oy / 2);
+        let even = &phases[((2 * py) * cout + co) * hw + a * wd..][..wd];
+        let odd = &phases[((2 * py + 1) * cout + co) * hw + a * wd..][..wd];
+        for ((pair, &e), &d) in o.chunks_exact_mut(2).zip(even).zip(odd) {
+            pair[0] = e;
+            pair[1] = d;
+        }
+        epi.apply(o, co, ri.map(|r| &r[row * ow..(row + 1) * ow]));
+    });
 }
 
 /// The upsampling (`is_upsampling`) on AMX without a scatter: each output phase is a forward
@@ -99,20 +190,7 @@ pub(super) fn phases_amx(
             };
         });
         buf = planes.data;
-        let oi = &mut out[img * cout * op..(img + 1) * cout * op];
-        let ri = residual.map(|r| &r[img * cout * op..(img + 1) * cout * op]);
-        let ph = &phases;
-        oi.par_chunks_mut(ow).enumerate().for_each(|(row, o)| {
-            let (co, oy) = (row / oh, row % oh);
-            let (py, a) = (oy % 2, oy / 2);
-            let even = &ph[((2 * py) * cout + co) * hw + a * wd..][..wd];
-            let odd = &ph[((2 * py + 1) * cout + co) * hw + a * wd..][..wd];
-            for ((pair, &e), &d) in o.chunks_exact_mut(2).zip(even).zip(odd) {
-                pair[0] = e;
-                pair[1] = d;
-            }
-            epi.apply(o, co, ri.map(|r| &r[row * ow..(row + 1) * ow]));
-        });
+        interleave_phases(&phases, g, img, &mut out, epi, residual);
     }
     out
 }
