@@ -159,24 +159,32 @@ impl MbConv {
     }
 
     fn forward(&self, inputs: &Tensor) -> Result<Tensor> {
-        let mut x = match &self.expand {
+        let x = match &self.expand {
             Some(c) => c.forward(inputs)?,
             None => inputs.clone(),
         };
-        x = self.depthwise.forward(&x)?;
         let residual = if self.skip { Some(inputs) } else { None };
         match &self.se {
             // Squeeze-excitation: x * sigmoid(s) feeds only the 1x1 projection, so the scale is
-            // folded into per-image projection weights instead of rewriting x.
+            // folded into per-image projection weights instead of rewriting x. The squeeze
+            // (the planes' means) comes with the depthwise conv where it computes it.
             Some((reduce, expand)) => {
-                let s = expand.forward(&reduce.forward(&global_avg_pool(&x)?)?)?;
+                let (x, pooled) = self.depthwise.forward_pooled(&x)?;
+                let pooled = match pooled {
+                    Some(p) => p,
+                    None => global_avg_pool(&x)?,
+                };
+                let s = expand.forward(&reduce.forward(&pooled)?)?;
                 self.project
                     .forward_scaled(&x, &candle_nn::ops::sigmoid(&s)?, residual)
             }
-            None => match residual {
-                Some(r) => self.project.forward_residual(&x, r),
-                None => self.project.forward(&x),
-            },
+            None => {
+                let x = self.depthwise.forward(&x)?;
+                match residual {
+                    Some(r) => self.project.forward_residual(&x, r),
+                    None => self.project.forward(&x),
+                }
+            }
         }
     }
 }

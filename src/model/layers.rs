@@ -181,6 +181,23 @@ impl Conv {
         Ok(conv::conv(x, &self.weight, &self.op())?)
     }
 
+    /// `forward`, and for a depthwise conv on the CPU also the mean of each output plane
+    /// (N, C, 1, 1: the squeeze of squeeze-excitation), computed while the plane is in cache;
+    /// None otherwise.
+    pub fn forward_pooled(&self, x: &Tensor) -> Result<(Tensor, Option<Tensor>)> {
+        if !self.is_depthwise(x)? {
+            return Ok((self.forward(x)?, None));
+        }
+        Ok(depthwise::depthwise_conv2d_pooled(
+            x,
+            &self.weight,
+            self.stride,
+            self.pad,
+            self.bias.as_ref(),
+            self.act,
+        )?)
+    }
+
     /// A 1x1 conv of `x` scaled per image and input channel by `scale` (N, Cin, 1, 1): the
     /// squeeze-excitation product folded into the weights, plus an optional residual.
     pub fn forward_scaled(

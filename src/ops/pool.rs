@@ -16,6 +16,21 @@ pub fn global_avg_pool(x: &Tensor) -> Result<Tensor> {
     Ok(x.mean_keepdim(D::Minus1)?.mean_keepdim(D::Minus2)?)
 }
 
+/// One plane's mean: 16 running sums (vectorised), combined in f64. The depthwise conv calls
+/// it on each finished plane (`depthwise_conv2d_pooled`), so both give the same bits.
+pub(crate) fn plane_mean(plane: &[f32]) -> f32 {
+    let mut acc = [0f32; 16];
+    let chunks = plane.chunks_exact(16);
+    let tail: f64 = chunks.remainder().iter().map(|&v| v as f64).sum();
+    for ch in chunks {
+        for (a, &v) in acc.iter_mut().zip(ch) {
+            *a += v;
+        }
+    }
+    let total = acc.iter().map(|&a| a as f64).sum::<f64>() + tail;
+    (total / plane.len().max(1) as f64) as f32
+}
+
 struct SpatialMean;
 
 impl candle_core::CustomOp1 for SpatialMean {
@@ -32,22 +47,7 @@ impl candle_core::CustomOp1 for SpatialMean {
         let x = super::f32_slice(self.name(), s, l)?;
         let (n, c, h, w) = l.shape().dims4()?;
         let hw = (h * w).max(1);
-        let means: Vec<f32> = x
-            .par_chunks(hw)
-            .map(|plane| {
-                // 16 running sums (vectorised), combined in f64.
-                let mut acc = [0f32; 16];
-                let chunks = plane.chunks_exact(16);
-                let tail: f64 = chunks.remainder().iter().map(|&v| v as f64).sum();
-                for ch in chunks {
-                    for (a, &v) in acc.iter_mut().zip(ch) {
-                        *a += v;
-                    }
-                }
-                let total = acc.iter().map(|&a| a as f64).sum::<f64>() + tail;
-                (total / (h * w) as f64) as f32
-            })
-            .collect();
+        let means: Vec<f32> = x.par_chunks(hw).map(plane_mean).collect();
         Ok((
             candle_core::CpuStorage::F32(means),
             candle_core::Shape::from((n * c,)),

@@ -14,6 +14,8 @@ struct Depthwise {
     bias: Option<Tensor>,
     act: Act,
     kernel: DwKernel,
+    /// When set, the CPU kernel also leaves each output plane's mean here (N * C values).
+    pooled: Option<std::sync::Mutex<Vec<f32>>>,
 }
 
 pub fn depthwise_conv2d(
@@ -44,8 +46,43 @@ pub fn depthwise_conv2d_fused(
             bias: bias.cloned(),
             act,
             kernel: DwKernel::Avx512,
+            pooled: None,
         },
     )
+}
+
+/// `depthwise_conv2d_fused`, and the mean of each output plane (N, C, 1, 1), computed while
+/// the plane is in cache with the same summation as `ops::pool::global_avg_pool` (the same
+/// bits); the mean is None where the kernel does not compute it (CUDA), so the caller pools.
+pub fn depthwise_conv2d_pooled(
+    x: &Tensor,
+    w: &Tensor,
+    stride: usize,
+    pad: Pad,
+    bias: Option<&Tensor>,
+    act: Act,
+) -> candle_core::Result<(Tensor, Option<Tensor>)> {
+    let x = x.contiguous()?;
+    let w = w.contiguous()?;
+    let op = Depthwise {
+        stride,
+        pad,
+        bias: bias.cloned(),
+        act,
+        kernel: DwKernel::Avx512,
+        pooled: Some(Default::default()),
+    };
+    let y = x.apply_op2_no_bwd(&w, &op)?;
+    let means = op
+        .pooled
+        .and_then(|m| m.into_inner().ok())
+        .filter(|m| !m.is_empty());
+    let (n, c, _, _) = y.dims4()?;
+    let pooled = match means {
+        Some(m) if m.len() == n * c => Some(Tensor::from_vec(m, (n, c, 1, 1), y.device())?),
+        _ => None,
+    };
+    Ok((y, pooled))
 }
 
 /// The depthwise conv on a given per-plane kernel (tests and benchmarks compare them;
@@ -65,6 +102,7 @@ pub fn depthwise_conv2d_with(
             bias: None,
             act: Act::None,
             kernel,
+            pooled: None,
         },
     )
 }
@@ -587,12 +625,15 @@ impl CustomOp2 for Depthwise {
         #[cfg(target_arch = "x86_64")]
         let wide =
             self.kernel == DwKernel::Avx512 && std::arch::is_x86_feature_detected!("avx512f");
-        out.par_chunks_mut(oh * ow)
+        let pool = self.pooled.is_some();
+        let means: Vec<f32> = out
+            .par_chunks_mut(oh * ow)
             .enumerate()
-            .for_each_init(Vec::new, |scratch, (i, o)| {
+            .map_init(Vec::new, |scratch, (i, o)| {
                 let ch = i % c;
                 let plane = &x[i * h * w..(i + 1) * h * w];
                 let ker = &k[ch * kh * kw..(ch + 1) * kh * kw];
+                let mut done = false;
                 #[cfg(target_arch = "x86_64")]
                 if blocked && wide {
                     // SAFETY: the CPU has AVX-512F (checked above).
@@ -606,24 +647,34 @@ impl CustomOp2 for Depthwise {
                             _ => plane_blocked_avx512::<5, 2>(plane, ker, &geo, o, scratch),
                         }
                     }
-                    if bias.is_some() || self.act != Act::None {
-                        let b = bias.as_ref().map_or(0.0, |b| b[ch]);
-                        activate_plane(o, b, self.act, None);
-                    }
-                    return;
+                    done = true;
                 }
-                match (blocked, kh, s) {
-                    (true, 3, 1) => plane_blocked::<3, 1>(plane, ker, &geo, o, scratch),
-                    (true, 3, 2) => plane_blocked::<3, 2>(plane, ker, &geo, o, scratch),
-                    (true, 5, 1) => plane_blocked::<5, 1>(plane, ker, &geo, o, scratch),
-                    (true, 5, 2) => plane_blocked::<5, 2>(plane, ker, &geo, o, scratch),
-                    _ => plane_rows(plane, ker, (kh, kw), s, &geo, o),
+                if !done {
+                    match (blocked, kh, s) {
+                        (true, 3, 1) => plane_blocked::<3, 1>(plane, ker, &geo, o, scratch),
+                        (true, 3, 2) => plane_blocked::<3, 2>(plane, ker, &geo, o, scratch),
+                        (true, 5, 1) => plane_blocked::<5, 1>(plane, ker, &geo, o, scratch),
+                        (true, 5, 2) => plane_blocked::<5, 2>(plane, ker, &geo, o, scratch),
+                        _ => plane_rows(plane, ker, (kh, kw), s, &geo, o),
+                    }
                 }
                 if bias.is_some() || self.act != Act::None {
                     let b = bias.as_ref().map_or(0.0, |b| b[ch]);
                     activate_plane(o, b, self.act, None);
                 }
-            });
+                // The squeeze of squeeze-excitation while the plane is in cache.
+                if pool {
+                    crate::ops::pool::plane_mean(o)
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        if let Some(slot) = &self.pooled {
+            *slot
+                .lock()
+                .map_err(|_| candle_core::Error::Msg("depthwise: pool lock".into()))? = means;
+        }
         Ok((CpuStorage::F32(out), Shape::from((n, c, oh, ow))))
     }
 
@@ -741,6 +792,42 @@ mod tests {
                 got_bits, rows,
                 "the default kernel differs from the row pass"
             );
+        }
+    }
+}
+
+#[cfg(test)]
+mod pooled_tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn pooled_means_are_the_global_pool_of_the_output() {
+        // Planes of 16-multiple and odd sizes (the pool's vector sums and its tail), with the
+        // fused bias and swish: the means must be the pool of the returned output, bit for bit.
+        let d = Device::Cpu;
+        for &(h, w, k, s, pad) in &[
+            (8usize, 8usize, 3usize, 1usize, [1usize; 4]),
+            (13, 45, 3, 1, [1; 4]),
+            (11, 70, 5, 2, [1, 2, 1, 2]),
+        ] {
+            let (n, c) = (2, 5);
+            let x =
+                Tensor::from_vec(crate::diag::rnd(n * c * h * w, 41), (n, c, h, w), &d).unwrap();
+            let kt = Tensor::from_vec(crate::diag::rnd(c * k * k, 42), (c, 1, k, k), &d).unwrap();
+            let b = Tensor::from_vec(crate::diag::rnd(c, 43), c, &d).unwrap();
+            let (y, pooled) =
+                depthwise_conv2d_pooled(&x, &kt, s, pad, Some(&b), Act::Swish).unwrap();
+            let want = depthwise_conv2d_fused(&x, &kt, s, pad, Some(&b), Act::Swish).unwrap();
+            let bits = |t: &Tensor| -> Vec<u32> {
+                let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+                v.iter().map(|v| v.to_bits()).collect()
+            };
+            assert_eq!(bits(&y), bits(&want));
+            let pooled = pooled.expect("the CPU kernel pools");
+            assert_eq!(pooled.dims(), &[n, c, 1, 1]);
+            let pool = crate::ops::pool::global_avg_pool(&y).unwrap();
+            assert_eq!(bits(&pooled), bits(&pool), "{h}x{w} k{k} s{s}");
         }
     }
 }
