@@ -117,18 +117,15 @@ impl PowerBev {
         let dev = bev.device();
         obs.enter(Stage::Warp, dev)?;
         let ego = egomotion_rows(egomotion)?;
-        let warped = warp::cumulative_warp(bev, &ego, self.cfg.spatial_extent())?;
-        let x = if self.cfg.stconv.input_egopose {
-            warp::append_egopose(&warped, egomotion)?
-        } else {
-            warped.clone()
-        };
+        let egopose = self.cfg.stconv.input_egopose;
+        let x = warp::stconv_input(bev, egomotion, &ego, self.cfg.spatial_extent(), egopose)?;
         obs.leave(Stage::Warp, dev)?;
         obs.enter(Stage::Stconv, dev)?;
         let out = self.stconv.forward(&x)?;
         obs.leave(Stage::Stconv, dev)?;
         if obs.wants_taps() {
             obs.tap(Tap::BevFeatures(bev))?;
+            let warped = x.narrow(2, 0, bev.dim(2)?)?;
             obs.tap(Tap::BevWarped(&warped))?;
         }
         Ok(out)

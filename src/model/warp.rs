@@ -104,6 +104,64 @@ pub fn cumulative_warp(
     Ok(Tensor::stack(&frames, 1)?)
 }
 
+/// The STconv's input from per-frame BEV features x (B, S, C, X, Y): `cumulative_warp`, then
+/// (when `egopose`) `append_egopose`, as one pass on the CPU: each frame warped or copied
+/// straight into its place in the (B, S, C (+ 6), X, Y) result and the pose channels filled
+/// there (the composition copies the frames three more times: slicing, stacking, appending).
+/// Same values as the composition, which runs elsewhere.
+pub fn stconv_input(
+    x: &Tensor,
+    egomotion: &Tensor,
+    ego: &[Vec<[f32; 6]>],
+    extent: (f64, f64),
+    egopose: bool,
+) -> Result<Tensor> {
+    let (b, s, c, h, w) = x.dims5()?;
+    if !x.device().is_cpu() || x.dtype() != candle_core::DType::F32 || ego.len() != b {
+        let warped = cumulative_warp(x, ego, extent)?;
+        return if egopose {
+            append_egopose(&warped, egomotion)
+        } else {
+            Ok(warped)
+        };
+    }
+    let x = x.contiguous()?;
+    let (storage, layout) = x.storage_and_layout();
+    let candle_core::Storage::Cpu(cpu) = &*storage else {
+        return Err(crate::Error::Internal(
+            "stconv_input: CPU tensor expected".into(),
+        ));
+    };
+    let src = crate::ops::f32_slice("stconv-input", cpu, layout)?;
+    let thetas = cumulative_thetas(ego, extent);
+    let cw = c + if egopose { 6 } else { 0 };
+    let (frame, plane) = (c * h * w, h * w);
+    let mut out = crate::ops::conv::alloc_out(b * s * cw * plane);
+    for item in 0..b {
+        for t in 0..s {
+            let from = &src[(item * s + t) * frame..][..frame];
+            let to = &mut out[(item * s + t) * cw * plane..][..cw * plane];
+            let (feat, pose) = to.split_at_mut(frame);
+            match thetas.get(t).and_then(|th| th.get(item)) {
+                Some(theta) if t + 1 < s => {
+                    crate::ops::affine_warp::warp_planes(from, (c, h, w), theta, feat)
+                }
+                _ => feat.copy_from_slice(from),
+            }
+            // Frame t's pose channels: zeros for the first, then egomotion[:, t - 1].
+            for (k, p) in pose.chunks_exact_mut(plane).enumerate() {
+                let v = if t == 0 {
+                    0.0
+                } else {
+                    ego[item].get(t - 1).map_or(0.0, |e| e[k])
+                };
+                p.fill(v);
+            }
+        }
+    }
+    Ok(Tensor::from_vec(out, (b, s, cw, h, w), x.device())?)
+}
+
 /// Appends the 6 ego-pose channels: zeros for the first frame, then egomotion[:, :S-1].
 pub fn append_egopose(x: &Tensor, egomotion: &Tensor) -> Result<Tensor> {
     let (b, s, _, h, w) = x.dims5()?;
@@ -123,6 +181,37 @@ pub fn append_egopose(x: &Tensor, egomotion: &Tensor) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn one_pass_input_equals_warp_then_append() {
+        // Two batch items, three frames, rotation and translation: the one-pass STconv input
+        // must hold the composition's values (frames warped, the present copied, the pose
+        // channels) in the same places, bit for bit, with and without the pose channels.
+        let d = candle_core::Device::Cpu;
+        let (b, s, c, h, w) = (2usize, 3usize, 5usize, 12usize, 10usize);
+        let x = crate::diag::rnd_tensor(&[b, s, c, h, w], 51).unwrap();
+        let ego_v: Vec<f32> = (0..b * s * 6)
+            .map(|i| ((i * 7 % 11) as f32 - 5.0) * 0.07)
+            .collect();
+        let egomotion = Tensor::from_vec(ego_v, (b, s, 6), &d).unwrap();
+        let ego = crate::model::powerbev::egomotion_rows(&egomotion).unwrap();
+        let extent = (50.0, 50.0);
+        for egopose in [true, false] {
+            let got = stconv_input(&x, &egomotion, &ego, extent, egopose).unwrap();
+            let warped = cumulative_warp(&x, &ego, extent).unwrap();
+            let want = if egopose {
+                append_egopose(&warped, &egomotion).unwrap()
+            } else {
+                warped
+            };
+            assert_eq!(got.dims(), want.dims());
+            let bits = |t: &Tensor| -> Vec<u32> {
+                let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+                v.iter().map(|v| v.to_bits()).collect()
+            };
+            assert_eq!(bits(&got), bits(&want), "egopose {egopose}");
+        }
+    }
 
     #[test]
     fn pose_roundtrip() {

@@ -35,6 +35,69 @@ fn base_coords(n: usize) -> Vec<f32> {
         .collect()
 }
 
+/// `dst` (c planes of h x w) = `src` warped by `theta` (bilinear, zeros padding,
+/// align_corners=False): per output pixel the 4 source offsets and weights, shared by all
+/// channels; then one task per output row over all channels, so the row's taps stay in L1.
+pub(crate) fn warp_planes(
+    src: &[f32],
+    (c, h, w): (usize, usize, usize),
+    t: &[f32; 6],
+    dst: &mut [f32],
+) {
+    assert!(src.len() == c * h * w && dst.len() == c * h * w);
+    let xs = base_coords(w);
+    let ys = base_coords(h);
+    let hw = h * w;
+    let mut taps = Vec::with_capacity(hw);
+    for &yn in ys.iter() {
+        for &xn in xs.iter() {
+            let gx = xn * t[0] + yn * t[1] + t[2];
+            let gy = xn * t[3] + yn * t[4] + t[5];
+            let ix = ((gx + 1.0) * w as f32 - 1.0) / 2.0;
+            let iy = ((gy + 1.0) * h as f32 - 1.0) / 2.0;
+            let x0 = ix.floor();
+            let y0 = iy.floor();
+            let (x1, y1) = (x0 + 1.0, y0 + 1.0);
+            let wts = [
+                (x1 - ix) * (y1 - iy),
+                (ix - x0) * (y1 - iy),
+                (x1 - ix) * (iy - y0),
+                (ix - x0) * (iy - y0),
+            ];
+            let corners = [(x0, y0), (x1, y0), (x0, y1), (x1, y1)];
+            let mut offs = [0usize; 4];
+            let mut ws = [0f32; 4];
+            for k in 0..4 {
+                let (cx, cy) = corners[k];
+                if cx >= 0.0 && cy >= 0.0 && cx < w as f32 && cy < h as f32 {
+                    offs[k] = cy as usize * w + cx as usize;
+                    ws[k] = wts[k];
+                }
+            }
+            taps.push((offs, ws));
+        }
+    }
+    let out = super::OutPtr(dst.as_mut_ptr());
+    (0..h).into_par_iter().for_each(|y| {
+        let row_taps = &taps[y * w..(y + 1) * w];
+        for ch in 0..c {
+            let plane = &src[ch * hw..(ch + 1) * hw];
+            // SAFETY: this task alone writes row y of each plane of dst.
+            let row = unsafe { std::slice::from_raw_parts_mut(out.at(ch * hw + y * w), w) };
+            for (o, (offs, ws)) in row.iter_mut().zip(row_taps) {
+                // Same accumulation order as torch: nw, ne, sw, se. Corners outside the map
+                // carry weight 0 at offset 0, so the loop has no branches; adding 0 * v (v
+                // finite) leaves the sum unchanged.
+                let mut v = 0f32;
+                for k in 0..4 {
+                    v += plane[offs[k]] * ws[k];
+                }
+                *o = v;
+            }
+        }
+    });
+}
+
 impl CustomOp1 for AffineWarp {
     fn name(&self) -> &'static str {
         "affine-warp"
@@ -46,71 +109,11 @@ impl CustomOp1 for AffineWarp {
         if self.thetas.len() != b {
             candle_core::bail!("affine-warp: {} thetas for batch {b}", self.thetas.len());
         }
-        let xs = base_coords(w);
-        let ys = base_coords(h);
-        let hw = h * w;
-        // Per batch item and output pixel: the 4 source offsets and weights, shared by all
-        // channels; then every (item, channel) plane in parallel (B is 1 in a vehicle).
-        let taps: Vec<Vec<([usize; 4], [f32; 4])>> = self
-            .thetas
-            .iter()
-            .map(|t| {
-                let mut taps = Vec::with_capacity(hw);
-                for &yn in ys.iter() {
-                    for &xn in xs.iter() {
-                        let gx = xn * t[0] + yn * t[1] + t[2];
-                        let gy = xn * t[3] + yn * t[4] + t[5];
-                        let ix = ((gx + 1.0) * w as f32 - 1.0) / 2.0;
-                        let iy = ((gy + 1.0) * h as f32 - 1.0) / 2.0;
-                        let x0 = ix.floor();
-                        let y0 = iy.floor();
-                        let (x1, y1) = (x0 + 1.0, y0 + 1.0);
-                        let wts = [
-                            (x1 - ix) * (y1 - iy),
-                            (ix - x0) * (y1 - iy),
-                            (x1 - ix) * (iy - y0),
-                            (ix - x0) * (iy - y0),
-                        ];
-                        let corners = [(x0, y0), (x1, y0), (x0, y1), (x1, y1)];
-                        let mut offs = [0usize; 4];
-                        let mut ws = [0f32; 4];
-                        for k in 0..4 {
-                            let (cx, cy) = corners[k];
-                            if cx >= 0.0 && cy >= 0.0 && cx < w as f32 && cy < h as f32 {
-                                offs[k] = cy as usize * w + cx as usize;
-                                ws[k] = wts[k];
-                            }
-                        }
-                        taps.push((offs, ws));
-                    }
-                }
-                taps
-            })
-            .collect();
-        // One task per (item, output row), all channels: the row's taps stay in L1 across the
-        // channels (per plane, the whole tap table was re-read from memory for every channel).
-        let mut out = crate::ops::conv::alloc_out(b * c * hw);
-        let dst = super::OutPtr(out.as_mut_ptr());
-        (0..b * h).into_par_iter().for_each(|t| {
-            let (item, y) = (t / h, t % h);
-            let row_taps = &taps[item][y * w..(y + 1) * w];
-            for ch in 0..c {
-                let plane = (item * c + ch) * hw;
-                let src = &x[plane..plane + hw];
-                // SAFETY: this task alone writes row y of each of item's planes.
-                let row = unsafe { std::slice::from_raw_parts_mut(dst.at(plane + y * w), w) };
-                for (o, (offs, ws)) in row.iter_mut().zip(row_taps) {
-                    // Same accumulation order as torch: nw, ne, sw, se. Corners outside the
-                    // map carry weight 0 at offset 0, so the loop has no branches; adding
-                    // 0 * v (v finite) leaves the sum unchanged.
-                    let mut v = 0f32;
-                    for k in 0..4 {
-                        v += src[offs[k]] * ws[k];
-                    }
-                    *o = v;
-                }
-            }
-        });
+        let mut out = crate::ops::conv::alloc_out(b * c * h * w);
+        for (item, theta) in self.thetas.iter().enumerate() {
+            let planes = item * c * h * w..(item + 1) * c * h * w;
+            warp_planes(&x[planes.clone()], (c, h, w), theta, &mut out[planes]);
+        }
         Ok((CpuStorage::F32(out), Shape::from((b, c, h, w))))
     }
 
