@@ -1,0 +1,96 @@
+//! What this core's AMX unit sustains, independent of any conv: `tdpbf16ps` on tiles already
+//! loaded, `tileloadd` alone, and the 2x2 accumulator block the engine's kernels use (2 A + 2 B
+//! tile loads per 4 products), its operands in L1. One thread. Explains the ceiling of the
+//! bf16 convs: on the build machines a tile load costs about three products, so the 2x2 block
+//! runs at about a third of the products' peak.
+use std::arch::asm;
+
+#[repr(C, align(64))]
+struct Cfg {
+    palette: u8,
+    start_row: u8,
+    reserved: [u8; 14],
+    colsb: [u16; 16],
+    rows: [u8; 16],
+}
+
+fn main() {
+    if !powerbev::ops::amx::available() {
+        println!("AMX not available on this CPU/OS");
+        return;
+    }
+    let mut cfg = Cfg {
+        palette: 1,
+        start_row: 0,
+        reserved: [0; 14],
+        colsb: [0; 16],
+        rows: [0; 16],
+    };
+    for t in 0..8 {
+        cfg.rows[t] = 16;
+        cfg.colsb[t] = 64;
+    }
+    let buf = vec![0u16; 4 * 512];
+    let p = buf.as_ptr();
+    let n = 2_000_000usize;
+    let flop = |tdps: usize| (tdps * 16 * 16 * 32 * 2) as f64;
+    // SAFETY: AMX is available and permitted (checked above); the config is 64 aligned bytes;
+    // every tile load reads 16 rows of 64 bytes inside `buf` (4 KB).
+    unsafe {
+        asm!("ldtilecfg [{}]", in(reg) &cfg, options(nostack, readonly));
+        let t0 = std::time::Instant::now();
+        for _ in 0..n {
+            asm!(
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tdpbf16ps tmm1, tmm4, tmm7",
+                "tdpbf16ps tmm2, tmm5, tmm6",
+                "tdpbf16ps tmm3, tmm5, tmm7",
+                options(nostack, nomem)
+            );
+        }
+        let dt = t0.elapsed().as_secs_f64();
+        println!(
+            "products only: {:.2} ns per tdpbf16ps, {:.0} GFLOP/s",
+            dt * 1e9 / (4 * n) as f64,
+            flop(4 * n) / dt / 1e9
+        );
+        let t0 = std::time::Instant::now();
+        for _ in 0..n {
+            asm!(
+                "tileloadd tmm4, [{a} + {s}*1]",
+                "tileloadd tmm6, [{b} + {s}*1]",
+                "tileloadd tmm7, [{c} + {s}*1]",
+                "tileloadd tmm5, [{d} + {s}*1]",
+                a = in(reg) p, b = in(reg) p.add(512), c = in(reg) p.add(1024),
+                d = in(reg) p.add(1536), s = in(reg) 64usize, options(nostack, readonly),
+            );
+        }
+        let dt = t0.elapsed().as_secs_f64();
+        println!(
+            "tile loads only (L1): {:.2} ns per tileloadd",
+            dt * 1e9 / (4 * n) as f64
+        );
+        let t0 = std::time::Instant::now();
+        for _ in 0..n {
+            asm!(
+                "tileloadd tmm4, [{a} + {s}*1]",
+                "tileloadd tmm6, [{b} + {s}*1]",
+                "tileloadd tmm7, [{c} + {s}*1]",
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tileloadd tmm5, [{d} + {s}*1]",
+                "tdpbf16ps tmm1, tmm4, tmm7",
+                "tdpbf16ps tmm2, tmm5, tmm6",
+                "tdpbf16ps tmm3, tmm5, tmm7",
+                a = in(reg) p, b = in(reg) p.add(512), c = in(reg) p.add(1024),
+                d = in(reg) p.add(1536), s = in(reg) 64usize, options(nostack, readonly),
+            );
+        }
+        let dt = t0.elapsed().as_secs_f64();
+        println!(
+            "2x2 block, operands in L1: {:.2} ns per tdpbf16ps, {:.0} GFLOP/s",
+            dt * 1e9 / (4 * n) as f64,
+            flop(4 * n) / dt / 1e9
+        );
+        asm!("tilerelease", options(nostack, nomem));
+    }
+}
