@@ -31,6 +31,15 @@ impl OutPtr {
     }
 }
 
+/// The 16-lane mask of a vector whose lane l holds element x0 + l of a row of `len` elements:
+/// the lanes with 0 <= x0 + l < len (the rest are padding, read as zeros by masked loads).
+#[inline]
+pub(crate) fn lane_mask(x0: isize, len: usize) -> u16 {
+    let lo = (-x0).clamp(0, 16) as u32;
+    let hi = (len as isize - x0).clamp(0, 16) as u32;
+    (((1u32 << hi) - 1) & !((1u32 << lo) - 1)) as u16
+}
+
 /// Asks the kernel to back the whole 2 MB pages inside `bytes` bytes at `ptr` with
 /// transparent huge pages (`madvise(MADV_HUGEPAGE)`; the default THP mode "madvise" gives
 /// none otherwise). For large buffers whose kernels touch many rows far apart at once — AMX
@@ -97,7 +106,19 @@ pub(crate) fn f32_slice<'a>(
 }
 
 #[cfg(test)]
-mod exp_tests {
+mod tests {
+    #[test]
+    fn lane_mask_keeps_the_lanes_inside_the_row() {
+        // Lane l holds element x0 + l of a 10-element row.
+        assert_eq!(super::lane_mask(0, 10), 0x03ff);
+        assert_eq!(super::lane_mask(-1, 10), 0x07fe);
+        assert_eq!(super::lane_mask(5, 10), 0x001f);
+        assert_eq!(super::lane_mask(-3, 40), 0xfff8);
+        assert_eq!(super::lane_mask(0, 16), 0xffff);
+        assert_eq!(super::lane_mask(20, 10), 0);
+        assert_eq!(super::lane_mask(-20, 10), 0);
+    }
+
     #[test]
     fn exp_f32_is_accurate() {
         let mut worst = 0f64;

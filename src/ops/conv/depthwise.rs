@@ -484,10 +484,7 @@ unsafe fn block_in_place<const K: usize, const R: usize, const C: usize>(
     let mut masks = [[0u16; 5]; C];
     for (c, m) in masks.iter_mut().enumerate() {
         for (kx, m) in m.iter_mut().enumerate().take(K) {
-            let x0 = (xb + c * LANES_512 + kx) as isize - pl as isize;
-            let lo = (-x0).clamp(0, LANES_512 as isize) as u32;
-            let hi = (w as isize - x0).clamp(0, LANES_512 as isize) as u32;
-            *m = (((1u32 << hi) - 1) & !((1u32 << lo) - 1)) as u16;
+            *m = crate::ops::lane_mask((xb + c * LANES_512 + kx) as isize - pl as isize, w);
         }
     }
     let mut acc = [[_mm512_setzero_ps(); C]; R];
@@ -794,12 +791,6 @@ mod tests {
             );
         }
     }
-}
-
-#[cfg(test)]
-mod pooled_tests {
-    use super::*;
-    use candle_core::Device;
 
     #[test]
     fn pooled_means_are_the_global_pool_of_the_output() {

@@ -138,10 +138,7 @@ impl Row<'_> {
             let mut masks = [[0u16; MAX_K]; C];
             for (c, m) in masks.iter_mut().enumerate() {
                 for (kx, m) in m.iter_mut().enumerate().take(kw) {
-                    let x0 = (xb + c * LANES + kx) as isize - pl as isize;
-                    let lo = (-x0).clamp(0, LANES as isize) as u32;
-                    let hi = (wd as isize - x0).clamp(0, LANES as isize) as u32;
-                    *m = (((1u32 << hi) - 1) & !((1u32 << lo) - 1)) as u16;
+                    *m = crate::ops::lane_mask((xb + c * LANES + kx) as isize - pl as isize, wd);
                 }
             }
             let mut acc = [[_mm512_setzero_ps(); C]; CO];
