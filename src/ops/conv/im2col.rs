@@ -12,6 +12,8 @@ use rayon::prelude::*;
 /// Scratch budget for one im2col band, in floats (1 MB: the band stays in L2; measured best
 /// among 2^16..2^23 on the full-size STconv).
 const BAND_FLOATS: usize = 1 << 18;
+/// Bands per image at least (two per thread up to four threads on one image).
+const BANDS_PER_IMAGE: usize = 8;
 /// Output budget of one 1x1 band, in floats (its epilogue runs while it is in L2).
 const DIRECT_BAND_FLOATS: usize = 1 << 17;
 
@@ -66,10 +68,12 @@ pub(super) fn banded(
         let k = cin * kh * kw;
         let direct = g.is_pointwise();
         assert_eq!(out.len(), n * cout * p);
-        // Bands: at least two per thread (gemm's own threading barely scales on small bands);
-        // the scratch (im2col) or the band's output (1x1) within its budget.
-        let threads = rayon::current_num_threads().max(1);
-        let per_image = (2 * threads).div_ceil(n).max(1);
+        // Bands: BANDS_PER_IMAGE per image at least (gemm's own threading barely scales on
+        // small bands), the scratch (im2col) or the band's output (1x1) within its budget. Not
+        // from the thread count or the batch: a band's product shape decides gemm's blocking
+        // and so its summation order, and an image's result must not depend on how many
+        // threads ran it (a sharded evaluation equals a single run) or on its batch.
+        let per_image = BANDS_PER_IMAGE;
         let row_floats = if direct { cout * ow } else { k * ow };
         let budget = if direct {
             DIRECT_BAND_FLOATS

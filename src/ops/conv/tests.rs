@@ -371,3 +371,66 @@ fn direct_matches_im2col() {
         assert!(max_diff(&got, &want) < 1e-5);
     }
 }
+
+#[test]
+fn results_do_not_depend_on_the_thread_count() {
+    // A sharded evaluation must equal a single run whatever threads each shard has: every
+    // conv algorithm gives the same bits on 1, 3 and 8 threads (bands, tiles and products
+    // split by a fixed plan, not by the pool).
+    let d = Device::Cpu;
+    let cases: Vec<(usize, usize, usize, usize, usize, ConvOp)> = vec![
+        // (n, cin, cout, h, w, op): transposed upsampling, im2col, 1x1, Winograd F4 and F2.
+        // The 25x25 and 13x13 maps differed between 1, 2 and 8 threads while the bands were
+        // sized by the thread count.
+        (1, 40, 24, 13, 11, ConvOp::new(2, [1; 4]).transposed(1)),
+        (1, 144, 48, 25, 25, ConvOp::new(2, [1; 4]).transposed(1)),
+        (1, 96, 48, 25, 25, ConvOp::new(1, [1; 4])),
+        (1, 128, 64, 13, 13, ConvOp::new(1, [1; 4])),
+        (2, 24, 24, 30, 30, ConvOp::new(1, [1; 4])),
+        (2, 40, 16, 20, 20, ConvOp::new(1, [0; 4])),
+        (1, 48, 48, 100, 100, ConvOp::new(1, [1; 4])),
+        (1, 96, 96, 50, 50, ConvOp::new(1, [1; 4])),
+    ];
+    for (n, cin, cout, h, w, op) in cases {
+        let k = if op.pad == [0; 4] { 1 } else { 3 };
+        let wdims = if matches!(op.kind, Kind::Transposed { .. }) {
+            (cin, cout, k, k)
+        } else {
+            (cout, cin, k, k)
+        };
+        let x = Tensor::from_vec(rnd(n * cin * h * w, 61), (n, cin, h, w), &d).unwrap();
+        let wt = Tensor::from_vec(rnd(cin * cout * k * k, 62), wdims, &d).unwrap();
+        for precision in [Precision::F32, Precision::Bf16] {
+            let op = op.clone().precision(precision);
+            let run = |threads: usize| -> Vec<u32> {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                let y = pool.install(|| conv(&x, &wt, &op).unwrap());
+                let v: Vec<f32> = y.flatten_all().unwrap().to_vec1().unwrap();
+                v.iter().map(|v| v.to_bits()).collect()
+            };
+            let one = run(1);
+            for threads in [2, 3, 8] {
+                assert!(
+                    run(threads) == one,
+                    "{:?} {precision:?}: {threads} threads differ from 1",
+                    (n, cin, cout, h, w, k)
+                );
+            }
+            // Nor on the batch: the first image alone gives the same bits as in the batch.
+            if n > 1 {
+                let first = x.narrow(0, 0, 1).unwrap();
+                let y = conv(&first, &wt, &op).unwrap();
+                let v: Vec<f32> = y.flatten_all().unwrap().to_vec1().unwrap();
+                let bits: Vec<u32> = v.iter().map(|v| v.to_bits()).collect();
+                assert!(
+                    bits[..] == one[..bits.len()],
+                    "{:?}: batch changes image 0",
+                    (n, cin, cout)
+                );
+            }
+        }
+    }
+}
