@@ -372,31 +372,77 @@ unsafe fn plane_blocked_avx512<const K: usize, const S: usize>(
     let mut taps = [0f32; 25];
     taps[..K * K].copy_from_slice(&ker[..K * K]);
     let sc = &scratch[..];
+    for_each_block(oh, ow, |r, c, oy, xb| {
+        // SAFETY: AVX-512F (the caller's promise); rows oy .. oy + r and columns
+        // xb .. xb + 16c of the padded plane exist (pad_plane) and the stores are masked
+        // to the output's columns.
+        unsafe {
+            by_rows_cols!(
+                r,
+                c,
+                block_avx512::<K, S>(sc, &taps, (oy, xb, rw, half, ow), o)
+            )
+        }
+    });
+}
+
+/// Output blocks of R rows (4, then what is left) x C vectors of 16 columns (2, or 1 for the
+/// last 16 or fewer): f(R, C, first row, first column) for each, covering oh x ow.
+fn for_each_block(oh: usize, ow: usize, mut f: impl FnMut(usize, usize, usize, usize)) {
     let mut oy = 0;
     while oy < oh {
         let r = 4.min(oh - oy);
         let mut xb = 0;
         while xb < ow {
             let c = if ow - xb > LANES_512 { 2 } else { 1 };
-            let at = (oy, xb, rw, half, ow);
-            // SAFETY: AVX-512F (the caller's promise); rows oy .. oy + r and columns
-            // xb .. xb + 16c of the padded plane exist (pad_plane) and the stores are masked
-            // to the output's columns.
-            unsafe {
-                match (r, c) {
-                    (4, 2) => block_avx512::<K, S, 4, 2>(sc, &taps, at, o),
-                    (4, _) => block_avx512::<K, S, 4, 1>(sc, &taps, at, o),
-                    (3, 2) => block_avx512::<K, S, 3, 2>(sc, &taps, at, o),
-                    (3, _) => block_avx512::<K, S, 3, 1>(sc, &taps, at, o),
-                    (2, 2) => block_avx512::<K, S, 2, 2>(sc, &taps, at, o),
-                    (2, _) => block_avx512::<K, S, 2, 1>(sc, &taps, at, o),
-                    (_, 2) => block_avx512::<K, S, 1, 2>(sc, &taps, at, o),
-                    _ => block_avx512::<K, S, 1, 1>(sc, &taps, at, o),
-                }
-            }
+            f(r, c, oy, xb);
             xb += c * LANES_512;
         }
         oy += r;
+    }
+}
+
+/// `f::<.., R, C>(args)` for the block shape (r, c) `for_each_block` gives.
+macro_rules! by_rows_cols {
+    ($r:expr, $c:expr, $f:ident::<$($g:tt),*>($($a:expr),*)) => {
+        match ($r, $c) {
+            (4, 2) => $f::<$($g,)* 4, 2>($($a),*),
+            (4, _) => $f::<$($g,)* 4, 1>($($a),*),
+            (3, 2) => $f::<$($g,)* 3, 2>($($a),*),
+            (3, _) => $f::<$($g,)* 3, 1>($($a),*),
+            (2, 2) => $f::<$($g,)* 2, 2>($($a),*),
+            (2, _) => $f::<$($g,)* 2, 1>($($a),*),
+            (_, 2) => $f::<$($g,)* 1, 2>($($a),*),
+            _ => $f::<$($g,)* 1, 1>($($a),*),
+        }
+    };
+}
+use by_rows_cols;
+
+/// Stores a block's sums: row r, vector c to output row oy + r, columns xb + 16 c on (masked
+/// to ow).
+///
+/// # Safety
+/// AVX-512F; `o` holds the plane's output rows oy .. oy + R of ow columns.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn store_block<const R: usize, const C: usize>(
+    acc: &[[std::arch::x86_64::__m512; C]; R],
+    (oy, xb, ow): (usize, usize, usize),
+    o: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    for (r, acc) in acc.iter().enumerate() {
+        for (c, a) in acc.iter().enumerate() {
+            let x0 = xb + c * LANES_512;
+            let n = LANES_512.min(ow - x0);
+            let mask: __mmask16 = if n == LANES_512 { !0 } else { (1 << n) - 1 };
+            assert!((oy + r) * ow + x0 + n <= o.len());
+            // SAFETY: the masked lanes are columns x0 .. x0 + n of output row oy + r, inside
+            // `o` (asserted).
+            unsafe { _mm512_mask_storeu_ps(o.as_mut_ptr().add((oy + r) * ow + x0), mask, *a) };
+        }
     }
 }
 
@@ -428,30 +474,11 @@ unsafe fn plane_in_place_avx512<const K: usize>(
         zeros,
         geo: g,
     };
-    let mut oy = 0;
-    while oy < oh {
-        let r = 4.min(oh - oy);
-        let mut xb = 0;
-        while xb < ow {
-            let c = if ow - xb > LANES_512 { 2 } else { 1 };
-            // SAFETY: AVX-512F (the caller's promise); loads are masked to the plane's
-            // columns, rows outside it read the zero row, stores are masked to ow.
-            unsafe {
-                match (r, c) {
-                    (4, 2) => block_in_place::<K, 4, 2>(&src, &taps, (oy, xb), o),
-                    (4, _) => block_in_place::<K, 4, 1>(&src, &taps, (oy, xb), o),
-                    (3, 2) => block_in_place::<K, 3, 2>(&src, &taps, (oy, xb), o),
-                    (3, _) => block_in_place::<K, 3, 1>(&src, &taps, (oy, xb), o),
-                    (2, 2) => block_in_place::<K, 2, 2>(&src, &taps, (oy, xb), o),
-                    (2, _) => block_in_place::<K, 2, 1>(&src, &taps, (oy, xb), o),
-                    (_, 2) => block_in_place::<K, 1, 2>(&src, &taps, (oy, xb), o),
-                    _ => block_in_place::<K, 1, 1>(&src, &taps, (oy, xb), o),
-                }
-            }
-            xb += c * LANES_512;
-        }
-        oy += r;
-    }
+    for_each_block(oh, ow, |r, c, oy, xb| {
+        // SAFETY: AVX-512F (the caller's promise); loads are masked to the plane's columns,
+        // rows outside it read the zero row, stores are masked to ow.
+        unsafe { by_rows_cols!(r, c, block_in_place::<K>(&src, &taps, (oy, xb), o)) }
+    });
 }
 
 /// The unpadded input of `plane_in_place_avx512`: the plane, a zero row (at least w long).
@@ -508,16 +535,8 @@ unsafe fn block_in_place<const K: usize, const R: usize, const C: usize>(
             }
         }
     }
-    for (r, acc) in acc.iter().enumerate() {
-        for (c, a) in acc.iter().enumerate() {
-            let x0 = xb + c * LANES_512;
-            let n = LANES_512.min(ow - x0);
-            let mask: __mmask16 = if n == LANES_512 { !0 } else { (1 << n) - 1 };
-            debug_assert!((oy + r) * ow + x0 + n <= o.len());
-            // SAFETY: the masked lanes are columns x0 .. x0 + n of output row oy + r.
-            unsafe { _mm512_mask_storeu_ps(o.as_mut_ptr().add((oy + r) * ow + x0), mask, *a) };
-        }
-    }
+    // SAFETY: AVX-512F (the caller's promise); the block's rows are the plane's.
+    unsafe { store_block(&acc, (oy, xb, ow), o) }
 }
 
 /// Output rows oy .. oy + R, columns xb .. xb + 16 C (masked to ow) of `plane_blocked_avx512`.
@@ -555,16 +574,8 @@ unsafe fn block_avx512<const K: usize, const S: usize, const R: usize, const C: 
             }
         }
     }
-    for (r, acc) in acc.iter().enumerate() {
-        for (c, a) in acc.iter().enumerate() {
-            let x0 = xb + c * LANES_512;
-            let n = LANES_512.min(ow - x0);
-            let mask: __mmask16 = if n == LANES_512 { !0 } else { (1 << n) - 1 };
-            debug_assert!((oy + r) * ow + x0 + n <= o.len());
-            // SAFETY: the masked lanes are columns x0 .. x0 + n of output row oy + r.
-            unsafe { _mm512_mask_storeu_ps(o.as_mut_ptr().add((oy + r) * ow + x0), mask, *a) };
-        }
-    }
+    // SAFETY: AVX-512F (the caller's promise); the block's rows are the plane's.
+    unsafe { store_block(&acc, (oy, xb, ow), o) }
 }
 
 /// Which per-plane kernel runs.
