@@ -5,39 +5,19 @@
 //! runs at about a third of the products' peak.
 use std::arch::asm;
 
-#[repr(C, align(64))]
-struct Cfg {
-    palette: u8,
-    start_row: u8,
-    reserved: [u8; 14],
-    colsb: [u16; 16],
-    rows: [u8; 16],
-}
-
 fn main() {
     if !powerbev::ops::amx::available() {
         println!("AMX not available on this CPU/OS");
         return;
     }
-    let mut cfg = Cfg {
-        palette: 1,
-        start_row: 0,
-        reserved: [0; 14],
-        colsb: [0; 16],
-        rows: [0; 16],
-    };
-    for t in 0..8 {
-        cfg.rows[t] = 16;
-        cfg.colsb[t] = 64;
-    }
     let buf = vec![0u16; 4 * 512];
     let p = buf.as_ptr();
     let n = 2_000_000usize;
     let flop = |tdps: usize| (tdps * 16 * 16 * 32 * 2) as f64;
-    // SAFETY: AMX is available and permitted (checked above); the config is 64 aligned bytes;
-    // every tile load reads 16 rows of 64 bytes inside `buf` (4 KB).
+    // SAFETY: AMX is available and permitted (checked above); the kernels' configuration (8
+    // tiles of 16 rows x 64 bytes); every tile load reads 16 rows of 64 bytes inside `buf`.
     unsafe {
-        asm!("ldtilecfg [{}]", in(reg) &cfg, options(nostack, readonly));
+        powerbev::ops::amx::configure_tiles();
         let t0 = std::time::Instant::now();
         for _ in 0..n {
             asm!(

@@ -315,6 +315,15 @@ fn load_config() {
     unsafe { std::arch::asm!("ldtilecfg [{}]", in(reg) &cfg, options(nostack, readonly)) };
 }
 
+/// Loads the kernels' tile configuration (`load_config`) on this thread, for code that issues
+/// its own tile instructions with the same tiles (examples/amx_peak); end with `tilerelease`.
+///
+/// # Safety
+/// `available()` must be true.
+pub unsafe fn configure_tiles() {
+    load_config()
+}
+
 /// Stores the accumulators (tmm0-3) of one output block (`rows` tiles from tile row mb,
 /// `cols` tiles from packed column j0) into the m x n destination: whole tiles straight from
 /// the tile registers (row stride ldc), partial ones through `acc`.
