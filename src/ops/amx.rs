@@ -808,19 +808,56 @@ pub unsafe fn gemm_with<T: Fn(usize, usize, &mut [f32])>(
     kern: Kernel,
     a: &PackedA,
     b: PackedB<'_>,
+    place: (*mut f32, usize),
+    tail: &T,
+) -> bool {
+    // SAFETY: the caller's promises, for all of A's rows.
+    unsafe { gemm_rows_with(kern, a, 0..a.m, b, place, tail) }
+}
+
+/// `gemm_raw` for rows `rows` of A only (the start a multiple of 16): dst rows `rows` (still
+/// at `dst + i * ldc`) = A[rows] b; `tail(i, ..)` with those row numbers. False (nothing
+/// written) as `gemm_raw`'s, or when the range does not start on a tile row of A.
+///
+/// # Safety
+/// As `gemm_raw`'s, for the destination rows in `rows`.
+pub unsafe fn gemm_rows_raw<T: Fn(usize, usize, &mut [f32])>(
+    a: &PackedA,
+    rows: std::ops::Range<usize>,
+    b: PackedB<'_>,
+    place: (*mut f32, usize),
+    tail: &T,
+) -> bool {
+    match kernel() {
+        // SAFETY: the kernel is available (kernel() checked it); the rest is the caller's.
+        Some(kern) => unsafe { gemm_rows_with(kern, a, rows, b, place, tail) },
+        None => false,
+    }
+}
+
+/// `gemm_rows_raw` on a given kernel.
+///
+/// # Safety
+/// `kern` available on this CPU; the destination as `gemm_rows_raw`'s.
+unsafe fn gemm_rows_with<T: Fn(usize, usize, &mut [f32])>(
+    kern: Kernel,
+    a: &PackedA,
+    range: std::ops::Range<usize>,
+    b: PackedB<'_>,
     (dst, ldc): (*mut f32, usize),
     tail: &T,
 ) -> bool {
-    if a.k != b.k {
+    if a.k != b.k || !range.start.is_multiple_of(TM) || range.end > a.m {
         return false;
     }
-    let (m, n, k) = (a.m, b.n, a.k);
-    if m == 0 || n == 0 {
+    // m: the last row (exclusive) this call writes; tiles are clipped to it.
+    let (m, n, k) = (range.end, b.n, a.k);
+    if range.is_empty() || n == 0 {
         return true;
     }
     if k == 0 {
         // Nothing to multiply: zeros (through the tail, as any product).
-        for i in 0..m {
+        for i in range {
             for j0 in (0..n).step_by(TN) {
                 let (j, w) = (j0, TN.min(n - j0));
                 // SAFETY: (i, j .. j + w) is inside the destination, the caller's promise.
@@ -841,7 +878,7 @@ pub unsafe fn gemm_with<T: Fn(usize, usize, &mut [f32])>(
     }
     // Channel pairs outer: the A tiles of a pair are reused across all the columns, and the
     // pair's output rows are complete (and still in cache) for their tail.
-    for mb in (0..mbs).step_by(2) {
+    for mb in (range.start / TM..mbs).step_by(2) {
         let rows = 2.min(mbs - mb);
         let pa = |r: usize| a.data[((mb + r.min(rows - 1)) * kbs) * BLOCK..].as_ptr();
         for nb in (0..nbs).step_by(2) {

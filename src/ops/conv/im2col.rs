@@ -16,6 +16,15 @@ const BAND_FLOATS: usize = 1 << 18;
 const BANDS_PER_IMAGE: usize = 8;
 /// Output budget of one 1x1 band, in floats (its epilogue runs while it is in L2).
 const DIRECT_BAND_FLOATS: usize = 1 << 17;
+/// f32 maps of at most this many output pixels are split by output channels instead of rows
+/// (`channel_chunks`): their row bands would be a few pixels wide, and every band re-reads
+/// all the weights (5 MB for the 384-channel 3x3 convs at 7x7). examples/small_maps, 2
+/// threads: 384->384 3x3 at 7x7 2.2 -> 1.2 ms, 768->288 1x1 at 7x7 0.47 -> 0.14 ms.
+pub(super) const SMALL_MAP_PIXELS: usize = 256;
+/// The same for bf16 on AMX (`amx_channel_chunks`), where row tasks stay faster down to
+/// 13x13 (packing the unfolded input costs more than the tile products save there):
+/// 384->384 3x3 at 7x7 0.56 -> 0.44 ms, 288->288 at 14x14 0.52 -> 0.72 ms (so not there).
+pub(super) const AMX_SMALL_MAP_PIXELS: usize = 64;
 
 thread_local! {
     /// Per-thread im2col scratch, grown on demand and reused across layers.
@@ -111,6 +120,31 @@ pub(super) fn banded(
             }
             v
         });
+        let small = match packed {
+            Some(_) => p <= AMX_SMALL_MAP_PIXELS,
+            None => p <= SMALL_MAP_PIXELS,
+        };
+        if small {
+            let cols = (!direct).then(|| {
+                let mut cols = alloc_out(n * k * p);
+                cols.par_chunks_mut(k * p)
+                    .enumerate()
+                    .for_each(|(img, col)| {
+                        let xi = &x[img * cin * h * wd..(img + 1) * cin * h * wd];
+                        im2col(xi, (h, wd), (kh, kw), s, (pt, pl), (0, oh, ow), col);
+                    });
+                cols
+            });
+            let src = match &cols {
+                Some(cols) => (cols.as_slice(), k),
+                None => (x, cin),
+            };
+            match packed {
+                Some(pa) => amx_channel_chunks(src, g, pa, in_scale, epi, residual, out),
+                None => channel_chunks(src, g, w, scaled.as_deref(), epi, residual, out),
+            }
+            return;
+        }
         let dst = OutPtr(out.as_mut_ptr());
         bands.par_iter().for_each(|&(img, r0, rows)| {
             let xi = &x[img * cin * h * wd..(img + 1) * cin * h * wd];
@@ -168,6 +202,93 @@ pub(super) fn banded(
             }
         });
     }
+}
+
+/// The f32 product of small maps (`SMALL_MAP_PIXELS`): each image's output channels in
+/// BANDS_PER_IMAGE chunks (multiples of 16), one per task, over all its pixels, so each task
+/// reads its rows of the weights once. `src`: the images' unfolded inputs (or, for 1x1, the
+/// inputs) and their rows per image (k); `scaled`: per-image weights (squeeze-excitation).
+/// Chunks are sized from the geometry alone, so the summation order (gemm's blocking) does
+/// not depend on the thread count or the batch.
+fn channel_chunks(
+    (src, k): (&[f32], usize),
+    g: &Geometry,
+    w: &[f32],
+    scaled: Option<&[f32]>,
+    epi: &Epilogue<'_>,
+    residual: Option<&[f32]>,
+    out: &mut [f32],
+) {
+    let (n, cout, p) = (g.n, g.cout, g.oh * g.ow);
+    let chunk = cout.div_ceil(BANDS_PER_IMAGE).next_multiple_of(16);
+    let tasks: Vec<(usize, usize)> = (0..n)
+        .flat_map(|img| (0..cout).step_by(chunk).map(move |c0| (img, c0)))
+        .collect();
+    let dst = OutPtr(out.as_mut_ptr());
+    tasks.par_iter().for_each(|&(img, c0)| {
+        let rows = chunk.min(cout - c0);
+        let wts = scaled.map_or(w, |v| &v[img * cout * k..(img + 1) * cout * k]);
+        let (lhs, rhs) = (
+            View::rows(&wts[c0 * k..], k),
+            View::rows(&src[img * k * p..], p),
+        );
+        let base = (img * cout + c0) * p;
+        // SAFETY: this task alone writes output channels c0 .. c0 + rows of image img, rows
+        // of p elements inside `out`.
+        let d = unsafe { dst.at(base) };
+        unsafe { matmul((rows, p, k), Dst { ptr: d, rs: p }, lhs, rhs, false) };
+        if epi.is_identity() && residual.is_none() {
+            return;
+        }
+        for r in 0..rows {
+            let row = unsafe { std::slice::from_raw_parts_mut(d.add(r * p), p) };
+            let res = residual.map(|res| &res[base + r * p..base + (r + 1) * p]);
+            epi.apply(row, c0 + r, res);
+        }
+    });
+}
+
+/// `channel_chunks` with bf16 products on AMX: each image's B (unfolded input, or the input
+/// for 1x1, scaled by `in_scale` as it is packed) packed once and shared by the image's tasks,
+/// each of which multiplies a chunk of the weights' rows (multiples of 32: whole 2x2 tile
+/// blocks) and runs the epilogue on the tile stores.
+fn amx_channel_chunks(
+    (src, k): (&[f32], usize),
+    g: &Geometry,
+    pa: &amx::PackedA,
+    in_scale: Option<&[f32]>,
+    epi: &Epilogue<'_>,
+    residual: Option<&[f32]>,
+    out: &mut [f32],
+) {
+    let (n, cin, cout, p) = (g.n, g.cin, g.cout, g.oh * g.ow);
+    let mut bufs: Vec<Vec<u16>> = (0..n).map(|_| Vec::new()).collect();
+    let pbs: Vec<amx::PackedB<'_>> = bufs
+        .iter_mut()
+        .enumerate()
+        .map(|(img, buf)| {
+            let sc = in_scale.map(|sc| &sc[img * cin..(img + 1) * cin]);
+            amx::pack_b(&src[img * k * p..], (k, p, p), sc, buf)
+        })
+        .collect();
+    let chunk = cout.div_ceil(BANDS_PER_IMAGE).next_multiple_of(32);
+    let tasks: Vec<(usize, usize)> = (0..n)
+        .flat_map(|img| (0..cout).step_by(chunk).map(move |c0| (img, c0)))
+        .collect();
+    let dst = OutPtr(out.as_mut_ptr());
+    tasks.par_iter().for_each(|&(img, c0)| {
+        let base = img * cout * p;
+        let tail = |co: usize, j: usize, seg: &mut [f32]| {
+            let r = residual.map(|r| &r[base + co * p + j..][..seg.len()]);
+            epi.apply(seg, co, r);
+        };
+        let rows = c0..(c0 + chunk).min(cout);
+        // SAFETY: this task alone writes output channels `rows` of image img (rows of p
+        // elements from `base`, inside `out`); AMX was checked by the caller (`packed`), and
+        // the tail runs no rayon work.
+        let done = unsafe { amx::gemm_rows_raw(pa, rows, pbs[img], (dst.at(base), p), &tail) };
+        debug_assert!(done, "AMX refused a product it was checked for");
+    });
 }
 
 /// `f` on the first `len` floats of this thread's im2col scratch (grown on demand).

@@ -343,7 +343,10 @@ impl ConvAlgo {
         // Under 32 input channels a k x k conv's AMX tiles are mostly padding (the heads'
         // 16->8 at 200x200: 7.9 ms bf16 vs 5.7 f32; 32->16: 9.8 vs 18.4): f32 there.
         if amx && g.cin >= AMX_MIN_CHANNELS {
-            return if g.stride <= 2 {
+            // Small maps: channel chunks over all pixels (im2col::banded) read each weight
+            // once; the in-place conv's row tasks would each read all of them.
+            let small = g.oh * g.ow <= im2col::AMX_SMALL_MAP_PIXELS;
+            return if g.stride <= 2 && !small {
                 ConvAlgo::InPlaceAmx
             } else {
                 ConvAlgo::Im2colAmx

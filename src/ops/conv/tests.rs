@@ -192,6 +192,9 @@ fn bf16_matches_f32_on_rounded_operands() {
         (2, 36, 17, 6, 48, 3, 1, [0, 1, 0, 1], false),
         (1, 48, 20, 9, 5, 3, 2, [1; 4], false),
         (2, 64, 33, 40, 47, 3, 2, [0, 1, 0, 1], false),
+        // Small maps in channel chunks (a partial last chunk; 1x1 with the SE scale).
+        (2, 40, 70, 7, 8, 1, 1, [0; 4], true),
+        (1, 72, 100, 7, 7, 3, 1, [1; 4], false),
     ] {
         let x = t(rnd(n * cin * h * w, 21), (n, cin, h, w));
         let wt = t(rnd(cout * cin * k * k, 22), (cout, cin, k, k));
@@ -221,9 +224,12 @@ fn bf16_matches_f32_on_rounded_operands() {
             assert_eq!(algo, ConvAlgo::select(&op, &g), "no AMX: the f32 algorithm");
             continue;
         }
-        // 1x1 on AMX straight from the input; k x k of stride 1 and 2 read in place.
+        // 1x1 on AMX straight from the input; k x k of stride 1 and 2 read in place, except
+        // on small maps (unfolded, in channel chunks).
         let want_algo = if k == 1 {
             ConvAlgo::PointwiseAmx
+        } else if g.oh * g.ow <= im2col::AMX_SMALL_MAP_PIXELS {
+            ConvAlgo::Im2colAmx
         } else {
             ConvAlgo::InPlaceAmx
         };
@@ -390,6 +396,10 @@ fn results_do_not_depend_on_the_thread_count() {
         (2, 40, 16, 20, 20, ConvOp::new(1, [0; 4])),
         (1, 48, 48, 100, 100, ConvOp::new(1, [1; 4])),
         (1, 96, 96, 50, 50, ConvOp::new(1, [1; 4])),
+        // Small maps, split by output channels (f32) or channel chunks (bf16).
+        (1, 96, 80, 7, 7, ConvOp::new(1, [1; 4])),
+        (2, 64, 72, 7, 7, ConvOp::new(1, [0; 4])),
+        (1, 96, 48, 7, 7, ConvOp::new(2, [1; 4]).transposed(1)),
     ];
     for (n, cin, cout, h, w, op) in cases {
         let k = if op.pad == [0; 4] { 1 } else { 3 };
@@ -432,5 +442,51 @@ fn results_do_not_depend_on_the_thread_count() {
                 );
             }
         }
+    }
+}
+
+#[test]
+fn channel_chunks_and_row_bands_match_candle() {
+    // f32 maps of <= SMALL_MAP_PIXELS output pixels are split by output channels, larger ones
+    // by rows: both against candle's conv of the scaled input, with bias, activation and
+    // residual fused (chunk tails: cout not a multiple of 16, one chunk, several images).
+    let d = Device::Cpu;
+    for &(n, cin, cout, h, w, k, s, scaled) in &[
+        (
+            1usize, 40usize, 72usize, 7usize, 7usize, 3usize, 1usize, false,
+        ),
+        (2, 24, 40, 13, 13, 3, 1, false),
+        (1, 36, 10, 9, 8, 3, 2, false),
+        (2, 40, 36, 9, 9, 1, 1, true),
+        (1, 20, 130, 16, 16, 1, 1, false),
+        (1, 48, 20, 17, 17, 3, 1, false),
+        (1, 33, 50, 20, 20, 1, 1, true),
+    ] {
+        let p = k / 2;
+        let x = Tensor::from_vec(rnd(n * cin * h * w, 71), (n, cin, h, w), &d).unwrap();
+        let wt = Tensor::from_vec(rnd(cout * cin * k * k, 72), (cout, cin, k, k), &d).unwrap();
+        let bias = Tensor::from_vec(rnd(cout, 73), cout, &d).unwrap();
+        let sc = Tensor::from_vec(rnd(n * cin, 74), (n, cin, 1, 1), &d).unwrap();
+        let xs = if scaled {
+            x.broadcast_mul(&sc).unwrap()
+        } else {
+            x.clone()
+        };
+        let y = xs
+            .conv2d(&wt, p, s, 1, 1)
+            .unwrap()
+            .broadcast_add(&bias.reshape((1, cout, 1, 1)).unwrap())
+            .unwrap()
+            .silu()
+            .unwrap();
+        let r = Tensor::from_vec(rnd(y.elem_count(), 75), y.shape(), &d).unwrap();
+        let want = (&y + &r).unwrap();
+        let op = ConvOp::new(s, [p; 4])
+            .act(Act::Swish)
+            .bias(Some(bias))
+            .in_scale(scaled.then(|| sc.flatten_all().unwrap()));
+        let got = conv_residual(&x, &wt, &r, &op).unwrap();
+        let md = max_diff(&got, &want);
+        assert!(md < 1e-4, "{:?}: {md}", (n, cin, cout, h, w, k, s));
     }
 }
