@@ -137,11 +137,39 @@ const TN: usize = 16; // columns of C per tile
 const TK: usize = 32; // bf16 k per tile
 const BLOCK: usize = TM * TK; // u16 per A or B block (1 KB)
 
-/// A (m x k) packed: blocks [mb][kb] of TM x TK bf16. Weights are packed once per conv.
+/// The 64-byte-aligned window of `len` u16 in `buf` (grown by up to 32 elements to hold it;
+/// contents kept, growth zeroed). A tile row that straddles two cache lines makes `tileloadd`
+/// about 6x slower (16 vs 2.6 ns per tile from L1 on the build machines, `examples/amx_peak`),
+/// and heap buffers start only 16-byte aligned.
+fn aligned_window(buf: &mut Vec<u16>, len: usize) -> &mut [u16] {
+    let off = aligned_offset(buf, len);
+    &mut buf[off..off + len]
+}
+
+/// Where `aligned_window` starts, in elements.
+fn aligned_offset(buf: &mut Vec<u16>, len: usize) -> usize {
+    if buf.len() < len + 32 {
+        buf.resize(len + 32, 0);
+    }
+    let addr = buf.as_ptr() as usize;
+    // Both are even (u16 storage), so the gap is a whole number of elements.
+    (addr.next_multiple_of(64) - addr) / 2
+}
+
+/// A (m x k) packed: blocks [mb][kb] of TM x TK bf16, 64-byte aligned. Weights are packed
+/// once per conv.
 pub struct PackedA {
     m: usize,
     k: usize,
-    data: Vec<u16>,
+    buf: Vec<u16>,
+    /// Where the aligned blocks start in `buf`.
+    off: usize,
+}
+
+impl PackedA {
+    fn data(&self) -> &[u16] {
+        &self.buf[self.off..]
+    }
 }
 
 impl PackedA {
@@ -172,7 +200,10 @@ fn blocks(x: usize, t: usize) -> usize {
 /// A (m x k, row stride `lda`) packed.
 pub fn pack_a(a: &[f32], m: usize, k: usize, lda: usize) -> PackedA {
     let (mbs, kbs) = (blocks(m, TM), blocks(k, TK));
-    let mut data = vec![0u16; mbs * kbs * BLOCK];
+    let mut buf = Vec::new();
+    let len = mbs * kbs * BLOCK;
+    let off = aligned_offset(&mut buf, len);
+    let data = &mut buf[off..off + len];
     for mb in 0..mbs {
         for kb in 0..kbs {
             let blk = &mut data[(mb * kbs + kb) * BLOCK..][..BLOCK];
@@ -184,7 +215,7 @@ pub fn pack_a(a: &[f32], m: usize, k: usize, lda: usize) -> PackedA {
             }
         }
     }
-    PackedA { m, k, data }
+    PackedA { m, k, buf, off }
 }
 
 /// B (k x n, row stride `ldb`; row i scaled by `row_scale[i]` in f32 first, when given)
@@ -204,7 +235,7 @@ pub fn pack_b<'a>(
         row_scale.is_none_or(|s| s.len() >= k),
         "pack_b: too few row scales"
     );
-    buf.resize(nbs * kbs * BLOCK, 0);
+    let buf = aligned_window(buf, nbs * kbs * BLOCK);
     #[cfg(target_arch = "x86_64")]
     if vector_packing() {
         // SAFETY: the CPU has AVX512-BF16 and AVX512-BW (checked); the bounds are checked above.
@@ -669,7 +700,7 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
     }
     for mb in (0..mbs).step_by(2) {
         let rows = 2.min(mbs - mb);
-        let pa = |r: usize| a.data[((mb + r.min(rows - 1)) * kbs) * BLOCK..].as_ptr();
+        let pa = |r: usize| a.data()[((mb + r.min(rows - 1)) * kbs) * BLOCK..].as_ptr();
         for nb in (0..nbs).step_by(2) {
             let cols = 2.min(nbs - nb);
             let (px0, px1) = (nb * TN * 4, (nb + cols - 1) * TN * 4);
@@ -880,7 +911,7 @@ unsafe fn gemm_rows_with<T: Fn(usize, usize, &mut [f32])>(
     // pair's output rows are complete (and still in cache) for their tail.
     for mb in (range.start / TM..mbs).step_by(2) {
         let rows = 2.min(mbs - mb);
-        let pa = |r: usize| a.data[((mb + r.min(rows - 1)) * kbs) * BLOCK..].as_ptr();
+        let pa = |r: usize| a.data()[((mb + r.min(rows - 1)) * kbs) * BLOCK..].as_ptr();
         for nb in (0..nbs).step_by(2) {
             let cols = 2.min(nbs - nb);
             // Byte offset of column block nb + c's first k block.
