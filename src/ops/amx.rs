@@ -513,19 +513,24 @@ unsafe fn tail_rows<T: Fn(usize, usize, &mut [f32])>(
 }
 
 /// An input in the layout the in-place (implicit-GEMM) conv reads: bf16 channel pairs
-/// [pair][y][x][2] of the zero-padded image (pad + `slack` zero words at the end), so the B
-/// tile of kernel tap (ky, kx), 16 channel pairs and 16 output pixels is 16 rows of 64
-/// contiguous bytes, one plane apart: loaded straight into a tile, no unfolding.
+/// [pair][y][x][2] of the zero-padded image, so the B tile of kernel tap (ky, kx), 16 channel
+/// pairs and 16 output pixels is 16 rows of 64 contiguous bytes, one plane apart: loaded
+/// straight into a tile, no unfolding. Planes and rows start on cache lines, so the taps with
+/// kx < stride load aligned tiles (a tile row straddling two lines loads ~6x slower; storing
+/// shifted copies for the other taps cost more in conversion than it saved).
 pub struct PairPlanes {
     pub hp: usize,
     /// Pixels per stored row: `stride` phases of `half` pixels each.
     pub wp: usize,
-    /// Pixels per phase: padded column c is stored at (c % stride) * half + c / stride, so a
-    /// stride-2 conv's tap reads contiguous pixels too (stride 1: the row as it is).
+    /// Pixels per phase (a multiple of 16): padded column c is stored at (c % stride) * half +
+    /// c / stride, so a stride-2 conv's tap reads contiguous pixels too (stride 1: the row as
+    /// it is).
     pub half: usize,
     pub stride: usize,
     pub pairs: usize,
+    /// The storage (handed back to `pair_planes` for reuse) and where the planes start in it.
     pub data: Vec<u16>,
+    off: usize,
 }
 
 impl PairPlanes {
@@ -533,12 +538,17 @@ impl PairPlanes {
     pub fn plane_bytes(&self) -> usize {
         self.hp * self.wp * 4
     }
+
+    fn base(&self) -> *const u8 {
+        self.data[self.off..].as_ptr() as *const u8
+    }
 }
 
 /// `x` (cin planes of h x wd) zero-padded by `pad` (top, bottom, left, right) into pair planes
 /// for a conv of `stride` (1 or 2: columns split by phase), the channel count rounded up to
-/// `pairs` pairs (zero planes); extra rows at the bottom so reads past the last pixel (a row's
-/// tail tile) stay inside. Planes converted in parallel.
+/// `pairs` pairs (zero planes); every stored element written (`buf`'s old contents are never
+/// read), and slack after the last plane for the last row's tail tile. Planes converted in
+/// parallel.
 pub fn pair_planes(
     x: &[f32],
     (cin, h, wd): (usize, usize, usize),
@@ -548,31 +558,45 @@ pub fn pair_planes(
 ) -> PairPlanes {
     use rayon::prelude::*;
     let stride = stride.max(1);
-    let half = (wd + pl + pr).div_ceil(stride);
+    let half = (wd + pl + pr).div_ceil(stride).next_multiple_of(TN);
     let wp = stride * half;
-    // Slack rows: a row's last tile may read up to 15 pixels past its end.
-    let hp = h + pt + pb + TN.div_ceil(wp.max(1));
+    let hp = h + pt + pb;
+    let plane = hp * wp * 2;
+    // A tap's tile starts up to kw / stride pixels into its row and may run 16 pixels past
+    // the row's last output: into the next row, or past the last plane into this slack.
+    let slack = 2 * 2 * TN;
+    let len = pairs * plane + slack;
     let mut data = buf;
-    data.clear();
-    let len = pairs * hp * wp * 2;
-    if data.capacity() < len {
-        data = Vec::with_capacity(len);
-        crate::ops::advise_huge_pages(data.as_ptr() as *const u8, len * 2);
+    if data.capacity() < len + 32 {
+        data = Vec::with_capacity(len + 32);
+        crate::ops::advise_huge_pages(data.as_ptr() as *const u8, (len + 32) * 2);
     }
-    data.resize(len, 0);
+    let off = aligned_offset(&mut data, len);
     let used = pairs.min(cin.div_ceil(2));
-    data[..used * hp * wp * 2]
-        .par_chunks_mut(hp * wp * 2)
+    data[off + pairs * plane..off + len].fill(0);
+    data[off..off + pairs * plane]
+        .par_chunks_mut(plane)
         .enumerate()
         .for_each_init(Vec::new, |tmp: &mut Vec<u16>, (cp, plane)| {
-            for y in 0..h {
+            if cp >= used {
+                plane.fill(0);
+                return;
+            }
+            for (yp, prow) in plane.chunks_exact_mut(wp * 2).enumerate() {
+                if yp < pt || yp >= pt + h {
+                    prow.fill(0);
+                    continue;
+                }
+                let y = yp - pt;
                 let c0 = &x[(2 * cp) * h * wd + y * wd..][..wd];
                 let c1 = (2 * cp + 1 < cin).then(|| &x[(2 * cp + 1) * h * wd + y * wd..][..wd]);
-                let prow = &mut plane[(y + pt) * wp * 2..(y + pt + 1) * wp * 2];
                 // Stride 1: straight into place; else into a scratch row, then by phase.
                 let row: &mut [u16] = if stride == 1 {
+                    prow[..pl * 2].fill(0);
+                    prow[(pl + wd) * 2..].fill(0);
                     &mut prow[pl * 2..(pl + wd) * 2]
                 } else {
+                    prow.fill(0);
                     tmp.resize(wd * 2, 0);
                     &mut tmp[..]
                 };
@@ -606,6 +630,7 @@ pub fn pair_planes(
         stride,
         pairs,
         data,
+        off,
     }
 }
 
@@ -665,9 +690,9 @@ pub fn pack_a_taps(
 /// of channel 0 of that row, channels `ldc` apart; `tail(co, x0, seg)` gets each stored segment.
 ///
 /// # Safety
-/// `kern` available; `tail` runs no rayon work (as `gemm_raw`'s); `x` padded for this conv (every tap's tile in bounds, as `pair_planes`
-/// lays it out: hp >= oy + kh, wp >= ow + kw - 1, one slack row); `dst` valid for the row's
-/// cout x ow elements, no one else accessing them.
+/// `kern` available; `tail` runs no rayon work (as `gemm_raw`'s); `x` made by `pair_planes`
+/// for this conv (its padding, stride and kw: every tap's tile in bounds, hp > oy * s + kh -
+/// 1); `dst` valid for the row's cout x ow elements, no one else accessing them.
 pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
     kern: Kernel,
     a: &PackedA,
@@ -681,7 +706,7 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
     let kbs = kh * kw * cbs;
     debug_assert_eq!(a.k, kbs * TK);
     let (mbs, nbs) = (blocks(m, TM), blocks(ow, TN));
-    let base = x.data.as_ptr() as *const u8;
+    let base = x.base();
     let stride = x.plane_bytes();
     // Byte offset of each k block's B tile relative to the row's first pixel.
     let offs: Vec<usize> = (0..kh * kw)
@@ -690,8 +715,8 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
             // Tap (ky, kx) of output pixel ox: padded row oy * s + ky, column ox * s + kx,
             // stored in phase kx % s at ox + kx / s.
             let (s, half) = (x.stride, x.half);
-            let col = (kx % s) * half + kx / s;
-            (0..cbs).map(move |cb| cb * (TK / 2) * stride + ((oy * s + ky) * x.wp + col) * 4)
+            let at = ((oy * s + ky) * x.wp + (kx % s) * half + kx / s) * 4;
+            (0..cbs).map(move |cb| cb * (TK / 2) * stride + at)
         })
         .collect();
     let mut acc = [0f32; 4 * TM * TN];
