@@ -30,15 +30,18 @@ pub use io::tensors;
 /// Tunes glibc malloc for this workload: layer outputs (tens of MB) are allocated and freed every
 /// few milliseconds, and by default glibc serves them with mmap and unmaps them on free, so each
 /// layer faults its pages in again (page faults and TLB shootdowns were ~20% of the profile).
-/// This keeps freed memory in the heap. Process-wide: the CLI calls it at start; an embedding
-/// application may call it too (or tune its own allocator).
+/// This keeps freed memory in the heap, and in one arena: with a second one (the worker
+/// threads') freed blocks kept returning to the kernel and coming back as zeroed pages
+/// (~12000 minor faults per STconv run, 0 with one arena; the bf16 STconv 10 % faster).
+/// Process-wide: the CLI calls it at start; an embedding application may call it too (or tune
+/// its own allocator).
 pub fn keep_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only adjusts allocator tunables.
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
         libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
-        libc::mallopt(libc::M_ARENA_MAX, 2);
+        libc::mallopt(libc::M_ARENA_MAX, 1);
     }
 }
 pub use engine::{Engine, Inputs, Prediction};
