@@ -159,11 +159,20 @@ impl MbConv {
     }
 
     fn forward(&self, inputs: &Tensor) -> Result<Tensor> {
+        let residual = if self.skip { Some(inputs) } else { None };
+        if let (Some(ex), Some((reduce, expand))) = (&self.expand, &self.se) {
+            // Expansion and depthwise in one pass (the expanded activations, the encoder's
+            // largest tensors, stay in cache), then squeeze-excitation as below.
+            let (x, pooled) = Conv::expand_depthwise(ex, &self.depthwise, inputs)?;
+            let s = expand.forward(&reduce.forward(&pooled)?)?;
+            return self
+                .project
+                .forward_scaled(&x, &candle_nn::ops::sigmoid(&s)?, residual);
+        }
         let x = match &self.expand {
             Some(c) => c.forward(inputs)?,
             None => inputs.clone(),
         };
-        let residual = if self.skip { Some(inputs) } else { None };
         match &self.se {
             // Squeeze-excitation: x * sigmoid(s) feeds only the 1x1 projection, so the scale is
             // folded into per-image projection weights instead of rewriting x. The squeeze

@@ -214,6 +214,43 @@ impl Conv {
         })
     }
 
+    /// `dw.forward_pooled(&expand.forward(x))` in one pass on the CPU (the expanded
+    /// activations stay in cache, `ops::conv::expand_dw`): `expand` a 1x1 conv, `dw` the
+    /// depthwise conv on its output. The plane means come back always. Elsewhere (CUDA), or
+    /// when the two do not chain so, the plain composition.
+    pub fn expand_depthwise(expand: &Conv, dw: &Conv, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        let chained = x.device().is_cpu()
+            && expand.groups == 1
+            && !expand.transpose
+            && expand.stride == 1
+            && expand.pad == [0; 4]
+            && expand.weight.dims()[2..] == [1, 1]
+            && dw.groups == expand.out_channels()?
+            && dw.weight.dim(1)? == 1
+            && !dw.transpose;
+        if !chained {
+            let (y, pooled) = dw.forward_pooled(&expand.forward(x)?)?;
+            let pooled = match pooled {
+                Some(p) => p,
+                None => crate::ops::pool::global_avg_pool(&y)?,
+            };
+            return Ok((y, pooled));
+        }
+        let spec = conv::expand_dw::DwSpec {
+            stride: dw.stride,
+            pad: dw.pad,
+            bias: dw.bias.as_ref(),
+            act: dw.act,
+        };
+        Ok(conv::expand_dw::expand_depthwise(
+            x,
+            &expand.weight,
+            &expand.op(),
+            &dw.weight,
+            spec,
+        )?)
+    }
+
     /// act(conv(x) + b) + residual, fused (the residual has the output's shape).
     pub fn forward_residual(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
         if self.groups > 1 {

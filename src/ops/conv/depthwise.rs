@@ -142,13 +142,74 @@ pub fn depthwise_reference(
 }
 
 /// Plane and output geometry shared by the per-plane kernels.
-struct PlaneGeo {
-    h: usize,
-    w: usize,
-    pt: usize,
-    pl: usize,
-    oh: usize,
-    ow: usize,
+pub(super) struct PlaneGeo {
+    pub h: usize,
+    pub w: usize,
+    pub pt: usize,
+    pub pl: usize,
+    pub oh: usize,
+    pub ow: usize,
+}
+
+/// Which per-plane kernel runs a depthwise conv of this kernel size and stride.
+#[derive(Clone, Copy)]
+pub(super) struct PlaneKernel {
+    pub kernel: DwKernel,
+    pub kh: usize,
+    pub kw: usize,
+    pub stride: usize,
+}
+
+impl PlaneKernel {
+    /// One output plane `o` (oh x ow, every element written) from `plane` (h x w) and its
+    /// kernel `ker`, then bias and activation. `scratch`: the blocked kernels' padded copy.
+    pub fn run(
+        &self,
+        plane: &[f32],
+        ker: &[f32],
+        geo: &PlaneGeo,
+        (bias, act): (Option<f32>, Act),
+        o: &mut [f32],
+        scratch: &mut Vec<f32>,
+    ) {
+        let (kh, kw, s) = (self.kh, self.kw, self.stride);
+        let blocked = self.kernel != DwKernel::Rows && s <= 2 && kh == kw && (kh == 3 || kh == 5);
+        let mut done = false;
+        #[cfg(target_arch = "x86_64")]
+        if blocked
+            && self.kernel == DwKernel::Avx512
+            && std::arch::is_x86_feature_detected!("avx512f")
+        {
+            // SAFETY: the CPU has AVX-512F (checked above).
+            unsafe {
+                match (kh, s) {
+                    (3, 1) => plane_in_place_avx512::<3>(plane, ker, geo, o, scratch),
+                    (3, _) => plane_blocked_avx512::<3, 2>(plane, ker, geo, o, scratch),
+                    // 5x5 measured faster padded (dwbench: 0.93-1.27 ms in place vs
+                    // 0.96-1.0 padded on the 14x30 and 28x60 maps).
+                    (5, 1) => plane_blocked_avx512::<5, 1>(plane, ker, geo, o, scratch),
+                    _ => plane_blocked_avx512::<5, 2>(plane, ker, geo, o, scratch),
+                }
+            }
+            done = true;
+        }
+        if !done {
+            match (blocked, kh, s) {
+                (true, 3, 1) => plane_blocked::<3, 1>(plane, ker, geo, o, scratch),
+                (true, 3, 2) => plane_blocked::<3, 2>(plane, ker, geo, o, scratch),
+                (true, 5, 1) => plane_blocked::<5, 1>(plane, ker, geo, o, scratch),
+                (true, 5, 2) => plane_blocked::<5, 2>(plane, ker, geo, o, scratch),
+                _ => {
+                    // The row pass adds into zeros.
+                    o.fill(0.0);
+                    plane_rows(plane, ker, (kh, kw), s, geo, o)
+                }
+            }
+        }
+        if bias.is_some() || act != Act::None {
+            activate_plane(o, bias.unwrap_or(0.0), act, None);
+        }
+    }
 }
 
 /// Any kernel size and stride: for each output row and tap, one pass over the valid columns
@@ -615,13 +676,8 @@ impl CustomOp2 for Depthwise {
         let [pt, _, pl, _] = self.pad;
         let s = self.stride;
         let (oh, ow) = super::out_size(self.name(), (h, w), (kh, kw), s, self.pad)?;
-        let blocked = self.kernel != DwKernel::Rows && s <= 2 && kh == kw && (kh == 3 || kh == 5);
-        // The blocked kernels write every output element; the row pass adds into zeros.
-        let mut out = if blocked {
-            super::alloc_out(n * c * oh * ow)
-        } else {
-            vec![0f32; n * c * oh * ow]
-        };
+        // Every plane kernel writes all its output elements.
+        let mut out = super::alloc_out(n * c * oh * ow);
         let geo = PlaneGeo {
             h,
             w,
@@ -630,10 +686,13 @@ impl CustomOp2 for Depthwise {
             oh,
             ow,
         };
-        #[cfg(target_arch = "x86_64")]
-        let wide =
-            self.kernel == DwKernel::Avx512 && std::arch::is_x86_feature_detected!("avx512f");
         let pool = self.pooled.is_some();
+        let pk = PlaneKernel {
+            kernel: self.kernel,
+            kh,
+            kw,
+            stride: s,
+        };
         let means: Vec<f32> = out
             .par_chunks_mut(oh * ow)
             .enumerate()
@@ -641,35 +700,8 @@ impl CustomOp2 for Depthwise {
                 let ch = i % c;
                 let plane = &x[i * h * w..(i + 1) * h * w];
                 let ker = &k[ch * kh * kw..(ch + 1) * kh * kw];
-                let mut done = false;
-                #[cfg(target_arch = "x86_64")]
-                if blocked && wide {
-                    // SAFETY: the CPU has AVX-512F (checked above).
-                    unsafe {
-                        match (kh, s) {
-                            (3, 1) => plane_in_place_avx512::<3>(plane, ker, &geo, o, scratch),
-                            (3, _) => plane_blocked_avx512::<3, 2>(plane, ker, &geo, o, scratch),
-                            // 5x5 measured faster padded (dwbench: 0.93-1.27 ms in place vs
-                            // 0.96-1.0 padded on the 14x30 and 28x60 maps).
-                            (5, 1) => plane_blocked_avx512::<5, 1>(plane, ker, &geo, o, scratch),
-                            _ => plane_blocked_avx512::<5, 2>(plane, ker, &geo, o, scratch),
-                        }
-                    }
-                    done = true;
-                }
-                if !done {
-                    match (blocked, kh, s) {
-                        (true, 3, 1) => plane_blocked::<3, 1>(plane, ker, &geo, o, scratch),
-                        (true, 3, 2) => plane_blocked::<3, 2>(plane, ker, &geo, o, scratch),
-                        (true, 5, 1) => plane_blocked::<5, 1>(plane, ker, &geo, o, scratch),
-                        (true, 5, 2) => plane_blocked::<5, 2>(plane, ker, &geo, o, scratch),
-                        _ => plane_rows(plane, ker, (kh, kw), s, &geo, o),
-                    }
-                }
-                if bias.is_some() || self.act != Act::None {
-                    let b = bias.as_ref().map_or(0.0, |b| b[ch]);
-                    activate_plane(o, b, self.act, None);
-                }
+                let b = bias.as_ref().map(|b| b[ch]);
+                pk.run(plane, ker, &geo, (b, self.act), o, scratch);
                 // The squeeze of squeeze-excitation while the plane is in cache.
                 if pool {
                     crate::ops::pool::plane_mean(o)

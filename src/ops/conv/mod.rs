@@ -17,6 +17,7 @@ mod cuda;
 pub mod depthwise;
 mod direct;
 pub mod epilogue;
+pub mod expand_dw;
 pub(crate) mod gemm;
 mod im2col;
 mod in_place;

@@ -490,3 +490,70 @@ fn channel_chunks_and_row_bands_match_candle() {
         assert!(md < 1e-4, "{:?}: {md}", (n, cin, cout, h, w, k, s));
     }
 }
+
+#[test]
+fn expand_depthwise_matches_the_composition() {
+    // The fused expansion + depthwise against the two ops one after the other (the 1x1 conv,
+    // then the depthwise conv with its plane means): f32 and bf16, strides 1 and 2, 3x3 and
+    // 5x5, asymmetric padding, channel chunks with a tail, a map large enough for 16-channel
+    // chunks, several images.
+    use super::depthwise::depthwise_conv2d_pooled;
+    use super::expand_dw::{expand_depthwise, DwSpec};
+    let d = Device::Cpu;
+    for &(n, cin, ce, h, w, k, s, pad) in &[
+        (
+            2usize,
+            24usize,
+            144usize,
+            20usize,
+            30usize,
+            3usize,
+            1usize,
+            [1usize; 4],
+        ),
+        (1, 40, 240, 17, 23, 5, 2, [1, 2, 1, 2]),
+        (3, 16, 96, 9, 7, 3, 2, [0, 1, 0, 1]),
+        (1, 33, 50, 30, 40, 5, 1, [2; 4]),
+        (1, 8, 32, 130, 131, 3, 1, [1; 4]),
+    ] {
+        let x = Tensor::from_vec(rnd(n * cin * h * w, 81), (n, cin, h, w), &d).unwrap();
+        let we = Tensor::from_vec(rnd(ce * cin, 82), (ce, cin, 1, 1), &d).unwrap();
+        let wd = Tensor::from_vec(rnd(ce * k * k, 83), (ce, 1, k, k), &d).unwrap();
+        let be = Tensor::from_vec(rnd(ce, 84), ce, &d).unwrap();
+        let bd = Tensor::from_vec(rnd(ce, 85), ce, &d).unwrap();
+        for precision in [Precision::F32, Precision::Bf16] {
+            let op = ConvOp::new(1, [0; 4])
+                .act(Act::Swish)
+                .bias(Some(be.clone()))
+                .precision(precision)
+                .cache(Some(Default::default()));
+            let e = conv(&x, &we, &op).unwrap();
+            let (want, want_pool) =
+                depthwise_conv2d_pooled(&e, &wd, s, pad, Some(&bd), Act::Swish).unwrap();
+            let spec = DwSpec {
+                stride: s,
+                pad,
+                bias: Some(&bd),
+                act: Act::Swish,
+            };
+            let (got, pool) = expand_depthwise(&x, &we, &op, &wd, spec).unwrap();
+            let case = (n, cin, ce, h, w, k, s, precision);
+            assert_eq!(got.dims(), want.dims(), "{case:?}");
+            let md = max_diff(&got, &want);
+            assert!(md < 1e-5, "{case:?}: {md}");
+            let mp = max_diff(&pool, &want_pool.unwrap());
+            assert!(mp < 1e-6, "{case:?}: pool {mp}");
+        }
+    }
+    // Mismatched weights are an error, not a panic.
+    let x = Tensor::zeros((1, 8, 5, 5), candle_core::DType::F32, &d).unwrap();
+    let we = Tensor::zeros((16, 7, 1, 1), candle_core::DType::F32, &d).unwrap();
+    let wd = Tensor::zeros((16, 1, 3, 3), candle_core::DType::F32, &d).unwrap();
+    let spec = DwSpec {
+        stride: 1,
+        pad: [1; 4],
+        bias: None,
+        act: Act::None,
+    };
+    assert!(expand_depthwise(&x, &we, &ConvOp::new(1, [0; 4]), &wd, spec).is_err());
+}
