@@ -297,11 +297,13 @@ pub enum ConvAlgo {
 
 // Measured Winograd crossovers (examples/opbench, 2 threads, ms, F(4x4) / F(2x2) / im2col):
 // 96->96 at 200x200 12.1 / 16.0 / 20.4, 48->48 at 200x200 4.5 / 6.6 / 6.6, 48->48 at 100x100
-// 1.3 / 1.6 / 1.7; at 50x50 F(2x2) wins (192->192 7.5 / 3.7 / 5.0), at 25x25 neither
-// (288->288 12.4 / 3.5 / 2.8), nor on the heads' few channels (16->8 x6 at 200x200
-// 6.2 / 7.2 / 3.9).
+// 1.3 / 1.6 / 1.7; at 25x25 neither (288->288 12.4 / 3.5 / 2.8), nor on the heads' few
+// channels (16->8 x6 at 200x200 6.2 / 7.2 / 3.9). At 50x50 F(2x2) had won (192->192 7.5 /
+// 3.7 / 5.0) until the F(4x4) transforms were vectorised; re-measured 2026-12-15, 3 runs,
+// F(4x4) against the old choice: 192->192 4.0-4.1 vs 4.3-4.5 (F(2x2)), 144->144 2.6-2.8 vs
+// 2.8-3.2 (F(2x2)), 96->96 1.45-1.54 vs 1.56-1.73, 72->72 0.99-1.02 vs 1.16-1.34 (im2col).
 const F4_MIN_CHANNEL_PAIRS: usize = 48 * 48;
-const F4_MIN_PIXELS: usize = 100 * 100;
+const F4_MIN_PIXELS: usize = 50 * 50;
 const F2_MIN_CHANNEL_PAIRS: usize = 96 * 96;
 const F2_MIN_PIXELS: usize = 50 * 50;
 /// Input channels from which a k x k conv runs on AMX in bf16 (one tile's k is 32).

@@ -545,6 +545,38 @@ fn expand_depthwise_matches_the_composition() {
             assert!(mp < 1e-6, "{case:?}: pool {mp}");
         }
     }
+    // Nor does the fused pass depend on the thread count (chunks come from the geometry).
+    let x = Tensor::from_vec(rnd(2 * 24 * 30 * 34, 86), (2, 24, 30, 34), &d).unwrap();
+    let we = Tensor::from_vec(rnd(144 * 24, 87), (144, 24, 1, 1), &d).unwrap();
+    let wd = Tensor::from_vec(rnd(144 * 9, 88), (144, 1, 3, 3), &d).unwrap();
+    for precision in [Precision::F32, Precision::Bf16] {
+        let op = ConvOp::new(1, [0; 4]).act(Act::Swish).precision(precision);
+        let run = |threads: usize| -> (Vec<u32>, Vec<u32>) {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let spec = DwSpec {
+                stride: 2,
+                pad: [0, 1, 0, 1],
+                bias: None,
+                act: Act::Swish,
+            };
+            let (y, m) = pool.install(|| expand_depthwise(&x, &we, &op, &wd, spec).unwrap());
+            let bits = |t: &Tensor| -> Vec<u32> {
+                let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+                v.iter().map(|v| v.to_bits()).collect()
+            };
+            (bits(&y), bits(&m))
+        };
+        let one = run(1);
+        for threads in [2, 3, 8] {
+            assert!(
+                run(threads) == one,
+                "{precision:?}: {threads} threads differ from 1"
+            );
+        }
+    }
     // Mismatched weights are an error, not a panic.
     let x = Tensor::zeros((1, 8, 5, 5), candle_core::DType::F32, &d).unwrap();
     let we = Tensor::zeros((16, 7, 1, 1), candle_core::DType::F32, &d).unwrap();
