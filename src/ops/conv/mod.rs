@@ -302,10 +302,9 @@ pub enum ConvAlgo {
 // 3.7 / 5.0) until the F(4x4) transforms were vectorised; re-measured 2026-12-15, 3 runs,
 // F(4x4) against the old choice: 192->192 4.0-4.1 vs 4.3-4.5 (F(2x2)), 144->144 2.6-2.8 vs
 // 2.8-3.2 (F(2x2)), 96->96 1.45-1.54 vs 1.56-1.73, 72->72 0.99-1.02 vs 1.16-1.34 (im2col).
+// So F(2x2) is no longer chosen by the engine (it stays a tested kernel, `Tile::F2`).
 const F4_MIN_CHANNEL_PAIRS: usize = 48 * 48;
 const F4_MIN_PIXELS: usize = 50 * 50;
-const F2_MIN_CHANNEL_PAIRS: usize = 96 * 96;
-const F2_MIN_PIXELS: usize = 50 * 50;
 /// Input channels from which a k x k conv runs on AMX in bf16 (one tile's k is 32).
 const AMX_MIN_CHANNELS: usize = 32;
 
@@ -362,8 +361,6 @@ impl ConvAlgo {
         let (pairs, pixels) = (g.cin * g.cout, g.h * g.w);
         if winograd_shape && pairs >= F4_MIN_CHANNEL_PAIRS && pixels >= F4_MIN_PIXELS {
             ConvAlgo::Winograd(Tile::F4)
-        } else if winograd_shape && pairs >= F2_MIN_CHANNEL_PAIRS && pixels >= F2_MIN_PIXELS {
-            ConvAlgo::Winograd(Tile::F2)
         } else {
             ConvAlgo::Im2col
         }

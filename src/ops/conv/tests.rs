@@ -13,9 +13,10 @@ fn winograd_matches_im2col() {
         (1usize, 64usize, 64usize, 100usize, 100usize, Tile::F4),
         (2, 65, 70, 101, 103, Tile::F4),
         (1, 210, 48, 100, 105, Tile::F4),
-        (1, 96, 100, 50, 50, Tile::F2),
-        (2, 97, 101, 51, 53, Tile::F2),
-        (3, 100, 96, 50, 51, Tile::F2),
+        (1, 96, 100, 50, 50, Tile::F4),
+        (2, 97, 101, 51, 53, Tile::F4),
+        (3, 100, 96, 50, 51, Tile::F4),
+        (1, 72, 72, 50, 50, Tile::F4),
     ] {
         let x = Tensor::from_vec(rnd(n * cin * h * w, 5), (n, cin, h, w), &d).unwrap();
         let wt = Tensor::from_vec(rnd(cout * 9 * cin, 6), (cout, cin, 3, 3), &d).unwrap();
