@@ -134,9 +134,7 @@ impl CustomOp3 for ExpandDw<'_> {
         // Chunks from the geometry alone (so the result does not depend on the thread count),
         // multiples of 16 (AMX tile rows).
         let chunk = (CHUNK_FLOATS / p.max(1) / 16 * 16).clamp(16, 64);
-        let tasks: Vec<(usize, usize)> = (0..n)
-            .flat_map(|img| (0..ce).step_by(chunk).map(move |c0| (img, c0)))
-            .collect();
+        let tasks = super::chunk_tasks(n, ce, chunk);
         let geo = PlaneGeo {
             h,
             w,

@@ -221,9 +221,7 @@ fn channel_chunks(
 ) {
     let (n, cout, p) = (g.n, g.cout, g.oh * g.ow);
     let chunk = cout.div_ceil(BANDS_PER_IMAGE).next_multiple_of(16);
-    let tasks: Vec<(usize, usize)> = (0..n)
-        .flat_map(|img| (0..cout).step_by(chunk).map(move |c0| (img, c0)))
-        .collect();
+    let tasks = super::chunk_tasks(n, cout, chunk);
     let dst = OutPtr(out.as_mut_ptr());
     tasks.par_iter().for_each(|&(img, c0)| {
         let rows = chunk.min(cout - c0);
@@ -272,9 +270,7 @@ fn amx_channel_chunks(
         })
         .collect();
     let chunk = cout.div_ceil(BANDS_PER_IMAGE).next_multiple_of(32);
-    let tasks: Vec<(usize, usize)> = (0..n)
-        .flat_map(|img| (0..cout).step_by(chunk).map(move |c0| (img, c0)))
-        .collect();
+    let tasks = super::chunk_tasks(n, cout, chunk);
     let dst = OutPtr(out.as_mut_ptr());
     tasks.par_iter().for_each(|&(img, c0)| {
         let base = img * cout * p;

@@ -456,6 +456,14 @@ impl CustomOp3 for ConvResidual<'_> {
     }
 }
 
+/// The (image, first channel) tasks of a split of `channels` output channels into chunks of
+/// `chunk`, image-major (the small-map and fused-expansion paths).
+pub(super) fn chunk_tasks(n: usize, channels: usize, chunk: usize) -> Vec<(usize, usize)> {
+    (0..n)
+        .flat_map(|img| (0..channels).step_by(chunk).map(move |c0| (img, c0)))
+        .collect()
+}
+
 /// A conv's transformed weights: from its cache (made on first use), or made now into `fresh`.
 fn cached<'a, T>(
     slot: Option<&'a std::sync::OnceLock<T>>,
