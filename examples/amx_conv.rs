@@ -7,6 +7,8 @@ use powerbev::ops::conv::{conv, ConvOp, Precision, WeightCache};
 use std::sync::Arc;
 
 fn main() {
+    // The engine's allocator settings (freed layer buffers kept, not handed back per call).
+    powerbev::keep_freed_memory();
     let d = Device::Cpu;
     // One conv of weights `wdims` on a 1 x cin x hw x hw input, f32 and bf16 (weights packed
     // by a first bf16 run); the label, then the times and bf16's rate.

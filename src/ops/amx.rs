@@ -552,85 +552,152 @@ impl PairPlanes {
 pub fn pair_planes(
     x: &[f32],
     (cin, h, wd): (usize, usize, usize),
-    [pt, pb, pl, pr]: [usize; 4],
+    pad: [usize; 4],
     (pairs, stride): (usize, usize),
     buf: Vec<u16>,
 ) -> PairPlanes {
     use rayon::prelude::*;
-    let stride = stride.max(1);
-    let half = (wd + pl + pr).div_ceil(stride).next_multiple_of(TN);
-    let wp = stride * half;
-    let hp = h + pt + pb;
+    let hp = h + pad[0] + pad[1];
+    let mut planes = PairPlanes::alloc(cin, wd, pad, (pairs, stride), hp, buf);
+    let (wp, half, stride) = (planes.wp, planes.half, planes.stride);
     let plane = hp * wp * 2;
-    // A tap's tile starts up to kw / stride pixels into its row and may run 16 pixels past
-    // the row's last output: into the next row, or past the last plane into this slack.
-    let slack = 2 * 2 * TN;
-    let len = pairs * plane + slack;
-    let mut data = buf;
-    if data.capacity() < len + 32 {
-        data = Vec::with_capacity(len + 32);
-        crate::ops::advise_huge_pages(data.as_ptr() as *const u8, (len + 32) * 2);
-    }
-    let off = aligned_offset(&mut data, len);
-    let used = pairs.min(cin.div_ceil(2));
-    data[off + pairs * plane..off + len].fill(0);
-    data[off..off + pairs * plane]
+    let off = planes.off;
+    planes.data[off..off + pairs * plane]
         .par_chunks_mut(plane)
         .enumerate()
+        .take(pairs.min(cin.div_ceil(2)))
         .for_each_init(Vec::new, |tmp: &mut Vec<u16>, (cp, plane)| {
-            if cp >= used {
-                plane.fill(0);
-                return;
-            }
             for (yp, prow) in plane.chunks_exact_mut(wp * 2).enumerate() {
-                if yp < pt || yp >= pt + h {
-                    prow.fill(0);
-                    continue;
-                }
-                let y = yp - pt;
-                let c0 = &x[(2 * cp) * h * wd + y * wd..][..wd];
-                let c1 = (2 * cp + 1 < cin).then(|| &x[(2 * cp + 1) * h * wd + y * wd..][..wd]);
-                // Stride 1: straight into place; else into a scratch row, then by phase.
-                let row: &mut [u16] = if stride == 1 {
-                    prow[..pl * 2].fill(0);
-                    prow[(pl + wd) * 2..].fill(0);
-                    &mut prow[pl * 2..(pl + wd) * 2]
-                } else {
-                    prow.fill(0);
-                    tmp.resize(wd * 2, 0);
-                    &mut tmp[..]
-                };
-                #[cfg(target_arch = "x86_64")]
-                let done = vector_packing() && {
-                    // SAFETY: AVX512-BF16/-BW checked; the rows hold wd values, `row` 2 * wd.
-                    unsafe { interleave_avx512(c0, c1, row) };
-                    true
-                };
-                #[cfg(not(target_arch = "x86_64"))]
-                let done = false;
-                if !done {
-                    for (ix, pair) in row.chunks_exact_mut(2).enumerate() {
-                        pair[0] = to_bf16(c0[ix]);
-                        pair[1] = c1.map_or(0, |c1| to_bf16(c1[ix]));
-                    }
-                }
-                if stride > 1 {
-                    for (ix, pair) in tmp.chunks_exact(2).enumerate() {
-                        let c = ix + pl;
-                        let at = (c % stride) * half + c / stride;
-                        prow[at * 2..at * 2 + 2].copy_from_slice(pair);
-                    }
-                }
+                fill_row(x, (cin, h, wd), pad, (stride, half), (cp, yp), prow, tmp);
             }
         });
-    PairPlanes {
-        hp,
-        wp,
-        half,
-        stride,
-        pairs,
-        data,
-        off,
+    planes
+}
+
+impl PairPlanes {
+    /// Storage for `rows` padded rows per plane, rows of whole tiles, planes on cache lines;
+    /// the planes past the input's channels and the slack zeroed, nothing else written.
+    fn alloc(
+        cin: usize,
+        wd: usize,
+        [_, _, pl, pr]: [usize; 4],
+        (pairs, stride): (usize, usize),
+        rows: usize,
+        buf: Vec<u16>,
+    ) -> PairPlanes {
+        let stride = stride.max(1);
+        let half = (wd + pl + pr).div_ceil(stride).next_multiple_of(TN);
+        let wp = stride * half;
+        let plane = rows * wp * 2;
+        // A tap's tile starts up to kw / stride pixels into its row and may run 16 pixels past
+        // the row's last output: into the next row, or past the last plane into this slack.
+        let slack = 2 * 2 * TN;
+        let len = pairs * plane + slack;
+        let mut data = buf;
+        if data.capacity() < len + 32 {
+            data = Vec::with_capacity(len + 32);
+            crate::ops::advise_huge_pages(data.as_ptr() as *const u8, (len + 32) * 2);
+        }
+        let off = aligned_offset(&mut data, len);
+        let used = pairs.min(cin.div_ceil(2));
+        data[off + used * plane..off + len].fill(0);
+        PairPlanes {
+            hp: rows,
+            wp,
+            half,
+            stride,
+            pairs,
+            data,
+            off,
+        }
+    }
+
+    /// Pair planes holding `rows` padded rows of the input at a time, row yp in slot
+    /// yp % rows (a ring): a conv converts its input band by band as it goes (`fill_rows`),
+    /// in a buffer that stays in L2, instead of writing and re-reading a converted copy of
+    /// the whole image. `rows` >= the kernel's height; the conv's tap offsets take row
+    /// indices modulo `hp`.
+    pub fn ring(
+        (cin, wd): (usize, usize),
+        pad: [usize; 4],
+        (pairs, stride): (usize, usize),
+        rows: usize,
+        buf: Vec<u16>,
+    ) -> PairPlanes {
+        PairPlanes::alloc(cin, wd, pad, (pairs, stride), rows, buf)
+    }
+
+    /// Converts padded rows `ys` of `x` (cin planes of h x wd, padded by `pad`) into their
+    /// ring slots, every channel pair.
+    pub fn fill_rows(
+        &mut self,
+        x: &[f32],
+        dims: (usize, usize, usize),
+        pad: [usize; 4],
+        ys: std::ops::Range<usize>,
+        tmp: &mut Vec<u16>,
+    ) {
+        let (wp, half, stride, hp) = (self.wp, self.half, self.stride, self.hp);
+        let plane = hp * wp * 2;
+        let used = self.pairs.min(dims.0.div_ceil(2));
+        for yp in ys {
+            for cp in 0..used {
+                let at = self.off + cp * plane + (yp % hp) * wp * 2;
+                let prow = &mut self.data[at..at + wp * 2];
+                fill_row(x, dims, pad, (stride, half), (cp, yp), prow, tmp);
+            }
+        }
+    }
+}
+
+/// Padded row `yp` of channel pair `cp` of `x` (cin planes of h x wd, zero-padded by `pad`)
+/// into `prow` (one stored row: `stride` phases of `half` pixel pairs), every element written.
+fn fill_row(
+    x: &[f32],
+    (cin, h, wd): (usize, usize, usize),
+    [pt, _, pl, _]: [usize; 4],
+    (stride, half): (usize, usize),
+    (cp, yp): (usize, usize),
+    prow: &mut [u16],
+    tmp: &mut Vec<u16>,
+) {
+    if yp < pt || yp >= pt + h {
+        prow.fill(0);
+        return;
+    }
+    let y = yp - pt;
+    let c0 = &x[(2 * cp) * h * wd + y * wd..][..wd];
+    let c1 = (2 * cp + 1 < cin).then(|| &x[(2 * cp + 1) * h * wd + y * wd..][..wd]);
+    // Stride 1: straight into place; else into a scratch row, then by phase.
+    let row: &mut [u16] = if stride == 1 {
+        prow[..pl * 2].fill(0);
+        prow[(pl + wd) * 2..].fill(0);
+        &mut prow[pl * 2..(pl + wd) * 2]
+    } else {
+        prow.fill(0);
+        tmp.resize(wd * 2, 0);
+        &mut tmp[..]
+    };
+    #[cfg(target_arch = "x86_64")]
+    let done = vector_packing() && {
+        // SAFETY: AVX512-BF16/-BW checked; the rows hold wd values, `row` 2 * wd.
+        unsafe { interleave_avx512(c0, c1, row) };
+        true
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let done = false;
+    if !done {
+        for (ix, pair) in row.chunks_exact_mut(2).enumerate() {
+            pair[0] = to_bf16(c0[ix]);
+            pair[1] = c1.map_or(0, |c1| to_bf16(c1[ix]));
+        }
+    }
+    if stride > 1 {
+        for (ix, pair) in tmp.chunks_exact(2).enumerate() {
+            let c = ix + pl;
+            let at = (c % stride) * half + c / stride;
+            prow[at * 2..at * 2 + 2].copy_from_slice(pair);
+        }
     }
 }
 
@@ -691,8 +758,10 @@ pub fn pack_a_taps(
 ///
 /// # Safety
 /// `kern` available; `tail` runs no rayon work (as `gemm_raw`'s); `x` made by `pair_planes`
-/// for this conv (its padding, stride and kw: every tap's tile in bounds, hp > oy * s + kh -
-/// 1); `dst` valid for the row's cout x ow elements, no one else accessing them.
+/// or `PairPlanes::ring` for this conv (its padding, stride and kw: every tap's tile in
+/// bounds) and holding padded rows oy * s .. oy * s + kh (whole planes: hp > oy * s + kh - 1;
+/// a ring: hp >= kh, those rows filled); `dst` valid for the row's cout x ow elements, no one
+/// else accessing them.
 pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
     kern: Kernel,
     a: &PackedA,
@@ -715,7 +784,9 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
             // Tap (ky, kx) of output pixel ox: padded row oy * s + ky, column ox * s + kx,
             // stored in phase kx % s at ox + kx / s.
             let (s, half) = (x.stride, x.half);
-            let at = ((oy * s + ky) * x.wp + (kx % s) * half + kx / s) * 4;
+            // Row indices modulo hp: a ring of rows (`PairPlanes::ring`) or, for whole
+            // planes (hp > every row read), the row itself.
+            let at = (((oy * s + ky) % x.hp) * x.wp + (kx % s) * half + kx / s) * 4;
             (0..cbs).map(move |cb| cb * (TK / 2) * stride + at)
         })
         .collect();

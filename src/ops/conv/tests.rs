@@ -196,6 +196,11 @@ fn bf16_matches_f32_on_rounded_operands() {
         // Small maps in channel chunks (a partial last chunk; 1x1 with the SE scale).
         (2, 40, 70, 7, 8, 1, 1, [0; 4], true),
         (1, 72, 100, 7, 7, 3, 1, [1; 4], false),
+        // In place, rings of rows: 1x1 stride 2 (a one-row ring, rows skipped); 5x5 over
+        // bands shorter than the kernel; many images of few rows.
+        (1, 40, 24, 19, 23, 1, 2, [0; 4], false),
+        (1, 34, 20, 24, 18, 5, 1, [2; 4], false),
+        (5, 64, 40, 6, 20, 3, 1, [1; 4], false),
     ] {
         let x = t(rnd(n * cin * h * w, 21), (n, cin, h, w));
         let wt = t(rnd(cout * cin * k * k, 22), (cout, cin, k, k));
@@ -227,7 +232,7 @@ fn bf16_matches_f32_on_rounded_operands() {
         }
         // 1x1 on AMX straight from the input; k x k of stride 1 and 2 read in place, except
         // on small maps (unfolded, in channel chunks).
-        let want_algo = if k == 1 {
+        let want_algo = if k == 1 && s == 1 {
             ConvAlgo::PointwiseAmx
         } else if g.oh * g.ow <= im2col::AMX_SMALL_MAP_PIXELS {
             ConvAlgo::Im2colAmx
@@ -286,6 +291,8 @@ fn transposed_bf16_matches_f32_on_rounded_operands() {
         (1usize, 40usize, 24usize, 13usize, 11usize),
         (2, 64, 16, 30, 40),
         (1, 96, 40, 9, 50),
+        // Bands spanning several images of few rows.
+        (3, 36, 20, 3, 17),
     ] {
         let x = Tensor::from_vec(rnd(n * cin * h * w, 31), (n, cin, h, w), &d).unwrap();
         let wt = Tensor::from_vec(rnd(cin * cout * 9, 32), (cin, cout, 3, 3), &d).unwrap();
@@ -300,9 +307,12 @@ fn transposed_bf16_matches_f32_on_rounded_operands() {
             continue;
         }
         assert_eq!(ConvAlgo::select(&b16, &g), ConvAlgo::TransposedAmx);
-        let want = conv(&bf(&x), &bf(&wt), &op).unwrap();
-        let got = conv(&x, &wt, &b16).unwrap();
-        let exact = conv(&x, &wt, &op).unwrap();
+        // With a residual, added after the activation as the decoder's skip is.
+        let r =
+            Tensor::from_vec(rnd(n * cout * 4 * h * w, 34), (n, cout, 2 * h, 2 * w), &d).unwrap();
+        let want = conv_residual(&bf(&x), &bf(&wt), &r, &op).unwrap();
+        let got = conv_residual(&x, &wt, &r, &b16).unwrap();
+        let exact = conv_residual(&x, &wt, &r, &op).unwrap();
         let scale = want
             .abs()
             .unwrap()

@@ -141,9 +141,12 @@ fn interleave_phases(
 
 /// The upsampling (`is_upsampling`) on AMX without a scatter: each output phase is a forward
 /// conv of the input (1x1, 1x2, 2x1, 2x2 taps: the 9 taps' products, no more), read in place
-/// from one set of pair planes (padded by one row and column at the bottom and right) into
-/// its own buffer; then the phases are interleaved into the output with the epilogue.
-/// `packed`: `pack_phases` (checked by the caller).
+/// from pair planes padded by one row and column at the bottom and right. One task per band
+/// of input rows: it converts the two input rows each step reads into a ring
+/// (`PairPlanes::ring`), computes the two column phases of output row 2a + py into a row
+/// scratch, and interleaves them into the output with the epilogue, so neither a converted
+/// copy of the input nor the phases go through memory. `packed`: `pack_phases` (checked by
+/// the caller).
 pub(super) fn phases_amx(
     kern: amx::Kernel,
     x: &[f32],
@@ -165,33 +168,59 @@ pub(super) fn phases_amx(
     assert!(is_upsampling(g) && packed.len() == 4);
     let (hw, op) = (h * wd, oh * ow);
     let pairs = cin.div_ceil(32) * 16;
-    let mut phases = alloc_out(4 * cout * hw);
+    let pad = [0, 1, 0, 1];
     let mut out = alloc_out(n * cout * op);
-    let mut buf = Vec::new();
-    for img in 0..n {
-        let xi = &x[img * cin * hw..(img + 1) * cin * hw];
-        let planes = amx::pair_planes(xi, (cin, h, wd), [0, 1, 0, 1], (pairs, 1), buf);
-        let dst = OutPtr(phases.as_mut_ptr());
-        (0..4 * h).into_par_iter().for_each(|t| {
-            let (p, a) = (t / h, t % h);
-            let (kh, kw) = (PHASE_TAPS[p / 2].len(), PHASE_TAPS[p % 2].len());
-            // SAFETY: `kern` is this CPU's bf16 kernel (the caller's); the planes carry the
-            // bottom/right padding the 2-tap phases read (hp >= a + kh, wp >= wd + kw - 1);
-            // this task alone writes row a of every channel of phase p (channels hw apart).
-            unsafe {
-                amx::conv_row(
-                    kern,
-                    &packed[p],
-                    &planes,
-                    (kh, kw, a, wd),
-                    (dst.at(p * cout * hw + a * wd), hw),
-                    &|_, _, _| {},
-                )
-            };
-        });
-        buf = planes.data;
-        interleave_phases(&phases, g, img, &mut out, epi, residual);
-    }
+    let dst = OutPtr(out.as_mut_ptr());
+    let band = super::in_place::band_rows(n, h);
+    let bands = h.div_ceil(band);
+    (0..n * bands).into_par_iter().for_each(|t| {
+        super::in_place::with_ring_buffers(|buf, tmp| {
+            let (img, b) = (t / bands, t % bands);
+            let xi = &x[img * cin * hw..(img + 1) * cin * hw];
+            let mut ring = amx::PairPlanes::ring((cin, wd), pad, (pairs, 1), 2, buf);
+            // The two column phases of one output row: [px][co][wd].
+            let mut ph = vec![0f32; 2 * cout * wd];
+            let mut next = 0;
+            for a in b * band..((b + 1) * band).min(h) {
+                ring.fill_rows(xi, (cin, h, wd), pad, next.max(a)..a + 2, tmp);
+                next = a + 2;
+                for (py, ty) in PHASE_TAPS.iter().enumerate() {
+                    for (px, tx) in PHASE_TAPS.iter().enumerate() {
+                        let p = 2 * py + px;
+                        let (kh, kw) = (ty.len(), tx.len());
+                        // SAFETY: `kern` is this CPU's bf16 kernel (the caller's); the ring
+                        // holds padded rows a, a + 1 (the bottom/right padding the 2-tap
+                        // phases read); `ph` holds cout rows of wd for phase px.
+                        unsafe {
+                            amx::conv_row(
+                                kern,
+                                &packed[p],
+                                &ring,
+                                (kh, kw, a, wd),
+                                (ph.as_mut_ptr().add(px * cout * wd), wd),
+                                &|_, _, _| {},
+                            )
+                        };
+                    }
+                    let oy = 2 * a + py;
+                    for co in 0..cout {
+                        let at = (img * cout + co) * op + oy * ow;
+                        // SAFETY: this task alone writes output rows 2a, 2a + 1 of image
+                        // img (every channel) for the input rows a of its band.
+                        let o = unsafe { std::slice::from_raw_parts_mut(dst.at(at), ow) };
+                        let even = &ph[co * wd..][..wd];
+                        let odd = &ph[(cout + co) * wd..][..wd];
+                        for ((pair, &e), &d) in o.chunks_exact_mut(2).zip(even).zip(odd) {
+                            pair[0] = e;
+                            pair[1] = d;
+                        }
+                        epi.apply(o, co, residual.map(|r| &r[at..at + ow]));
+                    }
+                }
+            }
+            (ring.data, ())
+        })
+    });
     out
 }
 
