@@ -304,18 +304,24 @@ unsafe fn pack_b_avx512(
             None => v,
         }
     };
-    // Column blocks outer: the writes run contiguously through one nb's k sweep; the reads
-    // (64 bytes of each of k rows) come back from L1/L2 for the next nb.
-    for nb in 0..nbs {
-        let cols = TN.min(n - nb * TN);
-        let mask: __mmask16 = if cols == TN { 0xffff } else { (1 << cols) - 1 };
-        let dst = out.as_mut_ptr().add(nb * kbs * BLOCK);
+    // In chunks of column blocks, row pairs outer: each row pair's run of the chunk is read
+    // sequentially. Column blocks outer read one line from each of k rows far apart per block,
+    // which the prefetchers do not follow: the encoder's 192->32 1x1 at 56x120 ran 2x slower.
+    // With k <= 64 (few rows: 24->24, 48->24 at 112x240) that order is the faster one, its
+    // writes contiguous (row pairs outer scatter them a block apart: 10-15 % slower there).
+    let chunk = if kbs <= 2 { 1 } else { 64 };
+    for nb0 in (0..nbs).step_by(chunk) {
         for kp in 0..kbs * TK / 2 {
-            let (lo, hi) = (load(2 * kp, nb, mask), load(2 * kp + 1, nb, mask));
-            let r: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
-            let p = _mm512_permutexvar_epi16(idx, r);
-            // Pair row kp of this nb's sweep: block kp / 16, row kp % 16, i.e. kp * 32 words.
-            _mm512_storeu_si512(dst.add(kp * 2 * TN) as *mut _, p);
+            for nb in nb0..(nb0 + chunk).min(nbs) {
+                let cols = TN.min(n - nb * TN);
+                let mask: __mmask16 = if cols == TN { 0xffff } else { (1 << cols) - 1 };
+                let (lo, hi) = (load(2 * kp, nb, mask), load(2 * kp + 1, nb, mask));
+                let r: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+                let p = _mm512_permutexvar_epi16(idx, r);
+                // Pair row kp of block nb's sweep: block kp / 16, row kp % 16: kp * 32 words.
+                let dst = out.as_mut_ptr().add(nb * kbs * BLOCK);
+                _mm512_storeu_si512(dst.add(kp * 2 * TN) as *mut _, p);
+            }
         }
     }
 }
@@ -1109,6 +1115,9 @@ mod tests {
             (33, 17, 20),
             (64, 32, 32),
             (7, 40, 41),
+            // Row pairs outer (k > 64), in more than one chunk of column blocks.
+            (97, 35, 40),
+            (100, 1100, 1103),
         ] {
             let mut b = rnd(k * ldb, 3);
             for (i, v) in b.iter_mut().enumerate() {
