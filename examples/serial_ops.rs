@@ -1,5 +1,5 @@
 //! Times the resampling ops the STconv uses: candle's bilinear x2 upsampling against ours
-//! (ops::upsample), candle's 2x2 max-pool and cat.
+//! (ops::upsample), candle's 2x2 max-pool against ours (ops::pool), and cat.
 use candle_core::{Device, Tensor};
 use powerbev::bench::median_ms as med;
 
@@ -17,11 +17,14 @@ fn main() {
         let pool = med(|| {
             x.max_pool2d_with_stride(2, 2).unwrap();
         });
+        let our_pool = med(|| {
+            powerbev::ops::pool::max_pool2x2_zero_padded(&x).unwrap();
+        });
         let cat = med(|| {
             Tensor::cat(&[&x, &x], 1).unwrap();
         });
         println!(
-            "c{c} {h}x{h}: upsample x2 candle {up:.1} ms, ours {ours:.1} ms; maxpool {pool:.1} ms, cat {cat:.1} ms"
+            "c{c} {h}x{h}: upsample x2 candle {up:.1} ms, ours {ours:.1} ms; maxpool candle {pool:.2} ms, ours {our_pool:.2} ms; cat {cat:.1} ms"
         );
     }
 }

@@ -4,6 +4,7 @@
 use crate::config::Config;
 use crate::error::Result;
 use crate::model::layers::{Act, Conv, ConvSpec};
+use crate::ops::pool::max_pool2x2_zero_padded;
 use crate::ops::upsample::upsample_bilinear;
 use crate::weights::Vb;
 use candle_core::Tensor;
@@ -72,11 +73,7 @@ impl Residual {
             return self.conv.forward_residual(x, x);
         };
         let skip = match self.kind {
-            Kind::Down => {
-                let (_, _, h, w) = x.dims4()?;
-                let xp = x.pad_with_zeros(2, 0, h % 2)?.pad_with_zeros(3, 0, w % 2)?;
-                proj.forward(&xp.max_pool2d_with_stride(2, 2)?)?
-            }
+            Kind::Down => proj.forward(&max_pool2x2_zero_padded(x)?)?,
             Kind::Up => {
                 // Upstream upsamples, then projects (1x1 conv + batch norm). Both are linear and
                 // the bilinear weights of each output sum to 1, so projecting first is the same
