@@ -123,9 +123,11 @@ impl CustomOp3 for ExpandDw<'_> {
         }
         // Each image's input packed once for AMX, shared by its chunks.
         let mut bufs: Vec<Vec<u16>> = (0..n).map(|_| Vec::new()).collect();
+        // In parallel: one image's packing is a fifth of the expansion's time on the 24->144
+        // block at 112x240, and serial it left the second core idle.
         let pbs: Vec<amx::PackedB<'_>> = match packed {
             Some(_) => bufs
-                .iter_mut()
+                .par_iter_mut()
                 .enumerate()
                 .map(|(img, buf)| amx::pack_b(&x[img * cin * p..], (cin, p, p), None, buf))
                 .collect(),
