@@ -288,7 +288,7 @@ fn amx_channel_chunks(
 }
 
 /// `f` on the first `len` floats of this thread's im2col scratch (grown on demand).
-fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+pub(super) fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
     SCRATCH.with(|scratch| {
         let mut scratch = scratch.borrow_mut();
         if scratch.len() < len {
@@ -299,7 +299,7 @@ fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
 }
 
 /// Unfold output rows r0 .. r0 + rows of one image into `col` ((cin * kh * kw) x (rows * ow)).
-fn im2col(
+pub(super) fn im2col(
     xi: &[f32],
     (h, wd): (usize, usize),
     (kh, kw): (usize, usize),

@@ -93,6 +93,8 @@ fn matches_candle_conv() {
         (1, 4, 3, 5, 6, 3, 3, 0, 1),
         (1, 3, 3, 4, 4, 3, 2, 2, 1),
         (1, 40, 24, 13, 11, 3, 2, 1, 1),
+        // The f32 upsampling in several row bands (a partial last one), two images.
+        (2, 200, 24, 13, 60, 3, 2, 1, 1),
     ] {
         let x = Tensor::from_vec(rnd(n * cin * h * w, 3), (n, cin, h, w), &d).unwrap();
         let wt = Tensor::from_vec(rnd(cin * cout * k * k, 4), (cin, cout, k, k), &d).unwrap();

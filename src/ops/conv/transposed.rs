@@ -60,9 +60,16 @@ pub(super) fn pack_phases(w: &[f32], cin: usize, cout: usize) -> Vec<amx::Packed
         .collect()
 }
 
-/// The f32 upsampling without a scatter: each output phase a forward conv of the input (the
-/// 1x1 phase straight from the input, the others through im2col, 9 taps' products in all),
-/// then the phases interleaved into the output with the epilogue. `wts`: `phase_weights`.
+/// Unfolded floats per band of the f32 upsampling (the largest phase's im2col of the band
+/// stays in L2 with the four phases' products).
+const PHASE_BAND_FLOATS: usize = 1 << 18;
+
+/// The f32 upsampling without a scatter: each output phase a forward conv of the input (1x1,
+/// 1x2, 2x1, 2x2 taps by input offset: 9 taps' products in all), in bands of input rows: per
+/// band each phase is unfolded and multiplied into a band buffer, and the band's output rows
+/// are interleaved from the four there, with the epilogue, so the phases never go through
+/// memory. Bands from the geometry alone (the products' blocking, and so the summation
+/// order, must not depend on the thread count). `wts`: `phase_weights`.
 pub(super) fn phases_f32(
     x: &[f32],
     g: &Geometry,
@@ -76,67 +83,59 @@ pub(super) fn phases_f32(
         h,
         w: wd,
         cout,
+        oh,
+        ow,
         ..
     } = *g;
     assert!(is_upsampling(g) && wts.len() == 4);
-    let hw = h * wd;
-    let mut phases = alloc_out(4 * cout * hw);
-    let mut out = alloc_out(n * cout * g.oh * g.ow);
-    let none = Epilogue {
-        bias: None,
-        act: super::Act::None,
-    };
-    for img in 0..n {
+    let (hw, op) = (h * wd, oh * ow);
+    let mut out = alloc_out(n * cout * op);
+    let dst = OutPtr(out.as_mut_ptr());
+    let band = (PHASE_BAND_FLOATS / (4 * cin * wd).max(1)).clamp(1, h.max(1));
+    let bands = h.div_ceil(band);
+    (0..n * bands).into_par_iter().for_each(|t| {
+        let (img, a0) = (t / bands, (t % bands) * band);
+        let rows = band.min(h - a0);
+        let bw = rows * wd;
         let xi = &x[img * cin * hw..(img + 1) * cin * hw];
-        for (p, (wp, ph)) in wts
-            .iter()
-            .zip(phases.chunks_exact_mut(cout * hw))
-            .enumerate()
-        {
+        // The four phases' products for the band: [phase][co][rows * wd].
+        let mut ph = vec![0f32; 4 * cout * bw];
+        for (p, (wp, php)) in wts.iter().zip(ph.chunks_exact_mut(cout * bw)).enumerate() {
             let (kh, kw) = (PHASE_TAPS[p / 2].len(), PHASE_TAPS[p % 2].len());
-            let gp = Geometry {
-                n: 1,
-                kh,
-                kw,
-                stride: 1,
-                pad: [0, kh - 1, 0, kw - 1],
-                oh: h,
-                ow: wd,
-                ..*g
-            };
-            let prod = super::im2col::Product::F32(wp);
-            super::im2col::banded(xi, &gp, prod, None, &none, None, ph);
+            let k = cin * kh * kw;
+            super::im2col::with_scratch(k * bw, |col| {
+                let dims = (a0, rows, wd);
+                super::im2col::im2col(xi, (h, wd), (kh, kw), 1, (0, 0), dims, col);
+                let (lhs, rhs) = (View::rows(wp, k), View::rows(col, bw));
+                let d = super::gemm::Dst {
+                    ptr: php.as_mut_ptr(),
+                    rs: bw,
+                };
+                // SAFETY: d is php (cout x bw), this task's own.
+                unsafe { super::gemm::matmul((cout, bw, k), d, lhs, rhs, false) };
+            });
         }
-        interleave_phases(&phases, g, img, &mut out, epi, residual);
-    }
-    out
-}
-
-/// Output image `img` of the upsampling from its four phases (`phases`: [phase][co][h][w]),
-/// with the epilogue on each finished row.
-fn interleave_phases(
-    phases: &[f32],
-    g: &Geometry,
-    img: usize,
-    out: &mut [f32],
-    epi: &Epilogue<'_>,
-    residual: Option<&[f32]>,
-) {
-    let (cout, wd, oh, ow) = (g.cout, g.w, g.oh, g.ow);
-    let (hw, op) = (g.h * wd, oh * ow);
-    let oi = &mut out[img * cout * op..(img + 1) * cout * op];
-    let ri = residual.map(|r| &r[img * cout * op..(img + 1) * cout * op]);
-    oi.par_chunks_mut(ow).enumerate().for_each(|(row, o)| {
-        let (co, oy) = (row / oh, row % oh);
-        let (py, a) = (oy % 2, oy / 2);
-        let even = &phases[((2 * py) * cout + co) * hw + a * wd..][..wd];
-        let odd = &phases[((2 * py + 1) * cout + co) * hw + a * wd..][..wd];
-        for ((pair, &e), &d) in o.chunks_exact_mut(2).zip(even).zip(odd) {
-            pair[0] = e;
-            pair[1] = d;
+        for a in a0..a0 + rows {
+            for py in 0..2 {
+                let oy = 2 * a + py;
+                for co in 0..cout {
+                    let at = (img * cout + co) * op + oy * ow;
+                    // SAFETY: this task alone writes output rows 2a, 2a + 1 (every channel of
+                    // image img) for the input rows a of its band.
+                    let o = unsafe { std::slice::from_raw_parts_mut(dst.at(at), ow) };
+                    let src =
+                        |px: usize| &ph[((2 * py + px) * cout + co) * bw + (a - a0) * wd..][..wd];
+                    let (even, odd) = (src(0), src(1));
+                    for ((pair, &e), &d) in o.chunks_exact_mut(2).zip(even).zip(odd) {
+                        pair[0] = e;
+                        pair[1] = d;
+                    }
+                    epi.apply(o, co, residual.map(|r| &r[at..at + ow]));
+                }
+            }
         }
-        epi.apply(o, co, ri.map(|r| &r[row * ow..(row + 1) * ow]));
     });
+    out
 }
 
 /// The upsampling (`is_upsampling`) on AMX without a scatter: each output phase is a forward
