@@ -4,6 +4,8 @@ use candle_core::{Device, Tensor};
 use powerbev::bench::median_ms as med;
 
 fn main() {
+    // The engine's allocator settings (freed buffers kept for the next call).
+    powerbev::keep_freed_memory();
     let d = Device::Cpu;
     for &(c, h) in &[(192usize, 100usize), (288, 50), (48, 200), (72, 100)] {
         let x = Tensor::randn(0f32, 1.0, (1, c, h, h), &d).unwrap();

@@ -79,7 +79,8 @@ impl CustomOp1 for Upsample {
         let ty = taps(h, oh, self.align_corners, self.scale.map(|s| s.0));
         let tx = taps(w, ow, self.align_corners, self.scale.map(|s| s.1));
         let doubling = ow == 2 * w && !self.align_corners && self.scale.map(|s| s.1) == Some(2.0);
-        let mut out = vec![0f32; n * c * oh * ow];
+        // Every element is written below (each output row in full).
+        let mut out = super::conv::alloc_out(n * c * oh * ow);
         out.par_chunks_mut(oh * ow).enumerate().for_each(|(i, o)| {
             let plane = &x[i * h * w..(i + 1) * h * w];
             let mut row = vec![0f32; w];
