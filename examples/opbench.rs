@@ -4,11 +4,13 @@ use powerbev::bench::median_ms as med;
 use powerbev::ops::conv::{conv, ConvOp, Precision};
 
 fn main() {
+    // The engine's allocator settings (freed buffers kept for the next call).
+    powerbev::keep_freed_memory();
     let d = Device::Cpu;
     for &(n, cin, cout, h, w, k, s) in &[
-        (
-            6usize, 144usize, 24usize, 112usize, 240usize, 1usize, 1usize,
-        ),
+        // The encoder's stem (6 images, stride 2).
+        (6usize, 3usize, 48usize, 224usize, 480usize, 3usize, 2usize),
+        (6, 144, 24, 112, 240, 1, 1),
         (6, 24, 144, 112, 240, 1, 1),
         (6, 192, 32, 56, 120, 1, 1),
         (1, 210, 48, 200, 200, 3, 1),

@@ -1,5 +1,5 @@
 //! Runs one stage of the full-size model repeatedly (for perf): `stconv` or `encoder`, then
-//! optionally a precision (`f32`, `bf16`).
+//! optionally a precision (`f32`, `bf16`) and a run count (default 3).
 use candle_core::{Device, Tensor};
 use powerbev::model::powerbev::StageTimes;
 use powerbev::runtime::Precision;
@@ -13,6 +13,7 @@ fn main() {
         .nth(2)
         .map_or(Ok(Precision::F32), |p| p.parse())
         .unwrap();
+    let runs: usize = std::env::args().nth(3).map_or(3, |r| r.parse().unwrap());
     let engine = Engine::from_store_with(
         WeightStore::random(7, &Device::Cpu),
         Some(cfg.clone()),
@@ -22,7 +23,7 @@ fn main() {
     let mut times = StageTimes::default();
     let t0 = std::time::Instant::now();
     engine.run(|| {
-        for _ in 0..3 {
+        for _ in 0..runs {
             if stage == "stconv" {
                 let bev = Tensor::randn(0f32, 1.0, (1, 3, 64, 200, 200), &Device::Cpu).unwrap();
                 let ego = Tensor::zeros((1, 3, 6), candle_core::DType::F32, &Device::Cpu).unwrap();
@@ -39,6 +40,6 @@ fn main() {
     });
     println!(
         "{stage}: {:.0} ms per run; {times:?}",
-        t0.elapsed().as_secs_f64() * 1e3 / 3.0
+        t0.elapsed().as_secs_f64() * 1e3 / runs as f64
     );
 }

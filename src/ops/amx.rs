@@ -739,8 +739,11 @@ unsafe fn interleave_avx512(c0: &[f32], c1: Option<&[f32]>, out: &mut [u16]) {
     }
 }
 
-/// Weights (cout, cin, kh, kw) packed for the in-place conv: k ordered (tap, channel), the
-/// channels of each tap zero-padded to `cin_pad` (a multiple of 32).
+/// Weights (cout, cin, kh, kw) packed for the in-place conv: k ordered (ky, block of 32
+/// channels, kx, channel), the channels zero-padded to `cin_pad` (a multiple of 32). The kw
+/// taps of one row and channel block are consecutive k steps: their B tiles lie one pixel
+/// apart in the same cache lines, so the second and third load hit L1 (tap-major, each line
+/// came back only after every other channel block's, evicted on wide inputs).
 pub fn pack_a_taps(
     w: &[f32],
     (cout, cin, kh, kw): (usize, usize, usize, usize),
@@ -750,8 +753,11 @@ pub fn pack_a_taps(
     let mut wt = vec![0f32; cout * k];
     for co in 0..cout {
         for ci in 0..cin {
+            let (cb, c) = (ci / TK, ci % TK);
             for t in 0..kh * kw {
-                wt[co * k + t * cin_pad + ci] = w[((co * cin + ci) * kh * kw) + t];
+                let (ky, kx) = (t / kw, t % kw);
+                let at = (((ky * (cin_pad / TK) + cb) * kw + kx) * TK) + c;
+                wt[co * k + at] = w[((co * cin + ci) * kh * kw) + t];
             }
         }
     }
@@ -783,17 +789,18 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
     let (mbs, nbs) = (blocks(m, TM), blocks(ow, TN));
     let base = x.base();
     let stride = x.plane_bytes();
-    // Byte offset of each k block's B tile relative to the row's first pixel.
-    let offs: Vec<usize> = (0..kh * kw)
-        .flat_map(|t| {
-            let (ky, kx) = (t / kw, t % kw);
+    // Byte offset of each k block's B tile relative to the row's first pixel, in
+    // `pack_a_taps`'s k order.
+    let offs: Vec<usize> = (0..kh * cbs * kw)
+        .map(|i| {
+            let (ky, cb, kx) = (i / (cbs * kw), i / kw % cbs, i % kw);
             // Tap (ky, kx) of output pixel ox: padded row oy * s + ky, column ox * s + kx,
             // stored in phase kx % s at ox + kx / s.
             let (s, half) = (x.stride, x.half);
             // Row indices modulo hp: a ring of rows (`PairPlanes::ring`) or, for whole
             // planes (hp > every row read), the row itself.
             let at = (((oy * s + ky) % x.hp) * x.wp + (kx % s) * half + kx / s) * 4;
-            (0..cbs).map(move |cb| cb * (TK / 2) * stride + at)
+            cb * (TK / 2) * stride + at
         })
         .collect();
     let mut acc = [0f32; 4 * TM * TN];
