@@ -28,15 +28,80 @@ fn map_plane<F: Fn(f32) -> f32>(p: &mut [f32], b: f32, r: Option<&[f32]>, f: F) 
 /// explicit AVX-512 where the CPU has it (the build targets AVX2): exp by FMA polynomial and
 /// `vscalefps`, the division by `vrcp14ps` and one Newton step, about 4x the portable loop's
 /// speed (examples/swish_bench), within a few ulp of the exact value (tested against f64).
+///
+/// On threads whose products run in bf16 (`runtime::precision`, effective), swish takes
+/// [`swish_avx512_bf16`] instead: about 1e-4 relative error, 30x below the bf16 rounding every
+/// value meets at the next product, for a quarter fewer instructions.
 #[inline]
 pub(crate) fn activate_plane(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>) {
     #[cfg(target_arch = "x86_64")]
     if act == Act::Swish && std::arch::is_x86_feature_detected!("avx512f") {
+        let bf16 = crate::runtime::precision().effective() == super::Precision::Bf16;
         // SAFETY: the CPU has AVX-512F (checked just above).
-        unsafe { swish_avx512(p, b, r) };
+        unsafe {
+            if bf16 {
+                swish_avx512_bf16(p, b, r)
+            } else {
+                swish_avx512(p, b, r)
+            }
+        };
         return;
     }
     activate_plane_portable(p, b, act, r)
+}
+
+/// Relative error bound of [`swish_avx512_bf16`] (its test's bound): the degree-4 Taylor
+/// polynomial of 2^t on |t| <= 1/2 (5.9e-5 relative), `vrcp14ps` without a Newton step
+/// (6.1e-5), the rounding of t and of the products (a few 1e-6), with margin.
+pub const SWISH_BF16_REL_ERR: f64 = 1.5e-4;
+
+/// p = swish(p + b) (+ r) to ~1e-4 relative error, for the bf16 path (its outputs are rounded
+/// to bf16, relative error up to 3.9e-3, before anything multiplies them): exp(-x) as
+/// 2^(k + t) with t = -x log2 e - k by one product (no two-part ln 2), 2^t by a degree-4
+/// polynomial (degree 6 in `swish_avx512`), 1 / (1 + e) by `vrcp14ps` alone (no Newton step).
+/// 16 arithmetic instructions per vector instead of 22; the same clamps and special values
+/// (swish(+inf) = inf, NaN stays NaN).
+///
+/// # Safety
+/// The CPU must support AVX-512F; `r`, when given, at least as long as `p`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn swish_avx512_bf16(p: &mut [f32], b: f32, r: Option<&[f32]>) {
+    use std::arch::x86_64::*;
+    let n = p.len();
+    if let Some(r) = r {
+        assert!(r.len() >= n);
+    }
+    let bias = _mm512_set1_ps(b);
+    let one = _mm512_set1_ps(1.0);
+    let log2e = _mm512_set1_ps(std::f32::consts::LOG2_E);
+    // 2^t = e^(t ln 2), Taylor to degree 4.
+    let ln2 = std::f32::consts::LN_2;
+    let c: [__m512; 4] =
+        [ln2.powi(4) / 24.0, ln2.powi(3) / 6.0, ln2 * ln2 / 2.0, ln2].map(|v| _mm512_set1_ps(v));
+    // -87: e stays a normal float (e^-87 = 1.6e-38), so no subnormal reaches the adds when
+    // the engine runs without flushing them (1 + e is 1 there either way).
+    let (lo_clamp, hi_clamp) = (_mm512_set1_ps(-87.0), _mm512_set1_ps(88.0));
+    for i in (0..n).step_by(16) {
+        let w = 16.min(n - i);
+        let mask: __mmask16 = if w == 16 { 0xffff } else { (1 << w) - 1 };
+        let x = _mm512_add_ps(_mm512_maskz_loadu_ps(mask, p.as_ptr().add(i)), bias);
+        let nx = _mm512_sub_ps(_mm512_setzero_ps(), x);
+        let nx = _mm512_min_ps(_mm512_max_ps(nx, lo_clamp), hi_clamp);
+        let y = _mm512_mul_ps(nx, log2e);
+        let k = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(y);
+        let t = _mm512_sub_ps(y, k);
+        let mut q = c[0];
+        for &ci in &c[1..] {
+            q = _mm512_fmadd_ps(q, t, ci);
+        }
+        let e = _mm512_scalef_ps(_mm512_fmadd_ps(q, t, one), k);
+        let mut s = _mm512_mul_ps(x, _mm512_rcp14_ps(_mm512_add_ps(one, e)));
+        if let Some(r) = r {
+            s = _mm512_add_ps(s, _mm512_maskz_loadu_ps(mask, r.as_ptr().add(i)));
+        }
+        _mm512_mask_storeu_ps(p.as_mut_ptr().add(i), mask, s);
+    }
 }
 
 /// p = swish(p + b) (+ r), 16 lanes per step (masked tail).
@@ -157,10 +222,22 @@ pub fn apply_act(y: &Tensor, act: Act) -> Result<Tensor> {
     })
 }
 
-/// `activate_plane` for benchmarks (examples/swish_bench).
+/// `activate_plane` for benchmarks (examples/swish_bench), on this thread's precision.
 #[doc(hidden)]
 pub fn activate_plane_pub(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>) {
     activate_plane(p, b, act, r)
+}
+
+/// The bf16 path's swish for benchmarks (examples/swish_bench); false without AVX-512F.
+#[doc(hidden)]
+pub fn swish_bf16_pub(p: &mut [f32], b: f32) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: AVX-512F checked.
+        unsafe { swish_avx512_bf16(p, b, None) };
+        return true;
+    }
+    false
 }
 
 #[cfg(test)]
@@ -196,6 +273,39 @@ mod tests {
         activate_plane(&mut with_r, 0.25, Act::Swish, Some(&res));
         for i in 0..xs.len() {
             assert_eq!(with_r[i], dispatched[i] + res[i]);
+        }
+        // The bf16 path's cheaper swish: within its stated bound over the same range, the
+        // residual added after it.
+        let mut fast = xs.clone();
+        if swish_bf16_pub(&mut fast, 0.25) {
+            let mut worst = 0f64;
+            for (i, &got) in fast.iter().enumerate() {
+                let want = exact(xs[i]);
+                let err = (got as f64 - want).abs();
+                assert!(
+                    err <= SWISH_BF16_REL_ERR * want.abs() + 1e-35,
+                    "x {}: {got} vs {want}",
+                    xs[i]
+                );
+                if want.abs() > 1e-30 {
+                    worst = worst.max(err / want.abs());
+                }
+            }
+            // Far from f32's accuracy, but not wildly below the bound either.
+            assert!(worst > 1e-6, "worst relative error {worst}");
+            let mut odd = vec![f32::INFINITY, f32::NAN];
+            swish_bf16_pub(&mut odd, 0.0);
+            assert_eq!(odd[0], f32::INFINITY);
+            assert!(odd[1].is_nan());
+            let mut fast_r = xs.clone();
+            // SAFETY: swish_bf16_pub ran, so the CPU has AVX-512F.
+            #[cfg(target_arch = "x86_64")]
+            unsafe {
+                swish_avx512_bf16(&mut fast_r, 0.25, Some(&res))
+            };
+            for i in 0..xs.len() {
+                assert_eq!(fast_r[i], fast[i] + res[i]);
+            }
         }
         // Non-finite inputs: swish(+inf) = inf, NaN stays NaN, on both paths.
         for f in [activate_plane, activate_plane_portable] {
