@@ -98,8 +98,9 @@ pub(super) fn phases_f32(
         let rows = band.min(h - a0);
         let bw = rows * wd;
         let xi = &x[img * cin * hw..(img + 1) * cin * hw];
-        // The four phases' products for the band: [phase][co][rows * wd].
-        let mut ph = vec![0f32; 4 * cout * bw];
+        // The four phases' products for the band: [phase][co][rows * wd] (every element
+        // written by its phase's product).
+        let mut ph = alloc_out(4 * cout * bw);
         for (p, (wp, php)) in wts.iter().zip(ph.chunks_exact_mut(cout * bw)).enumerate() {
             let (kh, kw) = (PHASE_TAPS[p / 2].len(), PHASE_TAPS[p % 2].len());
             let k = cin * kh * kw;
@@ -125,17 +126,28 @@ pub(super) fn phases_f32(
                     let o = unsafe { std::slice::from_raw_parts_mut(dst.at(at), ow) };
                     let src =
                         |px: usize| &ph[((2 * py + px) * cout + co) * bw + (a - a0) * wd..][..wd];
-                    let (even, odd) = (src(0), src(1));
-                    for ((pair, &e), &d) in o.chunks_exact_mut(2).zip(even).zip(odd) {
-                        pair[0] = e;
-                        pair[1] = d;
-                    }
-                    epi.apply(o, co, residual.map(|r| &r[at..at + ow]));
+                    interleave_row(o, (src(0), src(1)), epi, co, residual.map(|r| &r[at..]));
                 }
             }
         }
     });
     out
+}
+
+/// Output row `o` (2 wd columns) from its even and odd column phases (wd each), then channel
+/// `co`'s epilogue with the residual row (`residual` from the row's first element).
+fn interleave_row(
+    o: &mut [f32],
+    (even, odd): (&[f32], &[f32]),
+    epi: &Epilogue<'_>,
+    co: usize,
+    residual: Option<&[f32]>,
+) {
+    for ((pair, &e), &d) in o.chunks_exact_mut(2).zip(even).zip(odd) {
+        pair[0] = e;
+        pair[1] = d;
+    }
+    epi.apply(o, co, residual.map(|r| &r[..o.len()]));
 }
 
 /// The upsampling (`is_upsampling`) on AMX without a scatter: each output phase is a forward
@@ -207,13 +219,8 @@ pub(super) fn phases_amx(
                         // SAFETY: this task alone writes output rows 2a, 2a + 1 of image
                         // img (every channel) for the input rows a of its band.
                         let o = unsafe { std::slice::from_raw_parts_mut(dst.at(at), ow) };
-                        let even = &ph[co * wd..][..wd];
-                        let odd = &ph[(cout + co) * wd..][..wd];
-                        for ((pair, &e), &d) in o.chunks_exact_mut(2).zip(even).zip(odd) {
-                            pair[0] = e;
-                            pair[1] = d;
-                        }
-                        epi.apply(o, co, residual.map(|r| &r[at..at + ow]));
+                        let phases = (&ph[co * wd..][..wd], &ph[(cout + co) * wd..][..wd]);
+                        interleave_row(o, phases, epi, co, residual.map(|r| &r[at..]));
                     }
                 }
             }
