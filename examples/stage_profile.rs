@@ -21,19 +21,20 @@ fn main() {
     )
     .unwrap();
     let mut times = StageTimes::default();
+    // The inputs made once, outside the timed runs (candle's randn is slow).
+    let bev = Tensor::randn(0f32, 1.0, (1, 3, 64, 200, 200), &Device::Cpu).unwrap();
+    let ego = Tensor::zeros((1, 3, 6), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let x = powerbev::bench::synthetic_inputs(&cfg, 1, 1).unwrap();
+    let imgs = x.image.get(0).unwrap().get(0).unwrap();
     let t0 = std::time::Instant::now();
     engine.run(|| {
         for _ in 0..runs {
             if stage == "stconv" {
-                let bev = Tensor::randn(0f32, 1.0, (1, 3, 64, 200, 200), &Device::Cpu).unwrap();
-                let ego = Tensor::zeros((1, 3, 6), candle_core::DType::F32, &Device::Cpu).unwrap();
                 engine
                     .model()
                     .predict_from_bev(&bev, &ego, &mut times)
                     .unwrap();
             } else {
-                let x = powerbev::bench::synthetic_inputs(&cfg, 1, 1).unwrap();
-                let imgs = x.image.get(0).unwrap().get(0).unwrap();
                 engine.model().encoder_only(&imgs).unwrap();
             }
         }
