@@ -398,7 +398,7 @@ fn at4(m: [&[f32]; 6], out: [&mut [f32]; 4]) {
 /// V[xi][c][t] (xi = 6 * a + b) for the tiles of tile rows t0..t0+nr: each tile's 6x6 patch
 /// (input rows 4 * ty - 1 .., columns 4 * tx - 1 ..) read as six column phases with unit
 /// stride across tiles.
-fn input_transform4(
+fn input_transform4_portable(
     x: &[f32],
     (cin, h, w): (usize, usize, usize),
     t0: usize,
@@ -459,7 +459,7 @@ fn input_transform4(
 }
 
 /// The output rows (o, oy < orows) from M[xi][o][t] by Y = A^T M A, handed to `emit`.
-fn output_transform4(
+fn output_transform4_portable(
     m: &[f32],
     cout: usize,
     nr: usize,
@@ -502,6 +502,298 @@ fn output_transform4(
     }
 }
 
+/// V as [`input_transform4_portable`] computes it, 16 tiles per vector on AVX-512 where the
+/// CPU has it (the same operations in the same order, so the same bits).
+fn input_transform4(
+    x: &[f32],
+    dims: (usize, usize, usize),
+    t0: usize,
+    nr: usize,
+    tw: usize,
+    v: &mut [f32],
+) {
+    if super::direct::available() {
+        let (cin, h, w) = dims;
+        assert!(x.len() >= cin * h * w && v.len() >= 36 * cin * nr * tw);
+        assert!(4 * tw >= w && 4 * (t0 + nr) <= h + 3);
+        // SAFETY: AVX-512F checked; the bounds the kernel's raw accesses rely on asserted.
+        unsafe { avx512::input_transform4(x, dims, t0, nr, tw, v) }
+    } else {
+        input_transform4_portable(x, dims, t0, nr, tw, v)
+    }
+}
+
+/// Output rows as [`output_transform4_portable`] computes them, on AVX-512 where the CPU has
+/// it (the same bits).
+fn output_transform4(
+    m: &[f32],
+    cout: usize,
+    nr: usize,
+    tw: usize,
+    orows: usize,
+    w: usize,
+    emit: EmitRow,
+) {
+    if super::direct::available() {
+        assert!(m.len() >= 36 * cout * nr * tw && 4 * tw >= w && orows <= 4 * nr);
+        // SAFETY: AVX-512F checked; the bounds the kernel's raw reads rely on asserted.
+        unsafe { avx512::output_transform4(m, cout, nr, tw, orows, w, emit) }
+    } else {
+        output_transform4_portable(m, cout, nr, tw, orows, w, emit)
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::EmitRow;
+    use crate::ops::lane_mask;
+    use std::arch::x86_64::*;
+
+    const L: usize = 16;
+
+    /// B^T d for six vectors: the portable `bt6`'s operations in its order.
+    #[inline(always)]
+    unsafe fn bt6(d: [__m512; 6]) -> [__m512; 6] {
+        let [a, b, c, e, f, g] = d;
+        let k = |x: f32| _mm512_set1_ps(x);
+        [
+            _mm512_add_ps(
+                _mm512_sub_ps(_mm512_mul_ps(k(4.0), a), _mm512_mul_ps(k(5.0), c)),
+                f,
+            ),
+            _mm512_add_ps(
+                _mm512_add_ps(_mm512_mul_ps(k(-4.0), _mm512_add_ps(b, c)), e),
+                f,
+            ),
+            _mm512_add_ps(
+                _mm512_sub_ps(_mm512_mul_ps(k(4.0), _mm512_sub_ps(b, c)), e),
+                f,
+            ),
+            _mm512_add_ps(
+                _mm512_sub_ps(_mm512_mul_ps(k(2.0), _mm512_sub_ps(e, b)), c),
+                f,
+            ),
+            _mm512_add_ps(
+                _mm512_sub_ps(_mm512_mul_ps(k(2.0), _mm512_sub_ps(b, e)), c),
+                f,
+            ),
+            _mm512_add_ps(
+                _mm512_sub_ps(_mm512_mul_ps(k(4.0), b), _mm512_mul_ps(k(5.0), e)),
+                g,
+            ),
+        ]
+    }
+
+    /// A^T m for six vectors: the portable `at4`'s operations in its order.
+    #[inline(always)]
+    unsafe fn at4(m: [__m512; 6]) -> [__m512; 4] {
+        let (bc_p, bc_m) = (_mm512_add_ps(m[1], m[2]), _mm512_sub_ps(m[1], m[2]));
+        let (de_p, de_m) = (_mm512_add_ps(m[3], m[4]), _mm512_sub_ps(m[3], m[4]));
+        let k = |x: f32| _mm512_set1_ps(x);
+        [
+            _mm512_add_ps(_mm512_add_ps(m[0], bc_p), de_p),
+            _mm512_add_ps(bc_m, _mm512_mul_ps(k(2.0), de_m)),
+            _mm512_add_ps(bc_p, _mm512_mul_ps(k(4.0), de_p)),
+            _mm512_add_ps(_mm512_add_ps(bc_m, _mm512_mul_ps(k(8.0), de_m)), m[5]),
+        ]
+    }
+
+    /// V[xi][c][t] (see the portable version). Per channel, tile row and 16 tiles: each patch
+    /// row's six columns j (elements 4t + j - 1 of the input row, zero outside it) gathered
+    /// from four masked loads by two-source permutes, then B^T along the patch rows and along
+    /// the columns in registers.
+    ///
+    /// # Safety
+    /// AVX-512F; the caller asserted the slices' sizes.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn input_transform4(
+        x: &[f32],
+        (cin, h, w): (usize, usize, usize),
+        t0: usize,
+        nr: usize,
+        tw: usize,
+        v: &mut [f32],
+    ) {
+        let nt = nr * tw;
+        // Lanes 0..8 pick elements m, m + 4, .., m + 28 of the pair (a, b).
+        let idx: [__m512i; 4] = std::array::from_fn(|m| {
+            let m = m as i32;
+            _mm512_setr_epi32(
+                m,
+                m + 4,
+                m + 8,
+                m + 12,
+                m + 16,
+                m + 20,
+                m + 24,
+                m + 28,
+                m,
+                m + 4,
+                m + 8,
+                m + 12,
+                m + 16,
+                m + 20,
+                m + 24,
+                m + 28,
+            )
+        });
+        let zero = _mm512_setzero_ps();
+        let vp = v.as_mut_ptr();
+        for c in 0..cin {
+            let plane = x[c * h * w..].as_ptr();
+            for r in 0..nr {
+                for tb in (0..tw).step_by(L) {
+                    let lanes = L.min(tw - tb);
+                    let smask: __mmask16 = if lanes == L { !0 } else { (1 << lanes) - 1 };
+                    // d[i][j]: patch row i, column j, for 16 tiles.
+                    let mut d = [[zero; 6]; 6];
+                    for (i, di) in d.iter_mut().enumerate() {
+                        let iy = (4 * (t0 + r) + i) as isize - 1;
+                        if iy < 0 || iy as usize >= h {
+                            continue;
+                        }
+                        let row = plane.add(iy as usize * w);
+                        for (half, count) in [(0usize, 4usize), (1, 2)] {
+                            let base = (4 * tb + 4 * half) as isize - 1;
+                            let q: [__m512; 4] = std::array::from_fn(|k| {
+                                let x0 = base + (k * L) as isize;
+                                // SAFETY: only the lanes inside the row are read.
+                                unsafe {
+                                    _mm512_maskz_loadu_ps(lane_mask(x0, w), row.wrapping_offset(x0))
+                                }
+                            });
+                            for mm in 0..count {
+                                let lo = _mm512_permutex2var_ps(q[0], idx[mm], q[1]);
+                                let hi = _mm512_permutex2var_ps(q[2], idx[mm], q[3]);
+                                di[4 * half + mm] = _mm512_shuffle_f32x4::<0x44>(lo, hi);
+                            }
+                        }
+                    }
+                    // tmp[a][j] = (B^T d[.][j])[a].
+                    let mut tmp = [[zero; 6]; 6];
+                    for j in 0..6 {
+                        let o = bt6(std::array::from_fn(|i| d[i][j]));
+                        for (a, t) in tmp.iter_mut().enumerate() {
+                            t[j] = o[a];
+                        }
+                    }
+                    // V[6a + b] = (B^T tmp[a][.])[b].
+                    let off = r * tw + tb;
+                    for (a, ta) in tmp.iter().enumerate() {
+                        let o = bt6(*ta);
+                        for (b, ob) in o.iter().enumerate() {
+                            let at = ((6 * a + b) * cin + c) * nt + off;
+                            _mm512_mask_storeu_ps(vp.add(at), smask, *ob);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The output rows from M (see the portable version): A^T along the patch rows and the
+    /// columns for 16 tiles in registers, the 4 x 16 results of each output row interleaved
+    /// into 64 consecutive columns by unpacks and lane shuffles.
+    ///
+    /// # Safety
+    /// AVX-512F; the caller asserted the slices' sizes.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn output_transform4(
+        m: &[f32],
+        cout: usize,
+        nr: usize,
+        tw: usize,
+        orows: usize,
+        w: usize,
+        emit: EmitRow,
+    ) {
+        let nt = nr * tw;
+        let span = (4 * tw).next_multiple_of(4 * L);
+        let mut lines = vec![0f32; 4 * span];
+        let mp = m.as_ptr();
+        for o in 0..cout {
+            for r in 0..nr {
+                for tb in (0..tw).step_by(L) {
+                    let lanes = L.min(tw - tb);
+                    let lmask: __mmask16 = if lanes == L { !0 } else { (1 << lanes) - 1 };
+                    let off = r * tw + tb;
+                    // s[a][j] = (A^T M[.][j])[a].
+                    let mut s = [[_mm512_setzero_ps(); 6]; 4];
+                    for j in 0..6 {
+                        let mm: [__m512; 6] = std::array::from_fn(|i| {
+                            let at = ((6 * i + j) * cout + o) * nt + off;
+                            // SAFETY: the tiles' lanes of this row of M (caller's sizes).
+                            unsafe { _mm512_maskz_loadu_ps(lmask, mp.add(at)) }
+                        });
+                        let t = at4(mm);
+                        for (a, sa) in s.iter_mut().enumerate() {
+                            sa[j] = t[a];
+                        }
+                    }
+                    for (a, sa) in s.iter().enumerate() {
+                        let [y0, y1, y2, y3] = at4(*sa);
+                        // Column 4t + b of the output row is y_b[t].
+                        let (p0, p1) = (_mm512_unpacklo_ps(y0, y1), _mm512_unpackhi_ps(y0, y1));
+                        let (p2, p3) = (_mm512_unpacklo_ps(y2, y3), _mm512_unpackhi_ps(y2, y3));
+                        let pd = _mm512_castps_pd;
+                        let q0 = _mm512_castpd_ps(_mm512_unpacklo_pd(pd(p0), pd(p2)));
+                        let q1 = _mm512_castpd_ps(_mm512_unpackhi_pd(pd(p0), pd(p2)));
+                        let q2 = _mm512_castpd_ps(_mm512_unpacklo_pd(pd(p1), pd(p3)));
+                        let q3 = _mm512_castpd_ps(_mm512_unpackhi_pd(pd(p1), pd(p3)));
+                        let t0 = _mm512_shuffle_f32x4::<0x44>(q0, q1);
+                        let t1 = _mm512_shuffle_f32x4::<0x44>(q2, q3);
+                        let t2 = _mm512_shuffle_f32x4::<0xEE>(q0, q1);
+                        let t3 = _mm512_shuffle_f32x4::<0xEE>(q2, q3);
+                        let out = [
+                            _mm512_shuffle_f32x4::<0x88>(t0, t1),
+                            _mm512_shuffle_f32x4::<0xDD>(t0, t1),
+                            _mm512_shuffle_f32x4::<0x88>(t2, t3),
+                            _mm512_shuffle_f32x4::<0xDD>(t2, t3),
+                        ];
+                        let line = lines[a * span + 4 * tb..].as_mut_ptr();
+                        for (k, ov) in out.iter().enumerate() {
+                            // SAFETY: 4 * tb + 16 k + 16 <= span (span rounds 4 tw up to 64).
+                            _mm512_storeu_ps(line.add(k * L), *ov);
+                        }
+                    }
+                }
+                for a in 0..4 {
+                    let oy = 4 * r + a;
+                    if oy < orows {
+                        emit(o, oy, &lines[a * span..a * span + w]);
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+mod avx512 {
+    use super::EmitRow;
+    pub(super) unsafe fn input_transform4(
+        _: &[f32],
+        _: (usize, usize, usize),
+        _: usize,
+        _: usize,
+        _: usize,
+        _: &mut [f32],
+    ) {
+        unreachable!("AVX-512 is x86-64 only")
+    }
+    pub(super) unsafe fn output_transform4(
+        _: &[f32],
+        _: usize,
+        _: usize,
+        _: usize,
+        _: usize,
+        _: usize,
+        _: EmitRow,
+    ) {
+        unreachable!("AVX-512 is x86-64 only")
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -530,6 +822,53 @@ mod tests {
             }
         }
         out
+    }
+
+    #[test]
+    fn avx512_transforms_equal_the_portable_ones_bit_for_bit() {
+        if !crate::ops::conv::direct::available() {
+            return;
+        }
+        // Widths around the 16-tile blocks (tw = 15, 16, 17 and partial tiles), heights with
+        // partial tile rows, bands not starting at the top.
+        for &(cin, cout, h, w, t0, nr) in &[
+            (1usize, 1usize, 1usize, 1usize, 0usize, 1usize),
+            (2, 3, 5, 9, 0, 2),
+            (3, 2, 13, 61, 1, 3),
+            (2, 2, 8, 64, 0, 2),
+            (3, 4, 12, 67, 1, 2),
+            (2, 5, 9, 130, 2, 1),
+        ] {
+            let tw = w.div_ceil(4);
+            let x: Vec<f32> = (0..cin * h * w)
+                .map(|i| ((i * 7919 % 1009) as f32) / 97.0 - 5.0)
+                .collect();
+            let nt = nr * tw;
+            let mut va = vec![f32::NAN; 36 * cin * nt];
+            let mut vb = va.clone();
+            input_transform4_portable(&x, (cin, h, w), t0, nr, tw, &mut va);
+            input_transform4(&x, (cin, h, w), t0, nr, tw, &mut vb);
+            assert!(
+                va.iter().zip(&vb).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "input transform {cin}x{h}x{w} t0 {t0} nr {nr}"
+            );
+            let m: Vec<f32> = (0..36 * cout * nt)
+                .map(|i| ((i * 104729 % 2003) as f32) / 211.0 - 4.0)
+                .collect();
+            let orows = (4 * nr).min(h - 4 * t0.min(h / 4));
+            let collect = |f: OutputTransform| {
+                let mut rows = Vec::new();
+                f(&m, cout, nr, tw, orows, w, &mut |o, oy, vals: &[f32]| {
+                    rows.push((o, oy, vals.iter().map(|v| v.to_bits()).collect::<Vec<_>>()))
+                });
+                rows
+            };
+            assert_eq!(
+                collect(output_transform4_portable),
+                collect(output_transform4),
+                "output transform {cout}x{h}x{w} nr {nr}"
+            );
+        }
     }
 
     #[test]
