@@ -47,7 +47,55 @@ pub(crate) fn activate_plane(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>)
         };
         return;
     }
+    #[cfg(target_arch = "x86_64")]
+    if act != Act::Swish && std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has AVX-512F (checked just above).
+        unsafe { linear_avx512(p, b, act, r) };
+        return;
+    }
     activate_plane_portable(p, b, act, r)
+}
+
+/// p = act(p + b) (+ r) for the piecewise-linear activations, 16 lanes per step (the build's
+/// AVX2 loop does 8): the portable loop's operations, so the same bits (ReLU's zero may
+/// differ in sign only).
+///
+/// # Safety
+/// The CPU must support AVX-512F; `r`, when given, at least as long as `p`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn linear_avx512(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>) {
+    use std::arch::x86_64::*;
+    let n = p.len();
+    if let Some(r) = r {
+        assert!(r.len() >= n);
+    }
+    let (bias, zero) = (_mm512_set1_ps(b), _mm512_setzero_ps());
+    let slope = _mm512_set1_ps(match act {
+        Act::LeakyRelu(s) => s,
+        _ => 0.0,
+    });
+    for i in (0..n).step_by(16) {
+        let w = 16.min(n - i);
+        let mask: __mmask16 = if w == 16 { 0xffff } else { (1 << w) - 1 };
+        // SAFETY: lanes i .. i + w of p (and r) exist; masked-off lanes are not touched.
+        let x = _mm512_add_ps(
+            unsafe { _mm512_maskz_loadu_ps(mask, p.as_ptr().add(i)) },
+            bias,
+        );
+        let mut y = match act {
+            Act::Relu => _mm512_max_ps(x, zero),
+            Act::LeakyRelu(_) => {
+                let neg = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, zero);
+                _mm512_mask_blend_ps(neg, _mm512_mul_ps(x, slope), x)
+            }
+            _ => x,
+        };
+        if let Some(r) = r {
+            y = _mm512_add_ps(y, unsafe { _mm512_maskz_loadu_ps(mask, r.as_ptr().add(i)) });
+        }
+        unsafe { _mm512_mask_storeu_ps(p.as_mut_ptr().add(i), mask, y) };
+    }
 }
 
 /// Relative error bound of [`swish_avx512_bf16`] (its test's bound): the degree-4 Taylor
@@ -241,6 +289,36 @@ pub fn swish_bf16_pub(p: &mut [f32], b: f32) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The dispatched piecewise-linear activations equal the portable loop bit for bit (NaN
+    /// and the leaky branch's edge at zero included), with and without a residual, over
+    /// lengths that leave every vector tail.
+    #[test]
+    fn linear_activations_equal_the_portable_loop() {
+        for n in [0usize, 1, 15, 16, 17, 100, 203] {
+            let xs: Vec<f32> = (0..n)
+                .map(|i| match i % 29 {
+                    0 => f32::NAN,
+                    1 => -0.75, // + bias 0.75: exactly zero
+                    _ => ((i * 7919 % 211) as f32 - 105.0) * 0.031,
+                })
+                .collect();
+            let res: Vec<f32> = (0..n).map(|i| (i % 5) as f32 * 0.5 - 1.0).collect();
+            for act in [Act::None, Act::Relu, Act::LeakyRelu(0.01)] {
+                for r in [None, Some(&res[..])] {
+                    let (mut a, mut b) = (xs.clone(), xs.clone());
+                    activate_plane(&mut a, 0.75, act, r);
+                    activate_plane_portable(&mut b, 0.75, act, r);
+                    for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+                        let same = x.to_bits() == y.to_bits()
+                            || (x.is_nan() && y.is_nan())
+                            || (act == Act::Relu && *x == 0.0 && *y == 0.0);
+                        assert!(same, "{act:?} n {n} element {i}: {x} vs {y}");
+                    }
+                }
+            }
+        }
+    }
 
     /// Whatever path `activate_plane` takes on this CPU, swish is within a few ulp of the
     /// exact value (f64), over exp's whole range and past it, the vector tail included; the
