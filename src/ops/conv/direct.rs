@@ -1,9 +1,11 @@
 //! Stride-1 convolutions with few channels (the heads: 16 -> 8 down to 4 -> 2 at 6 x 200 x 200),
 //! computed directly on AVX-512 without unfolding: im2col + gemm spends its time copying and in
 //! a product whose M (the output channels) is a fraction of one register block. Here each task
-//! computes one output row of every channel: 8 sums in flight (8 channels x 16 columns, or
-//! 4 x 32, 2 x 64, 1 x 128), each tap one (masked) load of 16 input columns and one FMA per
-//! output channel, the weights broadcast from memory; the epilogue runs on the finished row.
+//! computes one output row of every channel: 16 sums in flight (8 channels x 32 columns, or
+//! 4 x 64, 2 x 128; one channel 8 x 16 columns: 8 sums were too few to hide the FMA latency,
+//! 16->8 at 6 x 200 x 200 4.5 -> 3.25 ms), each tap one (masked) load of 16 input columns and
+//! one FMA per output channel, the weights broadcast from memory; the epilogue runs on the
+//! finished row.
 
 use super::epilogue::Epilogue;
 use super::Geometry;
@@ -92,9 +94,9 @@ pub(super) fn conv(
             let o = (unsafe { dst.at(base + co * p) }, p);
             unsafe {
                 match size {
-                    8 => row.run::<8, 1>(wg, o),
-                    4 => row.run::<4, 2>(wg, o),
-                    2 => row.run::<2, 4>(wg, o),
+                    8 => row.run::<8, 2>(wg, o),
+                    4 => row.run::<4, 4>(wg, o),
+                    2 => row.run::<2, 8>(wg, o),
                     _ => row.run::<1, 8>(wg, o),
                 }
             }
