@@ -83,6 +83,50 @@ struct Splat {
     index: SplatIndex,
 }
 
+/// Channels per block of the CPU kernel (one 64-byte line of sums per cell).
+const CB: usize = 16;
+
+/// acc[idx[i]] += prob[i] * feat[i] (CB lanes) for every point i inside the grid, in order.
+fn accumulate(acc: &mut [[f32; CB]], idx: &[i32], prob: &[f32], feat: &[[f32; CB]]) {
+    assert!(prob.len() >= idx.len() && feat.len() >= idx.len());
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: AVX-512F checked; cells are bounds-checked inside.
+        unsafe { accumulate_avx512(acc, idx, prob, feat) };
+        return;
+    }
+    for ((&k, &pr), f) in idx.iter().zip(prob).zip(feat) {
+        if k >= 0 {
+            for (a, &f) in acc[k as usize].iter_mut().zip(f) {
+                *a += pr * f;
+            }
+        }
+    }
+}
+
+/// `accumulate` with one vector per point (LLVM leaves the 16 lanes scalar): the same
+/// product and add per lane.
+///
+/// # Safety
+/// AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn accumulate_avx512(acc: &mut [[f32; CB]], idx: &[i32], prob: &[f32], feat: &[[f32; CB]]) {
+    use std::arch::x86_64::*;
+    for ((&k, &pr), f) in idx.iter().zip(prob).zip(feat) {
+        if k >= 0 {
+            let a = &mut acc[k as usize];
+            // SAFETY: both point at CB = 16 floats.
+            unsafe {
+                let fv = _mm512_loadu_ps(f.as_ptr());
+                let av = _mm512_loadu_ps(a.as_ptr());
+                let prod = _mm512_mul_ps(_mm512_set1_ps(pr), fv);
+                _mm512_storeu_ps(a.as_mut_ptr(), _mm512_add_ps(av, prod));
+            }
+        }
+    }
+}
+
 /// depth: (samples*cameras, D, h, w); context: (samples*cameras, C, h, w)
 /// -> (samples, C, X, Y).
 pub fn splat(depth: &Tensor, context: &Tensor, index: &SplatIndex) -> candle_core::Result<Tensor> {
@@ -139,24 +183,44 @@ impl CustomOp2 for Splat {
         let (gx, gy) = ix.grid;
         let cells = gx * gy;
         let mut out = vec![0f32; ix.samples * c * cells];
-        out.par_chunks_mut(cells)
+        // Blocks of CB channels: each frustum point's cell and probability are read once per
+        // block (not once per channel: 64 passes over the 4 MB index and depth arrays at full
+        // size), and its CB products go to one cell's CB consecutive sums. Per channel and
+        // cell the terms are still added in (camera, depth, pixel) order, one product and one
+        // add each: the same bits as one plane at a time.
+        out.par_chunks_mut(c * cells)
             .enumerate()
-            .for_each(|(sc, plane)| {
-                let (s, ch) = (sc / c, sc % c);
-                for cam in 0..ix.cameras {
-                    let mi = s * ix.cameras + cam;
-                    let feat = &ctx[(mi * c + ch) * p..(mi * c + ch + 1) * p];
-                    for di in 0..d {
-                        let base = (mi * d + di) * p;
-                        let prob = &depth[base..base + p];
-                        let idx = &ix.cells[base..base + p];
-                        for ((&k, &pr), &f) in idx.iter().zip(prob).zip(feat) {
-                            if k >= 0 {
-                                plane[k as usize] += pr * f;
+            .for_each(|(s, sample)| {
+                sample
+                    .par_chunks_mut(CB * cells)
+                    .enumerate()
+                    .for_each(|(b, planes)| {
+                        let (ch0, w) = (b * CB, planes.len() / cells);
+                        let mut acc = vec![[0f32; CB]; cells];
+                        let mut feat = vec![[0f32; CB]; p];
+                        for cam in 0..ix.cameras {
+                            let mi = s * ix.cameras + cam;
+                            // The block's context features pixel-major.
+                            for j in 0..w {
+                                let plane = &ctx[(mi * c + ch0 + j) * p..][..p];
+                                for (f, &v) in feat.iter_mut().zip(plane) {
+                                    f[j] = v;
+                                }
+                            }
+                            for di in 0..d {
+                                let base = (mi * d + di) * p;
+                                let prob = &depth[base..base + p];
+                                let idx = &ix.cells[base..base + p];
+                                accumulate(&mut acc, idx, prob, &feat);
                             }
                         }
-                    }
-                }
+                        // Back to planes: acc read once, w sequential write streams.
+                        for (cell, a) in acc.iter().enumerate() {
+                            for (j, &v) in a.iter().enumerate().take(w) {
+                                planes[j * cells + cell] = v;
+                            }
+                        }
+                    });
             });
         Ok((CpuStorage::F32(out), Shape::from((ix.samples, c, gx, gy))))
     }
@@ -220,8 +284,15 @@ mod tests {
     #[test]
     fn inverted_index_gather_equals_the_scatter_bit_for_bit() {
         // The GPU kernel's gather (pb_splat), written out on the CPU over the inverted index,
-        // against the CPU kernel: same sums in the same order, so identical bits.
-        let (samples, cameras, d, h, w, c, gx, gy) = (2, 3, 5, 4, 7, 6, 10, 9);
+        // against the CPU kernel: same sums in the same order, so identical bits. Channels
+        // below one block, and a whole block plus a partial one.
+        for c in [6, 2 * CB + 4] {
+            gather_equals_scatter(c);
+        }
+    }
+
+    fn gather_equals_scatter(c: usize) {
+        let (samples, cameras, d, h, w, gx, gy) = (2, 3, 5, 4, 7, 10, 9);
         let (m, p) = (samples * cameras, h * w);
         let mut st = 99u64;
         let mut next = || {
