@@ -303,12 +303,14 @@ pub enum ConvAlgo {
 // F(4x4) against the old choice: 192->192 4.0-4.1 vs 4.3-4.5 (F(2x2)), 144->144 2.6-2.8 vs
 // 2.8-3.2 (F(2x2)), 96->96 1.45-1.54 vs 1.56-1.73, 72->72 0.99-1.02 vs 1.16-1.34 (im2col).
 // So F(2x2) is no longer chosen by the engine (it stays a tested kernel, `Tile::F2`).
-// The pixel threshold counts the whole batch: the encoder's dense 3x3 convs (3 images of
-// 28x60) gain as much as one 50x50 map (2026-12-15, 2 threads, F(4x4) vs im2col, medians of
-// 11: 216->128 8.7 vs 15.1 ms, 128->128 4.8 vs 8.8), while a single 25x25 map breaks even
-// (192->192 2.50 vs 2.47: every band re-reads the 36 transformed weight matrices).
+// With the AVX-512 transforms (2026-12-15, 2 threads, F(4x4) vs im2col, medians of 11) it
+// wins from 32x32 maps on: the encoder's dense 3x3 convs at 28x60 (one image 216->128 4.7 vs
+// 7.6 ms, 128->128 2.2 vs 3.4; three 8.8 vs 19.9), 96->96 at 32x32 1.0 vs 1.5, 192->192 at
+// 40x40 5.1 vs 7.8; a 25x25 map breaks even (192->192 2.50 vs 2.47: every band re-reads the
+// 36 transformed weight matrices). Per image, not per batch, so an image's result does not
+// depend on its batch.
 const F4_MIN_CHANNEL_PAIRS: usize = 48 * 48;
-const F4_MIN_PIXELS: usize = 50 * 50;
+const F4_MIN_PIXELS: usize = 32 * 32;
 /// Input channels from which a k x k conv runs on AMX in bf16 (one tile's k is 32).
 const AMX_MIN_CHANNELS: usize = 32;
 
@@ -362,7 +364,7 @@ impl ConvAlgo {
             && (g.kh, g.kw, g.stride) == (3, 3, 1)
             && g.pad == [1; 4]
             && op.in_scale.is_none();
-        let (pairs, pixels) = (g.cin * g.cout, g.n * g.h * g.w);
+        let (pairs, pixels) = (g.cin * g.cout, g.h * g.w);
         if winograd_shape && pairs >= F4_MIN_CHANNEL_PAIRS && pixels >= F4_MIN_PIXELS {
             ConvAlgo::Winograd(Tile::F4)
         } else {

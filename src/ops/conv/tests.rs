@@ -409,6 +409,8 @@ fn results_do_not_depend_on_the_thread_count() {
         (2, 40, 16, 20, 20, ConvOp::new(1, [0; 4])),
         (1, 48, 48, 100, 100, ConvOp::new(1, [1; 4])),
         (1, 96, 96, 50, 50, ConvOp::new(1, [1; 4])),
+        // Winograd on a batch of the encoder head's map size.
+        (3, 64, 48, 28, 40, ConvOp::new(1, [1; 4])),
         // Small maps, split by output channels (f32) or channel chunks (bf16).
         (1, 96, 80, 7, 7, ConvOp::new(1, [1; 4])),
         (2, 64, 72, 7, 7, ConvOp::new(1, [0; 4])),
