@@ -49,27 +49,53 @@ pub(crate) fn activate_plane(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>)
     }
     #[cfg(target_arch = "x86_64")]
     if act != Act::Swish && std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU has AVX-512F (checked just above).
-        unsafe { linear_avx512(p, b, act, r) };
+        if let Some(r) = r {
+            assert!(r.len() >= p.len());
+        }
+        // SAFETY: the CPU has AVX-512F (checked just above); source and destination are p.
+        unsafe { linear_avx512(p.as_ptr(), p.as_mut_ptr(), p.len(), b, act, r) };
         return;
     }
     activate_plane_portable(p, b, act, r)
+}
+
+/// dst = act(src + b) (+ r): `activate_plane` on a copy of `src`, in one pass where the
+/// activation is piecewise linear and the CPU has AVX-512 (the same bits either way).
+pub(crate) fn activate_into(src: &[f32], dst: &mut [f32], b: f32, act: Act, r: Option<&[f32]>) {
+    assert_eq!(src.len(), dst.len());
+    #[cfg(target_arch = "x86_64")]
+    if act != Act::Swish && std::arch::is_x86_feature_detected!("avx512f") {
+        if let Some(r) = r {
+            assert!(r.len() >= dst.len());
+        }
+        // SAFETY: AVX-512F checked; both slices hold dst.len() elements.
+        unsafe { linear_avx512(src.as_ptr(), dst.as_mut_ptr(), dst.len(), b, act, r) };
+        return;
+    }
+    dst.copy_from_slice(src);
+    activate_plane(dst, b, act, r)
 }
 
 /// p = act(p + b) (+ r) for the piecewise-linear activations, 16 lanes per step (the build's
 /// AVX2 loop does 8): the portable loop's operations, so the same bits (ReLU's zero may
 /// differ in sign only).
 ///
+/// `src` and `dst` may be the same buffer (each vector is read before it is written).
+///
 /// # Safety
-/// The CPU must support AVX-512F; `r`, when given, at least as long as `p`.
+/// The CPU must support AVX-512F; `src` readable and `dst` writable for n elements; `r`, when
+/// given, at least n long.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn linear_avx512(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>) {
+unsafe fn linear_avx512(
+    src: *const f32,
+    dst: *mut f32,
+    n: usize,
+    b: f32,
+    act: Act,
+    r: Option<&[f32]>,
+) {
     use std::arch::x86_64::*;
-    let n = p.len();
-    if let Some(r) = r {
-        assert!(r.len() >= n);
-    }
     let (bias, zero) = (_mm512_set1_ps(b), _mm512_setzero_ps());
     let slope = _mm512_set1_ps(match act {
         Act::LeakyRelu(s) => s,
@@ -78,11 +104,8 @@ unsafe fn linear_avx512(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>) {
     for i in (0..n).step_by(16) {
         let w = 16.min(n - i);
         let mask: __mmask16 = if w == 16 { 0xffff } else { (1 << w) - 1 };
-        // SAFETY: lanes i .. i + w of p (and r) exist; masked-off lanes are not touched.
-        let x = _mm512_add_ps(
-            unsafe { _mm512_maskz_loadu_ps(mask, p.as_ptr().add(i)) },
-            bias,
-        );
+        // SAFETY: lanes i .. i + w of src, dst (and r) exist; masked-off lanes are not touched.
+        let x = _mm512_add_ps(unsafe { _mm512_maskz_loadu_ps(mask, src.add(i)) }, bias);
         let mut y = match act {
             Act::Relu => _mm512_max_ps(x, zero),
             Act::LeakyRelu(_) => {
@@ -94,7 +117,7 @@ unsafe fn linear_avx512(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>) {
         if let Some(r) = r {
             y = _mm512_add_ps(y, unsafe { _mm512_maskz_loadu_ps(mask, r.as_ptr().add(i)) });
         }
-        unsafe { _mm512_mask_storeu_ps(p.as_mut_ptr().add(i), mask, y) };
+        unsafe { _mm512_mask_storeu_ps(dst.add(i), mask, y) };
     }
 }
 
@@ -226,6 +249,15 @@ impl Epilogue<'_> {
         activate_plane(row, self.bias.map_or(0.0, |b| b[co]), self.act, residual);
     }
 
+    /// dst = the epilogue applied to a copy of `src` (one pass where it can).
+    pub(crate) fn apply_into(&self, src: &[f32], dst: &mut [f32], co: usize, r: Option<&[f32]>) {
+        if self.bias.is_none() && self.act == Act::None && r.is_none() {
+            dst.copy_from_slice(src);
+            return;
+        }
+        activate_into(src, dst, self.bias.map_or(0.0, |b| b[co]), self.act, r);
+    }
+
     pub(crate) fn is_identity(&self) -> bool {
         self.bias.is_none() && self.act == Act::None
     }
@@ -309,6 +341,10 @@ mod tests {
                     let (mut a, mut b) = (xs.clone(), xs.clone());
                     activate_plane(&mut a, 0.75, act, r);
                     activate_plane_portable(&mut b, 0.75, act, r);
+                    // The one-pass copy gives the in-place result's bits.
+                    let mut c = vec![f32::NAN; n];
+                    activate_into(&xs, &mut c, 0.75, act, r);
+                    assert!(a.iter().zip(&c).all(|(x, y)| x.to_bits() == y.to_bits()));
                     for (i, (x, y)) in a.iter().zip(&b).enumerate() {
                         let same = x.to_bits() == y.to_bits()
                             || (x.is_nan() && y.is_nan())

@@ -174,8 +174,7 @@ fn tiled(
                 // SAFETY: output row oy0 + oy (< h) of channel o belongs to this band alone
                 // (bands cover disjoint tile rows), and lies inside `out` (asserted above).
                 let row = unsafe { std::slice::from_raw_parts_mut(dst.at(off), w) };
-                row.copy_from_slice(vals);
-                epi.apply(row, o, residual.map(|r| &r[off..off + w]));
+                epi.apply_into(vals, row, o, residual.map(|r| &r[off..off + w]));
             });
         });
     });
