@@ -9,26 +9,12 @@ fn main() {
     powerbev::keep_freed_memory();
     let cfg = Config::long();
     let x = powerbev::bench::synthetic_inputs(&cfg, 1, 1).unwrap();
-    let k: Vec<f32> = x
-        .intrinsics
-        .get(0)
-        .unwrap()
-        .get(0)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
-    let e: Vec<f32> = x
-        .extrinsics
-        .get(0)
-        .unwrap()
-        .get(0)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
+    // Sample 0, frame 0: the rig's calibration as flat floats.
+    let first = |t: &Tensor| -> Vec<f32> {
+        let t = t.get(0).unwrap().get(0).unwrap();
+        t.flatten_all().unwrap().to_vec1().unwrap()
+    };
+    let (k, e) = (first(&x.intrinsics), first(&x.extrinsics));
     let n = cfg.n_cameras();
     let ki: Vec<[[f32; 3]; 3]> = (0..n)
         .map(|c| std::array::from_fn(|i| std::array::from_fn(|j| k[c * 9 + i * 3 + j])))
