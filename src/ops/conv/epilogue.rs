@@ -47,29 +47,46 @@ pub(crate) fn activate_plane(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>)
         };
         return;
     }
-    #[cfg(target_arch = "x86_64")]
-    if act != Act::Swish && std::arch::is_x86_feature_detected!("avx512f") {
-        if let Some(r) = r {
-            assert!(r.len() >= p.len());
-        }
-        // SAFETY: the CPU has AVX-512F (checked just above); source and destination are p.
-        unsafe { linear_avx512(p.as_ptr(), p.as_mut_ptr(), p.len(), b, act, r) };
+    // SAFETY: source and destination are p, valid for its length.
+    if unsafe { linear_vectorised(p.as_ptr(), p.as_mut_ptr(), p.len(), b, act, r) } {
         return;
     }
     activate_plane_portable(p, b, act, r)
+}
+
+/// `linear_avx512` when the activation is piecewise linear and the CPU has AVX-512F; false
+/// (nothing done) otherwise.
+///
+/// # Safety
+/// `src` readable and `dst` writable for n elements (they may be the same buffer).
+#[inline]
+unsafe fn linear_vectorised(
+    src: *const f32,
+    dst: *mut f32,
+    n: usize,
+    b: f32,
+    act: Act,
+    r: Option<&[f32]>,
+) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if act != Act::Swish && std::arch::is_x86_feature_detected!("avx512f") {
+        if let Some(r) = r {
+            assert!(r.len() >= n);
+        }
+        // SAFETY: AVX-512F checked; the pointers are the caller's promise.
+        unsafe { linear_avx512(src, dst, n, b, act, r) };
+        return true;
+    }
+    let _ = (src, dst, n, b, act, r);
+    false
 }
 
 /// dst = act(src + b) (+ r): `activate_plane` on a copy of `src`, in one pass where the
 /// activation is piecewise linear and the CPU has AVX-512 (the same bits either way).
 pub(crate) fn activate_into(src: &[f32], dst: &mut [f32], b: f32, act: Act, r: Option<&[f32]>) {
     assert_eq!(src.len(), dst.len());
-    #[cfg(target_arch = "x86_64")]
-    if act != Act::Swish && std::arch::is_x86_feature_detected!("avx512f") {
-        if let Some(r) = r {
-            assert!(r.len() >= dst.len());
-        }
-        // SAFETY: AVX-512F checked; both slices hold dst.len() elements.
-        unsafe { linear_avx512(src.as_ptr(), dst.as_mut_ptr(), dst.len(), b, act, r) };
+    // SAFETY: both slices hold dst.len() elements.
+    if unsafe { linear_vectorised(src.as_ptr(), dst.as_mut_ptr(), dst.len(), b, act, r) } {
         return;
     }
     dst.copy_from_slice(src);
