@@ -26,6 +26,17 @@ fn main() {
     let ego = Tensor::zeros((1, 3, 6), candle_core::DType::F32, &Device::Cpu).unwrap();
     let x = powerbev::bench::synthetic_inputs(&cfg, 1, 1).unwrap();
     let imgs = x.image.get(0).unwrap().get(0).unwrap();
+    let once = || {
+        if stage == "stconv" {
+            let mut t = StageTimes::default();
+            drop(engine.model().predict_from_bev(&bev, &ego, &mut t).unwrap());
+        } else {
+            drop(engine.model().encoder_only(&imgs).unwrap());
+        }
+    };
+    // One untimed run first: the weights' first-use packing and the first touch of the
+    // buffers (page faults) are not what the steady state spends.
+    engine.run(once);
     let t0 = std::time::Instant::now();
     engine.run(|| {
         for _ in 0..runs {

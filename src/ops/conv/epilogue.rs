@@ -31,7 +31,7 @@ fn map_plane<F: Fn(f32) -> f32>(p: &mut [f32], b: f32, r: Option<&[f32]>, f: F) 
 ///
 /// On threads whose products run in bf16 (`runtime::precision`, effective), swish takes
 /// [`swish_avx512_bf16`] instead: about 1e-4 relative error, 30x below the bf16 rounding every
-/// value meets at the next product, for a quarter fewer instructions.
+/// value meets at the next product, in 12 arithmetic instructions per vector instead of 20.
 #[inline]
 pub(crate) fn activate_plane(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>) {
     #[cfg(target_arch = "x86_64")]
@@ -39,7 +39,7 @@ pub(crate) fn activate_plane(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>)
         let bf16 = crate::runtime::precision().effective() == super::Precision::Bf16;
         // SAFETY: the CPU has AVX-512F (checked just above).
         unsafe {
-            if bf16 {
+            if bf16 && std::arch::is_x86_feature_detected!("avx512dq") {
                 swish_avx512_bf16(p, b, r)
             } else {
                 swish_avx512(p, b, r)
@@ -138,46 +138,75 @@ unsafe fn linear_avx512(
     }
 }
 
-/// Relative error bound of [`swish_avx512_bf16`] (its test's bound): the degree-4 Taylor
-/// polynomial of 2^t on |t| <= 1/2 (5.9e-5 relative), `vrcp14ps` without a Newton step
-/// (6.1e-5), the rounding of t and of the products (a few 1e-6), with margin.
+/// Relative error bound of [`swish_avx512_bf16`] (its test's bound): the fitted degree-4
+/// polynomial of 2^t on 0 <= t < 1 (2.7e-6 relative in f32), `vrcp14ps` without a Newton
+/// step (6.1e-5), the rounding of -x log2 e (up to 1.2e-5 relative in exp(-x) where
+/// |x| < 88) and of the products (a few 1e-7), with margin.
 pub const SWISH_BF16_REL_ERR: f64 = 1.5e-4;
 
-/// p = swish(p + b) (+ r), 16 lanes per step (masked tail): [`swish_avx512_with`] exact to
-/// a few ulp.
+/// p = swish(p + b) (+ r) to ~1e-4 relative error, for the bf16 path (its outputs are rounded
+/// to bf16, relative error up to 3.9e-3, before anything multiplies them; `SWISH_BF16_REL_ERR`):
+/// 12 arithmetic instructions per vector instead of the exact path's 20. exp(-x) = 2^y with
+/// y = -x log2 e in one product; `vreduceps` gives t = y - floor(y) in [0, 1) and `vscalefps`
+/// takes y itself (it scales by 2^floor(y)), so no rounding, subtraction or clamp to the
+/// polynomial's range; 2^t by a fitted degree-4 polynomial; 1 / (1 + e) by `vrcp14ps` alone.
+/// y is clamped below at -125 so e stays a normal float (no subnormal reaches the adds when
+/// the engine runs without flushing them); above, e may reach inf, whose reciprocal is 0
+/// (swish of a very negative x is -0; NaN stays NaN, swish(+inf) = inf).
+///
+/// # Safety
+/// The CPU must support AVX-512F and -DQ; `r`, when given, at least as long as `p`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512dq")]
+unsafe fn swish_avx512_bf16(p: &mut [f32], b: f32, r: Option<&[f32]>) {
+    use std::arch::x86_64::*;
+    let n = p.len();
+    if let Some(r) = r {
+        assert!(r.len() >= n);
+    }
+    let bias = _mm512_set1_ps(b);
+    let one = _mm512_set1_ps(1.0);
+    let neg_log2e = _mm512_set1_ps(-std::f32::consts::LOG2_E);
+    let lo = _mm512_set1_ps(-125.0);
+    // 2^t on [0, 1), relative error 2.7e-6 (a reweighted least-squares fit, Horner in f32).
+    let c: [__m512; 5] = [
+        0.013_534_126,
+        0.052_011_546,
+        0.241_442_71,
+        0.693_003_83,
+        1.000_002_6,
+    ]
+    .map(|v| _mm512_set1_ps(v));
+    for i in (0..n).step_by(16) {
+        let w = 16.min(n - i);
+        let mask: __mmask16 = if w == 16 { 0xffff } else { (1 << w) - 1 };
+        let x = _mm512_add_ps(_mm512_maskz_loadu_ps(mask, p.as_ptr().add(i)), bias);
+        let y = _mm512_max_ps(_mm512_mul_ps(x, neg_log2e), lo);
+        let t = _mm512_reduce_ps::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(y);
+        let mut q = c[0];
+        for &ci in &c[1..] {
+            q = _mm512_fmadd_ps(q, t, ci);
+        }
+        let e = _mm512_scalef_ps(q, y);
+        let mut s = _mm512_mul_ps(x, _mm512_rcp14_ps(_mm512_add_ps(one, e)));
+        if let Some(r) = r {
+            s = _mm512_add_ps(s, _mm512_maskz_loadu_ps(mask, r.as_ptr().add(i)));
+        }
+        _mm512_mask_storeu_ps(p.as_mut_ptr().add(i), mask, s);
+    }
+}
+
+/// p = swish(p + b) (+ r) on AVX-512, 16 lanes per step (masked tail), exact to a few ulp: exp(-x) = 2^k exp(t) with k = round(-x log2 e),
+/// t = -x - k ln 2 (two-part ln 2), exp(t) to degree 6 (the portable `exp_f32`'s steps),
+/// `vscalefps`; 1 / (1 + e) by `vrcp14ps` and one Newton step (about 28 bits). exp's argument
+/// is clamped to the portable exp's range so e stays finite (1 / (1 + e) is never 1 / inf,
+/// whose Newton step would give NaN): swish(+inf) = inf, NaN stays NaN.
 ///
 /// # Safety
 /// The CPU must support AVX-512F; `r`, when given, at least as long as `p`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn swish_avx512(p: &mut [f32], b: f32, r: Option<&[f32]>) {
-    unsafe { swish_avx512_with::<false>(p, b, r) }
-}
-
-/// p = swish(p + b) (+ r) to ~1e-4 relative error, for the bf16 path (its outputs are rounded
-/// to bf16, relative error up to 3.9e-3, before anything multiplies them): `swish_avx512_with`
-/// with its cheap exp and reciprocal, 16 arithmetic instructions per vector instead of 22.
-///
-/// # Safety
-/// As `swish_avx512`.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn swish_avx512_bf16(p: &mut [f32], b: f32, r: Option<&[f32]>) {
-    unsafe { swish_avx512_with::<true>(p, b, r) }
-}
-
-/// Swish on AVX-512: exp by FMA polynomial and `vscalefps`, the division by `vrcp14ps`.
-/// Exact (`CHEAP` false): exp(-x) = 2^k exp(t) with t = -x - k ln 2 (two-part ln 2), exp(t) to
-/// degree 6, one Newton step after `vrcp14ps` (a few ulp). Cheap: t = -x log2 e - k by one
-/// product, 2^t by degree-4 Taylor, `vrcp14ps` alone (`SWISH_BF16_REL_ERR`). Both clamp exp's
-/// argument so e stays finite (1 / (1 + e) is never 1 / inf, whose Newton step would give NaN):
-/// swish(+inf) = inf, NaN stays NaN.
-///
-/// # Safety
-/// As `swish_avx512`.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn swish_avx512_with<const CHEAP: bool>(p: &mut [f32], b: f32, r: Option<&[f32]>) {
     use std::arch::x86_64::*;
     let n = p.len();
     if let Some(r) = r {
@@ -190,48 +219,27 @@ unsafe fn swish_avx512_with<const CHEAP: bool>(p: &mut [f32], b: f32, r: Option<
     let (ln2_hi, ln2_lo) = (_mm512_set1_ps(0.693_145_75), _mm512_set1_ps(1.428_606_8e-6));
     let c: [__m512; 6] =
         [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0].map(|v| _mm512_set1_ps(v));
-    // 2^t = e^(t ln 2), Taylor to degree 4.
-    let ln2 = std::f32::consts::LN_2;
-    let c2: [__m512; 4] =
-        [ln2.powi(4) / 24.0, ln2.powi(3) / 6.0, ln2 * ln2 / 2.0, ln2].map(|v| _mm512_set1_ps(v));
-    // The exact path keeps the portable exp's lower clamp (its bits are the parity path's);
-    // the cheap one -87, so e stays a normal float (e^-87 = 1.6e-38) and no subnormal reaches
-    // the adds when the engine runs without flushing them (1 + e is 1 there either way).
-    let lo = if CHEAP { -87.0 } else { -100.0 };
-    let (lo_clamp, hi_clamp) = (_mm512_set1_ps(lo), _mm512_set1_ps(88.0));
+    let (lo_clamp, hi_clamp) = (_mm512_set1_ps(-100.0), _mm512_set1_ps(88.0));
     for i in (0..n).step_by(16) {
         let w = 16.min(n - i);
         let mask: __mmask16 = if w == 16 { 0xffff } else { (1 << w) - 1 };
         let x = _mm512_add_ps(_mm512_maskz_loadu_ps(mask, p.as_ptr().add(i)), bias);
         let nx = _mm512_sub_ps(_mm512_setzero_ps(), x);
         let nx = _mm512_min_ps(_mm512_max_ps(nx, lo_clamp), hi_clamp);
-        let y = if CHEAP {
-            // e = exp(-x) = 2^(k + t), k = round(-x log2 e), t the rest.
-            let y = _mm512_mul_ps(nx, log2e);
-            let k = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(y);
-            let t = _mm512_sub_ps(y, k);
-            let mut q = c2[0];
-            for &ci in &c2[1..] {
-                q = _mm512_fmadd_ps(q, t, ci);
-            }
-            let e = _mm512_scalef_ps(_mm512_fmadd_ps(q, t, one), k);
-            _mm512_rcp14_ps(_mm512_add_ps(one, e))
-        } else {
-            // e = exp(-x) = 2^k * exp(t), k = round(-x log2 e), t = -x - k ln 2.
-            let k = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
-                _mm512_mul_ps(nx, log2e),
-            );
-            let t = _mm512_fnmadd_ps(k, ln2_lo, _mm512_fnmadd_ps(k, ln2_hi, nx));
-            let mut q = c[0];
-            for &ci in &c[1..] {
-                q = _mm512_fmadd_ps(q, t, ci);
-            }
-            let e = _mm512_scalef_ps(_mm512_fmadd_ps(q, t, one), k);
-            // 1 / (1 + e): reciprocal estimate (14 bits) and one Newton step (about 28 bits).
-            let d = _mm512_add_ps(one, e);
-            let y0 = _mm512_rcp14_ps(d);
-            _mm512_mul_ps(y0, _mm512_fnmadd_ps(d, y0, two))
-        };
+        // e = exp(-x) = 2^k * exp(t), k = round(-x log2 e), t = -x - k ln 2.
+        let k = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
+            _mm512_mul_ps(nx, log2e),
+        );
+        let t = _mm512_fnmadd_ps(k, ln2_lo, _mm512_fnmadd_ps(k, ln2_hi, nx));
+        let mut q = c[0];
+        for &ci in &c[1..] {
+            q = _mm512_fmadd_ps(q, t, ci);
+        }
+        let e = _mm512_scalef_ps(_mm512_fmadd_ps(q, t, one), k);
+        // 1 / (1 + e): reciprocal estimate (14 bits) and one Newton step (about 28 bits).
+        let d = _mm512_add_ps(one, e);
+        let y0 = _mm512_rcp14_ps(d);
+        let y = _mm512_mul_ps(y0, _mm512_fnmadd_ps(d, y0, two));
         let mut s = _mm512_mul_ps(x, y);
         if let Some(r) = r {
             s = _mm512_add_ps(s, _mm512_maskz_loadu_ps(mask, r.as_ptr().add(i)));
@@ -323,12 +331,14 @@ pub fn activate_plane_pub(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>) {
     activate_plane(p, b, act, r)
 }
 
-/// The bf16 path's swish for benchmarks (examples/swish_bench); false without AVX-512F.
+/// The bf16 path's swish for benchmarks (examples/swish_bench); false without AVX-512F/-DQ.
 #[doc(hidden)]
 pub fn swish_bf16_pub(p: &mut [f32], b: f32) -> bool {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: AVX-512F checked.
+    if std::arch::is_x86_feature_detected!("avx512f")
+        && std::arch::is_x86_feature_detected!("avx512dq")
+    {
+        // SAFETY: AVX-512F and -DQ checked.
         unsafe { swish_avx512_bf16(p, b, None) };
         return true;
     }
@@ -427,7 +437,7 @@ mod tests {
             assert_eq!(odd[0], f32::INFINITY);
             assert!(odd[1].is_nan());
             let mut fast_r = xs.clone();
-            // SAFETY: swish_bf16_pub ran, so the CPU has AVX-512F.
+            // SAFETY: swish_bf16_pub ran, so the CPU has AVX-512F and -DQ.
             #[cfg(target_arch = "x86_64")]
             unsafe {
                 swish_avx512_bf16(&mut fast_r, 0.25, Some(&res))
