@@ -16,6 +16,12 @@ const BAND_FLOATS: usize = 1 << 18;
 const BANDS_PER_IMAGE: usize = 8;
 /// Output budget of one 1x1 band, in floats (its epilogue runs while it is in L2).
 const DIRECT_BAND_FLOATS: usize = 1 << 17;
+/// 1x1 bands of at least this many output pixels (whole rows, within the budget above): on
+/// the encoder's 14x30 and 28x60 maps eight bands per image were 2 and 4 rows, products of
+/// 60 and 240 columns, each band re-reading all the weights. stage_profile encoder f32
+/// (minimum 0 / 256 / 512 pixels, alternated 5x): medians 237 / 222 / 244 ms; then 0 / 256 8x:
+/// 238 / 229.5; bf16 unchanged (160 / 160.5).
+const MIN_DIRECT_BAND_PIXELS: usize = 256;
 /// f32 maps of at most this many output pixels are split by output channels instead of rows
 /// (`channel_chunks`): their row bands would be a few pixels wide, and every band re-reads
 /// all the weights (5 MB for the 384-channel 3x3 convs at 7x7). examples/small_maps, 2
@@ -90,7 +96,12 @@ pub(super) fn banded(
             BAND_FLOATS
         };
         let budget_rows = (budget / row_floats.max(1)).max(1);
-        let band_rows = oh.div_ceil(per_image).min(budget_rows).max(1);
+        let min_rows = if direct {
+            MIN_DIRECT_BAND_PIXELS.div_ceil(ow.max(1))
+        } else {
+            1
+        };
+        let band_rows = oh.div_ceil(per_image).max(min_rows).min(budget_rows).max(1);
         let bands: Vec<(usize, usize, usize)> = (0..n)
             .flat_map(|img| {
                 (0..oh)
