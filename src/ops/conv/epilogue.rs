@@ -196,11 +196,12 @@ unsafe fn swish_avx512_bf16(p: &mut [f32], b: f32, r: Option<&[f32]>) {
     }
 }
 
-/// p = swish(p + b) (+ r) on AVX-512, 16 lanes per step (masked tail), exact to a few ulp: exp(-x) = 2^k exp(t) with k = round(-x log2 e),
-/// t = -x - k ln 2 (two-part ln 2), exp(t) to degree 6 (the portable `exp_f32`'s steps),
-/// `vscalefps`; 1 / (1 + e) by `vrcp14ps` and one Newton step (about 28 bits). exp's argument
-/// is clamped to the portable exp's range so e stays finite (1 / (1 + e) is never 1 / inf,
-/// whose Newton step would give NaN): swish(+inf) = inf, NaN stays NaN.
+/// p = swish(p + b) (+ r) on AVX-512, 16 lanes per step (masked tail), exact to a few ulp:
+/// exp(-x) = 2^k exp(t) with k = round(-x log2 e), t = -x - k ln 2 (two-part ln 2), exp(t) to
+/// degree 6 (the portable `exp_f32`'s steps), `vscalefps`; 1 / (1 + e) by `vrcp14ps` and one
+/// Newton step (about 28 bits). exp's argument is clamped to the portable exp's range so e
+/// stays finite (1 / (1 + e) is never 1 / inf, whose Newton step would give NaN):
+/// swish(+inf) = inf, NaN stays NaN.
 ///
 /// # Safety
 /// The CPU must support AVX-512F; `r`, when given, at least as long as `p`.
