@@ -38,19 +38,95 @@ fn base_coords(n: usize) -> Vec<f32> {
 /// `dst` (c planes of h x w) = `src` warped by `theta` (bilinear, zeros padding,
 /// align_corners=False): per output pixel the 4 source offsets and weights, shared by all
 /// channels; then one task per output row over all channels, so the row's taps stay in L1.
+/// 16-pixel groups whose 2x2 windows slide one source column per pixel (`sliding_groups`:
+/// 68-86 % of the groups for the bench's small rotations) take four vector loads per channel
+/// instead of 64 scalar ones, the same bits; the bench's warp stage 10.7 -> 9.4 ms (medians
+/// of 5 alternations; the rest is the memory traffic and the present frame's copy).
 pub(crate) fn warp_planes(
     src: &[f32],
     (c, h, w): (usize, usize, usize),
     t: &[f32; 6],
     dst: &mut [f32],
 ) {
+    warp_planes_with(src, (c, h, w), t, dst, vector_available())
+}
+
+/// `warp_planes`, with the vector groups (`vector`: the CPU has AVX-512F) or without (the
+/// scalar loop alone, the test oracle).
+fn warp_planes_with(
+    src: &[f32],
+    (c, h, w): (usize, usize, usize),
+    t: &[f32; 6],
+    dst: &mut [f32],
+    vector: bool,
+) {
     assert!(src.len() == c * h * w && dst.len() == c * h * w);
+    let hw = h * w;
+    let taps = taps(t, (h, w));
+    let groups = if vector && w >= LANES {
+        sliding_groups(&taps, (h, w))
+    } else {
+        vec![None; h * (w / LANES)]
+    };
+    let out = super::OutPtr(dst.as_mut_ptr());
+    (0..h).into_par_iter().for_each(|y| {
+        let row_taps = &taps[y * w..(y + 1) * w];
+        let row_groups = &groups[y * (w / LANES)..(y + 1) * (w / LANES)];
+        // The sliding groups' weights as four rows of 16 (zeros for the others, unused).
+        let row_weights: Vec<[f32; 4 * LANES]> = row_groups
+            .iter()
+            .enumerate()
+            .map(|(g, slides)| {
+                let mut v = [0f32; 4 * LANES];
+                if slides.is_some() {
+                    for (i, (_, ws)) in row_taps[g * LANES..][..LANES].iter().enumerate() {
+                        for (k, &wk) in ws.iter().enumerate() {
+                            v[k * LANES + i] = wk;
+                        }
+                    }
+                }
+                v
+            })
+            .collect();
+        for ch in 0..c {
+            let plane = &src[ch * hw..(ch + 1) * hw];
+            // SAFETY: this task alone writes row y of every channel (disjoint from other rows).
+            let row = unsafe { std::slice::from_raw_parts_mut(out.at(ch * hw + y * w), w) };
+            let mut x0 = 0;
+            while x0 < w {
+                let g = x0 / LANES;
+                if let Some(&Some(o0)) = row_groups.get(g).filter(|_| x0 % LANES == 0) {
+                    // SAFETY: `vector` (AVX-512F) held for this group; its window lies inside
+                    // the plane (all four corners of its 16 pixels were in bounds).
+                    unsafe {
+                        sliding_group(plane, o0, w, &row_weights[g], &mut row[x0..x0 + LANES])
+                    };
+                    x0 += LANES;
+                    continue;
+                }
+                let (offs, ws) = &row_taps[x0];
+                let mut v = 0f32;
+                for k in 0..4 {
+                    v += plane[offs[k]] * ws[k];
+                }
+                row[x0] = v;
+                x0 += 1;
+            }
+        }
+    });
+}
+
+const LANES: usize = 16;
+
+/// Per output pixel (row-major) the 4 source offsets and bilinear weights of `t`; corners
+/// outside the plane get offset 0 and weight 0 (zeros padding).
+fn taps(t: &[f32; 6], (h, w): (usize, usize)) -> Vec<([usize; 4], [f32; 4])> {
     let xs = base_coords(w);
     let ys = base_coords(h);
-    let hw = h * w;
-    let mut taps = Vec::with_capacity(hw);
-    for &yn in ys.iter() {
-        for &xn in xs.iter() {
+    (0..h * w)
+        .into_par_iter()
+        .map(|i| {
+            let (xn, yn) = (xs[i % w], ys[i / w]);
             let gx = xn * t[0] + yn * t[1] + t[2];
             let gy = xn * t[3] + yn * t[4] + t[5];
             let ix = ((gx + 1.0) * w as f32 - 1.0) / 2.0;
@@ -74,28 +150,67 @@ pub(crate) fn warp_planes(
                     ws[k] = wts[k];
                 }
             }
-            taps.push((offs, ws));
-        }
+            (offs, ws)
+        })
+        .collect()
+}
+
+/// Per 16-pixel group of each row (w / 16 per row, the row's tail left out): the first
+/// pixel's offset when the group's taps are one 2x2 window sliding by one source column per
+/// pixel (a small rotation leaves most groups so), else None. Corners outside the plane have
+/// offset 0, which never fits the pattern (offs[0] = 0 only for the in-plane corner (0, 0)),
+/// so a sliding group has all its corners inside.
+fn sliding_groups(taps: &[([usize; 4], [f32; 4])], (h, w): (usize, usize)) -> Vec<Option<usize>> {
+    (0..h)
+        .flat_map(|y| (0..w / LANES).map(move |g| y * w + g * LANES))
+        .map(|at| {
+            let group = &taps[at..at + LANES];
+            let o0 = group[0].0[0];
+            let sliding = group
+                .iter()
+                .enumerate()
+                .all(|(i, (offs, _))| offs == &[o0 + i, o0 + i + 1, o0 + i + w, o0 + i + w + 1]);
+            sliding.then_some(o0)
+        })
+        .collect()
+}
+
+fn vector_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
     }
-    let out = super::OutPtr(dst.as_mut_ptr());
-    (0..h).into_par_iter().for_each(|y| {
-        let row_taps = &taps[y * w..(y + 1) * w];
-        for ch in 0..c {
-            let plane = &src[ch * hw..(ch + 1) * hw];
-            // SAFETY: this task alone writes row y of each plane of dst.
-            let row = unsafe { std::slice::from_raw_parts_mut(out.at(ch * hw + y * w), w) };
-            for (o, (offs, ws)) in row.iter_mut().zip(row_taps) {
-                // Same accumulation order as torch: nw, ne, sw, se. Corners outside the map
-                // carry weight 0 at offset 0, so the loop has no branches; adding 0 * v (v
-                // finite) leaves the sum unchanged.
-                let mut v = 0f32;
-                for k in 0..4 {
-                    v += plane[offs[k]] * ws[k];
-                }
-                *o = v;
-            }
-        }
-    });
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// 16 output pixels whose taps are plane[o0 + i + (0, 1, w, w + 1)] with weights
+/// `wts[k * 16 + i]`: the scalar loop's sum (from zero, a product then a sum per corner, in
+/// corner order), so the same bits.
+///
+/// # Safety
+/// AVX-512F; o0 + w + 16 <= plane.len().
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn sliding_group(plane: &[f32], o0: usize, w: usize, wts: &[f32; 64], out: &mut [f32]) {
+    use std::arch::x86_64::*;
+    // The last element read, o0 + w + 16 (pixel 15's far corner), inside the plane.
+    assert!(o0 + w + LANES < plane.len() && out.len() == LANES);
+    let mut v = _mm512_setzero_ps();
+    for (k, off) in [0, 1, w, w + 1].into_iter().enumerate() {
+        // SAFETY: elements o0 + off .. o0 + off + 16 <= o0 + w + 17 (asserted above).
+        let p = unsafe { _mm512_loadu_ps(plane.as_ptr().add(o0 + off)) };
+        let wk = unsafe { _mm512_loadu_ps(wts.as_ptr().add(k * LANES)) };
+        v = _mm512_add_ps(v, _mm512_mul_ps(p, wk));
+    }
+    unsafe { _mm512_storeu_ps(out.as_mut_ptr(), v) };
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn sliding_group(_: &[f32], _: usize, _: usize, _: &[f32; 64], _: &mut [f32]) {
+    unreachable!("vector_available() is false off x86-64")
 }
 
 impl CustomOp1 for AffineWarp {
@@ -172,6 +287,46 @@ mod tests {
             .to_scalar()
             .unwrap();
         assert!(d < 1e-5);
+    }
+
+    #[test]
+    fn vector_groups_give_the_scalar_bits() {
+        // Small rotations with translation (most 16-pixel groups slide; rows crossing source
+        // rows and the plane's edges do not), an exact grid translation and the identity, a
+        // large rotation (few or no sliding groups), rows not a multiple of 16 wide.
+        if !vector_available() {
+            return;
+        }
+        let (c, h, w) = (3usize, 37usize, 53usize);
+        let src: Vec<f32> = (0..c * h * w)
+            .map(|i| ((i * 37 % 101) as f32) / 50.0 - 1.0)
+            .collect();
+        let (a, b) = (0.02f32.cos(), 0.02f32.sin());
+        let (p, q) = (0.7f32.cos(), 0.7f32.sin());
+        for (t, generic) in [
+            ([a, -b, 0.013, b, a, -0.021], true),
+            ([a, b, -0.2, -b, a, 0.1], true),
+            // On the grid, floor() of positions within rounding of an integer jitters between
+            // neighbours, so few groups slide there; the bits must agree all the same.
+            ([1.0, 0.0, 2.0 / w as f32, 0.0, 1.0, 0.0], false),
+            ([1.0, 0.0, 0.0, 0.0, 1.0, 0.0], false),
+            ([p, -q, 0.05, q, p, 0.0], false),
+        ] {
+            let mut want = vec![0f32; c * h * w];
+            let mut got = vec![0f32; c * h * w];
+            warp_planes_with(&src, (c, h, w), &t, &mut want, false);
+            warp_planes_with(&src, (c, h, w), &t, &mut got, true);
+            let sliding = sliding_groups(&taps(&t, (h, w)), (h, w));
+            let n = sliding.iter().flatten().count();
+            // The small generic rotations take the vector path for most groups.
+            assert!(
+                !generic || 2 * n > sliding.len(),
+                "{n} of {} groups",
+                sliding.len()
+            );
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&got), bits(&want), "theta {t:?}");
+        }
     }
 
     #[test]
