@@ -27,7 +27,7 @@ fn main() {
         let x = Tensor::randn(0f32, 1.0, (n, c, h, w), &d).unwrap();
         let wt = Tensor::randn(0f32, 0.1, (c, 1, k, k), &d).unwrap();
         let t = |kern| med(|| drop(depthwise_conv2d_with(&x, &wt, s, pad, kern).unwrap()));
-        let (rows, blocked, wide) = (t(DwKernel::Rows), t(DwKernel::Blocked), t(DwKernel::Avx512));
+        let (rows, blocked, wide) = (t(DwKernel::Rows), t(DwKernel::Blocked), t(DwKernel::Wide));
         println!(
             "dw n{n} c{c} {h}x{w} k{k} s{s}: rows {rows:.2} ms, blocked {blocked:.2} ms, avx512 {wide:.2} ms ({:.2}x)",
             blocked / wide

@@ -45,7 +45,7 @@ pub fn depthwise_conv2d_fused(
             pad,
             bias: bias.cloned(),
             act,
-            kernel: DwKernel::Avx512,
+            kernel: DwKernel::Wide,
             pooled: None,
         },
     )
@@ -69,7 +69,7 @@ pub fn depthwise_conv2d_pooled(
         pad,
         bias: bias.cloned(),
         act,
-        kernel: DwKernel::Avx512,
+        kernel: DwKernel::Wide,
         pooled: Some(Default::default()),
     };
     let y = x.apply_op2_no_bwd(&w, &op)?;
@@ -177,7 +177,7 @@ impl PlaneKernel {
         let mut done = false;
         #[cfg(target_arch = "x86_64")]
         if blocked
-            && self.kernel == DwKernel::Avx512
+            && self.kernel == DwKernel::Wide
             && std::arch::is_x86_feature_detected!("avx512f")
         {
             // SAFETY: the CPU has AVX-512F (checked above).
@@ -189,6 +189,23 @@ impl PlaneKernel {
                     // 0.96-1.0 padded on the 14x30 and 28x60 maps).
                     (5, 1) => plane_blocked_avx512::<5, 1>(plane, ker, geo, o, scratch),
                     _ => plane_blocked_avx512::<5, 2>(plane, ker, geo, o, scratch),
+                }
+            }
+            done = true;
+        }
+        #[cfg(target_arch = "x86_64")]
+        if !done
+            && blocked
+            && self.kernel == DwKernel::Wide
+            && std::arch::is_x86_feature_detected!("avx2")
+        {
+            // SAFETY: the CPU has AVX2 (checked above).
+            unsafe {
+                match (kh, s) {
+                    (3, 1) => plane_blocked_avx2::<3, 1>(plane, ker, geo, o, scratch),
+                    (3, _) => plane_blocked_avx2::<3, 2>(plane, ker, geo, o, scratch),
+                    (5, 1) => plane_blocked_avx2::<5, 1>(plane, ker, geo, o, scratch),
+                    _ => plane_blocked_avx2::<5, 2>(plane, ker, geo, o, scratch),
                 }
             }
             done = true;
@@ -331,9 +348,42 @@ fn every_other(dst: &mut [f32], src: &[f32]) {
         unsafe { every_other_avx512(dst, src) };
         return;
     }
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 checked; it reads only whole 16-element runs inside src.
+        done = unsafe { every_other_avx2(dst, src) };
+    }
+    let (dst, src) = (&mut dst[done..], &src[2 * done..]);
     for (d, &v) in dst.iter_mut().zip(src.iter().step_by(2)) {
         *d = v;
     }
+}
+
+/// `every_other` for the leading 8-value runs whose 16 source values lie inside src (two
+/// loads, a shuffle and a lane permute each); returns how many values it wrote.
+///
+/// # Safety
+/// AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn every_other_avx2(dst: &mut [f32], src: &[f32]) -> usize {
+    use std::arch::x86_64::*;
+    let mut j = 0;
+    while j + 8 <= dst.len() && 2 * j + 16 <= src.len() {
+        // SAFETY: src elements 2 j .. 2 j + 16 and dst elements j .. j + 8 exist (the loop's
+        // condition).
+        unsafe {
+            let lo = _mm256_loadu_ps(src.as_ptr().add(2 * j));
+            let hi = _mm256_loadu_ps(src.as_ptr().add(2 * j + 8));
+            // lo0 lo2 hi0 hi2 | lo4 lo6 hi4 hi6, then the 64-bit lanes reordered 0 2 1 3.
+            let e = _mm256_shuffle_ps::<0b10_00_10_00>(lo, hi);
+            let e = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(e)));
+            _mm256_storeu_ps(dst.as_mut_ptr().add(j), e);
+        }
+        j += 8;
+    }
+    j
 }
 
 /// `every_other`, 16 values per step from two (masked) loads and one two-source permute.
@@ -433,7 +483,7 @@ unsafe fn plane_blocked_avx512<const K: usize, const S: usize>(
     let mut taps = [0f32; 25];
     taps[..K * K].copy_from_slice(&ker[..K * K]);
     let sc = &scratch[..];
-    for_each_block(oh, ow, |r, c, oy, xb| {
+    for_each_block(oh, ow, LANES_512, |r, c, oy, xb| {
         // SAFETY: AVX-512F (the caller's promise); rows oy .. oy + r and columns
         // xb .. xb + 16c of the padded plane exist (pad_plane) and the stores are masked
         // to the output's columns.
@@ -447,17 +497,22 @@ unsafe fn plane_blocked_avx512<const K: usize, const S: usize>(
     });
 }
 
-/// Output blocks of R rows (4, then what is left) x C vectors of 16 columns (2, or 1 for the
-/// last 16 or fewer): f(R, C, first row, first column) for each, covering oh x ow.
-fn for_each_block(oh: usize, ow: usize, mut f: impl FnMut(usize, usize, usize, usize)) {
+/// Output blocks of R rows (4, then what is left) x C vectors of `lanes` columns (2, or 1 for
+/// the last `lanes` or fewer): f(R, C, first row, first column) for each, covering oh x ow.
+fn for_each_block(
+    oh: usize,
+    ow: usize,
+    lanes: usize,
+    mut f: impl FnMut(usize, usize, usize, usize),
+) {
     let mut oy = 0;
     while oy < oh {
         let r = 4.min(oh - oy);
         let mut xb = 0;
         while xb < ow {
-            let c = if ow - xb > LANES_512 { 2 } else { 1 };
+            let c = if ow - xb > lanes { 2 } else { 1 };
             f(r, c, oy, xb);
-            xb += c * LANES_512;
+            xb += c * lanes;
         }
         oy += r;
     }
@@ -535,7 +590,7 @@ unsafe fn plane_in_place_avx512<const K: usize>(
         zeros,
         geo: g,
     };
-    for_each_block(oh, ow, |r, c, oy, xb| {
+    for_each_block(oh, ow, LANES_512, |r, c, oy, xb| {
         // SAFETY: AVX-512F (the caller's promise); loads are masked to the plane's columns,
         // rows outside it read the zero row, stores are masked to ow.
         unsafe { by_rows_cols!(r, c, block_in_place::<K>(&src, &taps, (oy, xb), o)) }
@@ -639,6 +694,112 @@ unsafe fn block_avx512<const K: usize, const S: usize, const R: usize, const C: 
     unsafe { store_block(&acc, (oy, xb, ow), o) }
 }
 
+/// `plane_blocked` on AVX2 + FMA (CPUs without AVX-512), the same bits: R output rows x C
+/// vectors of 8 columns at a time, so up to 8 independent sums are in flight (the portable
+/// kernel's one chain of K*K dependent additions per vector is latency-bound).
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn plane_blocked_avx2<const K: usize, const S: usize>(
+    plane: &[f32],
+    ker: &[f32],
+    g: &PlaneGeo,
+    o: &mut [f32],
+    scratch: &mut Vec<f32>,
+) {
+    let (oh, ow) = (g.oh, g.ow);
+    let (rw, half) = pad_plane::<K, S>(plane, g, scratch);
+    let mut taps = [0f32; 25];
+    taps[..K * K].copy_from_slice(&ker[..K * K]);
+    let sc = &scratch[..];
+    for_each_block(oh, ow, LANES, |r, c, oy, xb| {
+        // SAFETY: AVX2 (the caller's promise); rows oy .. oy + r and columns xb .. xb + 8c of
+        // the padded plane exist (pad_plane pads rows to whole 16-column vectors) and the
+        // stores are clipped to the output's columns.
+        unsafe {
+            by_rows_cols!(
+                r,
+                c,
+                block_avx2::<K, S>(sc, &taps, (oy, xb, rw, half, ow), o)
+            )
+        }
+    });
+}
+
+/// Output rows oy .. oy + R, columns xb .. xb + 8 C (clipped to ow) of `plane_blocked_avx2`:
+/// per tap a product then a sum, row-major over the kernel, as `plane_blocked`.
+///
+/// # Safety
+/// AVX2; the padded plane `sc` holds every row and column read; `o` holds rows oy + R - 1.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn block_avx2<const K: usize, const S: usize, const R: usize, const C: usize>(
+    sc: &[f32],
+    taps: &[f32; 25],
+    (oy, xb, rw, half, ow): (usize, usize, usize, usize, usize),
+    o: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let mut acc = [[_mm256_setzero_ps(); C]; R];
+    for ky in 0..K {
+        for kx in 0..K {
+            let wv = _mm256_set1_ps(taps[ky * K + kx]);
+            let off = if S == 1 {
+                xb + kx
+            } else {
+                (kx % 2) * half + xb + kx / 2
+            };
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let row = ((oy + r) * S + ky) * rw + off;
+                for (c, a) in acc.iter_mut().enumerate() {
+                    let i = row + c * LANES;
+                    debug_assert!(i + LANES <= sc.len());
+                    // SAFETY: in the padded plane (the caller's promise).
+                    let v = unsafe { _mm256_loadu_ps(sc.as_ptr().add(i)) };
+                    *a = _mm256_add_ps(*a, _mm256_mul_ps(wv, v));
+                }
+            }
+        }
+    }
+    // SAFETY: AVX2 (the caller's promise).
+    unsafe { store_block_avx2(&acc, (oy, xb, ow), o) }
+}
+
+/// Stores an AVX2 block's sums: row r, vector c to output row oy + r, columns xb + 8 c on
+/// (clipped to ow).
+///
+/// # Safety
+/// AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn store_block_avx2<const R: usize, const C: usize>(
+    acc: &[[std::arch::x86_64::__m256; C]; R],
+    (oy, xb, ow): (usize, usize, usize),
+    o: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    for (r, acc) in acc.iter().enumerate() {
+        for (c, a) in acc.iter().enumerate() {
+            let x0 = xb + c * LANES;
+            let n = LANES.min(ow - x0);
+            let dst = &mut o[(oy + r) * ow + x0..][..n];
+            if n == LANES {
+                // SAFETY: dst holds 8 floats.
+                unsafe { _mm256_storeu_ps(dst.as_mut_ptr(), *a) };
+            } else {
+                let mut t = [0f32; LANES];
+                // SAFETY: t holds 8 floats.
+                unsafe { _mm256_storeu_ps(t.as_mut_ptr(), *a) };
+                dst.copy_from_slice(&t[..n]);
+            }
+        }
+    }
+}
+
 /// Which per-plane kernel runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DwKernel {
@@ -646,8 +807,9 @@ pub enum DwKernel {
     Rows,
     /// Register-blocked 3x3 / 5x5 at stride 1 / 2, 8 lanes (AVX2).
     Blocked,
-    /// `Blocked` on AVX-512 with several sums in flight, where the CPU has it (else `Blocked`).
-    Avx512,
+    /// `Blocked` with several sums in flight: on AVX-512 where the CPU has it, else on AVX2
+    /// (else `Blocked`).
+    Wide,
 }
 
 impl CustomOp2 for Depthwise {
@@ -789,12 +951,14 @@ mod tests {
             (5, 9, 5, 2, [2, 2, 2, 2]),
             (1, 1, 3, 1, [1, 1, 1, 1]),
             (2, 3, 3, 2, [1, 1, 1, 1]),
-            // The AVX-512 kernel's row groups (4, then 1-3) and column pairs (32, then 16)
-            // with masked tails.
+            // The wide kernels' row groups (4, then 1-3) and column pairs (32 then 16 on
+            // AVX-512, 16 then 8 on AVX2) with clipped tails.
             (13, 45, 3, 1, [1, 1, 1, 1]),
             (11, 70, 5, 2, [1, 2, 1, 2]),
             (10, 33, 5, 1, [2, 2, 2, 2]),
             (15, 96, 3, 2, [0, 1, 0, 1]),
+            (6, 20, 3, 1, [1, 1, 1, 1]),
+            (9, 23, 5, 2, [2, 2, 2, 2]),
         ] {
             let (n, c) = (2, 3);
             let xs: Vec<f32> = (0..n * c * h * w)
@@ -820,7 +984,7 @@ mod tests {
                 y.iter().map(|v| v.to_bits()).collect()
             };
             let rows = bits(DwKernel::Rows);
-            for kernel in [DwKernel::Blocked, DwKernel::Avx512] {
+            for kernel in [DwKernel::Blocked, DwKernel::Wide] {
                 assert_eq!(
                     bits(kernel),
                     rows,
@@ -832,6 +996,20 @@ mod tests {
                 got_bits, rows,
                 "the default kernel differs from the row pass"
             );
+        }
+    }
+
+    #[test]
+    fn every_other_takes_the_even_elements() {
+        for n in 0..40usize {
+            // The shortest source it accepts (2 n - 1) and one longer.
+            for len in [(2 * n).saturating_sub(1), 2 * n] {
+                let src: Vec<f32> = (0..len).map(|i| i as f32).collect();
+                let mut dst = vec![-1.0; n];
+                every_other(&mut dst, &src);
+                let want: Vec<f32> = (0..n).map(|j| (2 * j) as f32).collect();
+                assert_eq!(dst, want, "n {n} len {len}");
+            }
         }
     }
 

@@ -146,7 +146,7 @@ impl CustomOp3 for ExpandDw<'_> {
             ow,
         };
         let pk = PlaneKernel {
-            kernel: DwKernel::Avx512,
+            kernel: DwKernel::Wide,
             kh,
             kw,
             stride: s,
