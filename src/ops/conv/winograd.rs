@@ -502,7 +502,8 @@ fn output_transform4_portable(
 }
 
 /// V as [`input_transform4_portable`] computes it, 16 tiles per vector on AVX-512 where the
-/// CPU has it (the same operations in the same order, so the same bits).
+/// CPU has it, else 8 per vector on AVX2 (the same operations in the same order, so the same
+/// bits).
 fn input_transform4(
     x: &[f32],
     dims: (usize, usize, usize),
@@ -517,13 +518,19 @@ fn input_transform4(
         assert!(4 * tw >= w && 4 * (t0 + nr) <= h + 3);
         // SAFETY: AVX-512F checked; the bounds the kernel's raw accesses rely on asserted.
         unsafe { avx512::input_transform4(x, dims, t0, nr, tw, v) }
+    } else if avx2::available() {
+        let (cin, h, w) = dims;
+        assert!(x.len() >= cin * h * w && v.len() >= 36 * cin * nr * tw);
+        assert!(4 * tw >= w && 4 * (t0 + nr) <= h + 3);
+        // SAFETY: AVX2 checked; the bounds the kernel's raw accesses rely on asserted.
+        unsafe { avx2::input_transform4(x, dims, t0, nr, tw, v) }
     } else {
         input_transform4_portable(x, dims, t0, nr, tw, v)
     }
 }
 
 /// Output rows as [`output_transform4_portable`] computes them, on AVX-512 where the CPU has
-/// it (the same bits).
+/// it, else on AVX2 (the same bits).
 fn output_transform4(
     m: &[f32],
     cout: usize,
@@ -537,6 +544,10 @@ fn output_transform4(
         assert!(m.len() >= 36 * cout * nr * tw && 4 * tw >= w && orows <= 4 * nr);
         // SAFETY: AVX-512F checked; the bounds the kernel's raw reads rely on asserted.
         unsafe { avx512::output_transform4(m, cout, nr, tw, orows, w, emit) }
+    } else if avx2::available() {
+        assert!(m.len() >= 36 * cout * nr * tw && 4 * tw >= w && orows <= 4 * nr);
+        // SAFETY: AVX2 checked; the bounds the kernel's raw reads rely on asserted.
+        unsafe { avx2::output_transform4(m, cout, nr, tw, orows, w, emit) }
     } else {
         output_transform4_portable(m, cout, nr, tw, orows, w, emit)
     }
@@ -767,6 +778,319 @@ mod avx512 {
     }
 }
 
+/// The F(4x4) transforms on AVX2 + FMA (CPUs without AVX-512: AMD Zen 2/3, older Intel), 8
+/// tiles per vector; the AVX-512 kernels' structure with 128-bit-lane transposes instead of
+/// two-source permutes, and clipped copies instead of masked loads at the row ends.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::EmitRow;
+    use std::arch::x86_64::*;
+
+    const L: usize = 8;
+
+    pub(super) fn available() -> bool {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+
+    /// B^T d for six vectors: the portable `bt6`'s operations in its order.
+    #[inline(always)]
+    unsafe fn bt6(d: [__m256; 6]) -> [__m256; 6] {
+        let [a, b, c, e, f, g] = d;
+        let k = |x: f32| _mm256_set1_ps(x);
+        [
+            _mm256_add_ps(
+                _mm256_sub_ps(_mm256_mul_ps(k(4.0), a), _mm256_mul_ps(k(5.0), c)),
+                f,
+            ),
+            _mm256_add_ps(
+                _mm256_add_ps(_mm256_mul_ps(k(-4.0), _mm256_add_ps(b, c)), e),
+                f,
+            ),
+            _mm256_add_ps(
+                _mm256_sub_ps(_mm256_mul_ps(k(4.0), _mm256_sub_ps(b, c)), e),
+                f,
+            ),
+            _mm256_add_ps(
+                _mm256_sub_ps(_mm256_mul_ps(k(2.0), _mm256_sub_ps(e, b)), c),
+                f,
+            ),
+            _mm256_add_ps(
+                _mm256_sub_ps(_mm256_mul_ps(k(2.0), _mm256_sub_ps(b, e)), c),
+                f,
+            ),
+            _mm256_add_ps(
+                _mm256_sub_ps(_mm256_mul_ps(k(4.0), b), _mm256_mul_ps(k(5.0), e)),
+                g,
+            ),
+        ]
+    }
+
+    /// A^T m for six vectors: the portable `at4`'s operations in its order.
+    #[inline(always)]
+    unsafe fn at4(m: [__m256; 6]) -> [__m256; 4] {
+        let (bc_p, bc_m) = (_mm256_add_ps(m[1], m[2]), _mm256_sub_ps(m[1], m[2]));
+        let (de_p, de_m) = (_mm256_add_ps(m[3], m[4]), _mm256_sub_ps(m[3], m[4]));
+        let k = |x: f32| _mm256_set1_ps(x);
+        [
+            _mm256_add_ps(_mm256_add_ps(m[0], bc_p), de_p),
+            _mm256_add_ps(bc_m, _mm256_mul_ps(k(2.0), de_m)),
+            _mm256_add_ps(bc_p, _mm256_mul_ps(k(4.0), de_p)),
+            _mm256_add_ps(_mm256_add_ps(bc_m, _mm256_mul_ps(k(8.0), de_m)), m[5]),
+        ]
+    }
+
+    /// Row elements one block of 8 tiles reads: 4 per tile and the two after.
+    const SPAN: usize = 4 * L + 4;
+
+    /// buf[k] = element x0 + k of a row of w (zero outside it).
+    #[cold]
+    #[inline(never)]
+    unsafe fn edge_copy(buf: &mut [f32; SPAN], row: *const f32, x0: isize, w: usize) {
+        buf.fill(0.0);
+        let lo = (-x0).max(0) as usize;
+        let hi = ((w as isize - x0).max(0) as usize).min(SPAN);
+        if lo < hi {
+            // SAFETY: elements x0 + lo .. x0 + hi lie in 0 .. w, inside the caller's row.
+            let src = unsafe { std::slice::from_raw_parts(row.offset(x0 + lo as isize), hi - lo) };
+            buf[lo..hi].copy_from_slice(src);
+        }
+    }
+
+    /// Elements x0 .. x0 + 8 of a row of w (zeros outside it).
+    #[inline(always)]
+    unsafe fn load_row(row: *const f32, x0: isize, w: usize) -> __m256 {
+        if x0 >= 0 && x0 as usize + L <= w {
+            // SAFETY: inside the row (the caller's row of w elements).
+            return unsafe { _mm256_loadu_ps(row.offset(x0)) };
+        }
+        let mut t = [0f32; L];
+        for (l, v) in t.iter_mut().enumerate() {
+            let x = x0 + l as isize;
+            if x >= 0 && (x as usize) < w {
+                // SAFETY: 0 <= x < w.
+                *v = unsafe { *row.offset(x) };
+            }
+        }
+        // SAFETY: t holds 8 floats.
+        unsafe { _mm256_loadu_ps(t.as_ptr()) }
+    }
+
+    /// Columns m = 0..4 of 8 tiles from their 32 consecutive values (q[k] = tiles 2k, 2k + 1,
+    /// four values each): a 4 x 4 transpose in each 128-bit lane, then the tiles put back in
+    /// order (the transposes leave them 0 2 4 6 | 1 3 5 7).
+    #[inline(always)]
+    unsafe fn columns(q: [__m256; 4]) -> [__m256; 4] {
+        let (t0, t1) = (
+            _mm256_unpacklo_ps(q[0], q[1]),
+            _mm256_unpackhi_ps(q[0], q[1]),
+        );
+        let (t2, t3) = (
+            _mm256_unpacklo_ps(q[2], q[3]),
+            _mm256_unpackhi_ps(q[2], q[3]),
+        );
+        let (pd, ps) = (_mm256_castps_pd, _mm256_castpd_ps);
+        let u = [
+            ps(_mm256_unpacklo_pd(pd(t0), pd(t2))),
+            ps(_mm256_unpackhi_pd(pd(t0), pd(t2))),
+            ps(_mm256_unpacklo_pd(pd(t1), pd(t3))),
+            ps(_mm256_unpackhi_pd(pd(t1), pd(t3))),
+        ];
+        let order = _mm256_setr_epi32(0, 4, 1, 5, 2, 6, 3, 7);
+        u.map(|v| _mm256_permutevar8x32_ps(v, order))
+    }
+
+    /// Stores the first `lanes` values of v at p.
+    #[inline(always)]
+    unsafe fn store_lanes(p: *mut f32, v: __m256, lanes: usize) {
+        if lanes == L {
+            // SAFETY: the caller's 8 writable floats.
+            unsafe { _mm256_storeu_ps(p, v) };
+        } else {
+            let mut t = [0f32; L];
+            // SAFETY: t holds 8 floats; the caller's `lanes` writable floats at p.
+            unsafe {
+                _mm256_storeu_ps(t.as_mut_ptr(), v);
+                std::ptr::copy_nonoverlapping(t.as_ptr(), p, lanes);
+            }
+        }
+    }
+
+    /// V[xi][c][t] (see the portable version), 8 tiles at a time: each patch row's six
+    /// columns from eight loads of the input row by lane transposes, then B^T along the patch
+    /// rows and along the columns in registers.
+    ///
+    /// # Safety
+    /// AVX2 + FMA; the caller asserted the slices' sizes.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn input_transform4(
+        x: &[f32],
+        (cin, h, w): (usize, usize, usize),
+        t0: usize,
+        nr: usize,
+        tw: usize,
+        v: &mut [f32],
+    ) {
+        let nt = nr * tw;
+        let zero = _mm256_setzero_ps();
+        let vp = v.as_mut_ptr();
+        let mut edge = [0f32; SPAN];
+        for c in 0..cin {
+            let plane = x[c * h * w..].as_ptr();
+            for r in 0..nr {
+                for tb in (0..tw).step_by(L) {
+                    let lanes = L.min(tw - tb);
+                    // d[i][j]: patch row i, column j, for 8 tiles.
+                    let mut d = [[zero; 6]; 6];
+                    for (i, di) in d.iter_mut().enumerate() {
+                        let iy = (4 * (t0 + r) + i) as isize - 1;
+                        if iy < 0 || iy as usize >= h {
+                            continue;
+                        }
+                        let row = plane.add(iy as usize * w);
+                        // The 36 row elements the 8 tiles read, from x0 on: in place, or a
+                        // zero-padded copy at the row's ends.
+                        let x0 = 4 * tb as isize - 1;
+                        let p = if x0 >= 0 && x0 as usize + SPAN <= w {
+                            row.offset(x0)
+                        } else {
+                            edge_copy(&mut edge, row, x0, w);
+                            edge.as_ptr()
+                        };
+                        // Columns j = 4 half + m: elements 4 t + j - 1 of the row.
+                        for (half, count) in [(0usize, 4usize), (1, 2)] {
+                            let q: [__m256; 4] = std::array::from_fn(|k| {
+                                // SAFETY: p holds SPAN elements (4 half + 8 k + 8 <= 36).
+                                unsafe { _mm256_loadu_ps(p.add(4 * half + k * L)) }
+                            });
+                            let cols = columns(q);
+                            di[4 * half..4 * half + count].copy_from_slice(&cols[..count]);
+                        }
+                    }
+                    // tmp[a][j] = (B^T d[.][j])[a].
+                    let mut tmp = [[zero; 6]; 6];
+                    for j in 0..6 {
+                        let o = bt6(std::array::from_fn(|i| d[i][j]));
+                        for (a, t) in tmp.iter_mut().enumerate() {
+                            t[j] = o[a];
+                        }
+                    }
+                    // V[6a + b] = (B^T tmp[a][.])[b].
+                    let off = r * tw + tb;
+                    for (a, ta) in tmp.iter().enumerate() {
+                        let o = bt6(*ta);
+                        for (b, ob) in o.iter().enumerate() {
+                            let at = ((6 * a + b) * cin + c) * nt + off;
+                            store_lanes(vp.add(at), *ob, lanes);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The output rows from M (see the portable version), 8 tiles at a time: A^T along the
+    /// patch rows and the columns in registers, each output row's 4 x 8 results interleaved
+    /// into 32 consecutive columns by unpacks and 128-bit lane permutes.
+    ///
+    /// # Safety
+    /// AVX2 + FMA; the caller asserted the slices' sizes.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn output_transform4(
+        m: &[f32],
+        cout: usize,
+        nr: usize,
+        tw: usize,
+        orows: usize,
+        w: usize,
+        emit: EmitRow,
+    ) {
+        let nt = nr * tw;
+        let span = (4 * tw).next_multiple_of(4 * L);
+        let mut lines = vec![0f32; 4 * span];
+        let mp = m.as_ptr();
+        for o in 0..cout {
+            for r in 0..nr {
+                for tb in (0..tw).step_by(L) {
+                    let lanes = L.min(tw - tb);
+                    let off = r * tw + tb;
+                    // s[a][j] = (A^T M[.][j])[a].
+                    let mut s = [[_mm256_setzero_ps(); 6]; 4];
+                    for j in 0..6 {
+                        let mm: [__m256; 6] = std::array::from_fn(|i| {
+                            let at = ((6 * i + j) * cout + o) * nt + off;
+                            // SAFETY: the tiles' values of this row of M (caller's sizes);
+                            // load_row clips to the `lanes` of them.
+                            unsafe { load_row(mp.add(at), 0, lanes) }
+                        });
+                        let t = at4(mm);
+                        for (a, sa) in s.iter_mut().enumerate() {
+                            sa[j] = t[a];
+                        }
+                    }
+                    for (a, sa) in s.iter().enumerate() {
+                        let [y0, y1, y2, y3] = at4(*sa);
+                        // Column 4t + b of the output row is y_b[t].
+                        let (p0, p1) = (_mm256_unpacklo_ps(y0, y1), _mm256_unpackhi_ps(y0, y1));
+                        let (p2, p3) = (_mm256_unpacklo_ps(y2, y3), _mm256_unpackhi_ps(y2, y3));
+                        let (pd, ps) = (_mm256_castps_pd, _mm256_castpd_ps);
+                        // q0: tiles 0 | 4, q1: 1 | 5, q2: 2 | 6, q3: 3 | 7.
+                        let q0 = ps(_mm256_unpacklo_pd(pd(p0), pd(p2)));
+                        let q1 = ps(_mm256_unpackhi_pd(pd(p0), pd(p2)));
+                        let q2 = ps(_mm256_unpacklo_pd(pd(p1), pd(p3)));
+                        let q3 = ps(_mm256_unpackhi_pd(pd(p1), pd(p3)));
+                        let out = [
+                            _mm256_permute2f128_ps::<0x20>(q0, q1),
+                            _mm256_permute2f128_ps::<0x20>(q2, q3),
+                            _mm256_permute2f128_ps::<0x31>(q0, q1),
+                            _mm256_permute2f128_ps::<0x31>(q2, q3),
+                        ];
+                        let line = lines[a * span + 4 * tb..].as_mut_ptr();
+                        for (k, ov) in out.iter().enumerate() {
+                            // SAFETY: 4 * tb + 8 k + 8 <= span (span rounds 4 tw up to 32).
+                            _mm256_storeu_ps(line.add(k * L), *ov);
+                        }
+                    }
+                }
+                for a in 0..4 {
+                    let oy = 4 * r + a;
+                    if oy < orows {
+                        emit(o, oy, &lines[a * span..a * span + w]);
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+mod avx2 {
+    use super::EmitRow;
+    pub(super) fn available() -> bool {
+        false
+    }
+    pub(super) unsafe fn input_transform4(
+        _: &[f32],
+        _: (usize, usize, usize),
+        _: usize,
+        _: usize,
+        _: usize,
+        _: &mut [f32],
+    ) {
+        unreachable!("AVX2 is x86-64 only")
+    }
+    pub(super) unsafe fn output_transform4(
+        _: &[f32],
+        _: usize,
+        _: usize,
+        _: usize,
+        _: usize,
+        _: usize,
+        _: EmitRow,
+    ) {
+        unreachable!("AVX2 is x86-64 only")
+    }
+}
+
 #[cfg(not(target_arch = "x86_64"))]
 mod avx512 {
     use super::EmitRow;
@@ -824,14 +1148,18 @@ mod tests {
     }
 
     #[test]
-    fn avx512_transforms_equal_the_portable_ones_bit_for_bit() {
-        if !crate::ops::conv::direct::available() {
+    fn vector_transforms_equal_the_portable_ones_bit_for_bit() {
+        // The AVX-512 kernels where the CPU has AVX-512, else the AVX2 ones.
+        if !crate::ops::conv::direct::available() && !avx2::available() {
             return;
         }
-        // Widths around the 16-tile blocks (tw = 15, 16, 17 and partial tiles), heights with
-        // partial tile rows, bands not starting at the top.
+        // Widths around the 16- and 8-tile blocks (tw = 7, 8, 9, 15, 16, 17 and partial
+        // tiles), heights with partial tile rows, bands not starting at the top.
         for &(cin, cout, h, w, t0, nr) in &[
             (1usize, 1usize, 1usize, 1usize, 0usize, 1usize),
+            (2, 2, 7, 29, 0, 2),
+            (1, 3, 9, 32, 1, 1),
+            (2, 2, 6, 36, 0, 2),
             (2, 3, 5, 9, 0, 2),
             (3, 2, 13, 61, 1, 3),
             (2, 2, 8, 64, 0, 2),
