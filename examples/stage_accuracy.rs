@@ -61,6 +61,10 @@ fn main() {
             outputs.insert((stage, name), out);
         }
         for rt in runtimes {
+            // A runtime the peer bench skipped (`--skip-autocast`) has no outputs.
+            if f.f32(&format!("{stage}.{rt}.0")).is_err() {
+                continue;
+            }
             let out = (get(rt, 0), get(rt, 1));
             r.insert(
                 rt.to_string(),

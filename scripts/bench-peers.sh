@@ -4,6 +4,8 @@
 # in bf16 on the same weights file, 2 threads; then the medians over the rounds, and the bf16
 # accuracy of every runtime on the same stage inputs (examples/stage_accuracy).
 #   scripts/bench-peers.sh UPSTREAM_CHECKOUT PYTHON [ROUNDS] [WEIGHTS]
+# PEER_ARGS: extra tools/peer_bench.py arguments (--skip-autocast on CPUs without bf16 hardware,
+# where torch emulates it).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 up=${1:?upstream checkout}; py=${2:?python with torch, onnxruntime, openvino}; rounds=${3:-3}
@@ -12,7 +14,8 @@ out=target/peer-rounds; mkdir -p "$out"; rm -f "$out"/*.json
 cargo build --release --bin powerbev --example stage_accuracy
 for r in $(seq "$rounds"); do
   save=(); [ "$r" = 1 ] && save=(--save-io "$out/stages.safetensors")
-  "$py" tools/peer_bench.py --upstream "$up" --weights "$w" --runs 3 --threads 2 "${save[@]}" \
+  # shellcheck disable=SC2086
+  "$py" tools/peer_bench.py --upstream "$up" --weights "$w" --runs 3 --threads 2 "${save[@]}" ${PEER_ARGS:-} \
     > "$out/peer-$r.json" 2>/dev/null
   for p in f32 bf16; do
     target/release/powerbev bench --weights "$w" --runs 3 --threads 2 --precision $p --json \

@@ -6,7 +6,7 @@ features -> segmentation + flow), in torch eager, ONNX Runtime and OpenVINO (f32
 INFERENCE_PRECISION_HINT), with the output error of each against torch f32. Prints one JSON line.
 
   tools/peer_bench.py --upstream PATH/TO/PowerBEV --weights W.safetensors [--runs 3] [--threads 2]
-                      [--save-io STAGES.safetensors]
+                      [--save-io STAGES.safetensors] [--skip-autocast]
 
 --save-io: the stages' inputs and every runtime's outputs (torch f32 and bf16 autocast, ONNX
 Runtime, OpenVINO f32 and bf16), for `cargo run --release --example stage_accuracy -- W STAGES`,
@@ -53,6 +53,10 @@ def main():
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--save-io")
+    # On a CPU without bf16 hardware (no avx512_bf16 / amx_bf16: AMD Zen 3, older Intel) torch
+    # emulates bf16 autocast: ~145 s per STconv run on a 2-core EPYC Zen 3, and no one would
+    # pick it there.
+    ap.add_argument("--skip-autocast", action="store_true")
     a = ap.parse_args()
     use_upstream_package(a.upstream)
     stub_missing()
@@ -111,11 +115,12 @@ def main():
                 with torch.autocast("cpu", dtype=torch.bfloat16):
                     return [t.float().numpy() for t in mod(x)]
 
-            out = autocast()
-            r["torch_bf16_autocast_ms"] = median_ms(autocast, a.runs)
-            r["torch_bf16_autocast_rel_l2"] = max(rel_l2(o, g) for o, g in zip(out, ref))
-            for i, t in enumerate(out):
-                io[f"{name}.torch_bf16_autocast.{i}"] = t
+            if not a.skip_autocast:
+                out = autocast()
+                r["torch_bf16_autocast_ms"] = median_ms(autocast, a.runs)
+                r["torch_bf16_autocast_rel_l2"] = max(rel_l2(o, g) for o, g in zip(out, ref))
+                for i, t in enumerate(out):
+                    io[f"{name}.torch_bf16_autocast.{i}"] = t
             path = os.path.join(d, f"{name}.onnx")
             torch.onnx.export(mod, (x,), path, opset_version=17, dynamo=False,
                               input_names=["x"], output_names=["a", "b"])
