@@ -655,6 +655,43 @@ unsafe fn block_in_place<const K: usize, const R: usize, const C: usize>(
     unsafe { store_block(&acc, (oy, xb, ow), o) }
 }
 
+/// The sums of one register block of the padded-plane kernels (R rows x C vectors of `lanes`
+/// columns from output (oy, xb)), on one vector type: per tap a product then a sum, row-major
+/// over the kernel, as `plane_blocked` adds them (so every width gives the same bits).
+macro_rules! block_sums {
+    (
+        ($zero:expr, $set1:ident, $load:ident, $add:ident, $mul:ident),
+        $lanes:expr,
+        ($k:ident, $s:ident),
+        ($sc:expr, $taps:expr, ($oy:expr, $xb:expr, $rw:expr, $half:expr))
+    ) => {{
+        let (sc, taps): (&[f32], &[f32; 25]) = ($sc, $taps);
+        let (oy, xb, rw, half) = ($oy, $xb, $rw, $half);
+        let mut acc = [[$zero; _]; _];
+        for ky in 0..$k {
+            for kx in 0..$k {
+                let wv = $set1(taps[ky * $k + kx]);
+                let off = if $s == 1 {
+                    xb + kx
+                } else {
+                    (kx % 2) * half + xb + kx / 2
+                };
+                for (r, acc) in acc.iter_mut().enumerate() {
+                    let row = ((oy + r) * $s + ky) * rw + off;
+                    for (c, a) in acc.iter_mut().enumerate() {
+                        let i = row + c * $lanes;
+                        debug_assert!(i + $lanes <= sc.len());
+                        // SAFETY: in the padded plane (the caller's promise).
+                        let v = unsafe { $load(sc.as_ptr().add(i)) };
+                        *a = $add(*a, $mul(wv, v));
+                    }
+                }
+            }
+        }
+        acc
+    }};
+}
+
 /// Output rows oy .. oy + R, columns xb .. xb + 16 C (masked to ow) of `plane_blocked_avx512`.
 ///
 /// # Safety
@@ -669,27 +706,18 @@ unsafe fn block_avx512<const K: usize, const S: usize, const R: usize, const C: 
     o: &mut [f32],
 ) {
     use std::arch::x86_64::*;
-    let mut acc = [[_mm512_setzero_ps(); C]; R];
-    for ky in 0..K {
-        for kx in 0..K {
-            let wv = _mm512_set1_ps(taps[ky * K + kx]);
-            let off = if S == 1 {
-                xb + kx
-            } else {
-                (kx % 2) * half + xb + kx / 2
-            };
-            for (r, acc) in acc.iter_mut().enumerate() {
-                let row = ((oy + r) * S + ky) * rw + off;
-                for (c, a) in acc.iter_mut().enumerate() {
-                    let i = row + c * LANES_512;
-                    debug_assert!(i + LANES_512 <= sc.len());
-                    // SAFETY: in the padded plane (the caller's promise).
-                    let v = unsafe { _mm512_loadu_ps(sc.as_ptr().add(i)) };
-                    *a = _mm512_add_ps(*a, _mm512_mul_ps(wv, v));
-                }
-            }
-        }
-    }
+    let acc: [[__m512; C]; R] = block_sums!(
+        (
+            _mm512_setzero_ps(),
+            _mm512_set1_ps,
+            _mm512_loadu_ps,
+            _mm512_add_ps,
+            _mm512_mul_ps
+        ),
+        LANES_512,
+        (K, S),
+        (sc, taps, (oy, xb, rw, half))
+    );
     // SAFETY: AVX-512F (the caller's promise); the block's rows are the plane's.
     unsafe { store_block(&acc, (oy, xb, ow), o) }
 }
@@ -743,27 +771,18 @@ unsafe fn block_avx2<const K: usize, const S: usize, const R: usize, const C: us
     o: &mut [f32],
 ) {
     use std::arch::x86_64::*;
-    let mut acc = [[_mm256_setzero_ps(); C]; R];
-    for ky in 0..K {
-        for kx in 0..K {
-            let wv = _mm256_set1_ps(taps[ky * K + kx]);
-            let off = if S == 1 {
-                xb + kx
-            } else {
-                (kx % 2) * half + xb + kx / 2
-            };
-            for (r, acc) in acc.iter_mut().enumerate() {
-                let row = ((oy + r) * S + ky) * rw + off;
-                for (c, a) in acc.iter_mut().enumerate() {
-                    let i = row + c * LANES;
-                    debug_assert!(i + LANES <= sc.len());
-                    // SAFETY: in the padded plane (the caller's promise).
-                    let v = unsafe { _mm256_loadu_ps(sc.as_ptr().add(i)) };
-                    *a = _mm256_add_ps(*a, _mm256_mul_ps(wv, v));
-                }
-            }
-        }
-    }
+    let acc: [[__m256; C]; R] = block_sums!(
+        (
+            _mm256_setzero_ps(),
+            _mm256_set1_ps,
+            _mm256_loadu_ps,
+            _mm256_add_ps,
+            _mm256_mul_ps
+        ),
+        LANES,
+        (K, S),
+        (sc, taps, (oy, xb, rw, half))
+    );
     // SAFETY: AVX2 (the caller's promise).
     unsafe { store_block_avx2(&acc, (oy, xb, ow), o) }
 }

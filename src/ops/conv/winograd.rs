@@ -553,6 +553,41 @@ fn output_transform4(
     }
 }
 
+/// `bt6` and `at4` on one vector type (the AVX-512 and AVX2 kernels' shared arithmetic): the
+/// portable loops' operations in their order, so every path gives the same bits.
+macro_rules! vector_tile_ops {
+    ($v:ty, $set1:ident, $add:ident, $sub:ident, $mul:ident) => {
+        /// B^T d for six vectors.
+        #[inline(always)]
+        unsafe fn bt6(d: [$v; 6]) -> [$v; 6] {
+            let [a, b, c, e, f, g] = d;
+            let k = |x: f32| $set1(x);
+            [
+                $add($sub($mul(k(4.0), a), $mul(k(5.0), c)), f),
+                $add($add($mul(k(-4.0), $add(b, c)), e), f),
+                $add($sub($mul(k(4.0), $sub(b, c)), e), f),
+                $add($sub($mul(k(2.0), $sub(e, b)), c), f),
+                $add($sub($mul(k(2.0), $sub(b, e)), c), f),
+                $add($sub($mul(k(4.0), b), $mul(k(5.0), e)), g),
+            ]
+        }
+
+        /// A^T m for six vectors.
+        #[inline(always)]
+        unsafe fn at4(m: [$v; 6]) -> [$v; 4] {
+            let (bc_p, bc_m) = ($add(m[1], m[2]), $sub(m[1], m[2]));
+            let (de_p, de_m) = ($add(m[3], m[4]), $sub(m[3], m[4]));
+            let k = |x: f32| $set1(x);
+            [
+                $add($add(m[0], bc_p), de_p),
+                $add(bc_m, $mul(k(2.0), de_m)),
+                $add(bc_p, $mul(k(4.0), de_p)),
+                $add($add(bc_m, $mul(k(8.0), de_m)), m[5]),
+            ]
+        }
+    };
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
     use super::EmitRow;
@@ -561,52 +596,13 @@ mod avx512 {
 
     const L: usize = 16;
 
-    /// B^T d for six vectors: the portable `bt6`'s operations in its order.
-    #[inline(always)]
-    unsafe fn bt6(d: [__m512; 6]) -> [__m512; 6] {
-        let [a, b, c, e, f, g] = d;
-        let k = |x: f32| _mm512_set1_ps(x);
-        [
-            _mm512_add_ps(
-                _mm512_sub_ps(_mm512_mul_ps(k(4.0), a), _mm512_mul_ps(k(5.0), c)),
-                f,
-            ),
-            _mm512_add_ps(
-                _mm512_add_ps(_mm512_mul_ps(k(-4.0), _mm512_add_ps(b, c)), e),
-                f,
-            ),
-            _mm512_add_ps(
-                _mm512_sub_ps(_mm512_mul_ps(k(4.0), _mm512_sub_ps(b, c)), e),
-                f,
-            ),
-            _mm512_add_ps(
-                _mm512_sub_ps(_mm512_mul_ps(k(2.0), _mm512_sub_ps(e, b)), c),
-                f,
-            ),
-            _mm512_add_ps(
-                _mm512_sub_ps(_mm512_mul_ps(k(2.0), _mm512_sub_ps(b, e)), c),
-                f,
-            ),
-            _mm512_add_ps(
-                _mm512_sub_ps(_mm512_mul_ps(k(4.0), b), _mm512_mul_ps(k(5.0), e)),
-                g,
-            ),
-        ]
-    }
-
-    /// A^T m for six vectors: the portable `at4`'s operations in its order.
-    #[inline(always)]
-    unsafe fn at4(m: [__m512; 6]) -> [__m512; 4] {
-        let (bc_p, bc_m) = (_mm512_add_ps(m[1], m[2]), _mm512_sub_ps(m[1], m[2]));
-        let (de_p, de_m) = (_mm512_add_ps(m[3], m[4]), _mm512_sub_ps(m[3], m[4]));
-        let k = |x: f32| _mm512_set1_ps(x);
-        [
-            _mm512_add_ps(_mm512_add_ps(m[0], bc_p), de_p),
-            _mm512_add_ps(bc_m, _mm512_mul_ps(k(2.0), de_m)),
-            _mm512_add_ps(bc_p, _mm512_mul_ps(k(4.0), de_p)),
-            _mm512_add_ps(_mm512_add_ps(bc_m, _mm512_mul_ps(k(8.0), de_m)), m[5]),
-        ]
-    }
+    vector_tile_ops!(
+        __m512,
+        _mm512_set1_ps,
+        _mm512_add_ps,
+        _mm512_sub_ps,
+        _mm512_mul_ps
+    );
 
     /// V[xi][c][t] (see the portable version). Per channel, tile row and 16 tiles: each patch
     /// row's six columns j (elements 4t + j - 1 of the input row, zero outside it) gathered
@@ -792,52 +788,13 @@ mod avx2 {
         std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
     }
 
-    /// B^T d for six vectors: the portable `bt6`'s operations in its order.
-    #[inline(always)]
-    unsafe fn bt6(d: [__m256; 6]) -> [__m256; 6] {
-        let [a, b, c, e, f, g] = d;
-        let k = |x: f32| _mm256_set1_ps(x);
-        [
-            _mm256_add_ps(
-                _mm256_sub_ps(_mm256_mul_ps(k(4.0), a), _mm256_mul_ps(k(5.0), c)),
-                f,
-            ),
-            _mm256_add_ps(
-                _mm256_add_ps(_mm256_mul_ps(k(-4.0), _mm256_add_ps(b, c)), e),
-                f,
-            ),
-            _mm256_add_ps(
-                _mm256_sub_ps(_mm256_mul_ps(k(4.0), _mm256_sub_ps(b, c)), e),
-                f,
-            ),
-            _mm256_add_ps(
-                _mm256_sub_ps(_mm256_mul_ps(k(2.0), _mm256_sub_ps(e, b)), c),
-                f,
-            ),
-            _mm256_add_ps(
-                _mm256_sub_ps(_mm256_mul_ps(k(2.0), _mm256_sub_ps(b, e)), c),
-                f,
-            ),
-            _mm256_add_ps(
-                _mm256_sub_ps(_mm256_mul_ps(k(4.0), b), _mm256_mul_ps(k(5.0), e)),
-                g,
-            ),
-        ]
-    }
-
-    /// A^T m for six vectors: the portable `at4`'s operations in its order.
-    #[inline(always)]
-    unsafe fn at4(m: [__m256; 6]) -> [__m256; 4] {
-        let (bc_p, bc_m) = (_mm256_add_ps(m[1], m[2]), _mm256_sub_ps(m[1], m[2]));
-        let (de_p, de_m) = (_mm256_add_ps(m[3], m[4]), _mm256_sub_ps(m[3], m[4]));
-        let k = |x: f32| _mm256_set1_ps(x);
-        [
-            _mm256_add_ps(_mm256_add_ps(m[0], bc_p), de_p),
-            _mm256_add_ps(bc_m, _mm256_mul_ps(k(2.0), de_m)),
-            _mm256_add_ps(bc_p, _mm256_mul_ps(k(4.0), de_p)),
-            _mm256_add_ps(_mm256_add_ps(bc_m, _mm256_mul_ps(k(8.0), de_m)), m[5]),
-        ]
-    }
+    vector_tile_ops!(
+        __m256,
+        _mm256_set1_ps,
+        _mm256_add_ps,
+        _mm256_sub_ps,
+        _mm256_mul_ps
+    );
 
     /// Row elements one block of 8 tiles reads: 4 per tile and the two after.
     const SPAN: usize = 4 * L + 4;
