@@ -512,20 +512,20 @@ fn input_transform4(
     tw: usize,
     v: &mut [f32],
 ) {
-    if super::direct::available() {
-        let (cin, h, w) = dims;
-        assert!(x.len() >= cin * h * w && v.len() >= 36 * cin * nr * tw);
-        assert!(4 * tw >= w && 4 * (t0 + nr) <= h + 3);
-        // SAFETY: AVX-512F checked; the bounds the kernel's raw accesses rely on asserted.
-        unsafe { avx512::input_transform4(x, dims, t0, nr, tw, v) }
-    } else if avx2::available() {
-        let (cin, h, w) = dims;
-        assert!(x.len() >= cin * h * w && v.len() >= 36 * cin * nr * tw);
-        assert!(4 * tw >= w && 4 * (t0 + nr) <= h + 3);
-        // SAFETY: AVX2 checked; the bounds the kernel's raw accesses rely on asserted.
-        unsafe { avx2::input_transform4(x, dims, t0, nr, tw, v) }
-    } else {
-        input_transform4_portable(x, dims, t0, nr, tw, v)
+    let wide = super::direct::available();
+    if !wide && !avx2::available() {
+        return input_transform4_portable(x, dims, t0, nr, tw, v);
+    }
+    let (cin, h, w) = dims;
+    assert!(x.len() >= cin * h * w && v.len() >= 36 * cin * nr * tw);
+    assert!(4 * tw >= w && 4 * (t0 + nr) <= h + 3);
+    // SAFETY: AVX-512F or AVX2 checked; the bounds the kernels' raw accesses rely on asserted.
+    unsafe {
+        if wide {
+            avx512::input_transform4(x, dims, t0, nr, tw, v)
+        } else {
+            avx2::input_transform4(x, dims, t0, nr, tw, v)
+        }
     }
 }
 
@@ -540,16 +540,18 @@ fn output_transform4(
     w: usize,
     emit: EmitRow,
 ) {
-    if super::direct::available() {
-        assert!(m.len() >= 36 * cout * nr * tw && 4 * tw >= w && orows <= 4 * nr);
-        // SAFETY: AVX-512F checked; the bounds the kernel's raw reads rely on asserted.
-        unsafe { avx512::output_transform4(m, cout, nr, tw, orows, w, emit) }
-    } else if avx2::available() {
-        assert!(m.len() >= 36 * cout * nr * tw && 4 * tw >= w && orows <= 4 * nr);
-        // SAFETY: AVX2 checked; the bounds the kernel's raw reads rely on asserted.
-        unsafe { avx2::output_transform4(m, cout, nr, tw, orows, w, emit) }
-    } else {
-        output_transform4_portable(m, cout, nr, tw, orows, w, emit)
+    let wide = super::direct::available();
+    if !wide && !avx2::available() {
+        return output_transform4_portable(m, cout, nr, tw, orows, w, emit);
+    }
+    assert!(m.len() >= 36 * cout * nr * tw && 4 * tw >= w && orows <= 4 * nr);
+    // SAFETY: AVX-512F or AVX2 checked; the bounds the kernels' raw reads rely on asserted.
+    unsafe {
+        if wide {
+            avx512::output_transform4(m, cout, nr, tw, orows, w, emit)
+        } else {
+            avx2::output_transform4(m, cout, nr, tw, orows, w, emit)
+        }
     }
 }
 
