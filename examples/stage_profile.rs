@@ -14,8 +14,13 @@ fn main() {
         .map_or(Ok(Precision::F32), |p| p.parse())
         .unwrap();
     let runs: usize = std::env::args().nth(3).map_or(3, |r| r.parse().unwrap());
+    // POWERBEV_WEIGHTS: a weights file instead of random weights (seed 7).
+    let store = match std::env::var_os("POWERBEV_WEIGHTS") {
+        Some(p) => WeightStore::from_file(std::path::Path::new(&p), &Device::Cpu).unwrap(),
+        None => WeightStore::random(7, &Device::Cpu),
+    };
     let engine = Engine::from_store_with(
-        WeightStore::random(7, &Device::Cpu),
+        store,
         Some(cfg.clone()),
         &EngineOptions::default().precision(precision),
     )

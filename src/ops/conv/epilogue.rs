@@ -47,6 +47,15 @@ pub(crate) fn activate_plane(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>)
         };
         return;
     }
+    #[cfg(target_arch = "x86_64")]
+    if act == Act::Swish
+        && std::arch::is_x86_feature_detected!("avx2")
+        && std::arch::is_x86_feature_detected!("fma")
+    {
+        // SAFETY: the CPU has AVX2 and FMA (checked just above).
+        unsafe { swish_avx2(p, b, r) };
+        return;
+    }
     // SAFETY: source and destination are p, valid for its length.
     if unsafe { linear_vectorised(p.as_ptr(), p.as_mut_ptr(), p.len(), b, act, r) } {
         return;
@@ -194,6 +203,75 @@ unsafe fn swish_avx512_bf16(p: &mut [f32], b: f32, r: Option<&[f32]>) {
         }
         _mm512_mask_storeu_ps(p.as_mut_ptr().add(i), mask, s);
     }
+}
+
+/// p = swish(p + b) (+ r) on AVX2 + FMA (CPUs without AVX-512), four 8-lane vectors per step
+/// with their operations interleaved: the portable loop's one vector per iteration is a
+/// ~25-operation dependency chain, and the out-of-order window held too few of them (1.0 ns
+/// per element on an EPYC Zen 3, examples/swish_bench). The portable `exp_f32`'s steps with
+/// fused multiply-adds (clamp to [-87, 88], k by the 1.5 * 2^23 shifter, two-part ln 2,
+/// degree 6, 2^k from the exponent bits), then an exact division x / (1 + e); the last
+/// partial step (< 32 elements) by the portable loop.
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA; `r`, when given, at least as long as `p`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn swish_avx2(p: &mut [f32], b: f32, r: Option<&[f32]>) {
+    use std::arch::x86_64::*;
+    const V: usize = 4;
+    let n = p.len();
+    if let Some(r) = r {
+        assert!(r.len() >= n);
+    }
+    let bias = _mm256_set1_ps(b);
+    let one = _mm256_set1_ps(1.0);
+    let log2e = _mm256_set1_ps(std::f32::consts::LOG2_E);
+    let shifter = _mm256_set1_ps(12_582_912.0);
+    let bits = _mm256_set1_epi32((12_582_912f32.to_bits() as i32).wrapping_sub(127));
+    let (ln2_hi, ln2_lo) = (_mm256_set1_ps(0.693_145_75), _mm256_set1_ps(1.428_606_8e-6));
+    let (lo_clamp, hi_clamp) = (_mm256_set1_ps(-87.0), _mm256_set1_ps(88.0));
+    let c: [__m256; 5] =
+        [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5].map(|v| _mm256_set1_ps(v));
+    let full = n / (8 * V) * (8 * V);
+    let ptr = p.as_mut_ptr();
+    for i in (0..full).step_by(8 * V) {
+        let x: [__m256; V] =
+            std::array::from_fn(|j| _mm256_add_ps(_mm256_loadu_ps(ptr.add(i + 8 * j)), bias));
+        let nx = x.map(|x| {
+            _mm256_min_ps(
+                _mm256_max_ps(_mm256_sub_ps(_mm256_setzero_ps(), x), lo_clamp),
+                hi_clamp,
+            )
+        });
+        let t: [__m256; V] = std::array::from_fn(|j| _mm256_fmadd_ps(nx[j], log2e, shifter));
+        let k = t.map(|t| _mm256_sub_ps(t, shifter));
+        let rr: [__m256; V] = std::array::from_fn(|j| {
+            _mm256_fnmadd_ps(k[j], ln2_lo, _mm256_fnmadd_ps(k[j], ln2_hi, nx[j]))
+        });
+        let mut q = [c[0]; V];
+        for &ci in &c[1..] {
+            q = std::array::from_fn(|j| _mm256_fmadd_ps(q[j], rr[j], ci));
+        }
+        q = std::array::from_fn(|j| _mm256_fmadd_ps(q[j], rr[j], one));
+        q = std::array::from_fn(|j| _mm256_fmadd_ps(q[j], rr[j], one));
+        // 2^k: t's mantissa holds k + 1.5 * 2^23; (k + 127) << 23 is the float 2^k.
+        let scale = t.map(|t| {
+            _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_sub_epi32(
+                _mm256_castps_si256(t),
+                bits,
+            )))
+        });
+        for j in 0..V {
+            let e = _mm256_mul_ps(q[j], scale[j]);
+            let mut s = _mm256_div_ps(x[j], _mm256_add_ps(one, e));
+            if let Some(r) = r {
+                s = _mm256_add_ps(s, _mm256_loadu_ps(r.as_ptr().add(i + 8 * j)));
+            }
+            _mm256_storeu_ps(ptr.add(i + 8 * j), s);
+        }
+    }
+    activate_plane_portable(&mut p[full..], b, Act::Swish, r.map(|r| &r[full..n]));
 }
 
 /// p = swish(p + b) (+ r) on AVX-512, 16 lanes per step (masked tail), exact to a few ulp:
@@ -399,9 +477,29 @@ mod tests {
         let mut portable = xs.clone();
         activate_plane(&mut dispatched, 0.25, Act::Swish, None);
         activate_plane_portable(&mut portable, 0.25, Act::Swish, None);
-        for (i, (&a, &b)) in dispatched.iter().zip(&portable).enumerate() {
+        // The AVX2 kernel too where it is not the one dispatched (AVX-512 CPUs).
+        let mut avx2 = portable.clone();
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            avx2.copy_from_slice(&xs);
+            // SAFETY: AVX2 and FMA checked.
+            unsafe { swish_avx2(&mut avx2, 0.25, None) };
+            let mut avx2_r = xs.clone();
+            unsafe { swish_avx2(&mut avx2_r, 0.25, Some(&res)) };
+            for i in 0..xs.len() {
+                assert_eq!(avx2_r[i], avx2[i] + res[i]);
+            }
+            let mut odd = vec![f32::INFINITY; 40];
+            odd[1] = f32::NAN;
+            odd[33] = f32::NAN;
+            unsafe { swish_avx2(&mut odd, 0.0, None) };
+            assert_eq!(odd[0], f32::INFINITY);
+            assert!(odd[1].is_nan() && odd[33].is_nan());
+        }
+        for (i, ((&a, &b), &c)) in dispatched.iter().zip(&portable).zip(&avx2).enumerate() {
             let want = exact(xs[i]);
-            for got in [a, b] {
+            for got in [a, b, c] {
                 let err = (got as f64 - want).abs();
                 // Below x = -88 both clamp exp's argument (as upstream's f32 exp underflows):
                 // a value under 1e-35 where the exact one is smaller still.
