@@ -206,12 +206,7 @@ unsafe fn swish_avx512_bf16(p: &mut [f32], b: f32, r: Option<&[f32]>) {
 }
 
 /// p = swish(p + b) (+ r) on AVX2 + FMA (CPUs without AVX-512), four 8-lane vectors per step
-/// with their operations interleaved: the portable loop's one vector per iteration is a
-/// ~25-operation dependency chain, and the out-of-order window held too few of them (1.0 ns
-/// per element on an EPYC Zen 3, examples/swish_bench). The portable `exp_f32`'s steps with
-/// fused multiply-adds (clamp to [-87, 88], k by the 1.5 * 2^23 shifter, two-part ln 2,
-/// degree 6, 2^k from the exponent bits), then an exact division x / (1 + e); the last
-/// partial step (< 32 elements) by the portable loop.
+/// ([`swish_v`]); the last partial step (< 32 elements) by the portable loop.
 ///
 /// # Safety
 /// The CPU must support AVX2 and FMA; `r`, when given, at least as long as `p`.
@@ -225,6 +220,38 @@ unsafe fn swish_avx2(p: &mut [f32], b: f32, r: Option<&[f32]>) {
         assert!(r.len() >= n);
     }
     let bias = _mm256_set1_ps(b);
+    let full = n / (8 * V) * (8 * V);
+    let ptr = p.as_mut_ptr();
+    for i in (0..full).step_by(8 * V) {
+        let x: [__m256; V] =
+            std::array::from_fn(|j| _mm256_add_ps(_mm256_loadu_ps(ptr.add(i + 8 * j)), bias));
+        let s = swish_v(x);
+        for (j, mut s) in s.into_iter().enumerate() {
+            if let Some(r) = r {
+                s = _mm256_add_ps(s, _mm256_loadu_ps(r.as_ptr().add(i + 8 * j)));
+            }
+            _mm256_storeu_ps(ptr.add(i + 8 * j), s);
+        }
+    }
+    activate_plane_portable(&mut p[full..], b, Act::Swish, r.map(|r| &r[full..n]));
+}
+
+/// swish(x) of V 8-lane vectors with their operations interleaved: one vector's swish is a
+/// ~25-operation dependency chain, and the out-of-order window of an EPYC Zen 3 held too few
+/// of them for the portable loop's one vector per iteration (1.0 against 0.4-0.5 ns per
+/// element, examples/swish_bench). The portable `exp_f32`'s steps with fused multiply-adds
+/// (clamp to [-87, 88], k by the 1.5 * 2^23 shifter, two-part ln 2, degree 6, 2^k from the
+/// exponent bits), then an exact division x / (1 + e).
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+pub(crate) unsafe fn swish_v<const V: usize>(
+    x: [std::arch::x86_64::__m256; V],
+) -> [std::arch::x86_64::__m256; V] {
+    use std::arch::x86_64::*;
     let one = _mm256_set1_ps(1.0);
     let log2e = _mm256_set1_ps(std::f32::consts::LOG2_E);
     let shifter = _mm256_set1_ps(12_582_912.0);
@@ -233,45 +260,27 @@ unsafe fn swish_avx2(p: &mut [f32], b: f32, r: Option<&[f32]>) {
     let (lo_clamp, hi_clamp) = (_mm256_set1_ps(-87.0), _mm256_set1_ps(88.0));
     let c: [__m256; 5] =
         [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5].map(|v| _mm256_set1_ps(v));
-    let full = n / (8 * V) * (8 * V);
-    let ptr = p.as_mut_ptr();
-    for i in (0..full).step_by(8 * V) {
-        let x: [__m256; V] =
-            std::array::from_fn(|j| _mm256_add_ps(_mm256_loadu_ps(ptr.add(i + 8 * j)), bias));
-        let nx = x.map(|x| {
-            _mm256_min_ps(
-                _mm256_max_ps(_mm256_sub_ps(_mm256_setzero_ps(), x), lo_clamp),
-                hi_clamp,
-            )
-        });
-        let t: [__m256; V] = std::array::from_fn(|j| _mm256_fmadd_ps(nx[j], log2e, shifter));
-        let k = t.map(|t| _mm256_sub_ps(t, shifter));
-        let rr: [__m256; V] = std::array::from_fn(|j| {
-            _mm256_fnmadd_ps(k[j], ln2_lo, _mm256_fnmadd_ps(k[j], ln2_hi, nx[j]))
-        });
-        let mut q = [c[0]; V];
-        for &ci in &c[1..] {
-            q = std::array::from_fn(|j| _mm256_fmadd_ps(q[j], rr[j], ci));
-        }
-        q = std::array::from_fn(|j| _mm256_fmadd_ps(q[j], rr[j], one));
-        q = std::array::from_fn(|j| _mm256_fmadd_ps(q[j], rr[j], one));
-        // 2^k: t's mantissa holds k + 1.5 * 2^23; (k + 127) << 23 is the float 2^k.
-        let scale = t.map(|t| {
-            _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_sub_epi32(
-                _mm256_castps_si256(t),
-                bits,
-            )))
-        });
-        for j in 0..V {
-            let e = _mm256_mul_ps(q[j], scale[j]);
-            let mut s = _mm256_div_ps(x[j], _mm256_add_ps(one, e));
-            if let Some(r) = r {
-                s = _mm256_add_ps(s, _mm256_loadu_ps(r.as_ptr().add(i + 8 * j)));
-            }
-            _mm256_storeu_ps(ptr.add(i + 8 * j), s);
-        }
+    let nx = x.map(|x| {
+        let nx = _mm256_sub_ps(_mm256_setzero_ps(), x);
+        _mm256_min_ps(_mm256_max_ps(nx, lo_clamp), hi_clamp)
+    });
+    let t: [__m256; V] = std::array::from_fn(|j| _mm256_fmadd_ps(nx[j], log2e, shifter));
+    let k = t.map(|t| _mm256_sub_ps(t, shifter));
+    let r: [__m256; V] = std::array::from_fn(|j| {
+        _mm256_fnmadd_ps(k[j], ln2_lo, _mm256_fnmadd_ps(k[j], ln2_hi, nx[j]))
+    });
+    let mut q = [c[0]; V];
+    for &ci in &c[1..] {
+        q = std::array::from_fn(|j| _mm256_fmadd_ps(q[j], r[j], ci));
     }
-    activate_plane_portable(&mut p[full..], b, Act::Swish, r.map(|r| &r[full..n]));
+    q = std::array::from_fn(|j| _mm256_fmadd_ps(q[j], r[j], one));
+    q = std::array::from_fn(|j| _mm256_fmadd_ps(q[j], r[j], one));
+    // 2^k: t's mantissa holds k + 1.5 * 2^23; (k + 127) << 23 is the float 2^k.
+    std::array::from_fn(|j| {
+        let scale = _mm256_slli_epi32::<23>(_mm256_sub_epi32(_mm256_castps_si256(t[j]), bits));
+        let e = _mm256_mul_ps(q[j], _mm256_castsi256_ps(scale));
+        _mm256_div_ps(x[j], _mm256_add_ps(one, e))
+    })
 }
 
 /// p = swish(p + b) (+ r) on AVX-512, 16 lanes per step (masked tail), exact to a few ulp:

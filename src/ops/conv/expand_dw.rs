@@ -7,6 +7,7 @@
 use super::depthwise::{DwKernel, PlaneGeo, PlaneKernel};
 use super::epilogue::Epilogue;
 use super::gemm::{matmul, Dst, View};
+use super::pointwise;
 use super::{alloc_out, cached, host, Act, ConvOp, Pad, Precision};
 use crate::ops::{amx, f32_slice, OutPtr};
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
@@ -121,6 +122,9 @@ impl CustomOp3 for ExpandDw<'_> {
         if packed.is_some_and(|pa| pa.dims() != (ce, cin)) {
             candle_core::bail!("{NAME}: cached AMX weights do not fit this kernel");
         }
+        // f32 on AVX2 without AVX-512: the in-place 1x1 kernel, weights packed once here.
+        let pw = (packed.is_none() && pointwise::available())
+            .then(|| pointwise::Packed::new(we, (ce, cin), None));
         // Each image's input packed once for AMX, shared by its chunks.
         let mut bufs: Vec<Vec<u16>> = (0..n).map(|_| Vec::new()).collect();
         // In parallel: one image's packing is a fifth of the expansion's time on the 24->144
@@ -164,8 +168,8 @@ impl CustomOp3 for ExpandDw<'_> {
                         e.resize(rows * p, 0.0);
                     }
                     let ebuf = &mut e[..rows * p];
-                    match packed {
-                        Some(pa) => {
+                    match (packed, &pw) {
+                        (Some(pa), _) => {
                             let tail =
                                 |co: usize, _: usize, seg: &mut [f32]| epi.apply(seg, co, None);
                             // gemm_rows_raw writes row co at dst + co * p: the chunk's first
@@ -179,7 +183,16 @@ impl CustomOp3 for ExpandDw<'_> {
                             };
                             debug_assert!(done, "AMX refused a product it was checked for");
                         }
-                        None => {
+                        (None, Some(pw)) => {
+                            let xi = &x[img * cin * p..(img + 1) * cin * p];
+                            let d = (ebuf.as_mut_ptr(), p);
+                            // SAFETY: `pointwise::available()` held; d is ebuf (rows x p),
+                            // exclusively this thread's.
+                            unsafe {
+                                pointwise::pointwise(pw, c0..c0 + rows, (xi, p), p, d, &epi, None)
+                            };
+                        }
+                        (None, None) => {
                             let xi = &x[img * cin * p..(img + 1) * cin * p];
                             let (lhs, rhs) = (View::rows(&we[c0 * cin..], cin), View::rows(xi, p));
                             let d = Dst {

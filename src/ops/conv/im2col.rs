@@ -4,6 +4,7 @@
 
 use super::epilogue::Epilogue;
 use super::gemm::{matmul, Dst, View};
+use super::pointwise;
 use super::{alloc_out, Geometry};
 use crate::ops::amx;
 use crate::ops::OutPtr;
@@ -118,23 +119,41 @@ pub(super) fn banded(
             Product::F32(_) => None,
         }
         .filter(|pa| amx::kernel().is_some() && pa.dims() == (cout, k));
-        // Squeeze-excitation: the per-image input scale folded into per-image weights.
-        let scaled: Option<Vec<f32>> = in_scale.filter(|_| packed.is_none()).map(|sc| {
-            let mut v = alloc_out(n * cout * cin);
-            for (img, vi) in v.chunks_exact_mut(cout * cin).enumerate() {
-                let sc = &sc[img * cin..(img + 1) * cin];
-                for (dst, row) in vi.chunks_exact_mut(cin).zip(w.chunks_exact(cin)) {
-                    for ((d, &a), &b) in dst.iter_mut().zip(row).zip(sc) {
-                        *d = a * b;
-                    }
-                }
-            }
-            v
-        });
         let small = match packed {
             Some(_) => p <= AMX_SMALL_MAP_PIXELS,
             None => p <= SMALL_MAP_PIXELS,
         };
+        // f32 1x1 bands on AVX2 without AVX-512: the in-place kernel, its weights packed here
+        // (per image with the squeeze-excitation scale folded in).
+        let pw: Option<Vec<pointwise::Packed>> =
+            (direct && !small && packed.is_none() && pointwise::available()).then(
+                || match in_scale {
+                    Some(sc) => (0..n)
+                        .into_par_iter()
+                        .map(|img| {
+                            let sc = &sc[img * cin..(img + 1) * cin];
+                            pointwise::Packed::new(w, (cout, cin), Some(sc))
+                        })
+                        .collect(),
+                    None => vec![pointwise::Packed::new(w, (cout, cin), None)],
+                },
+            );
+        // Squeeze-excitation: the per-image input scale folded into per-image weights.
+        let scaled: Option<Vec<f32>> =
+            in_scale
+                .filter(|_| packed.is_none() && pw.is_none())
+                .map(|sc| {
+                    let mut v = alloc_out(n * cout * cin);
+                    for (img, vi) in v.chunks_exact_mut(cout * cin).enumerate() {
+                        let sc = &sc[img * cin..(img + 1) * cin];
+                        for (dst, row) in vi.chunks_exact_mut(cin).zip(w.chunks_exact(cin)) {
+                            for ((d, &a), &b) in dst.iter_mut().zip(row).zip(sc) {
+                                *d = a * b;
+                            }
+                        }
+                    }
+                    v
+                });
         if small {
             let cols = (!direct).then(|| {
                 let mut cols = alloc_out(n * k * p);
@@ -186,6 +205,13 @@ pub(super) fn banded(
                     let done = unsafe { amx::gemm_raw(pa, pb, (d, p), &tail) };
                     debug_assert!(done, "AMX refused a product it was checked for");
                 });
+                return;
+            } else if let Some(pw) = &pw {
+                let wp = &pw[if in_scale.is_some() { img } else { 0 }];
+                let res = residual.map(|r| (&r[base..], p));
+                let src = (&xi[r0 * ow..], h * wd);
+                // SAFETY: `pointwise::available()` held; the band's rows as above.
+                unsafe { pointwise::pointwise(wp, 0..cout, src, bw, (d, p), epi, res) };
                 return;
             } else if direct {
                 let wts = scaled

@@ -21,6 +21,7 @@ pub mod expand_dw;
 pub(crate) mod gemm;
 mod im2col;
 mod in_place;
+mod pointwise;
 #[cfg(test)]
 mod tests;
 mod transposed;

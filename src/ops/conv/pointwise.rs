@@ -1,0 +1,438 @@
+//! 1x1 convolutions on AVX2 + FMA (CPUs without AVX-512) reading the NCHW planes in place,
+//! with the epilogue (bias, activation, residual) applied in registers before the one store.
+//!
+//! Why not `gemm` there: on an EPYC Zen 3 `gemm`'s AVX2 kernel reached ~56 GFLOP/s per core
+//! on a 1536^3 product and ~48 per core on the encoder's 1x1 shapes (examples/encoder_pointwise),
+//! where the FMA units do ~92 and a register-blocked loop over L1-resident operands ~85. It
+//! also packs the activations (5 % of the encoder) and the epilogue is another pass.
+//! Measured there, old and new binaries alternated: the encoder's 1x1 shapes
+//! (examples/encoder_pointwise, 3x) 127 -> 116 ms per half step; `stage_profile encoder f32`
+//! (12 pairs) medians 472 -> 431 ms; STconv unchanged (0.99).
+//!
+//! The product: output channels in blocks of 4 (weights packed once per call as [block][cin][4],
+//! zero rows past cout), pixels in blocks of 24 (3 vectors): 12 accumulators, per input channel
+//! 3 loads of the plane row and 4 broadcasts. Input channels in chunks of `KC` (the chunk's
+//! 24-pixel panel, KC x 96 bytes, stays in L1 for all the output blocks); later chunks add to
+//! the partial sums stored by the earlier ones. The summation order depends on cin alone, not
+//! on the band, the batch or the thread count.
+
+use super::epilogue::Epilogue;
+use super::Act;
+
+/// Input channels per chunk (the 24-pixel panel: 24 KB).
+const KC: usize = 256;
+/// Pixels per block (3 vectors of 8).
+const PX: usize = 24;
+/// Pixels per strip (the panel packed at once, KC x 192 floats: 192 KB, in L2).
+const STRIP: usize = 8 * PX;
+/// Output channels per block.
+const CO: usize = 4;
+
+/// Whether this kernel serves f32 1x1 products on this CPU: AVX2 and FMA without AVX-512F
+/// (where `gemm`'s AVX-512 kernels are the faster ones).
+pub(crate) fn available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
+            && !std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// Weights (cout x cin, row-major) packed as [cout / 4 blocks][cin][4], zero rows past cout;
+/// `scale` (per input channel, squeeze-excitation) multiplied in.
+pub(crate) struct Packed {
+    data: Vec<f32>,
+    cout: usize,
+    cin: usize,
+}
+
+impl Packed {
+    pub fn new(w: &[f32], (cout, cin): (usize, usize), scale: Option<&[f32]>) -> Self {
+        assert_eq!(w.len(), cout * cin, "pointwise: weights are not cout x cin");
+        if let Some(s) = scale {
+            assert_eq!(s.len(), cin, "pointwise: one scale per input channel");
+        }
+        let blocks = cout.div_ceil(CO);
+        let mut data = vec![0f32; blocks * cin * CO];
+        for (co, row) in w.chunks_exact(cin).enumerate() {
+            let (b, lane) = (co / CO, co % CO);
+            let dst = &mut data[b * cin * CO..(b + 1) * cin * CO];
+            for (ci, &v) in row.iter().enumerate() {
+                dst[ci * CO + lane] = match scale {
+                    Some(s) => v * s[ci],
+                    None => v,
+                };
+            }
+        }
+        Packed { data, cout, cin }
+    }
+}
+
+/// For the output channels co in `cos` (its start a multiple of 4) and pixels j < np:
+/// dst[(co - cos.start) * ds + j] = epi(sum_ci w[co][ci] * x[ci * xs + j]) (bias indexed by
+/// co) (+ residual r[(co - cos.start) * rs + j]).
+///
+/// # Safety
+/// [`available`] must be true; `dst` valid for writes of those elements, and no one else may
+/// access them during the call. `x` and the residual are bounds-checked here.
+pub(crate) unsafe fn pointwise(
+    w: &Packed,
+    cos: std::ops::Range<usize>,
+    (x, xs): (&[f32], usize),
+    np: usize,
+    (dst, ds): (*mut f32, usize),
+    epi: &Epilogue<'_>,
+    residual: Option<(&[f32], usize)>,
+) {
+    let cin = w.cin;
+    if np == 0 || cos.is_empty() {
+        return;
+    }
+    assert!(
+        cos.end <= w.cout && cos.start.is_multiple_of(CO),
+        "pointwise: output channels {cos:?} of {}",
+        w.cout
+    );
+    assert!(
+        cin > 0 && x.len() >= (cin - 1) * xs + np,
+        "pointwise: input too short"
+    );
+    if let Some((r, rs)) = residual {
+        assert!(
+            r.len() >= (cos.len() - 1) * rs + np,
+            "pointwise: residual too short"
+        );
+    }
+    if let Some(b) = epi.bias {
+        assert!(b.len() >= cos.end, "pointwise: bias too short");
+    }
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: the caller's promises, and the bounds asserted above.
+    unsafe {
+        avx2::run(w, cos, (x, xs), np, (dst, ds), epi, residual)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    unreachable!("pointwise: not available on this architecture");
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::*;
+    use std::arch::x86_64::*;
+
+    thread_local! {
+        /// A strip's packed panel ([block][kk][24], zero-padded past the last pixel).
+        static PANEL: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn run(
+        w: &Packed,
+        cos: std::ops::Range<usize>,
+        (x, xs): (&[f32], usize),
+        np: usize,
+        (dst, ds): (*mut f32, usize),
+        epi: &Epilogue<'_>,
+        residual: Option<(&[f32], usize)>,
+    ) {
+        let cin = w.cin;
+        PANEL.with(|panel| {
+            let mut panel = panel.borrow_mut();
+            panel.resize(KC.min(cin) * STRIP, 0.0);
+            for p0 in (0..np).step_by(STRIP) {
+                let sw = STRIP.min(np - p0);
+                let subs = sw.div_ceil(PX);
+                for k0 in (0..cin).step_by(KC) {
+                    let kc = KC.min(cin - k0);
+                    let (first, last) = (k0 == 0, k0 + kc == cin);
+                    // The strip's panel, each 24-pixel block's kc rows contiguous (zero past
+                    // the last pixel): every plane row read once, 768 contiguous bytes.
+                    for kk in 0..kc {
+                        let src = &x[(k0 + kk) * xs + p0..][..sw];
+                        for (sub, seg) in src.chunks(PX).enumerate() {
+                            let row = &mut panel[(sub * kc + kk) * PX..][..PX];
+                            row[..seg.len()].copy_from_slice(seg);
+                            row[seg.len()..].fill(0.0);
+                        }
+                    }
+                    for cb in cos.start / CO..cos.end.div_ceil(CO) {
+                        let co0 = cb * CO;
+                        let rows = CO.min(cos.end - co0);
+                        let wp = w.data.as_ptr().add((cb * cin + k0) * CO);
+                        for sub in 0..subs {
+                            let width = PX.min(sw - sub * PX);
+                            let out = dst.add((co0 - cos.start) * ds + p0 + sub * PX);
+                            let mut acc = if first {
+                                [[_mm256_setzero_ps(); 3]; CO]
+                            } else {
+                                load_block(out, ds, rows, width)
+                            };
+                            acc = dot(panel.as_ptr().add(sub * kc * PX), wp, kc, acc);
+                            if last {
+                                let rrow = co0 - cos.start;
+                                let res =
+                                    residual.map(|(r, rs)| (&r[rrow * rs + p0 + sub * PX..], rs));
+                                finish(&mut acc, epi, co0, rows, width, res);
+                            }
+                            store_block(&acc, out, ds, rows, width);
+                        }
+                    }
+                }
+            }
+        });
+    }
+
+    /// acc[c][v] += sum_kk w[kk * 4 + c] * x[kk * 24 + 8 v ..][..8], kk < kc. The twelve
+    /// sums as named locals: held in an array, they were spilled to the stack on every step.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn dot(
+        x: *const f32,
+        w: *const f32,
+        kc: usize,
+        acc: [[__m256; 3]; CO],
+    ) -> [[__m256; 3]; CO] {
+        let [[mut a00, mut a01, mut a02], [mut a10, mut a11, mut a12], [mut a20, mut a21, mut a22], [mut a30, mut a31, mut a32]] =
+            acc;
+        let (mut x, mut w) = (x, w);
+        for _ in 0..kc {
+            let (x0, x1, x2) = (
+                _mm256_loadu_ps(x),
+                _mm256_loadu_ps(x.add(8)),
+                _mm256_loadu_ps(x.add(16)),
+            );
+            let b = _mm256_broadcast_ss(&*w);
+            a00 = _mm256_fmadd_ps(x0, b, a00);
+            a01 = _mm256_fmadd_ps(x1, b, a01);
+            a02 = _mm256_fmadd_ps(x2, b, a02);
+            let b = _mm256_broadcast_ss(&*w.add(1));
+            a10 = _mm256_fmadd_ps(x0, b, a10);
+            a11 = _mm256_fmadd_ps(x1, b, a11);
+            a12 = _mm256_fmadd_ps(x2, b, a12);
+            let b = _mm256_broadcast_ss(&*w.add(2));
+            a20 = _mm256_fmadd_ps(x0, b, a20);
+            a21 = _mm256_fmadd_ps(x1, b, a21);
+            a22 = _mm256_fmadd_ps(x2, b, a22);
+            let b = _mm256_broadcast_ss(&*w.add(3));
+            a30 = _mm256_fmadd_ps(x0, b, a30);
+            a31 = _mm256_fmadd_ps(x1, b, a31);
+            a32 = _mm256_fmadd_ps(x2, b, a32);
+            x = x.add(PX);
+            w = w.add(CO);
+        }
+        [
+            [a00, a01, a02],
+            [a10, a11, a12],
+            [a20, a21, a22],
+            [a30, a31, a32],
+        ]
+    }
+
+    /// The epilogue on a block's sums: bias, activation, residual (rows x width valid).
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn finish(
+        acc: &mut [[__m256; 3]; CO],
+        epi: &Epilogue<'_>,
+        co0: usize,
+        rows: usize,
+        width: usize,
+        residual: Option<(&[f32], usize)>,
+    ) {
+        if let Some(b) = epi.bias {
+            for (c, a) in acc.iter_mut().enumerate().take(rows) {
+                let bv = _mm256_set1_ps(b[co0 + c]);
+                for v in a.iter_mut() {
+                    *v = _mm256_add_ps(*v, bv);
+                }
+            }
+        }
+        match epi.act {
+            Act::None => {}
+            Act::Relu => {
+                for v in acc.iter_mut().flatten() {
+                    *v = _mm256_max_ps(*v, _mm256_setzero_ps());
+                }
+            }
+            Act::LeakyRelu(s) => {
+                let sv = _mm256_set1_ps(s);
+                for v in acc.iter_mut().flatten() {
+                    let neg = _mm256_mul_ps(*v, sv);
+                    let keep = _mm256_cmp_ps::<_CMP_GE_OQ>(*v, _mm256_setzero_ps());
+                    *v = _mm256_blendv_ps(neg, *v, keep);
+                }
+            }
+            Act::Swish => {
+                for a in acc.iter_mut() {
+                    *a = super::super::epilogue::swish_v(*a);
+                }
+            }
+        }
+        if let Some((r, rs)) = residual {
+            for (c, a) in acc.iter_mut().enumerate().take(rows) {
+                let row = &r[c * rs..];
+                if width == PX {
+                    for (j, v) in a.iter_mut().enumerate() {
+                        *v = _mm256_add_ps(*v, _mm256_loadu_ps(row.as_ptr().add(8 * j)));
+                    }
+                } else {
+                    let mut t = [0f32; PX];
+                    t[..width].copy_from_slice(&row[..width]);
+                    for (j, v) in a.iter_mut().enumerate() {
+                        *v = _mm256_add_ps(*v, _mm256_loadu_ps(t.as_ptr().add(8 * j)));
+                    }
+                }
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn store_block(
+        acc: &[[__m256; 3]; CO],
+        out: *mut f32,
+        ds: usize,
+        rows: usize,
+        width: usize,
+    ) {
+        for (c, a) in acc.iter().enumerate().take(rows) {
+            let o = out.add(c * ds);
+            if width == PX {
+                for (j, &v) in a.iter().enumerate() {
+                    _mm256_storeu_ps(o.add(8 * j), v);
+                }
+            } else {
+                let mut t = [0f32; PX];
+                for (j, &v) in a.iter().enumerate() {
+                    _mm256_storeu_ps(t.as_mut_ptr().add(8 * j), v);
+                }
+                std::ptr::copy_nonoverlapping(t.as_ptr(), o, width);
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn load_block(
+        out: *const f32,
+        ds: usize,
+        rows: usize,
+        width: usize,
+    ) -> [[__m256; 3]; CO] {
+        let mut acc = [[_mm256_setzero_ps(); 3]; CO];
+        for (c, a) in acc.iter_mut().enumerate().take(rows) {
+            let o = out.add(c * ds);
+            let mut t = [0f32; PX];
+            std::ptr::copy_nonoverlapping(o, t.as_mut_ptr(), width);
+            for (j, v) in a.iter_mut().enumerate() {
+                *v = _mm256_loadu_ps(t.as_ptr().add(8 * j));
+            }
+        }
+        acc
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Against an f64 sum, on shapes with tails of every block (pixels, output channels, input
+    /// chunks), strided planes, every activation, bias and residual, the destination's other
+    /// elements untouched.
+    #[test]
+    fn pointwise_matches_an_f64_sum() {
+        #[cfg(target_arch = "x86_64")]
+        if !(std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma"))
+        {
+            return;
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        return;
+        let val = |i: usize, s: u32| {
+            ((i as u32).wrapping_mul(2_654_435_761).wrapping_add(s) >> 8) as f32
+                / (1u32 << 24) as f32
+                - 0.5
+        };
+        for &(cout, cin, np, xs, ds) in &[
+            (4usize, 1usize, 24usize, 24usize, 24usize),
+            (5, 3, 7, 9, 8),
+            (7, 24, 49, 50, 53),
+            (32, 192, 100, 120, 100),
+            (13, 300, 61, 64, 70),
+            (3, 513, 30, 30, 31),
+        ] {
+            let w: Vec<f32> = (0..cout * cin).map(|i| val(i, 1)).collect();
+            let x: Vec<f32> = (0..cin * xs).map(|i| val(i, 2)).collect();
+            let sc: Vec<f32> = (0..cin).map(|i| 1.0 + val(i, 3)).collect();
+            let bias: Vec<f32> = (0..cout).map(|i| val(i, 4)).collect();
+            let res: Vec<f32> = (0..cout * ds).map(|i| val(i, 5)).collect();
+            for (act, with_scale, with_res) in [
+                (Act::None, false, false),
+                (Act::Swish, true, true),
+                (Act::LeakyRelu(0.1), false, true),
+                (Act::Relu, true, false),
+            ] {
+                let scale = with_scale.then_some(sc.as_slice());
+                let packed = Packed::new(&w, (cout, cin), scale);
+                let epi = Epilogue {
+                    bias: Some(&bias),
+                    act,
+                };
+                let mut out = vec![f32::NAN; cout * ds];
+                let r = with_res.then_some((res.as_slice(), ds));
+                // SAFETY: checked above that the CPU has AVX2 and FMA (the kernel does not
+                // need AVX-512 to be absent); out holds cout rows of ds >= np.
+                unsafe {
+                    #[cfg(target_arch = "x86_64")]
+                    avx2::run(
+                        &packed,
+                        0..cout,
+                        (&x, xs),
+                        np,
+                        (out.as_mut_ptr(), ds),
+                        &epi,
+                        r,
+                    )
+                };
+                for co in 0..cout {
+                    for j in 0..ds {
+                        let got = out[co * ds + j];
+                        if j >= np {
+                            assert!(got.is_nan(), "wrote past the row at {co},{j}");
+                            continue;
+                        }
+                        let mut s = bias[co] as f64;
+                        for ci in 0..cin {
+                            let wv = w[co * cin + ci] as f64 * scale.map_or(1.0, |s| s[ci] as f64);
+                            s += wv * x[ci * xs + j] as f64;
+                        }
+                        let mut want = match act {
+                            Act::None => s,
+                            Act::Relu => s.max(0.0),
+                            Act::LeakyRelu(a) => {
+                                if s >= 0.0 {
+                                    s
+                                } else {
+                                    s * a as f64
+                                }
+                            }
+                            Act::Swish => s / (1.0 + (-s).exp()),
+                        };
+                        if with_res {
+                            want += res[co * ds + j] as f64;
+                        }
+                        let tol = 1e-5 * (1.0 + (cin as f64).sqrt() * 0.1);
+                        assert!(
+                            (got as f64 - want).abs() <= tol,
+                            "{cout}x{cin} np {np} {act:?} at {co},{j}: {got} vs {want}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+}
