@@ -154,8 +154,17 @@ mod avx2 {
                         let src = &x[(k0 + kk) * xs + p0..][..sw];
                         for (sub, seg) in src.chunks(PX).enumerate() {
                             let row = &mut panel[(sub * kc + kk) * PX..][..PX];
-                            row[..seg.len()].copy_from_slice(seg);
-                            row[seg.len()..].fill(0.0);
+                            if seg.len() == PX {
+                                // Three vector moves (copy_from_slice's memmove call per 96
+                                // bytes was 16 % of the encoder).
+                                for v in 0..3 {
+                                    let l = _mm256_loadu_ps(seg.as_ptr().add(8 * v));
+                                    _mm256_storeu_ps(row.as_mut_ptr().add(8 * v), l);
+                                }
+                            } else {
+                                row[..seg.len()].copy_from_slice(seg);
+                                row[seg.len()..].fill(0.0);
+                            }
                         }
                     }
                     for cb in cos.start / CO..cos.end.div_ceil(CO) {
