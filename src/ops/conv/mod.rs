@@ -173,6 +173,9 @@ pub struct WeightCache {
     amx_transposed: std::sync::OnceLock<crate::ops::amx::PackedA>,
     amx_phases: std::sync::OnceLock<Vec<crate::ops::amx::PackedA>>,
     phases: std::sync::OnceLock<Vec<Vec<f32>>>,
+    /// The Winograd weights per tile position packed for the AVX2 product kernel.
+    f2_avx2: std::sync::OnceLock<Vec<pointwise::Packed>>,
+    f4_avx2: std::sync::OnceLock<Vec<pointwise::Packed>>,
 }
 
 impl std::fmt::Debug for WeightCache {
@@ -185,6 +188,8 @@ impl std::fmt::Debug for WeightCache {
             .field("amx_transposed", &self.amx_transposed.get().is_some())
             .field("amx_phases", &self.amx_phases.get().is_some())
             .field("phases", &self.phases.get().is_some())
+            .field("f2_avx2", &self.f2_avx2.get().is_some())
+            .field("f4_avx2", &self.f4_avx2.get().is_some())
             .finish()
     }
 }
@@ -624,8 +629,30 @@ impl ConvOp {
                 if u.len() != tile.transformed_len(cout, cin) {
                     candle_core::bail!("{NAME}: cached Winograd weights do not fit this kernel");
                 }
+                // AVX2 without AVX-512: the products by the `pointwise` kernel, each tile
+                // position's weights packed once.
+                let mut fresh_pk = None;
+                let pk = pointwise::available().then(|| {
+                    let slot = self.cache.as_ref().map(|c| match tile {
+                        Tile::F2 => &c.f2_avx2,
+                        Tile::F4 => &c.f4_avx2,
+                    });
+                    cached(slot, &mut fresh_pk, || {
+                        u.chunks_exact(cout * cin)
+                            .map(|ui| pointwise::Packed::new(ui, (cout, cin), None))
+                            .collect()
+                    })
+                });
+                let aa = tile.transformed_len(1, 1);
+                if pk.is_some_and(|pk| pk.len() != aa || pk.iter().any(|p| p.dims() != (cout, cin)))
+                {
+                    candle_core::bail!(
+                        "{NAME}: cached AVX2 Winograd weights do not fit this kernel"
+                    );
+                }
                 let mut out = alloc_out(n * cout * g.oh * g.ow);
                 let xdims = (n, cin, g.h, g.w);
+                let u = (u.as_slice(), pk.map(|v| v.as_slice()));
                 winograd::conv3x3(tile, x, xdims, u, cout, &mut out, &epi, residual);
                 out
             }

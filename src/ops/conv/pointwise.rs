@@ -69,6 +69,11 @@ impl Packed {
         }
         Packed { data, cout, cin }
     }
+
+    /// (output channels, input channels).
+    pub fn dims(&self) -> (usize, usize) {
+        (self.cout, self.cin)
+    }
 }
 
 /// For the output channels co in `cos` (its start a multiple of 4) and pixels j < np:

@@ -10,6 +10,7 @@
 
 use super::epilogue::Epilogue;
 use super::gemm::{matmul_into, View};
+use super::pointwise;
 use crate::ops::OutPtr;
 
 /// Winograd tile sizes: F(2x2, 3x3) and F(4x4, 3x3).
@@ -101,7 +102,7 @@ pub(crate) fn conv3x3(
     tile: Tile,
     x: &[f32],
     dims: (usize, usize, usize, usize),
-    u: &[f32],
+    u: (&[f32], Option<&[pointwise::Packed]>),
     cout: usize,
     out: &mut [f32],
     epi: &Epilogue,
@@ -122,7 +123,7 @@ fn tiled(
     t: &Tiling,
     x: &[f32],
     (n, cin, h, w): (usize, usize, usize, usize),
-    u: &[f32],
+    (u, packed): (&[f32], Option<&[pointwise::Packed]>),
     cout: usize,
     out: &mut [f32],
     epi: &Epilogue,
@@ -134,6 +135,13 @@ fn tiled(
     assert_eq!(out.len(), n * cout * p);
     assert_eq!(x.len(), n * cin * p);
     assert_eq!(u.len(), aa * cout * cin);
+    let packed = packed.filter(|pk| {
+        pointwise::available() && pk.len() == aa && pk.iter().all(|p| p.dims() == (cout, cin))
+    });
+    let identity = Epilogue {
+        bias: None,
+        act: super::Act::None,
+    };
     assert!(residual.is_none_or(|r| r.len() == n * cout * p));
     let rows = (BAND_FLOATS / (aa * (cin + cout) * tw).max(1)).clamp(1, th);
     // At least two bands per thread over all images, for balance (bands of a batch of small
@@ -158,6 +166,24 @@ fn tiled(
             let xi_img = &x[img * cin * p..(img + 1) * cin * p];
             (t.input)(xi_img, (cin, h, w), t0, nr, tw, v);
             for xi in 0..aa {
+                if let Some(pk) = packed {
+                    let vi = (&v[xi * cin * nt..(xi + 1) * cin * nt], nt);
+                    let mi = &mut m[xi * cout * nt..(xi + 1) * cout * nt];
+                    // SAFETY: `pointwise::available()` held (filtered above); mi is cout rows of
+                    // nt, this thread's scratch.
+                    unsafe {
+                        pointwise::pointwise(
+                            &pk[xi],
+                            0..cout,
+                            vi,
+                            nt,
+                            (mi.as_mut_ptr(), nt),
+                            &identity,
+                            None,
+                        )
+                    };
+                    continue;
+                }
                 matmul_into(
                     (cout, nt, cin),
                     &mut m[xi * cout * nt..(xi + 1) * cout * nt],
@@ -1191,29 +1217,34 @@ mod tests {
                 bias: Some(&bias),
                 act: Act::LeakyRelu(0.01),
             };
-            let mut f2 = vec![f32::NAN; cout * h * w];
-            conv3x3(
-                Tile::F2,
-                &x,
-                (1, cin, h, w),
-                &transform_weights(&wt, cout, cin),
-                cout,
-                &mut f2,
-                &epi,
-                Some(&res),
-            );
-            let mut f4 = vec![f32::NAN; cout * h * w];
-            conv3x3(
-                Tile::F4,
-                &x,
-                (1, cin, h, w),
-                &transform_weights4(&wt, cout, cin),
-                cout,
-                &mut f4,
-                &epi,
-                Some(&res),
-            );
-            for (name, got) in [("F(2x2)", &f2), ("F(4x4)", &f4)] {
+            // Both tiles, the products by gemm and (AVX2 without AVX-512) by `pointwise`.
+            let mut runs = Vec::new();
+            for (name, tile, u) in [
+                ("F(2x2)", Tile::F2, transform_weights(&wt, cout, cin)),
+                ("F(4x4)", Tile::F4, transform_weights4(&wt, cout, cin)),
+            ] {
+                let pk: Vec<pointwise::Packed> = u
+                    .chunks_exact(cout * cin)
+                    .map(|ui| pointwise::Packed::new(ui, (cout, cin), None))
+                    .collect();
+                let avx2 = pointwise::available().then_some(pk.as_slice());
+                for packed in [None, avx2] {
+                    let mut got = vec![f32::NAN; cout * h * w];
+                    let xdims = (1, cin, h, w);
+                    conv3x3(
+                        tile,
+                        &x,
+                        xdims,
+                        (&u, packed),
+                        cout,
+                        &mut got,
+                        &epi,
+                        Some(&res),
+                    );
+                    runs.push((name, got));
+                }
+            }
+            for (name, got) in &runs {
                 for (i, (&g, &e)) in got.iter().zip(&want).enumerate() {
                     assert!(
                         (g as f64 - e).abs() <= 1e-5 * (1.0 + e.abs()),
