@@ -46,6 +46,35 @@ def rel_l2(a, b):
     return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-30))
 
 
+def upstream_model(upstream, weights, threads):
+    """(torch, upstream's PowerBEV (long config, eval) with `weights`, the encoder-stage module
+    class): the model the peers run, ready to export."""
+    use_upstream_package(upstream)
+    stub_missing()
+    import torch
+    from efficientnet_pytorch import EfficientNet
+
+    EfficientNet.from_pretrained = classmethod(lambda cls, name, **kw: cls.from_name(name))
+    from powerbev.models.powerbev import PowerBEV
+
+    torch.set_num_threads(threads)
+    model = PowerBEV(config("long")).eval()
+    load_weights(torch, model, weights)
+    # The memory-efficient swish is a custom autograd function ONNX cannot export.
+    model.encoder.backbone.set_swish(memory_efficient=False)
+
+    class Lift(torch.nn.Module):
+        def __init__(self, enc):
+            super().__init__()
+            self.enc = enc
+
+        def forward(self, x):
+            x = self.enc.depth_layer(self.enc.get_features(x))
+            return x[:, : self.enc.D].softmax(dim=1), x[:, self.enc.D : self.enc.D + self.enc.C]
+
+    return torch, model, Lift
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--upstream", required=True)
@@ -58,29 +87,7 @@ def main():
     # pick it there.
     ap.add_argument("--skip-autocast", action="store_true")
     a = ap.parse_args()
-    use_upstream_package(a.upstream)
-    stub_missing()
-    import torch
-    from efficientnet_pytorch import EfficientNet
-
-    EfficientNet.from_pretrained = classmethod(lambda cls, name, **kw: cls.from_name(name))
-    from powerbev.models.powerbev import PowerBEV
-
-    torch.set_num_threads(a.threads)
-    cfg = config("long")
-    model = PowerBEV(cfg).eval()
-    load_weights(torch, model, a.weights)
-    # The memory-efficient swish is a custom autograd function ONNX cannot export.
-    model.encoder.backbone.set_swish(memory_efficient=False)
-
-    class Lift(torch.nn.Module):
-        def __init__(self, enc):
-            super().__init__()
-            self.enc = enc
-
-        def forward(self, x):
-            x = self.enc.depth_layer(self.enc.get_features(x))
-            return x[:, : self.enc.D].softmax(dim=1), x[:, self.enc.D : self.enc.D + self.enc.C]
+    torch, model, Lift = upstream_model(a.upstream, a.weights, a.threads)
 
     class Predict(torch.nn.Module):
         def __init__(self, stconv):

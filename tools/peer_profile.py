@@ -20,7 +20,8 @@ import sys
 import tempfile
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from upstream_bench import config, load_weights, stub_missing, synthetic_inputs, use_upstream_package  # noqa: E402
+from peer_bench import upstream_model  # noqa: E402
+from upstream_bench import synthetic_inputs  # noqa: E402
 
 
 def main():
@@ -30,28 +31,8 @@ def main():
     ap.add_argument("--runs", type=int, default=4)
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args()
-    use_upstream_package(a.upstream)
-    stub_missing()
-    import torch
-    from efficientnet_pytorch import EfficientNet
-
-    EfficientNet.from_pretrained = classmethod(lambda cls, name, **kw: cls.from_name(name))
-    from powerbev.models.powerbev import PowerBEV
+    torch, model, Lift = upstream_model(a.upstream, a.weights, a.threads)
     import onnxruntime as ort
-
-    torch.set_num_threads(a.threads)
-    model = PowerBEV(config("long")).eval()
-    load_weights(torch, model, a.weights)
-    model.encoder.backbone.set_swish(memory_efficient=False)
-
-    class Lift(torch.nn.Module):
-        def __init__(self, enc):
-            super().__init__()
-            self.enc = enc
-
-        def forward(self, x):
-            x = self.enc.depth_layer(self.enc.get_features(x))
-            return x[:, : self.enc.D].softmax(dim=1), x[:, self.enc.D : self.enc.D + self.enc.C]
 
     image, *_ = synthetic_inputs(torch)
     x = image[0, 0].contiguous()
