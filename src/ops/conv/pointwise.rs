@@ -1,25 +1,26 @@
-//! 1x1 convolutions on AVX2 + FMA (CPUs without AVX-512) reading the NCHW planes in place,
-//! with the epilogue (bias, activation, residual) applied in registers before the one store.
+//! 1x1 convolutions (and the Winograd products, the same shape) on AVX2 + FMA, for CPUs
+//! without AVX-512: out[co][j] = epilogue(sum_ci w[co][ci] x[ci][j]) on NCHW planes, the
+//! epilogue (bias, activation, residual) applied in registers before the one store.
 //!
 //! Why not `gemm` there: on an EPYC Zen 3 `gemm`'s AVX2 kernel reached ~56 GFLOP/s per core
 //! on a 1536^3 product and ~48 per core on the encoder's 1x1 shapes (examples/encoder_pointwise),
-//! where the FMA units do ~92 and a register-blocked loop over L1-resident operands ~85. It
-//! also packs the activations (5 % of the encoder) and the epilogue is another pass.
-//! Measured there, old and new binaries alternated: the encoder's 1x1 shapes
-//! (examples/encoder_pointwise, 3x) 127 -> 116 ms per half step; `stage_profile encoder f32`
-//! (12 pairs) medians 472 -> 431 ms; STconv unchanged (0.99).
+//! where the FMA units do ~92 and a register-blocked loop over L1-resident operands ~85; and its
+//! epilogue was another pass. Measured there, old and new binaries alternated: the encoder's 1x1
+//! shapes 127 -> 116 ms per half step, `stage_profile encoder f32` (12 pairs) 472 -> 431 ms; with
+//! the Winograd products, `stage_profile stconv f32` (6 pairs) 884 -> 800 ms.
 //!
-//! The product: output channels in blocks of 4 (weights packed once per call as [block][cin][4],
-//! zero rows past cout), pixels in blocks of 24 (3 vectors): 12 accumulators, per input channel
-//! 3 loads of the plane row and 4 broadcasts. Input channels in chunks of `KC` (the chunk's
-//! 24-pixel panel, KC x 96 bytes, stays in L1 for all the output blocks); later chunks add to
-//! the partial sums stored by the earlier ones. The summation order depends on cin alone, not
-//! on the band, the batch or the thread count.
+//! The product: output channels in blocks of 4 (weights packed once as [block][cin][4], zero
+//! rows past cout), pixels in blocks of 24 (3 vectors): 12 accumulators, per input channel 3
+//! loads and 4 broadcasts. Pixels in strips of 192 whose input rows are packed once per chunk of
+//! `KC` input channels (each block's rows contiguous, zero past the last pixel: reading the
+//! planes in place, a plane apart per row, measured slower), then every output block runs over
+//! the strip's blocks; later chunks add to the partial sums stored by the earlier ones. The
+//! summation order depends on cin alone, not on the band, the batch or the thread count.
 
 use super::epilogue::Epilogue;
 use super::Act;
 
-/// Input channels per chunk (the 24-pixel panel: 24 KB).
+/// Input channels per chunk.
 const KC: usize = 256;
 /// Pixels per block (3 vectors of 8).
 const PX: usize = 24;
