@@ -122,7 +122,7 @@ impl CustomOp3 for ExpandDw<'_> {
         if packed.is_some_and(|pa| pa.dims() != (ce, cin)) {
             candle_core::bail!("{NAME}: cached AMX weights do not fit this kernel");
         }
-        // f32 on AVX2 without AVX-512: the in-place 1x1 kernel, weights packed once here.
+        // f32 on AVX2 without AVX-512: the `pointwise` kernel, weights packed once here.
         let pw = (packed.is_none() && pointwise::available())
             .then(|| pointwise::Packed::new(we, (ce, cin), None));
         // Each image's input packed once for AMX, shared by its chunks.

@@ -123,7 +123,7 @@ pub(super) fn banded(
             Some(_) => p <= AMX_SMALL_MAP_PIXELS,
             None => p <= SMALL_MAP_PIXELS,
         };
-        // f32 1x1 bands on AVX2 without AVX-512: the in-place kernel, its weights packed here
+        // f32 1x1 bands on AVX2 without AVX-512: the `pointwise` kernel, its weights packed here
         // (per image with the squeeze-excitation scale folded in).
         let pw: Option<Vec<pointwise::Packed>> =
             (direct && !small && packed.is_none() && pointwise::available()).then(
