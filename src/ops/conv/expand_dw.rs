@@ -123,8 +123,16 @@ impl CustomOp3 for ExpandDw<'_> {
             candle_core::bail!("{NAME}: cached AMX weights do not fit this kernel");
         }
         // f32 on AVX2 without AVX-512: the `pointwise` kernel, weights packed once here.
-        let pw = (packed.is_none() && pointwise::available())
-            .then(|| pointwise::Packed::new(we, (ce, cin), None));
+        let mut fresh_pw = None;
+        let pw = (packed.is_none() && pointwise::available()).then(|| {
+            let slot = self.expand.cache.as_ref().map(|c| &c.avx2);
+            cached(slot, &mut fresh_pw, || {
+                pointwise::Packed::new(we, (ce, cin), None)
+            })
+        });
+        if pw.is_some_and(|pw| pw.dims() != (ce, cin)) {
+            candle_core::bail!("{NAME}: cached AVX2 weights do not fit this kernel");
+        }
         // Each image's input packed once for AMX, shared by its chunks.
         let mut bufs: Vec<Vec<u16>> = (0..n).map(|_| Vec::new()).collect();
         // In parallel: one image's packing is a fifth of the expansion's time on the 24->144
@@ -168,7 +176,7 @@ impl CustomOp3 for ExpandDw<'_> {
                         e.resize(rows * p, 0.0);
                     }
                     let ebuf = &mut e[..rows * p];
-                    match (packed, &pw) {
+                    match (packed, pw) {
                         (Some(pa), _) => {
                             let tail =
                                 |co: usize, _: usize, seg: &mut [f32]| epi.apply(seg, co, None);

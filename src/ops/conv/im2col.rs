@@ -49,6 +49,11 @@ pub(super) enum Product<'a> {
         f32: &'a [f32],
         packed: &'a amx::PackedA,
     },
+    /// f32 1x1 on AVX2 without AVX-512 (`pointwise`), the weights packed once.
+    Avx2 {
+        f32: &'a [f32],
+        packed: &'a pointwise::Packed,
+    },
 }
 
 /// The gemm paths (1x1 straight from the input, k x k through an im2col scratch) in bands of
@@ -111,49 +116,51 @@ pub(super) fn banded(
             })
             .collect();
         let w = match prod {
-            Product::F32(w) | Product::Amx { f32: w, .. } => w,
+            Product::F32(w) | Product::Amx { f32: w, .. } | Product::Avx2 { f32: w, .. } => w,
         };
         // AMX's preconditions checked once here, so a band's product cannot be refused.
         let packed = match prod {
             Product::Amx { packed, .. } => Some(packed),
-            Product::F32(_) => None,
+            _ => None,
         }
         .filter(|pa| amx::kernel().is_some() && pa.dims() == (cout, k));
+        let shared_pw = match prod {
+            Product::Avx2 { packed, .. } => Some(packed),
+            _ => None,
+        }
+        .filter(|pw| direct && pointwise::available() && pw.dims() == (cout, cin));
         let small = match packed {
             Some(_) => p <= AMX_SMALL_MAP_PIXELS,
             None => p <= SMALL_MAP_PIXELS,
         };
-        // f32 1x1 bands on AVX2 without AVX-512: the `pointwise` kernel, its weights packed here
-        // (per image with the squeeze-excitation scale folded in).
-        let pw: Option<Vec<pointwise::Packed>> =
-            (direct && !small && packed.is_none() && pointwise::available()).then(
-                || match in_scale {
-                    Some(sc) => (0..n)
-                        .into_par_iter()
-                        .map(|img| {
-                            let sc = &sc[img * cin..(img + 1) * cin];
-                            pointwise::Packed::new(w, (cout, cin), Some(sc))
-                        })
-                        .collect(),
-                    None => vec![pointwise::Packed::new(w, (cout, cin), None)],
-                },
-            );
-        // Squeeze-excitation: the per-image input scale folded into per-image weights.
-        let scaled: Option<Vec<f32>> =
-            in_scale
-                .filter(|_| packed.is_none() && pw.is_none())
-                .map(|sc| {
-                    let mut v = alloc_out(n * cout * cin);
-                    for (img, vi) in v.chunks_exact_mut(cout * cin).enumerate() {
+        // f32 1x1 bands on AVX2 without AVX-512: the `pointwise` kernel, with the weights the
+        // caller packed once, or per image with the squeeze-excitation scale folded in.
+        let shared_pw = shared_pw.filter(|_| !small);
+        let pw_scaled: Option<Vec<pointwise::Packed>> =
+            in_scale.filter(|_| shared_pw.is_some()).map(|sc| {
+                (0..n)
+                    .into_par_iter()
+                    .map(|img| {
                         let sc = &sc[img * cin..(img + 1) * cin];
-                        for (dst, row) in vi.chunks_exact_mut(cin).zip(w.chunks_exact(cin)) {
-                            for ((d, &a), &b) in dst.iter_mut().zip(row).zip(sc) {
-                                *d = a * b;
-                            }
+                        pointwise::Packed::new(w, (cout, cin), Some(sc))
+                    })
+                    .collect()
+            });
+        // Squeeze-excitation: the per-image input scale folded into per-image weights.
+        let scaled: Option<Vec<f32>> = in_scale
+            .filter(|_| packed.is_none() && pw_scaled.is_none())
+            .map(|sc| {
+                let mut v = alloc_out(n * cout * cin);
+                for (img, vi) in v.chunks_exact_mut(cout * cin).enumerate() {
+                    let sc = &sc[img * cin..(img + 1) * cin];
+                    for (dst, row) in vi.chunks_exact_mut(cin).zip(w.chunks_exact(cin)) {
+                        for ((d, &a), &b) in dst.iter_mut().zip(row).zip(sc) {
+                            *d = a * b;
                         }
                     }
-                    v
-                });
+                }
+                v
+            });
         if small {
             let cols = (!direct).then(|| {
                 let mut cols = alloc_out(n * k * p);
@@ -206,8 +213,8 @@ pub(super) fn banded(
                     debug_assert!(done, "AMX refused a product it was checked for");
                 });
                 return;
-            } else if let Some(pw) = &pw {
-                let wp = &pw[if in_scale.is_some() { img } else { 0 }];
+            } else if let Some(shared) = shared_pw {
+                let wp = pw_scaled.as_ref().map_or(shared, |v| &v[img]);
                 let res = residual.map(|r| (&r[base..], p));
                 let src = (&xi[r0 * ow..], h * wd);
                 // SAFETY: `pointwise::available()` held; the band's rows as above.

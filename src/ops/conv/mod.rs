@@ -176,6 +176,8 @@ pub struct WeightCache {
     /// The Winograd weights per tile position packed for the AVX2 product kernel.
     f2_avx2: std::sync::OnceLock<Vec<pointwise::Packed>>,
     f4_avx2: std::sync::OnceLock<Vec<pointwise::Packed>>,
+    /// 1x1 weights packed for it.
+    avx2: std::sync::OnceLock<pointwise::Packed>,
 }
 
 impl std::fmt::Debug for WeightCache {
@@ -190,6 +192,7 @@ impl std::fmt::Debug for WeightCache {
             .field("phases", &self.phases.get().is_some())
             .field("f2_avx2", &self.f2_avx2.get().is_some())
             .field("f4_avx2", &self.f4_avx2.get().is_some())
+            .field("avx2", &self.avx2.get().is_some())
             .finish()
     }
 }
@@ -575,6 +578,18 @@ impl ConvOp {
             ConvAlgo::Direct => {
                 let mut out = alloc_out(n * cout * g.oh * g.ow);
                 direct::conv(x, &g, w, &epi, residual, &mut out);
+                out
+            }
+            ConvAlgo::Pointwise if pointwise::available() => {
+                let make = || pointwise::Packed::new(w, (cout, cin), None);
+                let mut fresh = None;
+                let packed = cached(self.cache.as_ref().map(|c| &c.avx2), &mut fresh, make);
+                if packed.dims() != (cout, cin) {
+                    candle_core::bail!("{NAME}: cached AVX2 weights do not fit this kernel");
+                }
+                let mut out = alloc_out(n * cout * g.oh * g.ow);
+                let prod = im2col::Product::Avx2 { f32: w, packed };
+                im2col::banded(x, &g, prod, in_scale.as_deref(), &epi, residual, &mut out);
                 out
             }
             ConvAlgo::Pointwise | ConvAlgo::Im2col => {
