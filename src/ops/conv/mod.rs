@@ -320,6 +320,12 @@ pub enum ConvAlgo {
 // depend on its batch.
 const F4_MIN_CHANNEL_PAIRS: usize = 48 * 48;
 const F4_MIN_PIXELS: usize = 32 * 32;
+// AVX2 without AVX-512 (the products by `pointwise`, maps up to 32x32 as whole images:
+// `winograd::whole_images`), EPYC Zen 3, the full STconv, 2 threads, per conv in context
+// (medians of 2 x 3 runs, im2col -> F(4x4)): 192->192 at 25x25 5.6 -> 2.9 ms, 288->288 at
+// 13x13 3.6-3.9 -> 2.6, 144->144 at 13x13 1.1-1.4 -> 0.7-0.8, 96->96 at 25x25 1.6 -> 1.0;
+// at 7x7 (4 tiles, products 4 columns wide) slower: 384->384 2.8 -> 5.2 ms.
+const F4_MIN_PIXELS_AVX2: usize = 13 * 13;
 /// Input channels from which a k x k conv runs on AMX in bf16 (one tile's k is 32).
 const AMX_MIN_CHANNELS: usize = 32;
 
@@ -374,7 +380,12 @@ impl ConvAlgo {
             && g.pad == [1; 4]
             && op.in_scale.is_none();
         let (pairs, pixels) = (g.cin * g.cout, g.h * g.w);
-        if winograd_shape && pairs >= F4_MIN_CHANNEL_PAIRS && pixels >= F4_MIN_PIXELS {
+        let min_pixels = if pointwise::available() {
+            F4_MIN_PIXELS_AVX2
+        } else {
+            F4_MIN_PIXELS
+        };
+        if winograd_shape && pairs >= F4_MIN_CHANNEL_PAIRS && pixels >= min_pixels {
             ConvAlgo::Winograd(Tile::F4)
         } else {
             ConvAlgo::Im2col

@@ -8,6 +8,7 @@
 //! matrices of Cin x tiles), as many products M = U V with the transformed weights U = G g G^T
 //! (Cout x Cin each), and Y = A^T M A back into the output.
 
+use super::alloc_out;
 use super::epilogue::Epilogue;
 use super::gemm::{matmul_into, View};
 use super::pointwise;
@@ -34,6 +35,9 @@ use rayon::prelude::*;
 /// Scratch per band, in floats (V and M together): 8 MB, measured best among 2^17..2^23 on the
 /// STconv layers (examples/opbench, 2 threads).
 const BAND_FLOATS: usize = 1 << 21;
+/// Maps of at most this many tiles per image (F(4x4): 32x32) on the AVX2 product path run
+/// whole images (`whole_images`) instead of row bands.
+const WHOLE_IMAGE_TILES: usize = 64;
 
 /// U[xi][o][c] (16 x Cout x Cin) from weights (Cout, Cin, 3, 3).
 pub fn transform_weights(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
@@ -143,6 +147,9 @@ fn tiled(
         act: super::Act::None,
     };
     assert!(residual.is_none_or(|r| r.len() == n * cout * p));
+    if let Some(pk) = packed.filter(|_| th * tw <= WHOLE_IMAGE_TILES) {
+        return whole_images(t, x, (n, cin, h, w), pk, cout, out, epi, residual);
+    }
     let rows = (BAND_FLOATS / (aa * (cin + cout) * tw).max(1)).clamp(1, th);
     // At least two bands per thread over all images, for balance (bands of a batch of small
     // maps span whole images, so the products stay wide).
@@ -204,6 +211,61 @@ fn tiled(
             });
         });
     });
+}
+
+/// Small maps (AVX2 products): per image the input transform of the whole map, the a*a
+/// products in parallel (each tile position's weights read once, by one task), then the output
+/// transform. Row bands of a 25x25 map were two tile rows, 14 columns per product, every band
+/// re-reading all the transformed weights (5 MB at 192 channels). The same arithmetic per tile
+/// as the bands (the products' sums depend on cin alone), so the same bits.
+#[allow(clippy::too_many_arguments)]
+fn whole_images(
+    t: &Tiling,
+    x: &[f32],
+    (n, cin, h, w): (usize, usize, usize, usize),
+    packed: &[pointwise::Packed],
+    cout: usize,
+    out: &mut [f32],
+    epi: &Epilogue,
+    residual: Option<&[f32]>,
+) {
+    let (aa, p) = (t.a * t.a, h * w);
+    let (th, tw) = (h.div_ceil(t.m), w.div_ceil(t.m));
+    let nt = th * tw;
+    let identity = Epilogue {
+        bias: None,
+        act: super::Act::None,
+    };
+    let (mut v, mut m) = (alloc_out(aa * cin * nt), alloc_out(aa * cout * nt));
+    for img in 0..n {
+        let xi = &x[img * cin * p..(img + 1) * cin * p];
+        (t.input)(xi, (cin, h, w), 0, th, tw, &mut v);
+        m.par_chunks_mut(cout * nt)
+            .zip(v.par_chunks(cin * nt))
+            .zip(packed.par_iter())
+            .for_each(|((mi, vi), pk)| {
+                // SAFETY: the caller checked `pointwise::available()`; mi is cout rows of nt,
+                // this task's own.
+                unsafe {
+                    pointwise::pointwise(
+                        pk,
+                        0..cout,
+                        (vi, nt),
+                        nt,
+                        (mi.as_mut_ptr(), nt),
+                        &identity,
+                        None,
+                    )
+                }
+            });
+        let out_img = &mut out[img * cout * p..(img + 1) * cout * p];
+        let res_img = residual.map(|r| &r[img * cout * p..(img + 1) * cout * p]);
+        (t.output)(&m, cout, th, tw, h, w, &mut |o, oy, vals: &[f32]| {
+            let off = o * p + oy * w;
+            let r = res_img.map(|r| &r[off..off + w]);
+            epi.apply_into(vals, &mut out_img[off..off + w], o, r);
+        });
+    }
 }
 
 thread_local! {
@@ -1186,7 +1248,10 @@ mod tests {
     #[test]
     fn both_tiles_match_direct_sum_on_every_edge_case() {
         // Sizes below, at and around the tile sizes (partial tiles, maps narrower than a
-        // 6x6 patch), plus a residual and an activation through the fused epilogue.
+        // 6x6 patch), a map of more than `WHOLE_IMAGE_TILES` tiles (row bands on either
+        // product path), two images, plus a residual and an activation through the fused
+        // epilogue.
+        let n = 2;
         for &(cin, cout, h, w) in &[
             (3usize, 2usize, 1usize, 1usize),
             (2, 3, 2, 5),
@@ -1194,22 +1259,31 @@ mod tests {
             (3, 5, 7, 9),
             (5, 3, 8, 8),
             (6, 7, 13, 11),
+            (4, 6, 40, 37),
         ] {
-            let x: Vec<f32> = (0..cin * h * w)
+            let x: Vec<f32> = (0..n * cin * h * w)
                 .map(|i| ((i * 37 % 101) as f32) / 50.0 - 1.0)
                 .collect();
             let wt: Vec<f32> = (0..cout * cin * 9)
                 .map(|i| ((i * 13 % 17) as f32) / 8.0 - 1.0)
                 .collect();
-            let res: Vec<f32> = (0..cout * h * w)
+            let res: Vec<f32> = (0..n * cout * h * w)
                 .map(|i| ((i * 7 % 11) as f32) / 5.0 - 1.0)
                 .collect();
             let bias: Vec<f32> = (0..cout).map(|o| o as f32 * 0.25 - 0.5).collect();
-            let want: Vec<f64> = direct(&x, (cin, h, w), &wt, cout)
-                .iter()
+            let p = h * w;
+            let want: Vec<f64> = (0..n)
+                .flat_map(|img| {
+                    direct(
+                        &x[img * cin * p..(img + 1) * cin * p],
+                        (cin, h, w),
+                        &wt,
+                        cout,
+                    )
+                })
                 .enumerate()
-                .map(|(i, &v)| {
-                    let v = v + bias[i / (h * w)] as f64;
+                .map(|(i, v)| {
+                    let v = v + bias[i / p % cout] as f64;
                     (if v >= 0.0 { v } else { v * 0.01 }) + res[i] as f64
                 })
                 .collect();
@@ -1229,8 +1303,8 @@ mod tests {
                     .collect();
                 let avx2 = pointwise::available().then_some(pk.as_slice());
                 for packed in [None, avx2] {
-                    let mut got = vec![f32::NAN; cout * h * w];
-                    let xdims = (1, cin, h, w);
+                    let mut got = vec![f32::NAN; n * cout * p];
+                    let xdims = (n, cin, h, w);
                     conv3x3(
                         tile,
                         &x,
@@ -1241,14 +1315,14 @@ mod tests {
                         &epi,
                         Some(&res),
                     );
-                    runs.push((name, got));
+                    runs.push((name, packed.is_some(), got));
                 }
             }
-            for (name, got) in &runs {
+            for (name, avx2, got) in &runs {
                 for (i, (&g, &e)) in got.iter().zip(&want).enumerate() {
                     assert!(
                         (g as f64 - e).abs() <= 1e-5 * (1.0 + e.abs()),
-                        "{name} {cin}->{cout} {h}x{w} element {i}: {g} vs {e}"
+                        "{name} (AVX2 products: {avx2}) {cin}->{cout} {h}x{w} element {i}: {g} vs {e}"
                     );
                 }
             }
