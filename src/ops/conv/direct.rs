@@ -6,6 +6,11 @@
 //! 16->8 at 6 x 200 x 200 4.5 -> 3.25 ms), each tap one (masked) load of 16 input columns and
 //! one FMA per output channel, the weights broadcast from memory; the epilogue runs on the
 //! finished row.
+//!
+//! On AVX2 without AVX-512 (`avx2`), 8 lanes: the task first copies its input rows into a
+//! zero-padded scratch (the padding and the row ends then need no masks: AVX2 has masked
+//! loads but they are slow on AMD), then 12 sums in flight (4 channels x 24 columns, 2 x 40,
+//! 1 x 64) of the 16 registers.
 
 use super::epilogue::Epilogue;
 use super::Geometry;
@@ -19,7 +24,12 @@ pub(super) const MAX_COUT: usize = 16;
 pub(super) const MAX_K: usize = 7;
 const LANES: usize = 16;
 
-/// Whether this CPU runs the kernel.
+/// Whether this CPU runs the kernel on either width.
+pub(super) fn runs_here() -> bool {
+    available() || avx2::available()
+}
+
+/// Whether this CPU runs the AVX-512 kernel.
 pub(super) fn available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
@@ -53,7 +63,8 @@ pub(super) fn conv(
         ow,
         ..
     } = *g;
-    assert!(available() && g.stride == 1 && kw <= MAX_K);
+    assert!(runs_here() && g.stride == 1 && kw <= MAX_K);
+    let wide = available();
     assert_eq!(out.len(), n * cout * oh * ow);
     assert_eq!(w.len(), cout * cin * kh * kw);
     let p = oh * ow;
@@ -64,8 +75,8 @@ pub(super) fn conv(
     let mut co = 0;
     while co < cout {
         let size = match cout - co {
-            8.. => 8,
-            4..=7 => 4,
+            8.. if wide => 8,
+            4.. => 4,
             2..=3 => 2,
             _ => 1,
         };
@@ -88,18 +99,23 @@ pub(super) fn conv(
             oy,
             ow,
         };
-        for (co, size, wg) in &groups {
-            // SAFETY: AVX-512F (asserted above); this task alone writes output row oy of every
-            // channel of image img, at base + c * p .. + ow (channels p apart).
-            let o = (unsafe { dst.at(base + co * p) }, p);
-            unsafe {
-                match size {
-                    8 => row.run::<8, 2>(wg, o),
-                    4 => row.run::<4, 4>(wg, o),
-                    2 => row.run::<2, 8>(wg, o),
-                    _ => row.run::<1, 8>(wg, o),
+        if wide {
+            for (co, size, wg) in &groups {
+                // SAFETY: AVX-512F (checked above); this task alone writes output row oy of
+                // every channel of image img, at base + c * p .. + ow (channels p apart).
+                let o = (unsafe { dst.at(base + co * p) }, p);
+                unsafe {
+                    match size {
+                        8 => row.run::<8, 2>(wg, o),
+                        4 => row.run::<4, 4>(wg, o),
+                        2 => row.run::<2, 8>(wg, o),
+                        _ => row.run::<1, 8>(wg, o),
+                    }
                 }
             }
+        } else {
+            // SAFETY: AVX2 + FMA (`runs_here` without AVX-512); the output rows as above.
+            unsafe { avx2::row(&row, &groups, |co| (dst.at(base + co * p), p)) };
         }
         for c in 0..cout {
             // SAFETY: this task's row of channel c, stored above.
@@ -188,6 +204,148 @@ impl Row<'_> {
 
     #[cfg(not(target_arch = "x86_64"))]
     unsafe fn run<const CO: usize, const C: usize>(&self, _: &[f32], _: (*mut f32, usize)) {
+        unreachable!("available() is false off x86-64")
+    }
+}
+
+/// The AVX2 + FMA kernel (CPUs without AVX-512).
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::Row;
+    use std::arch::x86_64::*;
+
+    const L: usize = 8;
+    /// Widest column block (1 channel x 8 vectors).
+    const MAX_BLOCK: usize = 8 * L;
+
+    thread_local! {
+        /// The task's input rows, zero-padded: [ci][ky][column + left padding].
+        static ROWS: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    }
+
+    pub(super) fn available() -> bool {
+        std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
+            && !std::arch::is_x86_feature_detected!("avx512f")
+    }
+
+    /// Every group's channels of one output row; `out(co)` is where channel co's row starts
+    /// and the stride between channels.
+    ///
+    /// # Safety
+    /// AVX2 + FMA; `out` valid for writes of each group's rows of `ow` elements.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn row(
+        row: &Row<'_>,
+        groups: &[(usize, usize, Vec<f32>)],
+        out: impl Fn(usize) -> (*mut f32, usize),
+    ) {
+        let (cin, h, wd) = row.dims;
+        let (kh, kw) = row.k;
+        let (pt, pl) = row.pad;
+        // Padded column j holds input column j - pl; output column ox with tap kx reads
+        // j = ox + kx, up to the widest block's end.
+        let span = row.ow.next_multiple_of(MAX_BLOCK) + kw;
+        ROWS.with(|buf| {
+            let mut buf = buf.borrow_mut();
+            if buf.len() < cin * kh * span {
+                buf.resize(cin * kh * span, 0.0);
+            }
+            // Input columns that land inside the padded row (all of them unless the right
+            // padding is negative, i.e. ow + kw - 1 < pl + wd).
+            let n = wd.min(span.saturating_sub(pl));
+            for ci in 0..cin {
+                for ky in 0..kh {
+                    let line = &mut buf[(ci * kh + ky) * span..][..span];
+                    match (row.oy + ky).checked_sub(pt).filter(|&iy| iy < h) {
+                        Some(iy) => {
+                            let src = &row.x[(ci * h + iy) * wd..][..n];
+                            line[..pl.min(span)].fill(0.0);
+                            line[pl..pl + n].copy_from_slice(src);
+                            line[pl + n..].fill(0.0);
+                        }
+                        None => line.fill(0.0),
+                    }
+                }
+            }
+            for (co, size, wg) in groups {
+                // SAFETY: AVX2 + FMA (the caller's promise); the rows as promised.
+                unsafe {
+                    match size {
+                        4 => block::<4, 3>(&buf, span, row, wg, out(*co)),
+                        2 => block::<2, 5>(&buf, span, row, wg, out(*co)),
+                        _ => block::<1, 8>(&buf, span, row, wg, out(*co)),
+                    }
+                }
+            }
+        });
+    }
+
+    /// Output channels 0 .. CO of the row (weights tap-major: [(ci, ky, kx)][co]), C vectors
+    /// of 8 columns at a time.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn block<const CO: usize, const C: usize>(
+        rows: &[f32],
+        span: usize,
+        row: &Row<'_>,
+        w: &[f32],
+        (o, ldo): (*mut f32, usize),
+    ) {
+        let (cin, _, _) = row.dims;
+        let (kh, kw) = row.k;
+        let taps = cin * kh;
+        assert!(w.len() == CO * taps * kw && rows.len() >= taps * span && C * L <= MAX_BLOCK);
+        for xb in (0..row.ow).step_by(L * C) {
+            let mut acc = [[_mm256_setzero_ps(); C]; CO];
+            for r in 0..taps {
+                let line = rows[r * span + xb..].as_ptr();
+                for kx in 0..kw {
+                    // SAFETY: xb + kx + C * 8 <= ow rounded up to 64, + kw - 1 < span.
+                    let v: [__m256; C] =
+                        std::array::from_fn(|c| unsafe { _mm256_loadu_ps(line.add(c * L + kx)) });
+                    let wt = &w[(r * kw + kx) * CO..][..CO];
+                    for (acc, &wv) in acc.iter_mut().zip(wt) {
+                        let wv = _mm256_set1_ps(wv);
+                        for (a, v) in acc.iter_mut().zip(&v) {
+                            *a = _mm256_fmadd_ps(wv, *v, *a);
+                        }
+                    }
+                }
+            }
+            for (oc, acc) in acc.iter().enumerate() {
+                for (c, a) in acc.iter().enumerate() {
+                    let x0 = xb + c * L;
+                    if x0 >= row.ow {
+                        break;
+                    }
+                    let n = L.min(row.ow - x0);
+                    // SAFETY: columns x0 .. x0 + n of output row oc (the caller's promise).
+                    unsafe {
+                        if n == L {
+                            _mm256_storeu_ps(o.add(oc * ldo + x0), *a);
+                        } else {
+                            let mut t = [0f32; L];
+                            _mm256_storeu_ps(t.as_mut_ptr(), *a);
+                            std::ptr::copy_nonoverlapping(t.as_ptr(), o.add(oc * ldo + x0), n);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+mod avx2 {
+    pub(super) fn available() -> bool {
+        false
+    }
+
+    pub(super) unsafe fn row(
+        _: &super::Row<'_>,
+        _: &[(usize, usize, Vec<f32>)],
+        _: impl Fn(usize) -> (*mut f32, usize),
+    ) {
         unreachable!("available() is false off x86-64")
     }
 }

@@ -300,7 +300,7 @@ pub enum ConvAlgo {
     TransposedAmx,
     Winograd(Tile),
     Transposed,
-    /// Stride 1 with few channels (the heads), directly on AVX-512 (`direct`).
+    /// Stride 1 with few channels (the heads), directly on AVX-512 or AVX2 (`direct`).
     Direct,
 }
 
@@ -342,7 +342,9 @@ impl ConvAlgo {
         }
         // The heads' convs (16 -> 8 at 6 x 200 x 200 and smaller), f32 at either precision
         // (under 32 input channels AMX tiles are mostly padding); examples/opbench, 2 threads:
-        // 16->8 3x3 im2col 3.9-5.7 ms.
+        // 16->8 3x3 im2col 3.9-5.7 ms. On AVX2 (EPYC Zen 3, same benchmark, side by side in
+        // one run, direct vs im2col): 16->8 8.0-9.9 vs 10.9-12.3 ms, 8->8 3.5-4.7 vs 4.4-5.7,
+        // 8->4 2.0-2.8 vs 3.0-4.0, 4->2 0.8-1.0 vs 1.4-2.1.
         if op.fast_paths
             && g.stride == 1
             && op.in_scale.is_none()
@@ -350,7 +352,7 @@ impl ConvAlgo {
             && g.cin <= direct::MAX_CIN
             && g.cout <= direct::MAX_COUT
             && g.kw <= direct::MAX_K
-            && direct::available()
+            && direct::runs_here()
         {
             return ConvAlgo::Direct;
         }

@@ -367,7 +367,7 @@ fn direct_matches_im2col() {
         let op = ConvOp::new(1, pad)
             .act(Act::LeakyRelu(0.01))
             .bias(Some(Tensor::new(rnd(cout, 34), &d).unwrap()));
-        if !direct::available() {
+        if !direct::runs_here() {
             continue;
         }
         assert_eq!(
