@@ -142,10 +142,6 @@ fn tiled(
     let packed = packed.filter(|pk| {
         pointwise::available() && pk.len() == aa && pk.iter().all(|p| p.dims() == (cout, cin))
     });
-    let identity = Epilogue {
-        bias: None,
-        act: super::Act::None,
-    };
     assert!(residual.is_none_or(|r| r.len() == n * cout * p));
     if let Some(pk) = packed.filter(|_| th * tw <= WHOLE_IMAGE_TILES) {
         return whole_images(t, x, (n, cin, h, w), pk, cout, out, epi, residual);
@@ -174,21 +170,13 @@ fn tiled(
             (t.input)(xi_img, (cin, h, w), t0, nr, tw, v);
             for xi in 0..aa {
                 if let Some(pk) = packed {
-                    let vi = (&v[xi * cin * nt..(xi + 1) * cin * nt], nt);
-                    let mi = &mut m[xi * cout * nt..(xi + 1) * cout * nt];
-                    // SAFETY: `pointwise::available()` held (filtered above); mi is cout rows of
-                    // nt, this thread's scratch.
-                    unsafe {
-                        pointwise::pointwise(
-                            &pk[xi],
-                            0..cout,
-                            vi,
-                            nt,
-                            (mi.as_mut_ptr(), nt),
-                            &identity,
-                            None,
-                        )
-                    };
+                    let vi = &v[xi * cin * nt..(xi + 1) * cin * nt];
+                    product_avx2(
+                        &pk[xi],
+                        vi,
+                        &mut m[xi * cout * nt..(xi + 1) * cout * nt],
+                        nt,
+                    );
                     continue;
                 }
                 matmul_into(
@@ -213,6 +201,29 @@ fn tiled(
     });
 }
 
+/// One tile position's product M = U V by the AVX2 kernel: `v` cin rows and `m` cout rows of
+/// `nt` tiles.
+fn product_avx2(pk: &pointwise::Packed, v: &[f32], m: &mut [f32], nt: usize) {
+    let identity = Epilogue {
+        bias: None,
+        act: super::Act::None,
+    };
+    assert!(pointwise::available() && m.len() >= pk.dims().0 * nt);
+    // SAFETY: the kernel's CPU checked; m holds the cout rows of nt it writes, and is borrowed
+    // mutably here (v's bounds the kernel checks).
+    unsafe {
+        pointwise::pointwise(
+            pk,
+            0..pk.dims().0,
+            (v, nt),
+            nt,
+            (m.as_mut_ptr(), nt),
+            &identity,
+            None,
+        )
+    }
+}
+
 /// Small maps (AVX2 products): per image the input transform of the whole map, the a*a
 /// products in parallel (each tile position's weights read once, by one task), then the output
 /// transform. Row bands of a 25x25 map were two tile rows, 14 columns per product, every band
@@ -232,10 +243,6 @@ fn whole_images(
     let (aa, p) = (t.a * t.a, h * w);
     let (th, tw) = (h.div_ceil(t.m), w.div_ceil(t.m));
     let nt = th * tw;
-    let identity = Epilogue {
-        bias: None,
-        act: super::Act::None,
-    };
     let (mut v, mut m) = (alloc_out(aa * cin * nt), alloc_out(aa * cout * nt));
     for img in 0..n {
         let xi = &x[img * cin * p..(img + 1) * cin * p];
@@ -243,21 +250,7 @@ fn whole_images(
         m.par_chunks_mut(cout * nt)
             .zip(v.par_chunks(cin * nt))
             .zip(packed.par_iter())
-            .for_each(|((mi, vi), pk)| {
-                // SAFETY: the caller checked `pointwise::available()`; mi is cout rows of nt,
-                // this task's own.
-                unsafe {
-                    pointwise::pointwise(
-                        pk,
-                        0..cout,
-                        (vi, nt),
-                        nt,
-                        (mi.as_mut_ptr(), nt),
-                        &identity,
-                        None,
-                    )
-                }
-            });
+            .for_each(|((mi, vi), pk)| product_avx2(pk, vi, mi, nt));
         let out_img = &mut out[img * cout * p..(img + 1) * cout * p];
         let res_img = residual.map(|r| &r[img * cout * p..(img + 1) * cout * p]);
         (t.output)(&m, cout, th, tw, h, w, &mut |o, oy, vals: &[f32]| {
