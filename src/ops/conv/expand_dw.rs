@@ -127,7 +127,7 @@ impl CustomOp3 for ExpandDw<'_> {
         let pw = (packed.is_none() && pointwise::available()).then(|| {
             let slot = self.expand.cache.as_ref().map(|c| &c.avx2);
             cached(slot, &mut fresh_pw, || {
-                pointwise::Packed::new(we, (ce, cin), None)
+                pointwise::Packed::new(we, (ce, cin))
             })
         });
         if pw.is_some_and(|pw| pw.dims() != (ce, cin)) {
@@ -197,7 +197,15 @@ impl CustomOp3 for ExpandDw<'_> {
                             // SAFETY: `pointwise::available()` held; d is ebuf (rows x p),
                             // exclusively this thread's.
                             unsafe {
-                                pointwise::pointwise(pw, c0..c0 + rows, (xi, p), p, d, &epi, None)
+                                pointwise::pointwise(
+                                    pw,
+                                    c0..c0 + rows,
+                                    (xi, p, None),
+                                    p,
+                                    d,
+                                    &epi,
+                                    None,
+                                )
                             };
                         }
                         (None, None) => {

@@ -133,22 +133,12 @@ pub(super) fn banded(
             Some(_) => p <= AMX_SMALL_MAP_PIXELS,
             None => p <= SMALL_MAP_PIXELS,
         };
-        // f32 1x1 bands on AVX2 without AVX-512: the `pointwise` kernel, with the weights the
-        // caller packed once, or per image with the squeeze-excitation scale folded in.
+        // f32 1x1 bands on AVX2 without AVX-512: the `pointwise` kernel with the weights the
+        // caller packed once (it scales the input by the squeeze-excitation as it packs it).
         let shared_pw = shared_pw.filter(|_| !small);
-        let pw_scaled: Option<Vec<pointwise::Packed>> =
-            in_scale.filter(|_| shared_pw.is_some()).map(|sc| {
-                (0..n)
-                    .into_par_iter()
-                    .map(|img| {
-                        let sc = &sc[img * cin..(img + 1) * cin];
-                        pointwise::Packed::new(w, (cout, cin), Some(sc))
-                    })
-                    .collect()
-            });
         // Squeeze-excitation: the per-image input scale folded into per-image weights.
         let scaled: Option<Vec<f32>> = in_scale
-            .filter(|_| packed.is_none() && pw_scaled.is_none())
+            .filter(|_| packed.is_none() && shared_pw.is_none())
             .map(|sc| {
                 let mut v = alloc_out(n * cout * cin);
                 for (img, vi) in v.chunks_exact_mut(cout * cin).enumerate() {
@@ -213,10 +203,10 @@ pub(super) fn banded(
                     debug_assert!(done, "AMX refused a product it was checked for");
                 });
                 return;
-            } else if let Some(shared) = shared_pw {
-                let wp = pw_scaled.as_ref().map_or(shared, |v| &v[img]);
+            } else if let Some(wp) = shared_pw {
                 let res = residual.map(|r| (&r[base..], p));
-                let src = (&xi[r0 * ow..], h * wd);
+                let sc = in_scale.map(|sc| &sc[img * cin..(img + 1) * cin]);
+                let src = (&xi[r0 * ow..], h * wd, sc);
                 // SAFETY: `pointwise::available()` held; the band's rows as above.
                 unsafe { pointwise::pointwise(wp, 0..cout, src, bw, (d, p), epi, res) };
                 return;

@@ -594,7 +594,7 @@ impl ConvOp {
                 out
             }
             ConvAlgo::Pointwise if pointwise::available() => {
-                let make = || pointwise::Packed::new(w, (cout, cin), None);
+                let make = || pointwise::Packed::new(w, (cout, cin));
                 let mut fresh = None;
                 let packed = cached(self.cache.as_ref().map(|c| &c.avx2), &mut fresh, make);
                 if packed.dims() != (cout, cin) {
@@ -667,7 +667,7 @@ impl ConvOp {
                     });
                     cached(slot, &mut fresh_pk, || {
                         u.chunks_exact(cout * cin)
-                            .map(|ui| pointwise::Packed::new(ui, (cout, cin), None))
+                            .map(|ui| pointwise::Packed::new(ui, (cout, cin)))
                             .collect()
                     })
                 });

@@ -42,8 +42,7 @@ pub(crate) fn available() -> bool {
     false
 }
 
-/// Weights (cout x cin, row-major) packed as [cout / 4 blocks][cin][4], zero rows past cout;
-/// `scale` (per input channel, squeeze-excitation) multiplied in.
+/// Weights (cout x cin, row-major) packed as [cout / 4 blocks][cin][4], zero rows past cout.
 pub(crate) struct Packed {
     data: Vec<f32>,
     cout: usize,
@@ -51,21 +50,15 @@ pub(crate) struct Packed {
 }
 
 impl Packed {
-    pub fn new(w: &[f32], (cout, cin): (usize, usize), scale: Option<&[f32]>) -> Self {
+    pub fn new(w: &[f32], (cout, cin): (usize, usize)) -> Self {
         assert_eq!(w.len(), cout * cin, "pointwise: weights are not cout x cin");
-        if let Some(s) = scale {
-            assert_eq!(s.len(), cin, "pointwise: one scale per input channel");
-        }
         let blocks = cout.div_ceil(CO);
         let mut data = vec![0f32; blocks * cin * CO];
         for (co, row) in w.chunks_exact(cin).enumerate() {
             let (b, lane) = (co / CO, co % CO);
             let dst = &mut data[b * cin * CO..(b + 1) * cin * CO];
             for (ci, &v) in row.iter().enumerate() {
-                dst[ci * CO + lane] = match scale {
-                    Some(s) => v * s[ci],
-                    None => v,
-                };
+                dst[ci * CO + lane] = v;
             }
         }
         Packed { data, cout, cin }
@@ -78,8 +71,10 @@ impl Packed {
 }
 
 /// For the output channels co in `cos` (its start a multiple of 4) and pixels j < np:
-/// dst[(co - cos.start) * ds + j] = epi(sum_ci w[co][ci] * x[ci * xs + j]) (bias indexed by
-/// co) (+ residual r[(co - cos.start) * rs + j]).
+/// dst[(co - cos.start) * ds + j] = epi(sum_ci w[co][ci] * (x[ci * xs + j] * scale[ci])) (bias
+/// indexed by co) (+ residual r[(co - cos.start) * rs + j]); no scale: factors of 1.
+/// The scale (squeeze-excitation) multiplies the input as it is packed, as upstream scales
+/// the activations, so the packed weights stay shared by all images.
 ///
 /// # Safety
 /// [`available`] must be true; `dst` valid for writes of those elements, and no one else may
@@ -87,7 +82,7 @@ impl Packed {
 pub(crate) unsafe fn pointwise(
     w: &Packed,
     cos: std::ops::Range<usize>,
-    (x, xs): (&[f32], usize),
+    (x, xs, scale): (&[f32], usize, Option<&[f32]>),
     np: usize,
     (dst, ds): (*mut f32, usize),
     epi: &Epilogue<'_>,
@@ -106,6 +101,9 @@ pub(crate) unsafe fn pointwise(
         cin > 0 && x.len() >= (cin - 1) * xs + np,
         "pointwise: input too short"
     );
+    if let Some(sc) = scale {
+        assert_eq!(sc.len(), cin, "pointwise: one scale per input channel");
+    }
     if let Some((r, rs)) = residual {
         assert!(
             r.len() >= (cos.len() - 1) * rs + np,
@@ -118,7 +116,7 @@ pub(crate) unsafe fn pointwise(
     #[cfg(target_arch = "x86_64")]
     // SAFETY: the caller's promises, and the bounds asserted above.
     unsafe {
-        avx2::run(w, cos, (x, xs), np, (dst, ds), epi, residual)
+        avx2::run(w, cos, (x, xs, scale), np, (dst, ds), epi, residual)
     }
     #[cfg(not(target_arch = "x86_64"))]
     unreachable!("pointwise: not available on this architecture");
@@ -138,7 +136,7 @@ mod avx2 {
     pub(super) unsafe fn run(
         w: &Packed,
         cos: std::ops::Range<usize>,
-        (x, xs): (&[f32], usize),
+        (x, xs, scale): (&[f32], usize, Option<&[f32]>),
         np: usize,
         (dst, ds): (*mut f32, usize),
         epi: &Epilogue<'_>,
@@ -158,17 +156,23 @@ mod avx2 {
                     // the last pixel): every plane row read once, 768 contiguous bytes.
                     for kk in 0..kc {
                         let src = &x[(k0 + kk) * xs + p0..][..sw];
+                        let f = scale.map(|sc| sc[k0 + kk]);
                         for (sub, seg) in src.chunks(PX).enumerate() {
                             let row = &mut panel[(sub * kc + kk) * PX..][..PX];
                             if seg.len() == PX {
                                 // Three vector moves (copy_from_slice's memmove call per 96
                                 // bytes was 16 % of the encoder).
                                 for v in 0..3 {
-                                    let l = _mm256_loadu_ps(seg.as_ptr().add(8 * v));
+                                    let mut l = _mm256_loadu_ps(seg.as_ptr().add(8 * v));
+                                    if let Some(f) = f {
+                                        l = _mm256_mul_ps(l, _mm256_set1_ps(f));
+                                    }
                                     _mm256_storeu_ps(row.as_mut_ptr().add(8 * v), l);
                                 }
                             } else {
-                                row[..seg.len()].copy_from_slice(seg);
+                                for (d, &v) in row.iter_mut().zip(seg) {
+                                    *d = f.map_or(v, |f| v * f);
+                                }
                                 row[seg.len()..].fill(0.0);
                             }
                         }
@@ -392,7 +396,7 @@ mod tests {
                 (Act::Relu, true, false),
             ] {
                 let scale = with_scale.then_some(sc.as_slice());
-                let packed = Packed::new(&w, (cout, cin), scale);
+                let packed = Packed::new(&w, (cout, cin));
                 let epi = Epilogue {
                     bias: Some(&bias),
                     act,
@@ -406,7 +410,7 @@ mod tests {
                     avx2::run(
                         &packed,
                         0..cout,
-                        (&x, xs),
+                        (&x, xs, scale),
                         np,
                         (out.as_mut_ptr(), ds),
                         &epi,
@@ -422,8 +426,8 @@ mod tests {
                         }
                         let mut s = bias[co] as f64;
                         for ci in 0..cin {
-                            let wv = w[co * cin + ci] as f64 * scale.map_or(1.0, |s| s[ci] as f64);
-                            s += wv * x[ci * xs + j] as f64;
+                            let xv = x[ci * xs + j] as f64 * scale.map_or(1.0, |s| s[ci] as f64);
+                            s += w[co * cin + ci] as f64 * xv;
                         }
                         let mut want = match act {
                             Act::None => s,

@@ -215,7 +215,7 @@ fn product_avx2(pk: &pointwise::Packed, v: &[f32], m: &mut [f32], nt: usize) {
         pointwise::pointwise(
             pk,
             0..pk.dims().0,
-            (v, nt),
+            (v, nt, None),
             nt,
             (m.as_mut_ptr(), nt),
             &identity,
@@ -1292,7 +1292,7 @@ mod tests {
             ] {
                 let pk: Vec<pointwise::Packed> = u
                     .chunks_exact(cout * cin)
-                    .map(|ui| pointwise::Packed::new(ui, (cout, cin), None))
+                    .map(|ui| pointwise::Packed::new(ui, (cout, cin)))
                     .collect();
                 let avx2 = pointwise::available().then_some(pk.as_slice());
                 for packed in [None, avx2] {
