@@ -255,30 +255,33 @@ pub(crate) unsafe fn swish_v<const V: usize>(
     let one = _mm256_set1_ps(1.0);
     let log2e = _mm256_set1_ps(std::f32::consts::LOG2_E);
     let shifter = _mm256_set1_ps(12_582_912.0);
-    let bits = _mm256_set1_epi32((12_582_912f32.to_bits() as i32).wrapping_sub(127));
+    let shifter_bits = _mm256_set1_epi32(12_582_912f32.to_bits() as i32);
     let (ln2_hi, ln2_lo) = (_mm256_set1_ps(0.693_145_75), _mm256_set1_ps(1.428_606_8e-6));
-    let (lo_clamp, hi_clamp) = (_mm256_set1_ps(-87.0), _mm256_set1_ps(88.0));
+    let (lo_clamp, hi_clamp) = (_mm256_set1_ps(-88.0), _mm256_set1_ps(87.0));
     let c: [__m256; 5] =
         [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5].map(|v| _mm256_set1_ps(v));
-    let nx = x.map(|x| {
-        let nx = _mm256_sub_ps(_mm256_setzero_ps(), x);
-        _mm256_min_ps(_mm256_max_ps(nx, lo_clamp), hi_clamp)
-    });
-    let t: [__m256; V] = std::array::from_fn(|j| _mm256_fmadd_ps(nx[j], log2e, shifter));
+    // The steps on x rather than -x (no negation): with xc = -clamp(-x) every rounded value
+    // is the negation of the portable one (t by fnmadd, r' = -r by fmadd, Horner in -r' by
+    // fnmadd), so the bits are the same.
+    let xc = x.map(|x| _mm256_max_ps(_mm256_min_ps(x, hi_clamp), lo_clamp));
+    let t: [__m256; V] = std::array::from_fn(|j| _mm256_fnmadd_ps(xc[j], log2e, shifter));
     let k = t.map(|t| _mm256_sub_ps(t, shifter));
     let r: [__m256; V] = std::array::from_fn(|j| {
-        _mm256_fnmadd_ps(k[j], ln2_lo, _mm256_fnmadd_ps(k[j], ln2_hi, nx[j]))
+        _mm256_fmadd_ps(k[j], ln2_lo, _mm256_fmadd_ps(k[j], ln2_hi, xc[j]))
     });
     let mut q = [c[0]; V];
     for &ci in &c[1..] {
-        q = std::array::from_fn(|j| _mm256_fmadd_ps(q[j], r[j], ci));
+        q = std::array::from_fn(|j| _mm256_fnmadd_ps(q[j], r[j], ci));
     }
-    q = std::array::from_fn(|j| _mm256_fmadd_ps(q[j], r[j], one));
-    q = std::array::from_fn(|j| _mm256_fmadd_ps(q[j], r[j], one));
-    // 2^k: t's mantissa holds k + 1.5 * 2^23; (k + 127) << 23 is the float 2^k.
+    q = std::array::from_fn(|j| _mm256_fnmadd_ps(q[j], r[j], one));
+    q = std::array::from_fn(|j| _mm256_fnmadd_ps(q[j], r[j], one));
+    // e = q 2^k by adding k (t's low mantissa bits) to q's exponent: an integer add instead
+    // of a multiply on the FMA ports, the same bits wherever e is normal (below that, from
+    // x > 87 on, 1 + e is 1 either way).
     std::array::from_fn(|j| {
-        let scale = _mm256_slli_epi32::<23>(_mm256_sub_epi32(_mm256_castps_si256(t[j]), bits));
-        let e = _mm256_mul_ps(q[j], _mm256_castsi256_ps(scale));
+        let kbits =
+            _mm256_slli_epi32::<23>(_mm256_sub_epi32(_mm256_castps_si256(t[j]), shifter_bits));
+        let e = _mm256_castsi256_ps(_mm256_add_epi32(_mm256_castps_si256(q[j]), kbits));
         _mm256_div_ps(x[j], _mm256_add_ps(one, e))
     })
 }
