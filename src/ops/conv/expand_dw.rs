@@ -145,6 +145,17 @@ impl CustomOp3 for ExpandDw<'_> {
                 .collect(),
             None => Vec::new(),
         };
+        // AVX2: each image's input packed once for the kernel too, shared by its chunks (each
+        // chunk packing it again was a fifth of the kernel's time in the encoder).
+        let panels: Vec<pointwise::Panels> = match pw {
+            Some(_) if pointwise::Panels::fits(cin) && p > 0 => (0..n)
+                .into_par_iter()
+                .map(|img| {
+                    pointwise::Panels::new(&x[img * cin * p..(img + 1) * cin * p], (cin, p, p))
+                })
+                .collect(),
+            _ => Vec::new(),
+        };
         // Chunks from the geometry alone (so the result does not depend on the thread count),
         // multiples of 16 (AMX tile rows).
         let chunk = (CHUNK_FLOATS / p.max(1) / 16 * 16).clamp(16, 64);
@@ -193,19 +204,19 @@ impl CustomOp3 for ExpandDw<'_> {
                         }
                         (None, Some(pw)) => {
                             let xi = &x[img * cin * p..(img + 1) * cin * p];
+                            let src = match panels.get(img) {
+                                Some(pn) => pointwise::Src::Packed(pn),
+                                None => pointwise::Src::Planes {
+                                    x: xi,
+                                    xs: p,
+                                    scale: None,
+                                },
+                            };
                             let d = (ebuf.as_mut_ptr(), p);
                             // SAFETY: `pointwise::available()` held; d is ebuf (rows x p),
                             // exclusively this thread's.
                             unsafe {
-                                pointwise::pointwise(
-                                    pw,
-                                    c0..c0 + rows,
-                                    (xi, p, None),
-                                    p,
-                                    d,
-                                    &epi,
-                                    None,
-                                )
+                                pointwise::pointwise(pw, c0..c0 + rows, src, p, d, &epi, None)
                             };
                         }
                         (None, None) => {

@@ -206,7 +206,11 @@ pub(super) fn banded(
             } else if let Some(wp) = shared_pw {
                 let res = residual.map(|r| (&r[base..], p));
                 let sc = in_scale.map(|sc| &sc[img * cin..(img + 1) * cin]);
-                let src = (&xi[r0 * ow..], h * wd, sc);
+                let src = pointwise::Src::Planes {
+                    x: &xi[r0 * ow..],
+                    xs: h * wd,
+                    scale: sc,
+                };
                 // SAFETY: `pointwise::available()` held; the band's rows as above.
                 unsafe { pointwise::pointwise(wp, 0..cout, src, bw, (d, p), epi, res) };
                 return;

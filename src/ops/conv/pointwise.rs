@@ -12,10 +12,14 @@
 //! The product: output channels in blocks of 4 (weights packed once as [block][cin][4], zero
 //! rows past cout), pixels in blocks of 24 (3 vectors): 12 accumulators, per input channel 3
 //! loads and 4 broadcasts. Pixels in strips of 192 whose input rows are packed once per chunk of
-//! `KC` input channels (each block's rows contiguous, zero past the last pixel: reading the
-//! planes in place, a plane apart per row, measured slower), then every output block runs over
-//! the strip's blocks; later chunks add to the partial sums stored by the earlier ones. The
-//! summation order depends on cin alone, not on the band, the batch or the thread count.
+//! `KC` input channels (each block's rows contiguous: reading the planes in place, a plane
+//! apart per row, measured slower), then every output block runs over the strip's blocks;
+//! later chunks add to the partial sums stored by the earlier ones. Products that share an
+//! input (the fused expansion's channel chunks of one image) take it packed once ([`Panels`]):
+//! the encoder f32 took 1.03-1.05x as long without (paired medians, 16-20 runs alternated in
+//! one process by a one-off switch, EPYC Zen 3).
+//! The summation order depends on cin alone, not on the band, the batch, the packing or the
+//! thread count.
 
 use super::epilogue::Epilogue;
 use super::Act;
@@ -37,6 +41,15 @@ pub(crate) fn available() -> bool {
         std::arch::is_x86_feature_detected!("avx2")
             && std::arch::is_x86_feature_detected!("fma")
             && !std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+fn has_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
     }
     #[cfg(not(target_arch = "x86_64"))]
     false
@@ -70,19 +83,78 @@ impl Packed {
     }
 }
 
+/// An input of a 1x1 product: the planes as they are (packed strip by strip as the product
+/// goes), or packed once beforehand ([`Panels`]) for several products over the same input.
+#[derive(Clone, Copy)]
+pub(crate) enum Src<'a> {
+    /// cin planes of at least np pixels, `xs` apart; `scale`: a factor per input channel
+    /// (squeeze-excitation), multiplied in as the input is packed, as upstream scales the
+    /// activations (so the packed weights stay shared by all images).
+    Planes {
+        x: &'a [f32],
+        xs: usize,
+        scale: Option<&'a [f32]>,
+    },
+    Packed(&'a Panels),
+}
+
+/// An input packed once for the kernel (at most `KC` channels): each 24-pixel block's cin
+/// rows of 24 contiguous, as the product's strip panels lay them out, so products over the
+/// same input (the fused expansion's channel chunks of one image) share one packing instead
+/// of each packing it again.
+pub(crate) struct Panels {
+    data: Vec<f32>,
+    cin: usize,
+    np: usize,
+}
+
+impl Panels {
+    /// Whether inputs of `cin` channels can be packed once.
+    pub fn fits(cin: usize) -> bool {
+        cin > 0 && cin <= KC
+    }
+
+    /// `cin` planes of `np` pixels, `xs` apart, packed.
+    pub fn new(x: &[f32], (cin, np, xs): (usize, usize, usize)) -> Self {
+        assert!(Self::fits(cin), "pointwise: {cin} channels to pack at once");
+        assert!(
+            np > 0 && x.len() >= (cin - 1) * xs + np,
+            "pointwise: input too short"
+        );
+        let mut data = vec![0f32; np.div_ceil(PX) * PX * cin];
+        assert!(has_avx2_fma(), "pointwise: packing needs AVX2");
+        for p0 in (0..np).step_by(STRIP) {
+            let sw = STRIP.min(np - p0);
+            let dst = &mut data[p0 * cin..][..sw.div_ceil(PX) * PX * cin];
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the CPU has AVX2 (asserted); the strip's rows are inside x (asserted
+            // above) and its blocks inside dst.
+            unsafe {
+                avx2::pack(x, xs, None, (p0, sw), (0, cin), dst)
+            };
+            #[cfg(not(target_arch = "x86_64"))]
+            let _ = dst;
+        }
+        Panels { data, cin, np }
+    }
+
+    /// (input channels, pixels).
+    pub fn dims(&self) -> (usize, usize) {
+        (self.cin, self.np)
+    }
+}
+
 /// For the output channels co in `cos` (its start a multiple of 4) and pixels j < np:
 /// dst[(co - cos.start) * ds + j] = epi(sum_ci w[co][ci] * (x[ci * xs + j] * scale[ci])) (bias
 /// indexed by co) (+ residual r[(co - cos.start) * rs + j]); no scale: factors of 1.
-/// The scale (squeeze-excitation) multiplies the input as it is packed, as upstream scales
-/// the activations, so the packed weights stay shared by all images.
 ///
 /// # Safety
 /// [`available`] must be true; `dst` valid for writes of those elements, and no one else may
-/// access them during the call. `x` and the residual are bounds-checked here.
+/// access them during the call. The input and the residual are bounds-checked here.
 pub(crate) unsafe fn pointwise(
     w: &Packed,
     cos: std::ops::Range<usize>,
-    (x, xs, scale): (&[f32], usize, Option<&[f32]>),
+    src: Src<'_>,
     np: usize,
     (dst, ds): (*mut f32, usize),
     epi: &Epilogue<'_>,
@@ -97,12 +169,21 @@ pub(crate) unsafe fn pointwise(
         "pointwise: output channels {cos:?} of {}",
         w.cout
     );
-    assert!(
-        cin > 0 && x.len() >= (cin - 1) * xs + np,
-        "pointwise: input too short"
-    );
-    if let Some(sc) = scale {
-        assert_eq!(sc.len(), cin, "pointwise: one scale per input channel");
+    match src {
+        Src::Planes { x, xs, scale } => {
+            assert!(
+                cin > 0 && x.len() >= (cin - 1) * xs + np,
+                "pointwise: input too short"
+            );
+            if let Some(sc) = scale {
+                assert_eq!(sc.len(), cin, "pointwise: one scale per input channel");
+            }
+        }
+        Src::Packed(pn) => assert!(
+            pn.cin == cin && pn.np >= np,
+            "pointwise: packed input {:?} for {cin} channels x {np}",
+            pn.dims()
+        ),
     }
     if let Some((r, rs)) = residual {
         assert!(
@@ -116,7 +197,7 @@ pub(crate) unsafe fn pointwise(
     #[cfg(target_arch = "x86_64")]
     // SAFETY: the caller's promises, and the bounds asserted above.
     unsafe {
-        avx2::run(w, cos, (x, xs, scale), np, (dst, ds), epi, residual)
+        avx2::run(w, cos, src, np, (dst, ds), epi, residual)
     }
     #[cfg(not(target_arch = "x86_64"))]
     unreachable!("pointwise: not available on this architecture");
@@ -128,15 +209,59 @@ mod avx2 {
     use std::arch::x86_64::*;
 
     thread_local! {
-        /// A strip's packed panel ([block][kk][24], zero-padded past the last pixel).
+        /// A strip's packed panel ([block][kk][24]).
         static PANEL: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    }
+
+    /// Packs pixels p0 .. p0 + sw of input channels k0 .. k0 + kc (scaled) into `panel`
+    /// ([block][kk][24]): every plane row read once, 768 contiguous bytes. A block's lanes past
+    /// the last pixel are read from whatever follows in x (the next row or plane; only the
+    /// very end of x is copied short and zero-filled): those lanes' sums are never stored.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn pack(
+        x: &[f32],
+        xs: usize,
+        scale: Option<&[f32]>,
+        (p0, sw): (usize, usize),
+        (k0, kc): (usize, usize),
+        panel: &mut [f32],
+    ) {
+        let subs = sw.div_ceil(PX);
+        assert!(panel.len() >= subs * kc * PX);
+        for kk in 0..kc {
+            let base = (k0 + kk) * xs + p0;
+            let f = scale.map(|sc| sc[k0 + kk]);
+            for sub in 0..subs {
+                let row = &mut panel[(sub * kc + kk) * PX..][..PX];
+                let at = base + sub * PX;
+                if at + PX <= x.len() {
+                    // Three vector moves (copy_from_slice's memmove call per 96 bytes was 16 %
+                    // of the encoder).
+                    for v in 0..3 {
+                        // SAFETY: x holds at .. at + 24 (checked just above).
+                        let mut l = unsafe { _mm256_loadu_ps(x.as_ptr().add(at + 8 * v)) };
+                        if let Some(f) = f {
+                            l = _mm256_mul_ps(l, _mm256_set1_ps(f));
+                        }
+                        // SAFETY: row holds 24 floats.
+                        unsafe { _mm256_storeu_ps(row.as_mut_ptr().add(8 * v), l) };
+                    }
+                } else {
+                    let seg = &x[at..base + sw];
+                    for (d, &v) in row.iter_mut().zip(seg) {
+                        *d = f.map_or(v, |f| v * f);
+                    }
+                    row[seg.len()..].fill(0.0);
+                }
+            }
+        }
     }
 
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn run(
         w: &Packed,
         cos: std::ops::Range<usize>,
-        (x, xs, scale): (&[f32], usize, Option<&[f32]>),
+        src: Src<'_>,
         np: usize,
         (dst, ds): (*mut f32, usize),
         epi: &Epilogue<'_>,
@@ -145,38 +270,24 @@ mod avx2 {
         let cin = w.cin;
         PANEL.with(|panel| {
             let mut panel = panel.borrow_mut();
-            panel.resize(KC.min(cin) * STRIP, 0.0);
+            if let Src::Planes { .. } = src {
+                panel.resize(KC.min(cin) * STRIP, 0.0);
+            }
             for p0 in (0..np).step_by(STRIP) {
                 let sw = STRIP.min(np - p0);
                 let subs = sw.div_ceil(PX);
                 for k0 in (0..cin).step_by(KC) {
                     let kc = KC.min(cin - k0);
                     let (first, last) = (k0 == 0, k0 + kc == cin);
-                    // The strip's panel, each 24-pixel block's kc rows contiguous (zero past
-                    // the last pixel): every plane row read once, 768 contiguous bytes.
-                    for kk in 0..kc {
-                        let src = &x[(k0 + kk) * xs + p0..][..sw];
-                        let f = scale.map(|sc| sc[k0 + kk]);
-                        for (sub, seg) in src.chunks(PX).enumerate() {
-                            let row = &mut panel[(sub * kc + kk) * PX..][..PX];
-                            if seg.len() == PX {
-                                // Three vector moves (copy_from_slice's memmove call per 96
-                                // bytes was 16 % of the encoder).
-                                for v in 0..3 {
-                                    let mut l = _mm256_loadu_ps(seg.as_ptr().add(8 * v));
-                                    if let Some(f) = f {
-                                        l = _mm256_mul_ps(l, _mm256_set1_ps(f));
-                                    }
-                                    _mm256_storeu_ps(row.as_mut_ptr().add(8 * v), l);
-                                }
-                            } else {
-                                for (d, &v) in row.iter_mut().zip(seg) {
-                                    *d = f.map_or(v, |f| v * f);
-                                }
-                                row[seg.len()..].fill(0.0);
-                            }
+                    let pan = match src {
+                        Src::Planes { x, xs, scale } => {
+                            // SAFETY: AVX2 (the caller's promise).
+                            unsafe { pack(x, xs, scale, (p0, sw), (k0, kc), &mut panel) };
+                            panel.as_ptr()
                         }
-                    }
+                        // One chunk (cin <= KC): the strip's blocks, laid out as packed here.
+                        Src::Packed(pn) => pn.data[p0 * cin..][..subs * PX * cin].as_ptr(),
+                    };
                     for cb in cos.start / CO..cos.end.div_ceil(CO) {
                         let co0 = cb * CO;
                         let rows = CO.min(cos.end - co0);
@@ -189,7 +300,7 @@ mod avx2 {
                             } else {
                                 load_block(out, ds, rows, width)
                             };
-                            acc = dot(panel.as_ptr().add(sub * kc * PX), wp, kc, acc);
+                            acc = dot(pan.add(sub * kc * PX), wp, kc, acc);
                             if last {
                                 let rrow = co0 - cos.start;
                                 let res =
@@ -363,14 +474,9 @@ mod tests {
     /// elements untouched.
     #[test]
     fn pointwise_matches_an_f64_sum() {
-        #[cfg(target_arch = "x86_64")]
-        if !(std::arch::is_x86_feature_detected!("avx2")
-            && std::arch::is_x86_feature_detected!("fma"))
-        {
+        if !has_avx2_fma() {
             return;
         }
-        #[cfg(not(target_arch = "x86_64"))]
-        return;
         let val = |i: usize, s: u32| {
             ((i as u32).wrapping_mul(2_654_435_761).wrapping_add(s) >> 8) as f32
                 / (1u32 << 24) as f32
@@ -410,13 +516,41 @@ mod tests {
                     avx2::run(
                         &packed,
                         0..cout,
-                        (&x, xs, scale),
+                        Src::Planes { x: &x, xs, scale },
                         np,
                         (out.as_mut_ptr(), ds),
                         &epi,
                         r,
                     )
                 };
+                // The input packed once beforehand (the fused expansion's way, no scale
+                // there): the same bits, from a compact copy so its last block is the short
+                // one at the end of the slice.
+                if Panels::fits(cin) && scale.is_none() {
+                    let compact: Vec<f32> = (0..cin)
+                        .flat_map(|ci| x[ci * xs..ci * xs + np].iter().copied())
+                        .collect();
+                    let pn = Panels::new(&compact, (cin, np, np));
+                    let mut again = vec![f32::NAN; cout * ds];
+                    // SAFETY: as above.
+                    unsafe {
+                        #[cfg(target_arch = "x86_64")]
+                        avx2::run(
+                            &packed,
+                            0..cout,
+                            Src::Packed(&pn),
+                            np,
+                            (again.as_mut_ptr(), ds),
+                            &epi,
+                            r,
+                        )
+                    };
+                    let same = out
+                        .iter()
+                        .zip(&again)
+                        .all(|(a, b)| a.to_bits() == b.to_bits());
+                    assert!(same, "{cout}x{cin} np {np} {act:?}: packed input differs");
+                }
                 for co in 0..cout {
                     for j in 0..ds {
                         let got = out[co * ds + j];

@@ -215,7 +215,11 @@ fn product_avx2(pk: &pointwise::Packed, v: &[f32], m: &mut [f32], nt: usize) {
         pointwise::pointwise(
             pk,
             0..pk.dims().0,
-            (v, nt, None),
+            pointwise::Src::Planes {
+                x: v,
+                xs: nt,
+                scale: None,
+            },
             nt,
             (m.as_mut_ptr(), nt),
             &identity,
