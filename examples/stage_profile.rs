@@ -1,5 +1,7 @@
 //! Runs one stage of the full-size model repeatedly (for perf): `stconv` or `encoder`, then
-//! optionally a precision (`f32`, `bf16`) and a run count (default 3).
+//! optionally a precision (`f32`, `bf16`) and a run count (default 3). A run count of `serve`:
+//! after the warm-up, one timed run per line read from stdin, its milliseconds printed on a
+//! line (for tools/interleaved_bench.py, which alternates it run by run with the peers).
 use candle_core::{Device, Tensor};
 use powerbev::model::powerbev::StageTimes;
 use powerbev::runtime::Precision;
@@ -13,7 +15,11 @@ fn main() {
         .nth(2)
         .map_or(Ok(Precision::F32), |p| p.parse())
         .unwrap();
-    let runs: usize = std::env::args().nth(3).map_or(3, |r| r.parse().unwrap());
+    let serve = std::env::args().nth(3).is_some_and(|r| r == "serve");
+    let runs: usize = match serve {
+        true => 0,
+        false => std::env::args().nth(3).map_or(3, |r| r.parse().unwrap()),
+    };
     // POWERBEV_WEIGHTS: a weights file instead of random weights (seed 7).
     let store = match std::env::var_os("POWERBEV_WEIGHTS") {
         Some(p) => WeightStore::from_file(std::path::Path::new(&p), &Device::Cpu).unwrap(),
@@ -42,6 +48,20 @@ fn main() {
     // One untimed run first: the weights' first-use packing and the first touch of the
     // buffers (page faults) are not what the steady state spends.
     engine.run(once);
+    if serve {
+        use std::io::{BufRead, Write};
+        println!("ready");
+        for line in std::io::stdin().lock().lines() {
+            if line.is_err() {
+                break;
+            }
+            let t0 = std::time::Instant::now();
+            engine.run(once);
+            println!("{:.3}", t0.elapsed().as_secs_f64() * 1e3);
+            std::io::stdout().flush().unwrap();
+        }
+        return;
+    }
     let t0 = std::time::Instant::now();
     engine.run(|| {
         for _ in 0..runs {

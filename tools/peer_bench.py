@@ -75,6 +75,38 @@ def upstream_model(upstream, weights, threads):
     return torch, model, Lift
 
 
+def stage_modules(torch, model, Lift):
+    """{stage name: (module, input)}: the encoder on one timestep's six images, the STconv +
+    heads on 3 frames of BEV features with the ego-pose channels (70 x 200 x 200)."""
+
+    class Predict(torch.nn.Module):
+        def __init__(self, stconv):
+            super().__init__()
+            self.stconv = stconv
+
+        def forward(self, x):
+            out = self.stconv(x)
+            return out["segmentation"], out["instance_flow"]
+
+    image, *_ = synthetic_inputs(torch)
+    return {
+        "encoder_6_images": (Lift(model.encoder).eval(), image[0, 0].contiguous()),
+        "stconv_and_heads": (Predict(model.stconv).eval(), torch.randn(1, 3, 70, 200, 200, generator=torch.Generator().manual_seed(2))),
+    }
+
+
+def export_onnx(torch, mod, x, path):
+    torch.onnx.export(mod, (x,), path, opset_version=17, dynamo=False,
+                      input_names=["x"], output_names=["a", "b"])
+
+
+def ort_session(ort, path, threads):
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    return ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--upstream", required=True)
@@ -89,20 +121,7 @@ def main():
     a = ap.parse_args()
     torch, model, Lift = upstream_model(a.upstream, a.weights, a.threads)
 
-    class Predict(torch.nn.Module):
-        def __init__(self, stconv):
-            super().__init__()
-            self.stconv = stconv
-
-        def forward(self, x):
-            out = self.stconv(x)
-            return out["segmentation"], out["instance_flow"]
-
-    image, *_ = synthetic_inputs(torch)
-    stages = {
-        "encoder_6_images": (Lift(model.encoder).eval(), image[0, 0].contiguous()),
-        "stconv_and_heads": (Predict(model.stconv).eval(), torch.randn(1, 3, 70, 200, 200, generator=torch.Generator().manual_seed(2))),
-    }
+    stages = stage_modules(torch, model, Lift)
     import onnxruntime as ort
     import openvino as ov
 
@@ -129,12 +148,8 @@ def main():
                 for i, t in enumerate(out):
                     io[f"{name}.torch_bf16_autocast.{i}"] = t
             path = os.path.join(d, f"{name}.onnx")
-            torch.onnx.export(mod, (x,), path, opset_version=17, dynamo=False,
-                              input_names=["x"], output_names=["a", "b"])
-            so = ort.SessionOptions()
-            so.intra_op_num_threads = a.threads
-            so.inter_op_num_threads = 1
-            sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+            export_onnx(torch, mod, x, path)
+            sess = ort_session(ort, path, a.threads)
             xn = x.numpy()
             out = sess.run(None, {"x": xn})
             r["onnxruntime_f32_ms"] = median_ms(lambda: sess.run(None, {"x": xn}), a.runs)
