@@ -310,29 +310,36 @@ fn pad_plane<const K: usize, const S: usize>(
     let half = owp + K / 2;
     let rw = if S == 1 { owp + K - 1 } else { 2 * half };
     let rows = (oh - 1) * S + K;
-    scratch.clear();
-    scratch.resize(rows * rw, 0.0);
+    // Every element written below (the borders zeroed, not the whole plane first: that memset
+    // was a pass over the plane on top of the copy).
+    if scratch.len() < rows * rw {
+        scratch.resize(rows * rw, 0.0);
+    }
     for r in 0..rows {
+        let dst = &mut scratch[r * rw..(r + 1) * rw];
         let Some(iy) = r.checked_sub(pt).filter(|&iy| iy < h) else {
+            dst.fill(0.0);
             continue;
         };
         let src = &plane[iy * w..(iy + 1) * w];
-        let dst = &mut scratch[r * rw..(r + 1) * rw];
         if S == 1 {
             // Padded column c holds input column c - pl.
             let n = w.min(rw - pl);
+            dst[..pl].fill(0.0);
             dst[pl..pl + n].copy_from_slice(&src[..n]);
+            dst[pl + n..].fill(0.0);
         } else {
             for (parity, part) in dst.chunks_exact_mut(half).enumerate() {
                 // Column j of this half: padded column 2 * j + parity, input column
-                // 2 * j + parity - pl, inside the row for j in lo..hi (the rest stays zero).
+                // 2 * j + parity - pl, inside the row for j in lo..hi (zero elsewhere).
                 let lo = pl.saturating_sub(parity).div_ceil(2);
-                let hi = (w + pl - parity).div_ceil(2).min(half);
-                if lo >= hi {
-                    continue;
+                let hi = (w + pl - parity).div_ceil(2).min(half).max(lo);
+                part[..lo].fill(0.0);
+                part[hi..].fill(0.0);
+                if lo < hi {
+                    let first = 2 * lo + parity - pl;
+                    every_other(&mut part[lo..hi], &src[first..]);
                 }
-                let first = 2 * lo + parity - pl;
-                every_other(&mut part[lo..hi], &src[first..]);
             }
         }
     }
