@@ -100,10 +100,15 @@ def export_onnx(torch, mod, x, path):
                       input_names=["x"], output_names=["a", "b"])
 
 
-def ort_session(ort, path, threads):
+def ort_session(ort, path, threads, profile_prefix=None):
+    """An ONNX Runtime CPU session on `threads` intra-op threads (profiling to
+    `profile_prefix` when given)."""
     so = ort.SessionOptions()
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
+    if profile_prefix:
+        so.enable_profiling = True
+        so.profile_file_prefix = profile_prefix
     return ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
 
 

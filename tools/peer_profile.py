@@ -20,7 +20,7 @@ import sys
 import tempfile
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from peer_bench import upstream_model  # noqa: E402
+from peer_bench import export_onnx, ort_session, upstream_model  # noqa: E402
 from upstream_bench import synthetic_inputs  # noqa: E402
 
 
@@ -38,14 +38,8 @@ def main():
     x = image[0, 0].contiguous()
     with tempfile.TemporaryDirectory() as d, torch.no_grad():
         path = os.path.join(d, "encoder.onnx")
-        torch.onnx.export(Lift(model.encoder).eval(), (x,), path, opset_version=17, dynamo=False,
-                          input_names=["x"], output_names=["a", "b"])
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = a.threads
-        so.inter_op_num_threads = 1
-        so.enable_profiling = True
-        so.profile_file_prefix = os.path.join(d, "ort")
-        sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+        export_onnx(torch, Lift(model.encoder).eval(), x, path)
+        sess = ort_session(ort, path, a.threads, profile_prefix=os.path.join(d, "ort"))
         xn = x.numpy()
         sess.run(None, {"x": xn})  # warm-up, counted out below
         for _ in range(a.runs):
