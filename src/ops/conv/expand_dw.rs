@@ -145,8 +145,8 @@ impl CustomOp3 for ExpandDw<'_> {
                 .collect(),
             None => Vec::new(),
         };
-        // AVX2: each image's input packed once for the kernel too, shared by its chunks (each
-        // chunk packing it again was a fifth of the kernel's time in the encoder).
+        // AVX2: each image's input packed once for the kernel too, shared by its chunks (with
+        // each chunk packing it again the encoder took 1.03-1.05x as long).
         let panels: Vec<pointwise::Panels> = match pw {
             Some(_) if pointwise::Panels::fits(cin) && p > 0 => (0..n)
                 .into_par_iter()
