@@ -38,14 +38,13 @@ const CO: usize = 4;
 pub(crate) fn available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        std::arch::is_x86_feature_detected!("avx2")
-            && std::arch::is_x86_feature_detected!("fma")
-            && !std::arch::is_x86_feature_detected!("avx512f")
+        has_avx2_fma() && !std::arch::is_x86_feature_detected!("avx512f")
     }
     #[cfg(not(target_arch = "x86_64"))]
     false
 }
 
+/// What the kernel itself needs (packing and the tests run it on AVX-512 CPUs too).
 fn has_avx2_fma() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
@@ -121,8 +120,10 @@ impl Panels {
             np > 0 && x.len() >= (cin - 1) * xs + np,
             "pointwise: input too short"
         );
-        let mut data = vec![0f32; np.div_ceil(PX) * PX * cin];
         assert!(has_avx2_fma(), "pointwise: packing needs AVX2");
+        // Every element written below (each block's rows whole, or copied short and
+        // zero-filled): no zeroing pass first.
+        let mut data = super::alloc_out(np.div_ceil(PX) * PX * cin);
         for p0 in (0..np).step_by(STRIP) {
             let sw = STRIP.min(np - p0);
             let dst = &mut data[p0 * cin..][..sw.div_ceil(PX) * PX * cin];
