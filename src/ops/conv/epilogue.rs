@@ -236,12 +236,22 @@ unsafe fn swish_avx2(p: &mut [f32], b: f32, r: Option<&[f32]>) {
     activate_plane_portable(&mut p[full..], b, Act::Swish, r.map(|r| &r[full..n]));
 }
 
-/// swish(x) of V 8-lane vectors with their operations interleaved: one vector's swish is a
-/// ~25-operation dependency chain, and the out-of-order window of an EPYC Zen 3 held too few
-/// of them for the portable loop's one vector per iteration (1.0 against 0.4-0.5 ns per
-/// element, examples/swish_bench). The portable `exp_f32`'s steps with fused multiply-adds
-/// (clamp to [-87, 88], k by the 1.5 * 2^23 shifter, two-part ln 2, degree 6, 2^k from the
-/// exponent bits), then an exact division x / (1 + e).
+/// swish(x) = x / (1 + e), e = exp(-x), of V 8-lane vectors with their operations
+/// interleaved (one vector's swish is a dependency chain; the out-of-order window of an EPYC
+/// Zen 3 held too few of them for one vector per iteration).
+///
+/// e = 2^(m / 8) exp(-r) with m = round(-8 x log2 e) and r = x + m ln2 / 8 (|r| <= ln2 / 16):
+/// 2^(m / 8) = 2^(m >> 3) table[m & 7], the table entry by `vpermps` (it reads the index's
+/// low 3 bits, which are m's) and 2^(m >> 3) by an integer add to its exponent bits; exp(-r)
+/// to degree 3 (a least-squares fit on Chebyshev nodes, relative error 2.7e-8), then an exact
+/// division. Relative error at most 2.1 ulp for |x| <= 20 and 3.2 ulp down to the clamp
+/// (8M points against f64, measured once; the test asserts 4). It replaced exp by
+/// the portable `exp_f32`'s steps (degree 6, two-part ln 2, 2.5 ulp for |x| <= 20): 10
+/// multiply-adds per vector instead of 6, on the two ports the products also need. On an EPYC
+/// Zen 3 swish had added 40 % to the 32 -> 192 expansion at 56x120 and 60 % to 24 -> 144.
+///
+/// x is clamped to [-88, 87] first, so that e stays a normal finite number: swish(+inf) =
+/// inf, NaN stays NaN.
 ///
 /// # Safety
 /// The CPU must support AVX2 and FMA.
@@ -252,38 +262,43 @@ pub(crate) unsafe fn swish_v<const V: usize>(
     x: [std::arch::x86_64::__m256; V],
 ) -> [std::arch::x86_64::__m256; V] {
     use std::arch::x86_64::*;
+    // 2^(j / 8), j = 0..8, rounded to f32.
+    let table = _mm256_setr_ps(
+        1.0,
+        1.090_507_7,
+        1.189_207_1,
+        1.296_839_6,
+        std::f32::consts::SQRT_2,
+        1.542_210_8,
+        1.681_792_9,
+        1.834_008_1,
+    );
     let one = _mm256_set1_ps(1.0);
-    let log2e = _mm256_set1_ps(std::f32::consts::LOG2_E);
+    let log2e_8 = _mm256_set1_ps(8.0 * std::f32::consts::LOG2_E);
+    // 1.5 * 2^23: adding it rounds to an integer, which lands in the low mantissa bits.
     let shifter = _mm256_set1_ps(12_582_912.0);
-    let shifter_bits = _mm256_set1_epi32(12_582_912f32.to_bits() as i32);
-    let (ln2_hi, ln2_lo) = (_mm256_set1_ps(0.693_145_75), _mm256_set1_ps(1.428_606_8e-6));
+    // ln 2 / 8 rounded to f32 is within 2.4e-10 of it: one part suffices (|m| <= 1016).
+    let ln2_8 = _mm256_set1_ps(std::f32::consts::LN_2 / 8.0);
+    let exponent = _mm256_set1_epi32(0xff80_0000_u32 as i32);
     let (lo_clamp, hi_clamp) = (_mm256_set1_ps(-88.0), _mm256_set1_ps(87.0));
-    let c: [__m256; 5] =
-        [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5].map(|v| _mm256_set1_ps(v));
-    // The steps on x rather than -x (no negation): with xc = -clamp(-x) every rounded value
-    // is the negation of the portable one (t by fnmadd, r' = -r by fmadd, Horner in -r' by
-    // fnmadd), so the bits are the same.
+    let [c1, c2, c3] = [-1.000_000_1, 0.500_065_15, -0.166_621_1].map(|v| _mm256_set1_ps(v));
     let xc = x.map(|x| _mm256_max_ps(_mm256_min_ps(x, hi_clamp), lo_clamp));
-    let t: [__m256; V] = std::array::from_fn(|j| _mm256_fnmadd_ps(xc[j], log2e, shifter));
-    let k = t.map(|t| _mm256_sub_ps(t, shifter));
-    let r: [__m256; V] = std::array::from_fn(|j| {
-        _mm256_fmadd_ps(k[j], ln2_lo, _mm256_fmadd_ps(k[j], ln2_hi, xc[j]))
+    let t: [__m256; V] = std::array::from_fn(|j| _mm256_fnmadd_ps(xc[j], log2e_8, shifter));
+    let r: [__m256; V] =
+        std::array::from_fn(|j| _mm256_fmadd_ps(_mm256_sub_ps(t[j], shifter), ln2_8, xc[j]));
+    // table[m & 7] 2^(m >> 3): t's bits are shifter's + m, whose low 12 bits are m mod 4096;
+    // shifted up by 20 and masked to the sign and exponent field, (m >> 3) mod 512 there.
+    let scale: [__m256; V] = std::array::from_fn(|j| {
+        let tb = _mm256_castps_si256(t[j]);
+        let entry = _mm256_castps_si256(_mm256_permutevar8x32_ps(table, tb));
+        let kbits = _mm256_and_si256(_mm256_slli_epi32::<20>(tb), exponent);
+        _mm256_castsi256_ps(_mm256_add_epi32(entry, kbits))
     });
-    let mut q = [c[0]; V];
-    for &ci in &c[1..] {
-        q = std::array::from_fn(|j| _mm256_fnmadd_ps(q[j], r[j], ci));
+    let mut q: [__m256; V] = std::array::from_fn(|j| _mm256_fmadd_ps(c3, r[j], c2));
+    for c in [c1, one] {
+        q = std::array::from_fn(|j| _mm256_fmadd_ps(q[j], r[j], c));
     }
-    q = std::array::from_fn(|j| _mm256_fnmadd_ps(q[j], r[j], one));
-    q = std::array::from_fn(|j| _mm256_fnmadd_ps(q[j], r[j], one));
-    // e = q 2^k by adding k (t's low mantissa bits) to q's exponent: an integer add instead
-    // of a multiply on the FMA ports, the same bits wherever e is normal (below that, from
-    // x > 87 on, 1 + e is 1 either way).
-    std::array::from_fn(|j| {
-        let kbits =
-            _mm256_slli_epi32::<23>(_mm256_sub_epi32(_mm256_castps_si256(t[j]), shifter_bits));
-        let e = _mm256_castsi256_ps(_mm256_add_epi32(_mm256_castps_si256(q[j]), kbits));
-        _mm256_div_ps(x[j], _mm256_add_ps(one, e))
-    })
+    std::array::from_fn(|j| _mm256_div_ps(x[j], _mm256_fmadd_ps(q[j], scale[j], one)))
 }
 
 /// p = swish(p + b) (+ r) on AVX-512, 16 lanes per step (masked tail), exact to a few ulp:
