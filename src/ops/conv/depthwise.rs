@@ -318,24 +318,24 @@ fn pad_plane<const K: usize, const S: usize>(
     for r in 0..rows {
         let dst = &mut scratch[r * rw..(r + 1) * rw];
         let Some(iy) = r.checked_sub(pt).filter(|&iy| iy < h) else {
-            dst.fill(0.0);
+            zero_short(dst);
             continue;
         };
         let src = &plane[iy * w..(iy + 1) * w];
         if S == 1 {
             // Padded column c holds input column c - pl.
             let n = w.min(rw - pl);
-            dst[..pl].fill(0.0);
-            dst[pl..pl + n].copy_from_slice(&src[..n]);
-            dst[pl + n..].fill(0.0);
+            zero_short(&mut dst[..pl]);
+            copy_short(&mut dst[pl..pl + n], &src[..n]);
+            zero_short(&mut dst[pl + n..]);
         } else {
             for (parity, part) in dst.chunks_exact_mut(half).enumerate() {
                 // Column j of this half: padded column 2 * j + parity, input column
                 // 2 * j + parity - pl, inside the row for j in lo..hi (zero elsewhere).
                 let lo = pl.saturating_sub(parity).div_ceil(2);
                 let hi = (w + pl - parity).div_ceil(2).min(half).max(lo);
-                part[..lo].fill(0.0);
-                part[hi..].fill(0.0);
+                zero_short(&mut part[..lo]);
+                zero_short(&mut part[hi..]);
                 if lo < hi {
                     let first = 2 * lo + parity - pl;
                     every_other(&mut part[lo..hi], &src[first..]);
@@ -344,6 +344,83 @@ fn pad_plane<const K: usize, const S: usize>(
         }
     }
     (rw, half)
+}
+
+/// dst = src for the padded rows' short runs (a few to a few hundred floats) in fixed-size
+/// moves, 8 floats at a time and the last 8 overlapping, the tail under 8 in 4 / 2 / 1: the
+/// `copy_from_slice` and `fill` they replace were a libc call each, three per row (on 14x30
+/// planes a quarter of the depthwise conv's time).
+#[inline(always)]
+fn copy_short(dst: &mut [f32], src: &[f32]) {
+    assert_eq!(dst.len(), src.len(), "depthwise: copy lengths");
+    let n = dst.len();
+    let (d, s) = (dst.as_mut_ptr(), src.as_ptr());
+    // SAFETY: every move below is inside both slices (offsets + sizes <= n).
+    unsafe {
+        let mv8 = |i: usize| {
+            let v = std::ptr::read_unaligned(s.add(i) as *const [f32; 8]);
+            std::ptr::write_unaligned(d.add(i) as *mut [f32; 8], v);
+        };
+        if n >= 8 {
+            let mut i = 0;
+            while i + 8 <= n {
+                mv8(i);
+                // Opaque to the optimiser, which otherwise turns the loop back into a call.
+                i = std::hint::black_box(i) + 8;
+            }
+            if !n.is_multiple_of(8) {
+                mv8(n - 8);
+            }
+            return;
+        }
+        let mut i = 0;
+        if n & 4 != 0 {
+            let v = std::ptr::read_unaligned(s as *const [f32; 4]);
+            std::ptr::write_unaligned(d as *mut [f32; 4], v);
+            i = 4;
+        }
+        if n & 2 != 0 {
+            let v = std::ptr::read_unaligned(s.add(i) as *const [f32; 2]);
+            std::ptr::write_unaligned(d.add(i) as *mut [f32; 2], v);
+            i += 2;
+        }
+        if n & 1 != 0 {
+            *d.add(i) = *s.add(i);
+        }
+    }
+}
+
+/// dst = 0 as [`copy_short`] moves.
+#[inline(always)]
+fn zero_short(dst: &mut [f32]) {
+    let n = dst.len();
+    let d = dst.as_mut_ptr();
+    // SAFETY: every store below is inside dst (offsets + sizes <= n).
+    unsafe {
+        if n >= 8 {
+            let mut i = 0;
+            while i + 8 <= n {
+                std::ptr::write_unaligned(d.add(i) as *mut [f32; 8], [0.0; 8]);
+                i = std::hint::black_box(i) + 8;
+            }
+            if !n.is_multiple_of(8) {
+                std::ptr::write_unaligned(d.add(n - 8) as *mut [f32; 8], [0.0; 8]);
+            }
+            return;
+        }
+        let mut i = 0;
+        if n & 4 != 0 {
+            std::ptr::write_unaligned(d as *mut [f32; 4], [0.0; 4]);
+            i = 4;
+        }
+        if n & 2 != 0 {
+            std::ptr::write_unaligned(d.add(i) as *mut [f32; 2], [0.0; 2]);
+            i += 2;
+        }
+        if n & 1 != 0 {
+            *d.add(i) = 0.0;
+        }
+    }
 }
 
 /// dst[j] = src[2 j] (src at least 2 dst.len() - 1 long): a stride-2 plane's column phase.
@@ -820,7 +897,7 @@ unsafe fn store_block_avx2<const R: usize, const C: usize>(
                 let mut t = [0f32; LANES];
                 // SAFETY: t holds 8 floats.
                 unsafe { _mm256_storeu_ps(t.as_mut_ptr(), *a) };
-                dst.copy_from_slice(&t[..n]);
+                copy_short(dst, &t[..n]);
             }
         }
     }
@@ -961,6 +1038,26 @@ impl CustomOp2 for Depthwise {
 mod tests {
     use super::*;
     use candle_core::Device;
+
+    #[test]
+    fn short_copies_and_fills_touch_exactly_their_range() {
+        // Every length through three 8-float moves and a tail, inside a longer buffer whose
+        // elements either side must stay as they were.
+        for n in 0..40usize {
+            for at in [0usize, 1, 3] {
+                let src: Vec<f32> = (0..n).map(|i| i as f32 + 0.5).collect();
+                let mut buf = vec![-7.0f32; n + at + 9];
+                copy_short(&mut buf[at..at + n], &src);
+                assert!(buf[..at].iter().all(|&v| v == -7.0), "n {n} at {at}");
+                assert_eq!(&buf[at..at + n], &src[..], "n {n} at {at}");
+                assert!(buf[at + n..].iter().all(|&v| v == -7.0), "n {n} at {at}");
+                zero_short(&mut buf[at..at + n]);
+                assert!(buf[..at].iter().all(|&v| v == -7.0), "n {n} at {at}");
+                assert!(buf[at..at + n].iter().all(|&v| v == 0.0), "n {n} at {at}");
+                assert!(buf[at + n..].iter().all(|&v| v == -7.0), "n {n} at {at}");
+            }
+        }
+    }
 
     #[test]
     fn matches_reference_loop() {
