@@ -2,7 +2,7 @@
 //! group; this kernel runs each (image, channel) plane directly, in parallel.
 
 use super::epilogue::activate_plane;
-use super::{Act, Pad};
+use super::{copy_short, zero_short, Act, Pad};
 use crate::ops::f32_slice;
 use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor};
 use rayon::prelude::*;
@@ -344,83 +344,6 @@ fn pad_plane<const K: usize, const S: usize>(
         }
     }
     (rw, half)
-}
-
-/// dst = src for the padded rows' short runs (a few to a few hundred floats) in fixed-size
-/// moves, 8 floats at a time and the last 8 overlapping, the tail under 8 in 4 / 2 / 1: the
-/// `copy_from_slice` and `fill` they replace were a libc call each, three per row (on 14x30
-/// planes a quarter of the depthwise conv's time).
-#[inline(always)]
-fn copy_short(dst: &mut [f32], src: &[f32]) {
-    assert_eq!(dst.len(), src.len(), "depthwise: copy lengths");
-    let n = dst.len();
-    let (d, s) = (dst.as_mut_ptr(), src.as_ptr());
-    // SAFETY: every move below is inside both slices (offsets + sizes <= n).
-    unsafe {
-        let mv8 = |i: usize| {
-            let v = std::ptr::read_unaligned(s.add(i) as *const [f32; 8]);
-            std::ptr::write_unaligned(d.add(i) as *mut [f32; 8], v);
-        };
-        if n >= 8 {
-            let mut i = 0;
-            while i + 8 <= n {
-                mv8(i);
-                // Opaque to the optimiser, which otherwise turns the loop back into a call.
-                i = std::hint::black_box(i) + 8;
-            }
-            if !n.is_multiple_of(8) {
-                mv8(n - 8);
-            }
-            return;
-        }
-        let mut i = 0;
-        if n & 4 != 0 {
-            let v = std::ptr::read_unaligned(s as *const [f32; 4]);
-            std::ptr::write_unaligned(d as *mut [f32; 4], v);
-            i = 4;
-        }
-        if n & 2 != 0 {
-            let v = std::ptr::read_unaligned(s.add(i) as *const [f32; 2]);
-            std::ptr::write_unaligned(d.add(i) as *mut [f32; 2], v);
-            i += 2;
-        }
-        if n & 1 != 0 {
-            *d.add(i) = *s.add(i);
-        }
-    }
-}
-
-/// dst = 0 as [`copy_short`] moves.
-#[inline(always)]
-fn zero_short(dst: &mut [f32]) {
-    let n = dst.len();
-    let d = dst.as_mut_ptr();
-    // SAFETY: every store below is inside dst (offsets + sizes <= n).
-    unsafe {
-        if n >= 8 {
-            let mut i = 0;
-            while i + 8 <= n {
-                std::ptr::write_unaligned(d.add(i) as *mut [f32; 8], [0.0; 8]);
-                i = std::hint::black_box(i) + 8;
-            }
-            if !n.is_multiple_of(8) {
-                std::ptr::write_unaligned(d.add(n - 8) as *mut [f32; 8], [0.0; 8]);
-            }
-            return;
-        }
-        let mut i = 0;
-        if n & 4 != 0 {
-            std::ptr::write_unaligned(d as *mut [f32; 4], [0.0; 4]);
-            i = 4;
-        }
-        if n & 2 != 0 {
-            std::ptr::write_unaligned(d.add(i) as *mut [f32; 2], [0.0; 2]);
-            i += 2;
-        }
-        if n & 1 != 0 {
-            *d.add(i) = 0.0;
-        }
-    }
 }
 
 /// dst[j] = src[2 j] (src at least 2 dst.len() - 1 long): a stride-2 plane's column phase.
@@ -1038,26 +961,6 @@ impl CustomOp2 for Depthwise {
 mod tests {
     use super::*;
     use candle_core::Device;
-
-    #[test]
-    fn short_copies_and_fills_touch_exactly_their_range() {
-        // Every length through three 8-float moves and a tail, inside a longer buffer whose
-        // elements either side must stay as they were.
-        for n in 0..40usize {
-            for at in [0usize, 1, 3] {
-                let src: Vec<f32> = (0..n).map(|i| i as f32 + 0.5).collect();
-                let mut buf = vec![-7.0f32; n + at + 9];
-                copy_short(&mut buf[at..at + n], &src);
-                assert!(buf[..at].iter().all(|&v| v == -7.0), "n {n} at {at}");
-                assert_eq!(&buf[at..at + n], &src[..], "n {n} at {at}");
-                assert!(buf[at + n..].iter().all(|&v| v == -7.0), "n {n} at {at}");
-                zero_short(&mut buf[at..at + n]);
-                assert!(buf[..at].iter().all(|&v| v == -7.0), "n {n} at {at}");
-                assert!(buf[at..at + n].iter().all(|&v| v == 0.0), "n {n} at {at}");
-                assert!(buf[at + n..].iter().all(|&v| v == -7.0), "n {n} at {at}");
-            }
-        }
-    }
 
     #[test]
     fn matches_reference_loop() {

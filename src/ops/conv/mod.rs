@@ -717,6 +717,83 @@ fn transpose(w: &[f32], rows: usize, cols: usize) -> Vec<f32> {
     t
 }
 
+/// dst = src for short runs (a few to a few hundred floats: padded rows, clipped block
+/// stores) in fixed-size moves, 8 floats at a time and the last 8 overlapping, the tail under
+/// 8 in 4 / 2 / 1: the `copy_from_slice` and `fill` they replace were a libc call each (in the
+/// depthwise padding three per row, on 14x30 planes a quarter of the depthwise conv's time).
+#[inline(always)]
+pub(crate) fn copy_short(dst: &mut [f32], src: &[f32]) {
+    assert_eq!(dst.len(), src.len(), "depthwise: copy lengths");
+    let n = dst.len();
+    let (d, s) = (dst.as_mut_ptr(), src.as_ptr());
+    // SAFETY: every move below is inside both slices (offsets + sizes <= n).
+    unsafe {
+        let mv8 = |i: usize| {
+            let v = std::ptr::read_unaligned(s.add(i) as *const [f32; 8]);
+            std::ptr::write_unaligned(d.add(i) as *mut [f32; 8], v);
+        };
+        if n >= 8 {
+            let mut i = 0;
+            while i + 8 <= n {
+                mv8(i);
+                // Opaque to the optimiser, which otherwise turns the loop back into a call.
+                i = std::hint::black_box(i) + 8;
+            }
+            if !n.is_multiple_of(8) {
+                mv8(n - 8);
+            }
+            return;
+        }
+        let mut i = 0;
+        if n & 4 != 0 {
+            let v = std::ptr::read_unaligned(s as *const [f32; 4]);
+            std::ptr::write_unaligned(d as *mut [f32; 4], v);
+            i = 4;
+        }
+        if n & 2 != 0 {
+            let v = std::ptr::read_unaligned(s.add(i) as *const [f32; 2]);
+            std::ptr::write_unaligned(d.add(i) as *mut [f32; 2], v);
+            i += 2;
+        }
+        if n & 1 != 0 {
+            *d.add(i) = *s.add(i);
+        }
+    }
+}
+
+/// dst = 0 as [`copy_short`] moves.
+#[inline(always)]
+pub(crate) fn zero_short(dst: &mut [f32]) {
+    let n = dst.len();
+    let d = dst.as_mut_ptr();
+    // SAFETY: every store below is inside dst (offsets + sizes <= n).
+    unsafe {
+        if n >= 8 {
+            let mut i = 0;
+            while i + 8 <= n {
+                std::ptr::write_unaligned(d.add(i) as *mut [f32; 8], [0.0; 8]);
+                i = std::hint::black_box(i) + 8;
+            }
+            if !n.is_multiple_of(8) {
+                std::ptr::write_unaligned(d.add(n - 8) as *mut [f32; 8], [0.0; 8]);
+            }
+            return;
+        }
+        let mut i = 0;
+        if n & 4 != 0 {
+            std::ptr::write_unaligned(d as *mut [f32; 4], [0.0; 4]);
+            i = 4;
+        }
+        if n & 2 != 0 {
+            std::ptr::write_unaligned(d.add(i) as *mut [f32; 2], [0.0; 2]);
+            i += 2;
+        }
+        if n & 1 != 0 {
+            *d.add(i) = 0.0;
+        }
+    }
+}
+
 /// A buffer every element of which the caller writes before reading.
 pub(crate) fn alloc_out(n: usize) -> Vec<f32> {
     let mut v = Vec::with_capacity(n);

@@ -411,7 +411,7 @@ mod avx2 {
                     }
                 } else {
                     let mut t = [0f32; PX];
-                    t[..width].copy_from_slice(&row[..width]);
+                    super::super::copy_short(&mut t[..width], &row[..width]);
                     for (j, v) in a.iter_mut().enumerate() {
                         *v = _mm256_add_ps(*v, _mm256_loadu_ps(t.as_ptr().add(8 * j)));
                     }
@@ -440,7 +440,8 @@ mod avx2 {
                 for (j, &v) in a.iter().enumerate() {
                     _mm256_storeu_ps(t.as_mut_ptr().add(8 * j), v);
                 }
-                std::ptr::copy_nonoverlapping(t.as_ptr(), o, width);
+                // Fixed-size moves, not a libc call per row.
+                super::super::copy_short(std::slice::from_raw_parts_mut(o, width), &t[..width]);
             }
         }
     }
@@ -456,8 +457,16 @@ mod avx2 {
         let mut acc = [[_mm256_setzero_ps(); 3]; CO];
         for (c, a) in acc.iter_mut().enumerate().take(rows) {
             let o = out.add(c * ds);
+            if width == PX {
+                for (j, v) in a.iter_mut().enumerate() {
+                    *v = _mm256_loadu_ps(o.add(8 * j));
+                }
+                continue;
+            }
+            // A clipped block through a buffer in fixed-size moves (a libc call per row was
+            // the copy before, for whole blocks too).
             let mut t = [0f32; PX];
-            std::ptr::copy_nonoverlapping(o, t.as_mut_ptr(), width);
+            super::super::copy_short(&mut t[..width], std::slice::from_raw_parts(o, width));
             for (j, v) in a.iter_mut().enumerate() {
                 *v = _mm256_loadu_ps(t.as_ptr().add(8 * j));
             }

@@ -604,3 +604,23 @@ fn expand_depthwise_matches_the_composition() {
     };
     assert!(expand_depthwise(&x, &we, &ConvOp::new(1, [0; 4]), &wd, spec).is_err());
 }
+
+#[test]
+fn short_copies_and_fills_touch_exactly_their_range() {
+    // Every length through three 8-float moves and a tail, inside a longer buffer whose
+    // elements either side must stay as they were.
+    for n in 0..40usize {
+        for at in [0usize, 1, 3] {
+            let src: Vec<f32> = (0..n).map(|i| i as f32 + 0.5).collect();
+            let mut buf = vec![-7.0f32; n + at + 9];
+            copy_short(&mut buf[at..at + n], &src);
+            assert!(buf[..at].iter().all(|&v| v == -7.0), "n {n} at {at}");
+            assert_eq!(&buf[at..at + n], &src[..], "n {n} at {at}");
+            assert!(buf[at + n..].iter().all(|&v| v == -7.0), "n {n} at {at}");
+            zero_short(&mut buf[at..at + n]);
+            assert!(buf[..at].iter().all(|&v| v == -7.0), "n {n} at {at}");
+            assert!(buf[at..at + n].iter().all(|&v| v == 0.0), "n {n} at {at}");
+            assert!(buf[at + n..].iter().all(|&v| v == -7.0), "n {n} at {at}");
+        }
+    }
+}
