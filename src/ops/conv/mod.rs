@@ -284,7 +284,7 @@ pub(crate) fn out_size(
 /// How the CPU computes a conv.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ConvAlgo {
-    /// 1x1 on 1x1 maps: (N, Cin) x (Cin, Cout), all images in one product.
+    /// 1x1 on 1x1 maps (squeeze-excitation): each image's (Cin) x (Cin, Cout) product.
     PointwiseBatched,
     /// 1x1 stride 1: products straight from the input planes, in row bands.
     Pointwise,
@@ -581,10 +581,19 @@ impl ConvOp {
                 transposed::transposed(x, &g, w, Some(packed), &epi, residual)
             }
             ConvAlgo::PointwiseBatched => {
-                let mut out = alloc_out(n * cout);
+                // Each image's row on its own, in a fixed order (ci ascending, a product then
+                // a sum, whatever the vector width): gemm's product of all N rows at once took
+                // another path for one row than for several, so an image's squeeze-excitation,
+                // and through it the encoder's output, depended on its batch.
+                let mut out = vec![0f32; n * cout];
                 let wt = transpose(w, cout, cin);
-                let (lhs, rhs) = (gemm::View::rows(x, cin), gemm::View::rows(&wt, cout));
-                gemm::matmul_into((n, cout, cin), &mut out, cout, lhs, rhs, true);
+                for (o, xi) in out.chunks_exact_mut(cout).zip(x.chunks_exact(cin)) {
+                    for (&xv, wrow) in xi.iter().zip(wt.chunks_exact(cout)) {
+                        for (ov, &wv) in o.iter_mut().zip(wrow) {
+                            *ov += xv * wv;
+                        }
+                    }
+                }
                 epi.apply_planes(&mut out, 1, residual);
                 out
             }

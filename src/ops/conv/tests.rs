@@ -415,6 +415,12 @@ fn results_do_not_depend_on_the_thread_count() {
         (1, 96, 80, 7, 7, ConvOp::new(1, [1; 4])),
         (2, 64, 72, 7, 7, ConvOp::new(1, [0; 4])),
         (1, 96, 48, 7, 7, ConvOp::new(2, [1; 4]).transposed(1)),
+        // 1x1 on 1x1 maps (the squeeze-excitation's products): gemm's product of all the
+        // images' rows at once gave one image alone other bits.
+        (3, 960, 40, 1, 1, ConvOp::new(1, [0; 4])),
+        (3, 40, 960, 1, 1, ConvOp::new(1, [0; 4])),
+        (3, 144, 6, 1, 1, ConvOp::new(1, [0; 4])),
+        (3, 6, 144, 1, 1, ConvOp::new(1, [0; 4])),
     ];
     for (n, cin, cout, h, w, op) in cases {
         let k = if op.pad == [0; 4] { 1 } else { 3 };
