@@ -107,19 +107,26 @@ impl Encoder {
     /// images: (M, 3, H, W) -> depth (M, D, h, w) and context (M, C, h, w).
     pub fn forward(&self, images: &Tensor) -> Result<Lifted> {
         let m = images.dim(0)?;
-        if m >= 4 && images.device().is_cpu() {
-            // Two halves side by side: one half's serial ops (pooling, resampling) overlap the
-            // other's convolutions. Images are independent, so the result is the same. (A GPU
-            // runs one stream: nothing to overlap.)
-            let h = m / 2;
-            let (a, b) = rayon::join(
-                || self.forward_one(&images.narrow(0, 0, h)?),
-                || self.forward_one(&images.narrow(0, h, m - h)?),
-            );
-            let (a, b) = (a?, b?);
+        if m >= 2 && images.device().is_cpu() {
+            // One image per task, the two threads side by side: one image's serial ops
+            // (pooling, resampling) overlap the other's convolutions, and each thread's
+            // activations are one image's (the 56x120 blocks' depthwise outputs are 5 MB an
+            // image; with the batch in two halves each thread held three, against an L3 of
+            // 32 MB that both threads and the machine's other tenants share). Images are
+            // independent and every op's result is the same whatever its batch (tested), so
+            // the output is too.
+            // Encoder f32 on an EPYC Zen 3: 0.98x as long as the two halves (paired medians of
+            // 40 runs alternated, twice).
+            use rayon::prelude::*;
+            let parts: Vec<Lifted> = (0..m)
+                .into_par_iter()
+                .map(|i| self.forward_one(&images.narrow(0, i, 1)?))
+                .collect::<Result<_>>()?;
+            let depth: Vec<&Tensor> = parts.iter().map(|p| &p.depth).collect();
+            let context: Vec<&Tensor> = parts.iter().map(|p| &p.context).collect();
             return Ok(Lifted {
-                depth: Tensor::cat(&[&a.depth, &b.depth], 0)?,
-                context: Tensor::cat(&[&a.context, &b.context], 0)?,
+                depth: Tensor::cat(&depth, 0)?,
+                context: Tensor::cat(&context, 0)?,
             });
         }
         self.forward_one(images)
