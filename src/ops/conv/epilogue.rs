@@ -245,9 +245,9 @@ unsafe fn swish_avx2(p: &mut [f32], b: f32, r: Option<&[f32]>) {
 /// low 3 bits, which are m's) and 2^(m >> 3) by an integer add to its exponent bits; exp(-r)
 /// to degree 3 (a least-squares fit on Chebyshev nodes, relative error 2.7e-8), then an exact
 /// division. Relative error at most 2.1 ulp for |x| <= 20 and 3.2 ulp down to the clamp
-/// (8M points against f64, measured once; the test asserts 4). It replaced exp by
-/// the portable `exp_f32`'s steps (degree 6, two-part ln 2, 2.5 ulp for |x| <= 20): 10
-/// multiply-adds per vector instead of 6, on the two ports the products also need. On an EPYC
+/// (8M points against f64, measured once; the test asserts 4). It replaces the portable
+/// `exp_f32`'s steps (degree 6, two-part ln 2; 2.5 ulp for |x| <= 20), which took 10
+/// multiply-adds per vector instead of 6 on the two ports the products also need: on an EPYC
 /// Zen 3 swish had added 40 % to the 32 -> 192 expansion at 56x120 and 60 % to 24 -> 144.
 ///
 /// x is clamped to [-88, 87] first, so that e stays a normal finite number: swish(+inf) =

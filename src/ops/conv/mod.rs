@@ -732,7 +732,7 @@ fn transpose(w: &[f32], rows: usize, cols: usize) -> Vec<f32> {
 /// depthwise padding three per row, on 14x30 planes a quarter of the depthwise conv's time).
 #[inline(always)]
 pub(crate) fn copy_short(dst: &mut [f32], src: &[f32]) {
-    assert_eq!(dst.len(), src.len(), "depthwise: copy lengths");
+    assert_eq!(dst.len(), src.len(), "conv: copy lengths");
     let n = dst.len();
     let (d, s) = (dst.as_mut_ptr(), src.as_ptr());
     // SAFETY: every move below is inside both slices (offsets + sizes <= n).
