@@ -108,31 +108,43 @@ impl Encoder {
     pub fn forward(&self, images: &Tensor) -> Result<Lifted> {
         let m = images.dim(0)?;
         if m >= 2 && images.device().is_cpu() {
-            // One image per task, the two threads side by side: one image's serial ops
-            // (pooling, resampling) overlap the other's convolutions, and each thread's
-            // activations are one image's (the 56x120 blocks' depthwise outputs are 5 MB an
-            // image; with the batch in two halves each thread held three, against an L3 of
-            // 32 MB that both threads and the machine's other tenants share). Images are
-            // independent and every op's result is the same whatever its batch (tested), so
-            // the output is too.
-            // Encoder f32 on an EPYC Zen 3: 0.98x as long as the two halves (paired medians of
-            // 40 runs alternated, twice).
+            // The backbone one image per task, the two threads side by side: one image's
+            // serial ops (pooling, resampling) overlap the other's convolutions, and each
+            // thread's activations are one image's (the 56x120 blocks' depthwise outputs are
+            // 5 MB an image; with the batch in two halves each thread held three, against an
+            // L3 of 32 MB that both threads and the machine's other tenants share). The head
+            // (upsampling concat, depth layer) in two halves side by side, as before: its
+            // Winograd convs at 28x60 took 1.3x as long image by image. Images are independent
+            // and every op's result is the same whatever its batch (tested), so the output is
+            // too. Encoder f32 on an EPYC Zen 3: see docs/performance.md.
             use rayon::prelude::*;
-            let parts: Vec<Lifted> = (0..m)
+            let eps: Vec<(Tensor, Tensor)> = (0..m)
                 .into_par_iter()
-                .map(|i| self.forward_one(&images.narrow(0, i, 1)?))
+                .map(|i| self.head_inputs(&images.narrow(0, i, 1)?))
                 .collect::<Result<_>>()?;
-            let depth: Vec<&Tensor> = parts.iter().map(|p| &p.depth).collect();
-            let context: Vec<&Tensor> = parts.iter().map(|p| &p.context).collect();
+            let half = |r: std::ops::Range<usize>| -> Result<Lifted> {
+                let deep: Vec<&Tensor> = eps[r.clone()].iter().map(|e| &e.0).collect();
+                let shallow: Vec<&Tensor> = eps[r].iter().map(|e| &e.1).collect();
+                self.head(&Tensor::cat(&deep, 0)?, &Tensor::cat(&shallow, 0)?)
+            };
+            let h = m / 2;
+            let (a, b) = rayon::join(|| half(0..h), || half(h..m));
+            let (a, b) = (a?, b?);
             return Ok(Lifted {
-                depth: Tensor::cat(&depth, 0)?,
-                context: Tensor::cat(&context, 0)?,
+                depth: Tensor::cat(&[&a.depth, &b.depth], 0)?,
+                context: Tensor::cat(&[&a.context, &b.context], 0)?,
             });
         }
         self.forward_one(images)
     }
 
     fn forward_one(&self, images: &Tensor) -> Result<Lifted> {
+        let (deep, shallow) = self.head_inputs(images)?;
+        self.head(&deep, &shallow)
+    }
+
+    /// The backbone's (deep, shallow) endpoints the head takes.
+    fn head_inputs(&self, images: &Tensor) -> Result<(Tensor, Tensor)> {
         let eps = self.backbone.endpoints(images)?;
         let (deep, shallow) = self.inputs;
         if eps.len() <= deep {
@@ -141,7 +153,12 @@ impl Encoder {
                 format!("too small for the encoder ({} reductions)", eps.len()),
             ));
         }
-        let x = self.upsampling.forward(&eps[deep], &eps[shallow])?;
+        Ok((eps[deep].clone(), eps[shallow].clone()))
+    }
+
+    /// The upsampling concat and the depth layer, then the depth softmax and the context.
+    fn head(&self, deep: &Tensor, shallow: &Tensor) -> Result<Lifted> {
+        let x = self.upsampling.forward(deep, shallow)?;
         let x = self.depth_layer.forward(&x)?;
         if self.use_depth {
             let depth = softmax_channels(&x.narrow(1, 0, self.d)?)?;
