@@ -347,7 +347,7 @@ fn pad_plane<const K: usize, const S: usize>(
 }
 
 /// dst[j] = src[2 j] (src at least 2 dst.len() - 1 long): a stride-2 plane's column phase.
-fn every_other(dst: &mut [f32], src: &[f32]) {
+pub(super) fn every_other(dst: &mut [f32], src: &[f32]) {
     assert!(src.len() + 1 >= 2 * dst.len());
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx512f") {

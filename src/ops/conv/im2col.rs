@@ -5,7 +5,7 @@
 use super::epilogue::Epilogue;
 use super::gemm::{matmul, Dst, View};
 use super::pointwise;
-use super::{alloc_out, Geometry};
+use super::{alloc_out, zero_short, Geometry};
 use crate::ops::amx;
 use crate::ops::OutPtr;
 use rayon::prelude::*;
@@ -362,14 +362,18 @@ pub(super) fn im2col(
             // Valid ox: 0 <= ox*s + kx - pl < wd.
             let lo = if kx >= pl { 0 } else { (pl - kx).div_ceil(s) }.min(ow);
             let hi = (wd + pl).saturating_sub(kx).div_ceil(s).clamp(lo, ow);
-            orow[..lo].fill(0.0);
-            orow[hi..].fill(0.0);
-            if s == 1 {
-                let off = lo + kx - pl;
-                orow[lo..hi].copy_from_slice(&srow[off..off + (hi - lo)]);
-            } else {
-                for (ox, o) in orow[lo..hi].iter_mut().enumerate() {
-                    *o = srow[(ox + lo) * s + kx - pl];
+            zero_short(&mut orow[..lo]);
+            zero_short(&mut orow[hi..]);
+            let off = lo * s + kx - pl;
+            match s {
+                1 => orow[lo..hi].copy_from_slice(&srow[off..off + (hi - lo)]),
+                // The stem's stride 2: vector deinterleaves (one value at a time it was 3 ns a
+                // value, 13 ms of thread time per streaming step).
+                2 => super::depthwise::every_other(&mut orow[lo..hi], &srow[off..]),
+                _ => {
+                    for (o, &v) in orow[lo..hi].iter_mut().zip(srow[off..].iter().step_by(s)) {
+                        *o = v;
+                    }
                 }
             }
         }

@@ -68,6 +68,10 @@ fn matches_candle_conv() {
         (1, 3, 4, 13, 12, 5, 2, 2),
         (5, 6, 4, 7, 9, 3, 1, 1),
         (8, 6, 4, 7, 9, 1, 1, 0),
+        // Rows wide enough for the stride-2 unfold's vector deinterleave, and its tail;
+        // stride 3 (one value at a time).
+        (1, 3, 6, 9, 45, 3, 2, 1),
+        (2, 2, 3, 11, 40, 3, 3, 1),
     ] {
         let x = Tensor::from_vec(rnd(n * cin * h * w, 1), (n, cin, h, w), &d).unwrap();
         let wt = Tensor::from_vec(rnd(cout * cin * k * k, 2), (cout, cin, k, k), &d).unwrap();
