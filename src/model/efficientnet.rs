@@ -162,7 +162,14 @@ impl MbConv {
         let residual = if self.skip { Some(inputs) } else { None };
         if let (Some(ex), Some((reduce, expand))) = (&self.expand, &self.se) {
             // Expansion and depthwise in one pass (the expanded activations, the encoder's
-            // largest tensors, stay in cache), then squeeze-excitation as below.
+            // largest tensors, stay in cache), then squeeze-excitation as below; on the AVX2
+            // 1x1 kernel the depthwise output goes straight into the projection's layout.
+            if let Some((d, pooled)) = Conv::expand_depthwise_panels(ex, &self.depthwise, inputs)? {
+                let s = expand.forward(&reduce.forward(&pooled)?)?;
+                return self
+                    .project
+                    .forward_panels(&d, &candle_nn::ops::sigmoid(&s)?, residual);
+            }
             let (x, pooled) = Conv::expand_depthwise(ex, &self.depthwise, inputs)?;
             let s = expand.forward(&reduce.forward(&pooled)?)?;
             return self

@@ -219,16 +219,7 @@ impl Conv {
     /// depthwise conv on its output. The plane means come back always. Elsewhere (CUDA), or
     /// when the two do not chain so, the plain composition.
     pub fn expand_depthwise(expand: &Conv, dw: &Conv, x: &Tensor) -> Result<(Tensor, Tensor)> {
-        let chained = x.device().is_cpu()
-            && expand.groups == 1
-            && !expand.transpose
-            && expand.stride == 1
-            && expand.pad == [0; 4]
-            && expand.weight.dims()[2..] == [1, 1]
-            && dw.groups == expand.out_channels()?
-            && dw.weight.dim(1)? == 1
-            && !dw.transpose;
-        if !chained {
+        if !Self::chains(expand, dw, x)? {
             let (y, pooled) = dw.forward_pooled(&expand.forward(x)?)?;
             let pooled = match pooled {
                 Some(p) => p,
@@ -249,6 +240,62 @@ impl Conv {
             &dw.weight,
             spec,
         )?)
+    }
+
+    /// [`Conv::expand_depthwise`] with the depthwise output left as the AVX2 1x1 kernel's
+    /// packed panels for the block's projection ([`Conv::forward_panels`]); None where that
+    /// path does not run (the caller takes `expand_depthwise`).
+    pub fn expand_depthwise_panels(
+        expand: &Conv,
+        dw: &Conv,
+        x: &Tensor,
+    ) -> Result<Option<(conv::expand_dw::DwPanels, Tensor)>> {
+        if !Self::chains(expand, dw, x)? {
+            return Ok(None);
+        }
+        let spec = conv::expand_dw::DwSpec {
+            stride: dw.stride,
+            pad: dw.pad,
+            bias: dw.bias.as_ref(),
+            act: dw.act,
+        };
+        Ok(conv::expand_dw::expand_depthwise_panels(
+            x,
+            &expand.weight,
+            &expand.op(),
+            &dw.weight,
+            spec,
+        )?)
+    }
+
+    /// This 1x1 conv on [`Conv::expand_depthwise_panels`]'s output scaled per image and
+    /// channel by `scale` (as [`Conv::forward_scaled`]), plus an optional residual.
+    pub fn forward_panels(
+        &self,
+        d: &conv::expand_dw::DwPanels,
+        scale: &Tensor,
+        residual: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        Ok(conv::expand_dw::project_panels(
+            d,
+            &self.weight,
+            &self.op(),
+            scale,
+            residual,
+        )?)
+    }
+
+    /// Whether `dw` is a depthwise conv on the output of the 1x1 conv `expand`, on the CPU.
+    fn chains(expand: &Conv, dw: &Conv, x: &Tensor) -> Result<bool> {
+        Ok(x.device().is_cpu()
+            && expand.groups == 1
+            && !expand.transpose
+            && expand.stride == 1
+            && expand.pad == [0; 4]
+            && expand.weight.dims()[2..] == [1, 1]
+            && dw.groups == expand.out_channels()?
+            && dw.weight.dim(1)? == 1
+            && !dw.transpose)
     }
 
     /// act(conv(x) + b) + residual, fused (the residual has the output's shape).

@@ -19,6 +19,8 @@ const CHUNK_FLOATS: usize = 1 << 18;
 thread_local! {
     /// Per-thread expanded-chunk buffer, grown on demand and reused across blocks.
     static EXPANDED: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// Per-thread buffer of a task's depthwise planes bound for panels.
+    static PLANES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 /// The depthwise half: stride, padding, folded batch-norm bias, activation.
@@ -34,7 +36,194 @@ struct ExpandDw<'a> {
     expand: &'a ConvOp,
     dw: DwSpec<'a>,
     pooled: std::sync::Mutex<Vec<f32>>,
+    /// When set, the output goes here as each image's packed panels (the AVX2 1x1 kernel's
+    /// input layout) instead of NCHW planes.
+    panels: Option<std::sync::Mutex<Vec<pointwise::Panels>>>,
 }
+
+/// The depthwise output of [`expand_depthwise_panels`]: each image's planes laid out as the
+/// AVX2 1x1 kernel reads its input, for the block's projection ([`project_panels`]).
+pub struct DwPanels {
+    panels: Vec<pointwise::Panels>,
+    c: usize,
+    oh: usize,
+    ow: usize,
+}
+
+/// Whether the expansion runs on the AVX2 1x1 kernel here (f32 on a CPU without AVX-512,
+/// or bf16 without AMX), the path that can leave its output as panels.
+fn avx2_expansion(expand: &ConvOp) -> bool {
+    let bf16 = expand.precision.effective() == Precision::Bf16 && amx::kernel().is_some();
+    !bf16 && pointwise::available()
+}
+
+/// [`expand_depthwise`] with the depthwise output left as packed panels for the block's 1x1
+/// projection (which then skips its packing pass: the projections took 1.15-1.35x as long
+/// packing their input from NCHW planes, examples measured cold on an EPYC Zen 3); the plane
+/// means as there. None where the expansion does not run on the AVX2 kernel (the caller
+/// takes the NCHW path) or off the CPU.
+pub fn expand_depthwise_panels(
+    x: &Tensor,
+    we: &Tensor,
+    expand: &ConvOp,
+    wd: &Tensor,
+    dw: DwSpec<'_>,
+) -> candle_core::Result<Option<(DwPanels, Tensor)>> {
+    if !x.device().is_cpu() || x.dtype() != candle_core::DType::F32 || !avx2_expansion(expand) {
+        return Ok(None);
+    }
+    let op = ExpandDw {
+        expand,
+        dw,
+        pooled: Default::default(),
+        panels: Some(Default::default()),
+    };
+    let (n, _, h, w) = x.dims4()?;
+    let (ce, _, kh, kw) = wd.dims4()?;
+    let (oh, ow) = super::out_size(NAME, (h, w), (kh, kw), op.dw.stride, op.dw.pad)?;
+    x.contiguous()?
+        .apply_op3_no_bwd(&we.contiguous()?, &wd.contiguous()?, &op)?;
+    let lock = |e| candle_core::Error::Msg(format!("{NAME}: {e}"));
+    let means = op.pooled.into_inner().map_err(|_| lock("pool lock"))?;
+    let panels = op
+        .panels
+        .map(|p| p.into_inner())
+        .transpose()
+        .map_err(|_| lock("panels lock"))?
+        .unwrap_or_default();
+    if means.len() != n * ce || panels.len() != n {
+        candle_core::bail!(
+            "{NAME}: {} means and {} panels for {n} x {ce}",
+            means.len(),
+            panels.len()
+        );
+    }
+    let pooled = Tensor::from_vec(means, (n, ce, 1, 1), x.device())?;
+    Ok(Some((
+        DwPanels {
+            panels,
+            c: ce,
+            oh,
+            ow,
+        },
+        pooled,
+    )))
+}
+
+/// The block's 1x1 projection of [`expand_depthwise_panels`]'s output: per image
+/// sum_c w[o][c] scale[c] d[c] + bias (the squeeze-excitation folded into the image's
+/// weights, as the gemm path folds it) (+ residual), NCHW (N, cout, oh, ow). `op` gives the
+/// bias, activation and weight cache; `scale` is (N, C) or (N, C, 1, 1).
+pub fn project_panels(
+    d: &DwPanels,
+    w: &Tensor,
+    op: &ConvOp,
+    scale: &Tensor,
+    residual: Option<&Tensor>,
+) -> candle_core::Result<Tensor> {
+    const PROJECT: &str = "project-panels";
+    let n = d.panels.len();
+    let (cout, cin, one_h, one_w) = w.dims4()?;
+    let p = d.oh * d.ow;
+    if cin != d.c || (one_h, one_w) != (1, 1) || scale.elem_count() != n * cin {
+        candle_core::bail!(
+            "{PROJECT}: weights {:?} and scale {:?} do not fit {n} x {} panels",
+            w.shape(),
+            scale.shape(),
+            d.c
+        );
+    }
+    if !pointwise::available() {
+        candle_core::bail!("{PROJECT}: the AVX2 1x1 kernel does not run on this CPU");
+    }
+    let sv = scale
+        .flatten_all()?
+        .to_dtype(candle_core::DType::F32)?
+        .to_vec1::<f32>()?;
+    // The residual read in place (a copy of it was a pass over the block's output).
+    let r = match residual {
+        Some(r) => {
+            if r.dims4()? != (n, cout, d.oh, d.ow) || r.dtype() != candle_core::DType::F32 {
+                candle_core::bail!(
+                    "{PROJECT}: residual {:?} for output {n} x {cout} x {} x {}",
+                    r.shape(),
+                    d.oh,
+                    d.ow
+                );
+            }
+            Some(r.contiguous()?)
+        }
+        None => None,
+    };
+    let guard = r.as_ref().map(|r| r.storage_and_layout());
+    let rv = match &guard {
+        Some((st, l)) => match &**st {
+            candle_core::Storage::Cpu(cpu) => Some(f32_slice(PROJECT, cpu, l)?),
+            _ => candle_core::bail!("{PROJECT}: the residual is not on the CPU"),
+        },
+        None => None,
+    };
+    let bias = host(&op.bias)?;
+    if bias.as_ref().is_some_and(|b| b.len() != cout) {
+        candle_core::bail!("{PROJECT}: bias length differs from {cout} channels");
+    }
+    let epi = Epilogue {
+        bias: bias.as_deref(),
+        act: op.act,
+    };
+    let mut fresh = None;
+    let slot = op.cache.as_ref().map(|c| &c.avx2);
+    let packed = match slot.and_then(|s| s.get()) {
+        Some(p) => p,
+        None => {
+            let wv = w.flatten_all()?.to_vec1::<f32>()?;
+            cached(slot, &mut fresh, || {
+                pointwise::Packed::new(&wv, (cout, cin))
+            })
+        }
+    };
+    if packed.dims() != (cout, cin) {
+        candle_core::bail!("{PROJECT}: cached AVX2 weights do not fit this kernel");
+    }
+    let per_image: Vec<pointwise::Packed> =
+        sv.chunks_exact(cin).map(|s| packed.scaled(s)).collect();
+    // Pixel bands (whole 24-pixel blocks) from the geometry alone: the kernel's summation
+    // order depends on cin only, so the bands change no bits.
+    let band = p
+        .div_ceil(BANDS)
+        .next_multiple_of(pointwise::BLOCK)
+        .max(MIN_BAND);
+    let tasks: Vec<(usize, usize)> = (0..n)
+        .flat_map(|img| (0..p).step_by(band).map(move |q| (img, q)))
+        .collect();
+    let mut out = alloc_out(n * cout * p);
+    let dst = OutPtr(out.as_mut_ptr());
+    tasks.par_iter().for_each(|&(img, q)| {
+        let len = band.min(p - q);
+        let base = img * cout * p + q;
+        let res = rv.map(|r| (&r[base..], p));
+        let src = pointwise::Src::Packed(&d.panels[img], q);
+        // SAFETY: `pointwise::available()` checked; this task alone writes pixels q .. q +
+        // len of image img's cout output rows (of p, inside out).
+        unsafe {
+            pointwise::pointwise(
+                &per_image[img],
+                0..cout,
+                src,
+                len,
+                (dst.at(base), p),
+                &epi,
+                res,
+            )
+        };
+    });
+    Tensor::from_vec(out, (n, cout, d.oh, d.ow), w.device())
+}
+
+/// Pixel bands per image of [`project_panels`] (two threads, some balance), and their least
+/// width.
+const BANDS: usize = 4;
+const MIN_BAND: usize = 192;
 
 /// dw(expand(x)) for x (N, Cin, H, W), expansion weights (Ce, Cin, 1, 1) run as `expand` says
 /// and depthwise weights (Ce, 1, k, k) as `dw` says; with the mean of each output plane
@@ -50,6 +239,7 @@ pub fn expand_depthwise(
         expand,
         dw,
         pooled: Default::default(),
+        panels: None,
     };
     let y = x
         .contiguous()?
@@ -113,7 +303,7 @@ impl CustomOp3 for ExpandDw<'_> {
             act: self.expand.act,
         };
         let p = h * w;
-        let bf16 = self.expand.precision.effective() == Precision::Bf16 && amx::kernel().is_some();
+        let bf16 = !avx2_expansion(self.expand);
         let mut fresh = None;
         let packed = bf16.then(|| {
             let slot = self.expand.cache.as_ref().map(|c| &c.amx);
@@ -175,84 +365,136 @@ impl CustomOp3 for ExpandDw<'_> {
             stride: s,
         };
         let op = oh * ow;
-        let mut out = alloc_out(n * ce * op);
+        // The output as panels (the projection's layout), or NCHW.
+        let mut out_panels: Option<Vec<pointwise::Panels>> = match &self.panels {
+            Some(_) if pw.is_some() && op > 0 => {
+                Some((0..n).map(|_| pointwise::Panels::blank(ce, op)).collect())
+            }
+            Some(_) => {
+                candle_core::bail!("{NAME}: panels asked for where the AVX2 kernel does not run")
+            }
+            None => None,
+        };
+        let fused_swish = out_panels.is_some() && self.dw.act == Act::Swish;
+        let writers: Option<Vec<pointwise::PanelRows>> = out_panels
+            .as_mut()
+            .map(|ps| ps.iter_mut().map(|p| p.rows()).collect());
+        let mut out = alloc_out(if out_panels.is_some() { 0 } else { n * ce * op });
         let dst = OutPtr(out.as_mut_ptr());
         let means: Vec<Vec<f32>> = tasks
             .par_iter()
             .map_init(Vec::new, |scratch, &(img, c0)| {
                 let rows = chunk.min(ce - c0);
-                EXPANDED.with(|e| {
-                    let mut e = e.borrow_mut();
-                    if e.len() < rows * p {
-                        e.resize(rows * p, 0.0);
+                // The task's depthwise planes on their way to the panels (borrowed for the
+                // whole task).
+                PLANES.with(|b| {
+                    let mut b = b.borrow_mut();
+                    if writers.is_some() && b.len() < rows * op {
+                        b.resize(rows * op, 0.0);
                     }
-                    let ebuf = &mut e[..rows * p];
-                    match (packed, pw) {
-                        (Some(pa), _) => {
-                            let tail =
-                                |co: usize, _: usize, seg: &mut [f32]| epi.apply(seg, co, None);
-                            // gemm_rows_raw writes row co at dst + co * p: the chunk's first
-                            // row is ebuf's first (only rows c0 .. c0 + rows are touched).
-                            let d = ebuf.as_mut_ptr().wrapping_sub(c0 * p);
-                            // SAFETY: AMX checked (`packed`); rows c0 .. c0 + rows of p floats
-                            // at d + co * p are exactly ebuf, this thread's; the tail runs no
-                            // rayon work.
-                            let done = unsafe {
-                                amx::gemm_rows_raw(pa, c0..c0 + rows, pbs[img], (d, p), &tail)
-                            };
-                            debug_assert!(done, "AMX refused a product it was checked for");
+                    let planes = OutPtr(b.as_mut_ptr());
+                    let means = EXPANDED.with(|e| {
+                        let mut e = e.borrow_mut();
+                        if e.len() < rows * p {
+                            e.resize(rows * p, 0.0);
                         }
-                        (None, Some(pw)) => {
-                            let xi = &x[img * cin * p..(img + 1) * cin * p];
-                            let src = match panels.get(img) {
-                                Some(pn) => pointwise::Src::Packed(pn),
-                                None => pointwise::Src::Planes {
-                                    x: xi,
-                                    xs: p,
-                                    scale: None,
-                                },
-                            };
-                            let d = (ebuf.as_mut_ptr(), p);
-                            // SAFETY: `pointwise::available()` held; d is ebuf (rows x p),
-                            // exclusively this thread's.
-                            unsafe {
-                                pointwise::pointwise(pw, c0..c0 + rows, src, p, d, &epi, None)
-                            };
-                        }
-                        (None, None) => {
-                            let xi = &x[img * cin * p..(img + 1) * cin * p];
-                            let (lhs, rhs) = (View::rows(&we[c0 * cin..], cin), View::rows(xi, p));
-                            let d = Dst {
-                                ptr: ebuf.as_mut_ptr(),
-                                rs: p,
-                            };
-                            // SAFETY: d is ebuf (rows x p), exclusively this thread's.
-                            unsafe { matmul((rows, p, cin), d, lhs, rhs, false) };
-                            for (r, row) in ebuf.chunks_exact_mut(p).enumerate() {
-                                epi.apply(row, c0 + r, None);
+                        let ebuf = &mut e[..rows * p];
+                        match (packed, pw) {
+                            (Some(pa), _) => {
+                                let tail =
+                                    |co: usize, _: usize, seg: &mut [f32]| epi.apply(seg, co, None);
+                                // gemm_rows_raw writes row co at dst + co * p: the chunk's first
+                                // row is ebuf's first (only rows c0 .. c0 + rows are touched).
+                                let d = ebuf.as_mut_ptr().wrapping_sub(c0 * p);
+                                // SAFETY: AMX checked (`packed`); rows c0 .. c0 + rows of p floats
+                                // at d + co * p are exactly ebuf, this thread's; the tail runs no
+                                // rayon work.
+                                let done = unsafe {
+                                    amx::gemm_rows_raw(pa, c0..c0 + rows, pbs[img], (d, p), &tail)
+                                };
+                                debug_assert!(done, "AMX refused a product it was checked for");
+                            }
+                            (None, Some(pw)) => {
+                                let xi = &x[img * cin * p..(img + 1) * cin * p];
+                                let src = match panels.get(img) {
+                                    Some(pn) => pointwise::Src::Packed(pn, 0),
+                                    None => pointwise::Src::Planes {
+                                        x: xi,
+                                        xs: p,
+                                        scale: None,
+                                    },
+                                };
+                                let d = (ebuf.as_mut_ptr(), p);
+                                // SAFETY: `pointwise::available()` held; d is ebuf (rows x p),
+                                // exclusively this thread's.
+                                unsafe {
+                                    pointwise::pointwise(pw, c0..c0 + rows, src, p, d, &epi, None)
+                                };
+                            }
+                            (None, None) => {
+                                let xi = &x[img * cin * p..(img + 1) * cin * p];
+                                let (lhs, rhs) =
+                                    (View::rows(&we[c0 * cin..], cin), View::rows(xi, p));
+                                let d = Dst {
+                                    ptr: ebuf.as_mut_ptr(),
+                                    rs: p,
+                                };
+                                // SAFETY: d is ebuf (rows x p), exclusively this thread's.
+                                unsafe { matmul((rows, p, cin), d, lhs, rhs, false) };
+                                for (r, row) in ebuf.chunks_exact_mut(p).enumerate() {
+                                    epi.apply(row, c0 + r, None);
+                                }
                             }
                         }
+                        (0..rows)
+                            .map(|r| {
+                                let c = c0 + r;
+                                let o: &mut [f32] = match writers {
+                                    // The task's planes in a buffer (L2), then into the panels.
+                                    // SAFETY: this thread's buffer, rows x op long (grown
+                                    // below), touched by this task alone until its write.
+                                    Some(_) => unsafe {
+                                        std::slice::from_raw_parts_mut(planes.at(r * op), op)
+                                    },
+                                    // SAFETY: output plane (img, c) is this task's alone.
+                                    None => unsafe {
+                                        std::slice::from_raw_parts_mut(
+                                            dst.at((img * ce + c) * op),
+                                            op,
+                                        )
+                                    },
+                                };
+                                let ker = &wd[c * kh * kw..(c + 1) * kh * kw];
+                                let b = dbias.as_ref().map(|b| b[c]);
+                                // Into panels with swish: bias and activation (and the
+                                // means) come in the pass that writes them.
+                                let (b, act) = if fused_swish {
+                                    (None, Act::None)
+                                } else {
+                                    (b, self.dw.act)
+                                };
+                                pk.run(&ebuf[r * p..(r + 1) * p], ker, &geo, (b, act), o, scratch);
+                                if fused_swish {
+                                    return 0.0;
+                                }
+                                crate::ops::pool::plane_mean(o)
+                            })
+                            .collect::<Vec<f32>>()
+                    });
+                    let Some(ws) = &writers else {
+                        return means;
+                    };
+                    // SAFETY: planes c0 .. c0 + rows of image img are this task's alone; the
+                    // panels outlive the tasks; the buffer holds the task's rows x op.
+                    let done = unsafe { std::slice::from_raw_parts(planes.at(0), rows * op) };
+                    if fused_swish {
+                        let b = dbias.as_ref().map(|b| &b[c0..c0 + rows]);
+                        // SAFETY: as above; AVX2 and FMA (`pw`: the AVX2 kernel runs).
+                        return unsafe { ws[img].write_swish(c0, done, b) };
                     }
-                    (0..rows)
-                        .map(|r| {
-                            let c = c0 + r;
-                            // SAFETY: output plane (img, c) is this task's alone.
-                            let o = unsafe {
-                                std::slice::from_raw_parts_mut(dst.at((img * ce + c) * op), op)
-                            };
-                            let ker = &wd[c * kh * kw..(c + 1) * kh * kw];
-                            let b = dbias.as_ref().map(|b| b[c]);
-                            pk.run(
-                                &ebuf[r * p..(r + 1) * p],
-                                ker,
-                                &geo,
-                                (b, self.dw.act),
-                                o,
-                                scratch,
-                            );
-                            crate::ops::pool::plane_mean(o)
-                        })
-                        .collect()
+                    // SAFETY: as above.
+                    unsafe { ws[img].write(c0, done) };
+                    means
                 })
             })
             .collect();
@@ -260,6 +502,13 @@ impl CustomOp3 for ExpandDw<'_> {
             .pooled
             .lock()
             .map_err(|_| candle_core::Error::Msg(format!("{NAME}: pool lock")))? = means.concat();
+        if let (Some(slot), Some(ps)) = (&self.panels, out_panels) {
+            *slot
+                .lock()
+                .map_err(|_| candle_core::Error::Msg(format!("{NAME}: panels lock")))? = ps;
+            // Nothing in NCHW: the output is the panels.
+            return Ok((CpuStorage::F32(Vec::new()), Shape::from(0)));
+        }
         Ok((CpuStorage::F32(out), Shape::from((n, ce, oh, ow))))
     }
 }

@@ -80,6 +80,36 @@ impl Packed {
     pub fn dims(&self) -> (usize, usize) {
         (self.cout, self.cin)
     }
+
+    /// These weights times a factor per input channel (the squeeze-excitation's, folded into
+    /// one image's weights: w[co][ci] * scale[ci]).
+    pub fn scaled(&self, scale: &[f32]) -> Self {
+        assert_eq!(
+            scale.len(),
+            self.cin,
+            "pointwise: one scale per input channel"
+        );
+        let mut data = super::alloc_out(self.data.len());
+        for (dst, src) in data
+            .chunks_exact_mut(self.cin * CO)
+            .zip(self.data.chunks_exact(self.cin * CO))
+        {
+            for ((d, s), &f) in dst
+                .chunks_exact_mut(CO)
+                .zip(src.chunks_exact(CO))
+                .zip(scale)
+            {
+                for (d, &s) in d.iter_mut().zip(s) {
+                    *d = s * f;
+                }
+            }
+        }
+        Packed {
+            data,
+            cout: self.cout,
+            cin: self.cin,
+        }
+    }
 }
 
 /// An input of a 1x1 product: the planes as they are (packed strip by strip as the product
@@ -94,13 +124,18 @@ pub(crate) enum Src<'a> {
         xs: usize,
         scale: Option<&'a [f32]>,
     },
-    Packed(&'a Panels),
+    /// Packed planes from pixel `.1` on (a multiple of [`BLOCK`]).
+    Packed(&'a Panels, usize),
 }
 
-/// An input packed once for the kernel (at most `KC` channels): each 24-pixel block's cin
-/// rows of 24 contiguous, as the product's strip panels lay them out, so products over the
-/// same input (the fused expansion's channel chunks of one image) share one packing instead
-/// of each packing it again.
+/// The pixel block of packed inputs ([`Panels`]).
+pub(crate) const BLOCK: usize = PX;
+
+/// An input packed once for the kernel: each 24-pixel block's cin rows of 24 contiguous, as
+/// the product's strip panels lay them out, so products over the same input (the fused
+/// expansion's channel chunks of one image) share one packing instead of each packing it
+/// again; or written so by its producer (the fused expand-depthwise writes its output planes
+/// so for the projection, [`Panels::blank`]), which saves the product its packing pass.
 pub(crate) struct Panels {
     data: Vec<f32>,
     cin: usize,
@@ -110,7 +145,7 @@ pub(crate) struct Panels {
 impl Panels {
     /// Whether inputs of `cin` channels can be packed once.
     pub fn fits(cin: usize) -> bool {
-        cin > 0 && cin <= KC
+        cin > 0
     }
 
     /// `cin` planes of `np` pixels, `xs` apart, packed.
@@ -142,6 +177,96 @@ impl Panels {
     /// (input channels, pixels).
     pub fn dims(&self) -> (usize, usize) {
         (self.cin, self.np)
+    }
+
+    /// Panels for `cin` planes of `np` pixels whose rows its producer writes ([`PanelRows`]),
+    /// each exactly once, before any product reads them.
+    pub fn blank(cin: usize, np: usize) -> Self {
+        assert!(cin > 0 && np > 0, "pointwise: empty panels");
+        Panels {
+            data: super::alloc_out(np.div_ceil(PX) * PX * cin),
+            cin,
+            np,
+        }
+    }
+
+    /// A writer of this input's planes, for tasks that write disjoint planes.
+    pub fn rows(&mut self) -> PanelRows {
+        PanelRows {
+            ptr: self.data.as_mut_ptr(),
+            cin: self.cin,
+            np: self.np,
+        }
+    }
+}
+
+/// Writes whole planes into [`Panels`] (shared by tasks, each writing its own planes).
+#[derive(Clone, Copy)]
+pub(crate) struct PanelRows {
+    ptr: *mut f32,
+    cin: usize,
+    np: usize,
+}
+
+// SAFETY: tasks holding a copy write disjoint planes (`write`'s contract).
+unsafe impl Send for PanelRows {}
+unsafe impl Sync for PanelRows {}
+
+impl PanelRows {
+    /// Planes c0 .. c0 + rows (`planes`: rows x np, plane after plane) into their rows of
+    /// every block, block by block (each block's rows for these channels are contiguous, so
+    /// the stores run sequentially; plane by plane they were 96-byte pieces a block apart);
+    /// the last block's lanes past np zeroed.
+    ///
+    /// # Safety
+    /// The panels outlive the call, and no one else accesses these planes' rows during it.
+    pub unsafe fn write(&self, c0: usize, planes: &[f32]) {
+        let np = self.np;
+        let rows = planes.len() / np.max(1);
+        assert!(
+            c0 + rows <= self.cin && planes.len() == rows * np,
+            "pointwise: planes {c0} + {rows} do not fit"
+        );
+        for b in 0..np.div_ceil(PX) {
+            let (q, n) = (b * PX, PX.min(np - b * PX));
+            // SAFETY: block b's rows c0 .. c0 + rows are inside the panels (b < np / 24
+            // rounded up, c0 + rows <= cin), and only this call touches them (the caller's
+            // promise).
+            let dst = unsafe {
+                std::slice::from_raw_parts_mut(self.ptr.add((b * self.cin + c0) * PX), rows * PX)
+            };
+            for (d, plane) in dst.chunks_exact_mut(PX).zip(planes.chunks_exact(np)) {
+                super::copy_short(&mut d[..n], &plane[q..q + n]);
+                if n < PX {
+                    super::zero_short(&mut d[n..]);
+                }
+            }
+        }
+    }
+
+    /// [`PanelRows::write`] of swish(planes + bias) (bias per plane, `rows` of them), and
+    /// each plane's mean of those values: the depthwise conv's activation, its plane means
+    /// and the copy into the panels in one pass over the planes (three before).
+    ///
+    /// # Safety
+    /// As `write`; and the CPU has AVX2 and FMA.
+    pub unsafe fn write_swish(&self, c0: usize, planes: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+        let np = self.np;
+        let rows = planes.len() / np.max(1);
+        assert!(
+            c0 + rows <= self.cin && planes.len() == rows * np,
+            "pointwise: planes {c0} + {rows} do not fit"
+        );
+        if let Some(b) = bias {
+            assert_eq!(b.len(), rows, "pointwise: one bias per plane");
+        }
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the caller's promises; the bounds asserted above.
+        unsafe {
+            avx2::write_swish(*self, c0, planes, bias)
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        unreachable!("pointwise: not available on this architecture")
     }
 }
 
@@ -180,9 +305,9 @@ pub(crate) unsafe fn pointwise(
                 assert_eq!(sc.len(), cin, "pointwise: one scale per input channel");
             }
         }
-        Src::Packed(pn) => assert!(
-            pn.cin == cin && pn.np >= np,
-            "pointwise: packed input {:?} for {cin} channels x {np}",
+        Src::Packed(pn, from) => assert!(
+            pn.cin == cin && from.is_multiple_of(PX) && pn.np >= from + np,
+            "pointwise: packed input {:?} for {cin} channels x {np} from {from}",
             pn.dims()
         ),
     }
@@ -280,14 +405,18 @@ mod avx2 {
                 for k0 in (0..cin).step_by(KC) {
                     let kc = KC.min(cin - k0);
                     let (first, last) = (k0 == 0, k0 + kc == cin);
-                    let pan = match src {
+                    // The strip's first block's rows k0 .. k0 + kc, and the blocks' stride.
+                    let (pan, bs) = match src {
                         Src::Planes { x, xs, scale } => {
                             // SAFETY: AVX2 (the caller's promise).
                             unsafe { pack(x, xs, scale, (p0, sw), (k0, kc), &mut panel) };
-                            panel.as_ptr()
+                            (panel.as_ptr(), kc * PX)
                         }
-                        // One chunk (cin <= KC): the strip's blocks, laid out as packed here.
-                        Src::Packed(pn) => pn.data[p0 * cin..][..subs * PX * cin].as_ptr(),
+                        // Each block's cin rows contiguous, the chunk's from row k0.
+                        Src::Packed(pn, from) => {
+                            let blocks = &pn.data[(from + p0) * cin..][..subs * PX * cin];
+                            (blocks.as_ptr().add(k0 * PX), cin * PX)
+                        }
                     };
                     for cb in cos.start / CO..cos.end.div_ceil(CO) {
                         let co0 = cb * CO;
@@ -301,7 +430,7 @@ mod avx2 {
                             } else {
                                 load_block(out, ds, rows, width)
                             };
-                            acc = dot(pan.add(sub * kc * PX), wp, kc, acc);
+                            acc = dot(pan.add(sub * bs), wp, kc, acc);
                             if last {
                                 let rrow = co0 - cos.start;
                                 let res =
@@ -446,6 +575,62 @@ mod avx2 {
         }
     }
 
+    /// `PanelRows::write_swish` (its checks done there).
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn write_swish(
+        pr: PanelRows,
+        c0: usize,
+        planes: &[f32],
+        bias: Option<&[f32]>,
+    ) -> Vec<f32> {
+        let np = pr.np;
+        let rows = planes.len() / np;
+        // Per plane three 8-lane running sums (a block's lanes), combined in f64 at the end.
+        let mut sums = vec![[_mm256_setzero_ps(); 3]; rows];
+        for b in 0..np.div_ceil(PX) {
+            let (q, n) = (b * PX, PX.min(np - b * PX));
+            let dst = pr.ptr.add((b * pr.cin + c0) * PX);
+            for (r, sum) in sums.iter_mut().enumerate() {
+                let bv = _mm256_set1_ps(bias.map_or(0.0, |b| b[r]));
+                let src = &planes[r * np + q..][..n];
+                let mut t = [0f32; PX];
+                let x: [__m256; 3] = if n == PX {
+                    std::array::from_fn(|v| {
+                        _mm256_add_ps(_mm256_loadu_ps(src.as_ptr().add(8 * v)), bv)
+                    })
+                } else {
+                    super::super::copy_short(&mut t[..n], src);
+                    std::array::from_fn(|v| {
+                        _mm256_add_ps(_mm256_loadu_ps(t.as_ptr().add(8 * v)), bv)
+                    })
+                };
+                let mut y = super::super::epilogue::swish_v(x);
+                if n < PX {
+                    // Lanes past the plane: zero in the panels and in the sums.
+                    for (v, y) in y.iter_mut().enumerate() {
+                        let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+                        let keep =
+                            _mm256_cmpgt_epi32(_mm256_set1_epi32((n as i32) - 8 * v as i32), lane);
+                        *y = _mm256_and_ps(*y, _mm256_castsi256_ps(keep));
+                    }
+                }
+                for (v, y) in y.iter().enumerate() {
+                    sum[v] = _mm256_add_ps(sum[v], *y);
+                    _mm256_storeu_ps(dst.add(r * PX + 8 * v), *y);
+                }
+            }
+        }
+        sums.iter()
+            .map(|s| {
+                let mut lanes = [0f32; PX];
+                for (v, s) in s.iter().enumerate() {
+                    _mm256_storeu_ps(lanes.as_mut_ptr().add(8 * v), *s);
+                }
+                (lanes.iter().map(|&l| l as f64).sum::<f64>() / np as f64) as f32
+            })
+            .collect()
+    }
+
     #[target_feature(enable = "avx2,fma")]
     #[inline]
     unsafe fn load_block(
@@ -548,7 +733,7 @@ mod tests {
                         avx2::run(
                             &packed,
                             0..cout,
-                            Src::Packed(&pn),
+                            Src::Packed(&pn, 0),
                             np,
                             (again.as_mut_ptr(), ds),
                             &epi,

@@ -616,6 +616,133 @@ fn expand_depthwise_matches_the_composition() {
 }
 
 #[test]
+fn projection_from_panels_matches_the_nchw_path() {
+    // The depthwise output left as the AVX2 kernel's panels, then the block's projection
+    // from them (the squeeze-excitation folded into each image's weights), against the NCHW
+    // output and the 1x1 conv with its input scaled: expanded channels past one K chunk,
+    // pixel counts that are not whole blocks, strides 1 and 2, with and without residual.
+    // Then the same bits for an image alone as in its batch, and on any thread count.
+    use super::expand_dw::{expand_depthwise, expand_depthwise_panels, project_panels, DwSpec};
+    let d = Device::Cpu;
+    for &(n, cin, ce, cout, h, w, k, s, pad, with_res) in &[
+        (
+            2usize,
+            24usize,
+            300usize,
+            40usize,
+            9usize,
+            13usize,
+            3usize,
+            1usize,
+            [1usize; 4],
+            true,
+        ),
+        (1, 16, 96, 24, 20, 30, 5, 2, [1, 2, 1, 2], false),
+        (3, 8, 48, 8, 17, 23, 3, 2, [0, 1, 0, 1], false),
+        (1, 32, 64, 32, 14, 30, 5, 1, [2; 4], true),
+    ] {
+        let x = Tensor::from_vec(rnd(n * cin * h * w, 91), (n, cin, h, w), &d).unwrap();
+        let we = Tensor::from_vec(rnd(ce * cin, 92), (ce, cin, 1, 1), &d).unwrap();
+        let wd = Tensor::from_vec(rnd(ce * k * k, 93), (ce, 1, k, k), &d).unwrap();
+        let be = Tensor::from_vec(rnd(ce, 94), ce, &d).unwrap();
+        let bd = Tensor::from_vec(rnd(ce, 95), ce, &d).unwrap();
+        let wp = Tensor::from_vec(rnd(cout * ce, 96), (cout, ce, 1, 1), &d).unwrap();
+        let bp = Tensor::from_vec(rnd(cout, 97), cout, &d).unwrap();
+        let sc: Vec<f32> = rnd(n * ce, 98).iter().map(|v| v + 1.0).collect();
+        let sc = Tensor::from_vec(sc, (n, ce), &d).unwrap();
+        let expand = ConvOp::new(1, [0; 4])
+            .act(Act::Swish)
+            .bias(Some(be))
+            .cache(Some(Default::default()));
+        let spec = || DwSpec {
+            stride: s,
+            pad,
+            bias: Some(&bd),
+            act: Act::Swish,
+        };
+        let case = (n, cin, ce, cout, h, w, k, s);
+        let Some((panels, pooled)) =
+            expand_depthwise_panels(&x, &we, &expand, &wd, spec()).unwrap()
+        else {
+            assert!(
+                !pointwise::available(),
+                "{case:?}: no panels where the kernel runs"
+            );
+            return;
+        };
+        let (y, want_pool) = expand_depthwise(&x, &we, &expand, &wd, spec()).unwrap();
+        let bits = |t: &Tensor| -> Vec<u32> {
+            let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+            v.iter().map(|v| v.to_bits()).collect()
+        };
+        // The means summed in another order (as the values are written into the panels).
+        let mp = max_diff(&pooled, &want_pool);
+        assert!(mp < 1e-6, "{case:?}: plane means {mp}");
+        let (_, _, oh, ow) = y.dims4().unwrap();
+        let res = with_res
+            .then(|| Tensor::from_vec(rnd(n * cout * oh * ow, 99), (n, cout, oh, ow), &d).unwrap());
+        let project = ConvOp::new(1, [0; 4])
+            .bias(Some(bp))
+            .cache(Some(Default::default()));
+        let got = project_panels(&panels, &wp, &project, &sc, res.as_ref()).unwrap();
+        let scaled = project.clone().in_scale(Some(sc.flatten_all().unwrap()));
+        let want = match &res {
+            Some(r) => conv_residual(&y, &wp, r, &scaled).unwrap(),
+            None => conv(&y, &wp, &scaled).unwrap(),
+        };
+        assert_eq!(got.dims(), want.dims(), "{case:?}");
+        let md = max_diff(&got, &want);
+        assert!(md < 1e-4, "{case:?}: {md}");
+        // The last image alone: the same bits as in the batch; and on 1 or 3 threads.
+        let last = |t: &Tensor| t.narrow(0, n - 1, 1).unwrap().contiguous().unwrap();
+        let run = |threads: usize, xs: &Tensor, sc: &Tensor, r: Option<&Tensor>| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let (p, _) = expand_depthwise_panels(xs, &we, &expand, &wd, spec())
+                    .unwrap()
+                    .unwrap();
+                bits(&project_panels(&p, &wp, &project, sc, r).unwrap())
+            })
+        };
+        let alone = run(1, &last(&x), &last(&sc), res.as_ref().map(last).as_ref());
+        assert!(
+            alone == bits(&last(&got)),
+            "{case:?}: alone differs from its batch"
+        );
+        assert!(
+            run(3, &x, &sc, res.as_ref()) == bits(&got),
+            "{case:?}: 3 threads differ"
+        );
+    }
+    // Weights that do not fit are an error, not a panic.
+    let x = Tensor::from_vec(rnd(8 * 25, 1), (1, 8, 5, 5), &d).unwrap();
+    let we = Tensor::from_vec(rnd(16 * 8, 2), (16, 8, 1, 1), &d).unwrap();
+    let wd = Tensor::from_vec(rnd(16 * 9, 3), (16, 1, 3, 3), &d).unwrap();
+    let spec = DwSpec {
+        stride: 1,
+        pad: [1; 4],
+        bias: None,
+        act: Act::None,
+    };
+    if let Some((p, _)) =
+        expand_depthwise_panels(&x, &we, &ConvOp::new(1, [0; 4]), &wd, spec).unwrap()
+    {
+        let op = ConvOp::new(1, [0; 4]);
+        let sc = Tensor::ones((1, 16), candle_core::DType::F32, &d).unwrap();
+        let bad_w = Tensor::zeros((4, 15, 1, 1), candle_core::DType::F32, &d).unwrap();
+        assert!(project_panels(&p, &bad_w, &op, &sc, None).is_err());
+        let bad_sc = Tensor::ones((1, 15), candle_core::DType::F32, &d).unwrap();
+        let w4 = Tensor::zeros((4, 16, 1, 1), candle_core::DType::F32, &d).unwrap();
+        assert!(project_panels(&p, &w4, &op, &bad_sc, None).is_err());
+        let bad_r = Tensor::zeros((1, 4, 5, 4), candle_core::DType::F32, &d).unwrap();
+        assert!(project_panels(&p, &w4, &op, &sc, Some(&bad_r)).is_err());
+    }
+}
+
+#[test]
 fn short_copies_and_fills_touch_exactly_their_range() {
     // Every length through three 8-float moves and a tail, inside a longer buffer whose
     // elements either side must stay as they were.
