@@ -385,77 +385,25 @@ impl CustomOp3 for ExpandDw<'_> {
             .par_iter()
             .map_init(Vec::new, |scratch, &(img, c0)| {
                 let rows = chunk.min(ce - c0);
-                // The task's depthwise planes on their way to the panels (borrowed for the
-                // whole task).
-                PLANES.with(|b| {
-                    let mut b = b.borrow_mut();
-                    if writers.is_some() && b.len() < rows * op {
-                        b.resize(rows * op, 0.0);
-                    }
-                    let planes = OutPtr(b.as_mut_ptr());
-                    let means = EXPANDED.with(|e| {
-                        let mut e = e.borrow_mut();
-                        if e.len() < rows * p {
-                            e.resize(rows * p, 0.0);
+                let xi = &x[img * cin * p..(img + 1) * cin * p];
+                // This thread's buffers, borrowed for the whole task: the expanded chunk, and
+                // the depthwise planes on their way to the panels.
+                EXPANDED.with(|e| {
+                    PLANES.with(|b| {
+                        let (mut e, mut b) = (e.borrow_mut(), b.borrow_mut());
+                        grow(&mut e, rows * p);
+                        if writers.is_some() {
+                            grow(&mut b, rows * op);
                         }
                         let ebuf = &mut e[..rows * p];
-                        match (packed, pw) {
-                            (Some(pa), _) => {
-                                let tail =
-                                    |co: usize, _: usize, seg: &mut [f32]| epi.apply(seg, co, None);
-                                // gemm_rows_raw writes row co at dst + co * p: the chunk's first
-                                // row is ebuf's first (only rows c0 .. c0 + rows are touched).
-                                let d = ebuf.as_mut_ptr().wrapping_sub(c0 * p);
-                                // SAFETY: AMX checked (`packed`); rows c0 .. c0 + rows of p floats
-                                // at d + co * p are exactly ebuf, this thread's; the tail runs no
-                                // rayon work.
-                                let done = unsafe {
-                                    amx::gemm_rows_raw(pa, c0..c0 + rows, pbs[img], (d, p), &tail)
-                                };
-                                debug_assert!(done, "AMX refused a product it was checked for");
-                            }
-                            (None, Some(pw)) => {
-                                let xi = &x[img * cin * p..(img + 1) * cin * p];
-                                let src = match panels.get(img) {
-                                    Some(pn) => pointwise::Src::Packed(pn, 0),
-                                    None => pointwise::Src::Planes {
-                                        x: xi,
-                                        xs: p,
-                                        scale: None,
-                                    },
-                                };
-                                let d = (ebuf.as_mut_ptr(), p);
-                                // SAFETY: `pointwise::available()` held; d is ebuf (rows x p),
-                                // exclusively this thread's.
-                                unsafe {
-                                    pointwise::pointwise(pw, c0..c0 + rows, src, p, d, &epi, None)
-                                };
-                            }
-                            (None, None) => {
-                                let xi = &x[img * cin * p..(img + 1) * cin * p];
-                                let (lhs, rhs) =
-                                    (View::rows(&we[c0 * cin..], cin), View::rows(xi, p));
-                                let d = Dst {
-                                    ptr: ebuf.as_mut_ptr(),
-                                    rs: p,
-                                };
-                                // SAFETY: d is ebuf (rows x p), exclusively this thread's.
-                                unsafe { matmul((rows, p, cin), d, lhs, rhs, false) };
-                                for (r, row) in ebuf.chunks_exact_mut(p).enumerate() {
-                                    epi.apply(row, c0 + r, None);
-                                }
-                            }
-                        }
-                        (0..rows)
+                        let sources = (packed, pw, pbs.get(img).copied(), panels.get(img));
+                        expand_chunk(sources, (we, xi, cin, p), (c0, rows), &epi, ebuf);
+                        let means: Vec<f32> = (0..rows)
                             .map(|r| {
                                 let c = c0 + r;
                                 let o: &mut [f32] = match writers {
                                     // The task's planes in a buffer (L2), then into the panels.
-                                    // SAFETY: this thread's buffer, rows x op long (grown
-                                    // below), touched by this task alone until its write.
-                                    Some(_) => unsafe {
-                                        std::slice::from_raw_parts_mut(planes.at(r * op), op)
-                                    },
+                                    Some(_) => &mut b[r * op..(r + 1) * op],
                                     // SAFETY: output plane (img, c) is this task's alone.
                                     None => unsafe {
                                         std::slice::from_raw_parts_mut(
@@ -465,36 +413,36 @@ impl CustomOp3 for ExpandDw<'_> {
                                     },
                                 };
                                 let ker = &wd[c * kh * kw..(c + 1) * kh * kw];
-                                let b = dbias.as_ref().map(|b| b[c]);
-                                // Into panels with swish: bias and activation (and the
-                                // means) come in the pass that writes them.
-                                let (b, act) = if fused_swish {
-                                    (None, Act::None)
-                                } else {
-                                    (b, self.dw.act)
+                                // Into panels with swish: the bias, the activation and the
+                                // means come in the pass that writes them.
+                                let (bias, act) = match fused_swish {
+                                    true => (None, Act::None),
+                                    false => (dbias.as_ref().map(|b| b[c]), self.dw.act),
                                 };
-                                pk.run(&ebuf[r * p..(r + 1) * p], ker, &geo, (b, act), o, scratch);
-                                if fused_swish {
-                                    return 0.0;
+                                let plane = &ebuf[r * p..(r + 1) * p];
+                                pk.run(plane, ker, &geo, (bias, act), o, scratch);
+                                match fused_swish {
+                                    true => 0.0,
+                                    false => crate::ops::pool::plane_mean(o),
                                 }
-                                crate::ops::pool::plane_mean(o)
                             })
-                            .collect::<Vec<f32>>()
-                    });
-                    let Some(ws) = &writers else {
-                        return means;
-                    };
-                    // SAFETY: planes c0 .. c0 + rows of image img are this task's alone; the
-                    // panels outlive the tasks; the buffer holds the task's rows x op.
-                    let done = unsafe { std::slice::from_raw_parts(planes.at(0), rows * op) };
-                    if fused_swish {
-                        let b = dbias.as_ref().map(|b| &b[c0..c0 + rows]);
-                        // SAFETY: as above; AVX2 and FMA (`pw`: the AVX2 kernel runs).
-                        return unsafe { ws[img].write_swish(c0, done, b) };
-                    }
-                    // SAFETY: as above.
-                    unsafe { ws[img].write(c0, done) };
-                    means
+                            .collect();
+                        let Some(ws) = &writers else {
+                            return means;
+                        };
+                        let done = &b[..rows * op];
+                        // SAFETY: planes c0 .. c0 + rows of image img are this task's alone,
+                        // and the panels outlive the tasks; AVX2 and FMA (`pw`: the AVX2
+                        // kernel runs).
+                        unsafe {
+                            if fused_swish {
+                                let bias = dbias.as_ref().map(|b| &b[c0..c0 + rows]);
+                                return ws[img].write_swish(c0, done, bias);
+                            }
+                            ws[img].write(c0, done);
+                        }
+                        means
+                    })
                 })
             })
             .collect();
@@ -510,5 +458,68 @@ impl CustomOp3 for ExpandDw<'_> {
             return Ok((CpuStorage::F32(Vec::new()), Shape::from(0)));
         }
         Ok((CpuStorage::F32(out), Shape::from((n, ce, oh, ow))))
+    }
+}
+
+/// `buf` at least `len` long.
+fn grow(buf: &mut Vec<f32>, len: usize) {
+    if buf.len() < len {
+        buf.resize(len, 0.0);
+    }
+}
+
+/// Expanded channels c0 .. c0 + rows of one image (`xi`) into `ebuf` (rows x p), bias and
+/// activation applied: on AMX (`packed`, the image's packed input `pb`), the AVX2 kernel
+/// (`pw`, the image's input packed once `pn` where it fits), or gemm.
+fn expand_chunk(
+    (packed, pw, pb, pn): (
+        Option<&amx::PackedA>,
+        Option<&pointwise::Packed>,
+        Option<amx::PackedB<'_>>,
+        Option<&pointwise::Panels>,
+    ),
+    (we, xi, cin, p): (&[f32], &[f32], usize, usize),
+    (c0, rows): (usize, usize),
+    epi: &Epilogue<'_>,
+    ebuf: &mut [f32],
+) {
+    assert_eq!(ebuf.len(), rows * p, "{NAME}: chunk buffer");
+    match (packed, pw, pb) {
+        (Some(pa), _, Some(pb)) => {
+            let tail = |co: usize, _: usize, seg: &mut [f32]| epi.apply(seg, co, None);
+            // gemm_rows_raw writes row co at dst + co * p: the chunk's first row is ebuf's
+            // first (only rows c0 .. c0 + rows are touched).
+            let d = ebuf.as_mut_ptr().wrapping_sub(c0 * p);
+            // SAFETY: AMX checked (`packed`); rows c0 .. c0 + rows of p floats at d + co * p
+            // are exactly ebuf, this thread's; the tail runs no rayon work.
+            let done = unsafe { amx::gemm_rows_raw(pa, c0..c0 + rows, pb, (d, p), &tail) };
+            debug_assert!(done, "AMX refused a product it was checked for");
+        }
+        (None, Some(pw), _) => {
+            let src = match pn {
+                Some(pn) => pointwise::Src::Packed(pn, 0),
+                None => pointwise::Src::Planes {
+                    x: xi,
+                    xs: p,
+                    scale: None,
+                },
+            };
+            let d = (ebuf.as_mut_ptr(), p);
+            // SAFETY: `pointwise::available()` held (`pw`); d is ebuf (rows x p), exclusively
+            // this thread's.
+            unsafe { pointwise::pointwise(pw, c0..c0 + rows, src, p, d, epi, None) };
+        }
+        _ => {
+            let (lhs, rhs) = (View::rows(&we[c0 * cin..], cin), View::rows(xi, p));
+            let d = Dst {
+                ptr: ebuf.as_mut_ptr(),
+                rs: p,
+            };
+            // SAFETY: d is ebuf (rows x p), exclusively this thread's.
+            unsafe { matmul((rows, p, cin), d, lhs, rhs, false) };
+            for (r, row) in ebuf.chunks_exact_mut(p).enumerate() {
+                epi.apply(row, c0 + r, None);
+            }
+        }
     }
 }
