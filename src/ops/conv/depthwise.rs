@@ -325,9 +325,7 @@ fn pad_plane<const K: usize, const S: usize>(
         if S == 1 {
             // Padded column c holds input column c - pl.
             let n = w.min(rw - pl);
-            zero_short(&mut dst[..pl]);
-            copy_short(&mut dst[pl..pl + n], &src[..n]);
-            zero_short(&mut dst[pl + n..]);
+            pad_row(dst, pl, &src[..n]);
         } else {
             for (parity, part) in dst.chunks_exact_mut(half).enumerate() {
                 // Column j of this half: padded column 2 * j + parity, input column
@@ -344,6 +342,46 @@ fn pad_plane<const K: usize, const S: usize>(
         }
     }
     (rw, half)
+}
+
+/// dst = [0; pl], src, then zeros to the end. For rows of 8 and more, 8-float zero moves over
+/// the borders first (overlapping the interior), then the row in 8-float moves (the last one
+/// overlapping), rewriting the interior: a handful of moves and no branch per length (the
+/// three short fills and copies before cost ~37 cycles a row on 14x30 planes).
+fn pad_row(dst: &mut [f32], pl: usize, src: &[f32]) {
+    let (rw, n) = (dst.len(), src.len());
+    assert!(pl + n <= rw, "depthwise: padded row too short");
+    if rw < 8 || n < 8 || pl > 8 {
+        zero_short(&mut dst[..pl]);
+        copy_short(&mut dst[pl..pl + n], src);
+        zero_short(&mut dst[pl + n..]);
+        return;
+    }
+    let d = dst.as_mut_ptr();
+    // SAFETY: every move is 8 floats at an offset <= rw - 8 (dst) or <= n - 8 (src).
+    unsafe {
+        let zero = |at: usize| std::ptr::write_unaligned(d.add(at) as *mut [f32; 8], [0.0; 8]);
+        zero(0);
+        // The tail [pl + n, rw) from its end back, 8 at a time.
+        let mut t = rw;
+        while t > pl + n {
+            t = t.saturating_sub(8);
+            zero(t.min(rw - 8));
+        }
+        let s = src.as_ptr();
+        let mv = |i: usize| {
+            let v = std::ptr::read_unaligned(s.add(i) as *const [f32; 8]);
+            std::ptr::write_unaligned(d.add(pl + i) as *mut [f32; 8], v);
+        };
+        let mut i = 0;
+        while i + 8 <= n {
+            mv(i);
+            i = super::opaque(i) + 8;
+        }
+        if i < n {
+            mv(n - 8);
+        }
+    }
 }
 
 /// dst[j] = src[2 j] (src at least 2 dst.len() - 1 long): a stride-2 plane's column phase.
@@ -1022,6 +1060,28 @@ mod tests {
                 got_bits, rows,
                 "the default kernel differs from the row pass"
             );
+        }
+    }
+
+    #[test]
+    fn padded_rows_are_zeros_the_row_and_zeros() {
+        // Every row length and border the kernels use and more, into a poisoned buffer.
+        for rw in 1..60usize {
+            for pl in 0..4usize.min(rw + 1) {
+                for n in 0..=(rw - pl) {
+                    let src: Vec<f32> = (0..n).map(|i| i as f32 + 1.0).collect();
+                    let mut dst = vec![f32::NAN; rw];
+                    pad_row(&mut dst, pl, &src);
+                    for (j, &v) in dst.iter().enumerate() {
+                        let want = if j >= pl && j < pl + n {
+                            src[j - pl]
+                        } else {
+                            0.0
+                        };
+                        assert_eq!(v.to_bits(), want.to_bits(), "rw {rw} pl {pl} n {n} at {j}");
+                    }
+                }
+            }
         }
     }
 

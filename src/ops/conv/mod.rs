@@ -746,7 +746,7 @@ pub(crate) fn copy_short(dst: &mut [f32], src: &[f32]) {
             while i + 8 <= n {
                 mv8(i);
                 // Opaque to the optimiser, which otherwise turns the loop back into a call.
-                i = std::hint::black_box(i) + 8;
+                i = opaque(i) + 8;
             }
             if !n.is_multiple_of(8) {
                 mv8(n - 8);
@@ -770,6 +770,20 @@ pub(crate) fn copy_short(dst: &mut [f32], src: &[f32]) {
     }
 }
 
+/// `i`, hidden from the optimiser (so that a loop of fixed-size moves stays one, not a libc
+/// call) at no cost: an empty inline-assembly statement that claims to change it in its
+/// register. `std::hint::black_box` hid it by a store and a reload, which chained the loop's
+/// steps through memory (~5 cycles per 8-float move: the depthwise padding of a 14x30 plane
+/// took a quarter of the depthwise conv).
+#[inline(always)]
+pub(super) fn opaque(mut i: usize) -> usize {
+    // SAFETY: the statement is empty: it reads and writes nothing but `i`'s register.
+    unsafe {
+        std::arch::asm!("/* {0} */", inout(reg) i, options(pure, nomem, nostack, preserves_flags))
+    };
+    i
+}
+
 /// dst = 0 as [`copy_short`] moves.
 #[inline(always)]
 pub(crate) fn zero_short(dst: &mut [f32]) {
@@ -781,7 +795,7 @@ pub(crate) fn zero_short(dst: &mut [f32]) {
             let mut i = 0;
             while i + 8 <= n {
                 std::ptr::write_unaligned(d.add(i) as *mut [f32; 8], [0.0; 8]);
-                i = std::hint::black_box(i) + 8;
+                i = opaque(i) + 8;
             }
             if !n.is_multiple_of(8) {
                 std::ptr::write_unaligned(d.add(n - 8) as *mut [f32; 8], [0.0; 8]);
