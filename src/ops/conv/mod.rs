@@ -777,10 +777,15 @@ pub(crate) fn copy_short(dst: &mut [f32], src: &[f32]) {
 /// took a quarter of the depthwise conv).
 #[inline(always)]
 pub(super) fn opaque(mut i: usize) -> usize {
+    #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
     // SAFETY: the statement is empty: it reads and writes nothing but `i`'s register.
     unsafe {
         std::arch::asm!("/* {0} */", inout(reg) i, options(pure, nomem, nostack, preserves_flags))
     };
+    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+    {
+        i = std::hint::black_box(i);
+    }
     i
 }
 
