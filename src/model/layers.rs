@@ -227,12 +227,7 @@ impl Conv {
             };
             return Ok((y, pooled));
         }
-        let spec = conv::expand_dw::DwSpec {
-            stride: dw.stride,
-            pad: dw.pad,
-            bias: dw.bias.as_ref(),
-            act: dw.act,
-        };
+        let spec = dw.dw_spec();
         Ok(conv::expand_dw::expand_depthwise(
             x,
             &expand.weight,
@@ -253,12 +248,7 @@ impl Conv {
         if !Self::chains(expand, dw, x)? {
             return Ok(None);
         }
-        let spec = conv::expand_dw::DwSpec {
-            stride: dw.stride,
-            pad: dw.pad,
-            bias: dw.bias.as_ref(),
-            act: dw.act,
-        };
+        let spec = dw.dw_spec();
         Ok(conv::expand_dw::expand_depthwise_panels(
             x,
             &expand.weight,
@@ -283,6 +273,16 @@ impl Conv {
             scale,
             residual,
         )?)
+    }
+
+    /// This depthwise conv as the fused expand-depthwise op takes it.
+    fn dw_spec(&self) -> conv::expand_dw::DwSpec<'_> {
+        conv::expand_dw::DwSpec {
+            stride: self.stride,
+            pad: self.pad,
+            bias: self.bias.as_ref(),
+            act: self.act,
+        }
     }
 
     /// Whether `dw` is a depthwise conv on the output of the 1x1 conv `expand`, on the CPU.

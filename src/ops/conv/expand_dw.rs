@@ -59,8 +59,8 @@ fn avx2_expansion(expand: &ConvOp) -> bool {
 
 /// [`expand_depthwise`] with the depthwise output left as packed panels for the block's 1x1
 /// projection (which then skips its packing pass: the projections took 1.15-1.35x as long
-/// packing their input from NCHW planes, examples measured cold on an EPYC Zen 3); the plane
-/// means as there. None where the expansion does not run on the AVX2 kernel (the caller
+/// packing their input from NCHW planes, in a one-off benchmark with the caches flushed, EPYC
+/// Zen 3); the plane means as there (summed in another order). None where the expansion does not run on the AVX2 kernel (the caller
 /// takes the NCHW path) or off the CPU.
 pub fn expand_depthwise_panels(
     x: &Tensor,
