@@ -60,8 +60,9 @@ fn avx2_expansion(expand: &ConvOp) -> bool {
 /// [`expand_depthwise`] with the depthwise output left as packed panels for the block's 1x1
 /// projection (which then skips its packing pass: the projections took 1.15-1.35x as long
 /// packing their input from NCHW planes, in a one-off benchmark with the caches flushed, EPYC
-/// Zen 3); the plane means as there (summed in another order). None where the expansion does not run on the AVX2 kernel (the caller
-/// takes the NCHW path) or off the CPU.
+/// Zen 3); the plane means as there (summed in another order). None where the expansion does
+/// not run on the AVX2 kernel, the depthwise activation is not swish (the encoder's) or off
+/// the CPU: the caller takes the NCHW path.
 pub fn expand_depthwise_panels(
     x: &Tensor,
     we: &Tensor,
@@ -69,7 +70,11 @@ pub fn expand_depthwise_panels(
     wd: &Tensor,
     dw: DwSpec<'_>,
 ) -> candle_core::Result<Option<(DwPanels, Tensor)>> {
-    if !x.device().is_cpu() || x.dtype() != candle_core::DType::F32 || !avx2_expansion(expand) {
+    if !x.device().is_cpu()
+        || x.dtype() != candle_core::DType::F32
+        || !avx2_expansion(expand)
+        || dw.act != Act::Swish
+    {
         return Ok(None);
     }
     let op = ExpandDw {
@@ -367,15 +372,14 @@ impl CustomOp3 for ExpandDw<'_> {
         let op = oh * ow;
         // The output as panels (the projection's layout), or NCHW.
         let mut out_panels: Option<Vec<pointwise::Panels>> = match &self.panels {
-            Some(_) if pw.is_some() && op > 0 => {
+            Some(_) if pw.is_some() && op > 0 && self.dw.act == Act::Swish => {
                 Some((0..n).map(|_| pointwise::Panels::blank(ce, op)).collect())
             }
             Some(_) => {
-                candle_core::bail!("{NAME}: panels asked for where the AVX2 kernel does not run")
+                candle_core::bail!("{NAME}: panels asked for without the AVX2 kernel and swish")
             }
             None => None,
         };
-        let fused_swish = out_panels.is_some() && self.dw.act == Act::Swish;
         let writers: Option<Vec<pointwise::PanelRows>> = out_panels
             .as_mut()
             .map(|ps| ps.iter_mut().map(|p| p.rows()).collect());
@@ -413,17 +417,17 @@ impl CustomOp3 for ExpandDw<'_> {
                                     },
                                 };
                                 let ker = &wd[c * kh * kw..(c + 1) * kh * kw];
-                                // Into panels with swish: the bias, the activation and the
-                                // means come in the pass that writes them.
-                                let (bias, act) = match fused_swish {
-                                    true => (None, Act::None),
-                                    false => (dbias.as_ref().map(|b| b[c]), self.dw.act),
+                                // Into panels: the bias, the swish and the means come in the
+                                // pass that writes them.
+                                let (bias, act) = match writers {
+                                    Some(_) => (None, Act::None),
+                                    None => (dbias.as_ref().map(|b| b[c]), self.dw.act),
                                 };
                                 let plane = &ebuf[r * p..(r + 1) * p];
                                 pk.run(plane, ker, &geo, (bias, act), o, scratch);
-                                match fused_swish {
-                                    true => 0.0,
-                                    false => crate::ops::pool::plane_mean(o),
+                                match writers {
+                                    Some(_) => 0.0,
+                                    None => crate::ops::pool::plane_mean(o),
                                 }
                             })
                             .collect();
@@ -431,17 +435,11 @@ impl CustomOp3 for ExpandDw<'_> {
                             return means;
                         };
                         let done = &b[..rows * op];
+                        let bias = dbias.as_ref().map(|b| &b[c0..c0 + rows]);
                         // SAFETY: planes c0 .. c0 + rows of image img are this task's alone,
                         // and the panels outlive the tasks; AVX2 and FMA (`pw`: the AVX2
                         // kernel runs).
-                        unsafe {
-                            if fused_swish {
-                                let bias = dbias.as_ref().map(|b| &b[c0..c0 + rows]);
-                                return ws[img].write_swish(c0, done, bias);
-                            }
-                            ws[img].write(c0, done);
-                        }
-                        means
+                        unsafe { ws[img].write_swish(c0, done, bias) }
                     })
                 })
             })

@@ -208,48 +208,21 @@ pub(crate) struct PanelRows {
     np: usize,
 }
 
-// SAFETY: tasks holding a copy write disjoint planes (`write`'s contract).
+// SAFETY: tasks holding a copy write disjoint planes (`write_swish`'s contract).
 unsafe impl Send for PanelRows {}
 unsafe impl Sync for PanelRows {}
 
 impl PanelRows {
-    /// Planes c0 .. c0 + rows (`planes`: rows x np, plane after plane) into their rows of
-    /// every block, block by block (each block's rows for these channels are contiguous, so
-    /// the stores run sequentially; plane by plane they were 96-byte pieces a block apart);
-    /// the last block's lanes past np zeroed.
-    ///
-    /// # Safety
-    /// The panels outlive the call, and no one else accesses these planes' rows during it.
-    pub unsafe fn write(&self, c0: usize, planes: &[f32]) {
-        let np = self.np;
-        let rows = planes.len() / np.max(1);
-        assert!(
-            c0 + rows <= self.cin && planes.len() == rows * np,
-            "pointwise: planes {c0} + {rows} do not fit"
-        );
-        for b in 0..np.div_ceil(PX) {
-            let (q, n) = (b * PX, PX.min(np - b * PX));
-            // SAFETY: block b's rows c0 .. c0 + rows are inside the panels (b < np / 24
-            // rounded up, c0 + rows <= cin), and only this call touches them (the caller's
-            // promise).
-            let dst = unsafe {
-                std::slice::from_raw_parts_mut(self.ptr.add((b * self.cin + c0) * PX), rows * PX)
-            };
-            for (d, plane) in dst.chunks_exact_mut(PX).zip(planes.chunks_exact(np)) {
-                super::copy_short(&mut d[..n], &plane[q..q + n]);
-                if n < PX {
-                    super::zero_short(&mut d[n..]);
-                }
-            }
-        }
-    }
-
-    /// [`PanelRows::write`] of swish(planes + bias) (bias per plane, `rows` of them), and
+    /// swish(planes + bias) for planes c0 .. c0 + rows (`planes`: rows x np, plane after
+    /// plane; a bias per plane) into their rows of every block, block by block (each block's
+    /// rows for these channels are contiguous, so the stores run sequentially; plane by plane
+    /// they were 96-byte pieces a block apart), the last block's lanes past np zeroed; and
     /// each plane's mean of those values: the depthwise conv's activation, its plane means
     /// and the copy into the panels in one pass over the planes (three before).
     ///
     /// # Safety
-    /// As `write`; and the CPU has AVX2 and FMA.
+    /// The panels outlive the call, no one else accesses these planes' rows during it, and
+    /// the CPU has AVX2 and FMA.
     pub unsafe fn write_swish(&self, c0: usize, planes: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
         let np = self.np;
         let rows = planes.len() / np.max(1);
