@@ -1,6 +1,6 @@
 //! Times the raw-frame preprocessing (PIL-exact resize, crop, normalisation) of one 1600x900
 //! camera frame and of six in parallel, as `Engine::push_raw` does.
-use powerbev::io::images::{preprocess, ResizeCrop, Rgb8};
+use powerbev::io::images::{preprocess, resize_bilinear, ResizeCrop, Rgb8};
 use powerbev::Config;
 
 fn main() {
@@ -15,6 +15,9 @@ fn main() {
     let one = powerbev::bench::median_ms(|| {
         std::hint::black_box(preprocess(&img, &rc));
     });
+    let whole = powerbev::bench::median_ms(|| {
+        std::hint::black_box(resize_bilinear(&img, rc.resize.0, rc.resize.1));
+    });
     let six = powerbev::bench::median_ms(|| {
         use rayon::prelude::*;
         let v: Vec<Vec<f32>> = (0..6)
@@ -23,5 +26,8 @@ fn main() {
             .collect();
         std::hint::black_box(v);
     });
-    println!("preprocess {w}x{h}: one camera {one:.1} ms, six in parallel {six:.1} ms");
+    println!(
+        "preprocess {w}x{h}: one camera {one:.2} ms, six in parallel {six:.1} ms; \
+         the plain whole-image resize alone {whole:.2} ms"
+    );
 }

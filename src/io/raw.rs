@@ -7,7 +7,7 @@
 use crate::config::Config;
 use crate::engine::FrameInput;
 use crate::error::{Error, Result};
-use crate::io::images::{self, ResizeCrop, Rgb8};
+use crate::io::images::{self, ResizeCrop, RgbView};
 use crate::io::nuscenes::{egomotion_between, M4};
 use candle_core::{Device, Tensor};
 
@@ -160,17 +160,15 @@ pub fn frame_input(
         .map(|(i, c)| {
             let rc = ResizeCrop::for_frame(cfg, c.width, c.height)
                 .map_err(|e| Error::input(camera_item(cfg, i), e.to_string()))?;
-            let mut data = Vec::with_capacity(3 * c.width * c.height);
-            for row in 0..c.height {
-                data.extend_from_slice(&c.rgb[row * c.stride..][..3 * c.width]);
-            }
-            let img = Rgb8 {
+            // Read in place: `validate` checked the buffer covers every row.
+            let img = RgbView {
+                data: c.rgb,
                 width: c.width,
                 height: c.height,
-                data,
+                stride: c.stride,
             };
             Ok((
-                images::preprocess(&img, &rc),
+                images::preprocess_view(img, &rc),
                 images::update_intrinsics(&c.intrinsics, &rc),
             ))
         })
