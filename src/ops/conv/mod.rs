@@ -498,8 +498,17 @@ fn cached<'a, T>(
     fresh: &'a mut Option<T>,
     make: impl FnOnce() -> T,
 ) -> &'a T {
+    // Not `get_or_init`: no lock is held while `make` runs (it may fork onto the pool, whose
+    // threads may come back here for the same conv); racing makers make equal values, and
+    // the first one kept.
     match slot {
-        Some(c) => c.get_or_init(make),
+        Some(c) => match c.get() {
+            Some(v) => v,
+            None => {
+                let v = make();
+                c.get_or_init(|| v)
+            }
+        },
         None => fresh.insert(make()),
     }
 }
@@ -650,47 +659,45 @@ impl ConvOp {
                 out
             }
             ConvAlgo::Winograd(tile) => {
-                let make = || match tile {
-                    Tile::F2 => winograd::transform_weights(w, cout, cin),
-                    Tile::F4 => winograd::transform_weights4(w, cout, cin),
-                };
-                let mut fresh = None;
-                let u = cached(
-                    self.cache.as_ref().map(|c| match tile {
-                        Tile::F2 => &c.f2,
-                        Tile::F4 => &c.f4,
-                    }),
-                    &mut fresh,
-                    make,
-                );
-                if u.len() != tile.transformed_len(cout, cin) {
-                    candle_core::bail!("{NAME}: cached Winograd weights do not fit this kernel");
-                }
-                // AVX2 without AVX-512: the products by the `pointwise` kernel, each tile
-                // position's weights packed once.
-                let mut fresh_pk = None;
-                let pk = pointwise::available().then(|| {
+                let mut out = alloc_out(n * cout * g.oh * g.ow);
+                let xdims = (n, cin, g.h, g.w);
+                let aa = tile.transformed_len(1, 1);
+                if pointwise::available() {
+                    // AVX2 without AVX-512: the products by the `pointwise` kernel, each tile
+                    // position's weights packed (made packed: the rows are not kept).
                     let slot = self.cache.as_ref().map(|c| match tile {
                         Tile::F2 => &c.f2_avx2,
                         Tile::F4 => &c.f4_avx2,
                     });
-                    cached(slot, &mut fresh_pk, || {
-                        u.chunks_exact(cout * cin)
-                            .map(|ui| pointwise::Packed::new(ui, (cout, cin)))
-                            .collect()
-                    })
-                });
-                let aa = tile.transformed_len(1, 1);
-                if pk.is_some_and(|pk| pk.len() != aa || pk.iter().any(|p| p.dims() != (cout, cin)))
-                {
-                    candle_core::bail!(
-                        "{NAME}: cached AVX2 Winograd weights do not fit this kernel"
-                    );
+                    let mut fresh = None;
+                    let pk = cached(slot, &mut fresh, || {
+                        winograd::transform_packed(tile, w, cout, cin)
+                    });
+                    if pk.len() != aa || pk.iter().any(|p| p.dims() != (cout, cin)) {
+                        candle_core::bail!(
+                            "{NAME}: cached AVX2 Winograd weights do not fit this kernel"
+                        );
+                    }
+                    let u = winograd::Transformed::Packed(pk);
+                    winograd::conv3x3(tile, x, xdims, u, cout, &mut out, &epi, residual);
+                } else {
+                    let slot = self.cache.as_ref().map(|c| match tile {
+                        Tile::F2 => &c.f2,
+                        Tile::F4 => &c.f4,
+                    });
+                    let mut fresh = None;
+                    let u = cached(slot, &mut fresh, || match tile {
+                        Tile::F2 => winograd::transform_weights(w, cout, cin),
+                        Tile::F4 => winograd::transform_weights4(w, cout, cin),
+                    });
+                    if u.len() != tile.transformed_len(cout, cin) {
+                        candle_core::bail!(
+                            "{NAME}: cached Winograd weights do not fit this kernel"
+                        );
+                    }
+                    let u = winograd::Transformed::Rows(u);
+                    winograd::conv3x3(tile, x, xdims, u, cout, &mut out, &epi, residual);
                 }
-                let mut out = alloc_out(n * cout * g.oh * g.ow);
-                let xdims = (n, cin, g.h, g.w);
-                let u = (u.as_slice(), pk.map(|v| v.as_slice()));
-                winograd::conv3x3(tile, x, xdims, u, cout, &mut out, &epi, residual);
                 out
             }
         };

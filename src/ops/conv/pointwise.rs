@@ -76,6 +76,51 @@ impl Packed {
         Packed { data, cout, cin }
     }
 
+    /// `n` weight matrices (cout x cin each) packed at once: `pair(co, ci, vals)` writes
+    /// w_i[co][ci] into vals[i] for every i. In parallel over the blocks of output channels,
+    /// each block's slab of all n matrices written by one task.
+    pub fn many(
+        n: usize,
+        (cout, cin): (usize, usize),
+        pair: impl Fn(usize, usize, &mut [f32]) + Sync,
+    ) -> Vec<Self> {
+        use rayon::prelude::*;
+        let blocks = cout.div_ceil(CO);
+        let mut data: Vec<Vec<f32>> = (0..n).map(|_| vec![0f32; blocks * cin * CO]).collect();
+        let mut slabs: Vec<Vec<&mut [f32]>> = (0..blocks).map(|_| Vec::with_capacity(n)).collect();
+        for d in data.iter_mut() {
+            for (b, slab) in d.chunks_exact_mut((cin * CO).max(1)).enumerate() {
+                slabs[b].push(slab);
+            }
+        }
+        slabs.into_par_iter().enumerate().for_each(|(b, mut slab)| {
+            let mut vals = vec![0f32; n];
+            for (lane, co) in (b * CO..cout.min(b * CO + CO)).enumerate() {
+                for ci in 0..cin {
+                    pair(co, ci, &mut vals);
+                    for (s, &v) in slab.iter_mut().zip(&vals) {
+                        s[ci * CO + lane] = v;
+                    }
+                }
+            }
+        });
+        data.into_iter()
+            .map(|data| Packed { data, cout, cin })
+            .collect()
+    }
+
+    /// The same matrix, bit for bit (tests).
+    #[cfg(test)]
+    pub fn same_values(&self, other: &Packed) -> bool {
+        self.dims() == other.dims()
+            && self.data.len() == other.data.len()
+            && self
+                .data
+                .iter()
+                .zip(&other.data)
+                .all(|(a, b)| a.to_bits() == b.to_bits())
+    }
+
     /// (output channels, input channels).
     pub fn dims(&self) -> (usize, usize) {
         (self.cout, self.cin)

@@ -32,6 +32,14 @@ impl Tile {
 }
 use rayon::prelude::*;
 
+/// A conv's transformed weights U (a*a x Cout x Cin) as the products read them: rows for
+/// `gemm`, or packed per tile position for the AVX2 `pointwise` kernel (only where it runs).
+#[derive(Clone, Copy)]
+pub(crate) enum Transformed<'a> {
+    Rows(&'a [f32]),
+    Packed(&'a [pointwise::Packed]),
+}
+
 /// Scratch per band, in floats (V and M together): 8 MB, measured best among 2^17..2^23 on the
 /// STconv layers (examples/opbench, 2 threads).
 const BAND_FLOATS: usize = 1 << 21;
@@ -41,30 +49,65 @@ const WHOLE_IMAGE_TILES: usize = 64;
 
 /// U[xi][o][c] (16 x Cout x Cin) from weights (Cout, Cin, 3, 3).
 pub fn transform_weights(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
-    let mut u = vec![0f32; 16 * cout * cin];
+    rows(Tile::F2, w, cout, cin)
+}
+
+/// U = G g G^T (4x4, row-major) of one 3x3 kernel g.
+fn pair2(g: &[f32], u: &mut [f32]) {
+    // t = G g (4x3), G = [[1,0,0],[.5,.5,.5],[.5,-.5,.5],[0,0,1]].
+    let mut t = [[0f32; 3]; 4];
+    for j in 0..3 {
+        let (g0, g1, g2) = (g[j], g[3 + j], g[6 + j]);
+        t[0][j] = g0;
+        t[1][j] = 0.5 * (g0 + g1 + g2);
+        t[2][j] = 0.5 * (g0 - g1 + g2);
+        t[3][j] = g2;
+    }
+    // U = t G^T (4x4).
+    for (i, row) in t.iter().enumerate() {
+        let (a, b, cc) = (row[0], row[1], row[2]);
+        let vals = [a, 0.5 * (a + b + cc), 0.5 * (a - b + cc), cc];
+        u[i * 4..i * 4 + 4].copy_from_slice(&vals);
+    }
+}
+
+/// The transformed weights of every (output, input) channel pair as rows: U[xi][o][c].
+fn rows(tile: Tile, w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
+    let aa = tile.transformed_len(1, 1);
+    let mut u = vec![0f32; aa * cout * cin];
+    let mut vals = [0f32; 36];
     for o in 0..cout {
         for c in 0..cin {
-            let g = &w[(o * cin + c) * 9..(o * cin + c) * 9 + 9];
-            // t = G g (4x3), G = [[1,0,0],[.5,.5,.5],[.5,-.5,.5],[0,0,1]].
-            let mut t = [[0f32; 3]; 4];
-            for j in 0..3 {
-                let (g0, g1, g2) = (g[j], g[3 + j], g[6 + j]);
-                t[0][j] = g0;
-                t[1][j] = 0.5 * (g0 + g1 + g2);
-                t[2][j] = 0.5 * (g0 - g1 + g2);
-                t[3][j] = g2;
-            }
-            // U = t G^T (4x4).
-            for (i, row) in t.iter().enumerate() {
-                let (a, b, cc) = (row[0], row[1], row[2]);
-                let vals = [a, 0.5 * (a + b + cc), 0.5 * (a - b + cc), cc];
-                for (j, v) in vals.iter().enumerate() {
-                    u[((i * 4 + j) * cout + o) * cin + c] = *v;
-                }
+            pair(tile, &w[(o * cin + c) * 9..][..9], &mut vals[..aa]);
+            for (xi, &v) in vals[..aa].iter().enumerate() {
+                u[(xi * cout + o) * cin + c] = v;
             }
         }
     }
     u
+}
+
+fn pair(tile: Tile, g: &[f32], u: &mut [f32]) {
+    match tile {
+        Tile::F2 => pair2(g, u),
+        Tile::F4 => pair4(g, u),
+    }
+}
+
+/// The transformed weights packed per tile position for the AVX2 product kernel: the values
+/// of `pointwise::Packed::new` over each position's rows of [`transform_weights`] /
+/// [`transform_weights4`], made in parallel over blocks of output channels and without the
+/// rows (as large again: 4x the weights at F(4x4)).
+pub(crate) fn transform_packed(
+    tile: Tile,
+    w: &[f32],
+    cout: usize,
+    cin: usize,
+) -> Vec<pointwise::Packed> {
+    let aa = tile.transformed_len(1, 1);
+    pointwise::Packed::many(aa, (cout, cin), |o, c, vals| {
+        pair(tile, &w[(o * cin + c) * 9..][..9], vals)
+    })
 }
 
 /// Input transform: (image, (Cin, H, W), first tile row, tile rows, tiles per row, V).
@@ -106,7 +149,7 @@ pub(crate) fn conv3x3(
     tile: Tile,
     x: &[f32],
     dims: (usize, usize, usize, usize),
-    u: (&[f32], Option<&[pointwise::Packed]>),
+    u: Transformed,
     cout: usize,
     out: &mut [f32],
     epi: &Epilogue,
@@ -127,7 +170,7 @@ fn tiled(
     t: &Tiling,
     x: &[f32],
     (n, cin, h, w): (usize, usize, usize, usize),
-    (u, packed): (&[f32], Option<&[pointwise::Packed]>),
+    u: Transformed,
     cout: usize,
     out: &mut [f32],
     epi: &Epilogue,
@@ -138,10 +181,16 @@ fn tiled(
     let p = h * w;
     assert_eq!(out.len(), n * cout * p);
     assert_eq!(x.len(), n * cin * p);
-    assert_eq!(u.len(), aa * cout * cin);
-    let packed = packed.filter(|pk| {
-        pointwise::available() && pk.len() == aa && pk.iter().all(|p| p.dims() == (cout, cin))
-    });
+    let (u, packed) = match u {
+        Transformed::Rows(u) => (u, None),
+        Transformed::Packed(pk) => (&[][..], Some(pk)),
+    };
+    match packed {
+        None => assert_eq!(u.len(), aa * cout * cin),
+        Some(pk) => assert!(
+            pointwise::available() && pk.len() == aa && pk.iter().all(|p| p.dims() == (cout, cin))
+        ),
+    }
     assert!(residual.is_none_or(|r| r.len() == n * cout * p));
     if let Some(pk) = packed.filter(|_| th * tw <= WHOLE_IMAGE_TILES) {
         return whole_images(t, x, (n, cin, h, w), pk, cout, out, epi, residual);
@@ -378,6 +427,11 @@ fn output_transform(
 /// U[xi][o][c] (36 x Cout x Cin) = G g G^T from weights (Cout, Cin, 3, 3), computed in f64 and
 /// rounded once.
 pub fn transform_weights4(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
+    rows(Tile::F4, w, cout, cin)
+}
+
+/// U = G g G^T (6x6, row-major) of one 3x3 kernel g, in f64, rounded once.
+fn pair4(g: &[f32], u: &mut [f32]) {
     const G: [[f64; 3]; 6] = [
         [1.0 / 4.0, 0.0, 0.0],
         [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
@@ -386,26 +440,19 @@ pub fn transform_weights4(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
         [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
         [0.0, 0.0, 1.0],
     ];
-    let mut u = vec![0f32; 36 * cout * cin];
-    for o in 0..cout {
-        for c in 0..cin {
-            let g = &w[(o * cin + c) * 9..(o * cin + c) * 9 + 9];
-            // t = G g (6x3), then U = t G^T (6x6).
-            let mut t = [[0f64; 3]; 6];
-            for (i, row) in G.iter().enumerate() {
-                for j in 0..3 {
-                    t[i][j] = (0..3).map(|k| row[k] * g[k * 3 + j] as f64).sum();
-                }
-            }
-            for i in 0..6 {
-                for (j, gj) in G.iter().enumerate() {
-                    let v: f64 = (0..3).map(|k| t[i][k] * gj[k]).sum();
-                    u[((i * 6 + j) * cout + o) * cin + c] = v as f32;
-                }
-            }
+    // t = G g (6x3), then U = t G^T (6x6).
+    let mut t = [[0f64; 3]; 6];
+    for (i, row) in G.iter().enumerate() {
+        for j in 0..3 {
+            t[i][j] = (0..3).map(|k| row[k] * g[k * 3 + j] as f64).sum();
         }
     }
-    u
+    for i in 0..6 {
+        for (j, gj) in G.iter().enumerate() {
+            let v: f64 = (0..3).map(|k| t[i][k] * gj[k]).sum();
+            u[i * 6 + j] = v as f32;
+        }
+    }
 }
 
 /// N slices of length `n`, `stride` apart, from `buf` (which must hold them).
@@ -1294,24 +1341,20 @@ mod tests {
                 ("F(2x2)", Tile::F2, transform_weights(&wt, cout, cin)),
                 ("F(4x4)", Tile::F4, transform_weights4(&wt, cout, cin)),
             ] {
-                let pk: Vec<pointwise::Packed> = u
-                    .chunks_exact(cout * cin)
-                    .map(|ui| pointwise::Packed::new(ui, (cout, cin)))
-                    .collect();
+                let pk = transform_packed(tile, &wt, cout, cin);
+                // The packed form made directly is the rows packed.
+                for (pi, ui) in pk.iter().zip(u.chunks_exact(cout * cin)) {
+                    assert!(pi.same_values(&pointwise::Packed::new(ui, (cout, cin))));
+                }
                 let avx2 = pointwise::available().then_some(pk.as_slice());
                 for packed in [None, avx2] {
+                    let weights = match packed {
+                        Some(pk) => Transformed::Packed(pk),
+                        None => Transformed::Rows(&u),
+                    };
                     let mut got = vec![f32::NAN; n * cout * p];
                     let xdims = (n, cin, h, w);
-                    conv3x3(
-                        tile,
-                        &x,
-                        xdims,
-                        (&u, packed),
-                        cout,
-                        &mut got,
-                        &epi,
-                        Some(&res),
-                    );
+                    conv3x3(tile, &x, xdims, weights, cout, &mut got, &epi, Some(&res));
                     runs.push((name, packed.is_some(), got));
                 }
             }
