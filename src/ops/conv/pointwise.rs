@@ -235,6 +235,39 @@ impl Panels {
         }
     }
 
+    /// These panels made ready for `cin` planes of `np` pixels whose producer writes the
+    /// pixels below `np` of every plane through [`Panels::as_mut_ptr`]: grown if need be
+    /// (never shrunk: one per thread serves inputs of every size), the last block's lanes
+    /// past `np` zeroed.
+    pub fn reset(&mut self, cin: usize, np: usize) {
+        assert!(cin > 0 && np > 0, "pointwise: empty panels");
+        let blocks = np.div_ceil(PX);
+        if self.data.len() < blocks * PX * cin {
+            self.data = super::alloc_out(blocks * PX * cin);
+        }
+        let tail = np % PX;
+        if tail != 0 {
+            for c in 0..cin {
+                self.data[((blocks - 1) * cin + c) * PX + tail..][..PX - tail].fill(0.0);
+            }
+        }
+        (self.cin, self.np) = (cin, np);
+    }
+
+    /// No panels yet ([`Panels::reset`] them).
+    pub const fn empty() -> Self {
+        Panels {
+            data: Vec::new(),
+            cin: 0,
+            np: 0,
+        }
+    }
+
+    /// The packed data, block b's plane c at ((b * cin) + c) * [`BLOCK`].
+    pub fn as_mut_ptr(&mut self) -> *mut f32 {
+        self.data.as_mut_ptr()
+    }
+
     /// A writer of this input's planes, for tasks that write disjoint planes.
     pub fn rows(&mut self) -> PanelRows {
         PanelRows {

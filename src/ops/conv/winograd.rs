@@ -159,12 +159,14 @@ pub(crate) fn conv3x3(
         Tile::F2 => &F2X2,
         Tile::F4 => &F4X4,
     };
-    tiled(t, x, dims, u, cout, out, epi, residual)
+    tiled(t, x, dims, u, cout, out, epi, residual, true)
 }
 
 /// The Winograd driver: bands of tile rows over all images in parallel; per band the input
 /// transform, a*a products M = U V, and the output transform, each output row written into its
-/// place in `out` with the epilogue applied while in cache.
+/// place in `out` with the epilogue applied while in cache. `panels`: F(4x4) on the AVX2
+/// product path takes V in the product's packed layout (`products_from_panels`; off only in
+/// the tests, for the oracle).
 #[allow(clippy::too_many_arguments)]
 fn tiled(
     t: &Tiling,
@@ -175,6 +177,7 @@ fn tiled(
     out: &mut [f32],
     epi: &Epilogue,
     residual: Option<&[f32]>,
+    panels: bool,
 ) {
     let aa = t.a * t.a;
     let (th, tw) = (h.div_ceil(t.m), w.div_ceil(t.m));
@@ -207,17 +210,23 @@ fn tiled(
     bands.par_iter().for_each(|&(img, t0)| {
         let nr = rows.min(th - t0);
         let nt = nr * tw;
+        let panels = packed.filter(|_| panels && t.a == 6);
         SCRATCH.with(|scratch| {
             let mut scratch = scratch.borrow_mut();
-            let need = aa * (cin + cout) * nt;
+            // V here unless it goes into panels.
+            let vlen = if panels.is_some() { 0 } else { aa * cin * nt };
+            let need = vlen + aa * cout * nt;
             if scratch.len() < need {
                 scratch.resize(need, 0.0);
             }
-            let (v, m) = scratch[..need].split_at_mut(aa * cin * nt);
+            let (v, m) = scratch[..need].split_at_mut(vlen);
             // Every element of v is written by the input transform, of m by the products.
             let xi_img = &x[img * cin * p..(img + 1) * cin * p];
-            (t.input)(xi_img, (cin, h, w), t0, nr, tw, v);
-            for xi in 0..aa {
+            match panels {
+                Some(pk) => products_from_panels(xi_img, (cin, h, w), (t0, nr, tw), pk, m),
+                None => (t.input)(xi_img, (cin, h, w), t0, nr, tw, v),
+            }
+            for xi in (0..aa).filter(|_| panels.is_none()) {
                 if let Some(pk) = packed {
                     let vi = &v[xi * cin * nt..(xi + 1) * cin * nt];
                     product_avx2(
@@ -248,6 +257,62 @@ fn tiled(
             });
         });
     });
+}
+
+/// F(4x4) on the AVX2 product path: the input transform writes V straight into the product
+/// kernel's packed layout (one `Panels` per tile position, kept per thread for bands of the
+/// same size), so the products skip their packing pass over V; then M = U V per position.
+fn products_from_panels(
+    x: &[f32],
+    (cin, h, w): (usize, usize, usize),
+    (t0, nr, tw): (usize, usize, usize),
+    pk: &[pointwise::Packed],
+    m: &mut [f32],
+) {
+    let nt = nr * tw;
+    let cout = pk[0].dims().0;
+    assert!(pointwise::available() && pk.len() == 36 && m.len() == 36 * cout * nt);
+    assert!(x.len() >= cin * h * w && 4 * tw >= w && 4 * (t0 + nr) <= h + 3);
+    let identity = Epilogue {
+        bias: None,
+        act: super::Act::None,
+    };
+    PANELS.with(|cell| {
+        let mut panels = cell.borrow_mut();
+        if panels.len() != 36 {
+            *panels = (0..36).map(|_| pointwise::Panels::empty()).collect();
+        }
+        for pn in panels.iter_mut() {
+            pn.reset(cin, nt);
+        }
+        let out: [*mut f32; 36] = std::array::from_fn(|i| panels[i].as_mut_ptr());
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AVX2 + FMA (`available`); the input's size asserted above; each panel holds
+        // cin planes of nt tiles.
+        unsafe {
+            avx2::input_transform4_into(x, (cin, h, w), t0, nr, tw, avx2::VOut::Panels(&out))
+        };
+        for ((pn, pk), mi) in panels.iter().zip(pk).zip(m.chunks_exact_mut(cout * nt)) {
+            // SAFETY: the kernel's CPU checked; mi holds the cout rows of nt it writes.
+            unsafe {
+                pointwise::pointwise(
+                    pk,
+                    0..cout,
+                    pointwise::Src::Packed(pn, 0),
+                    nt,
+                    (mi.as_mut_ptr(), nt),
+                    &identity,
+                    None,
+                )
+            }
+        }
+    });
+}
+
+thread_local! {
+    /// Per-thread V panels of the AVX2 F(4x4) path.
+    static PANELS: std::cell::RefCell<Vec<pointwise::Panels>> =
+        const { std::cell::RefCell::new(Vec::new()) };
 }
 
 /// One tile position's product M = U V by the AVX2 kernel: `v` cin rows and `m` cout rows of
@@ -1015,16 +1080,48 @@ mod avx2 {
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn input_transform4(
         x: &[f32],
-        (cin, h, w): (usize, usize, usize),
+        dims: (usize, usize, usize),
         t0: usize,
         nr: usize,
         tw: usize,
         v: &mut [f32],
     ) {
+        // SAFETY: the caller's promises.
+        unsafe { input_transform4_into(x, dims, t0, nr, tw, VOut::Rows(v.as_mut_ptr())) }
+    }
+
+    /// Where the AVX2 F(4x4) input transform writes V: rows V[xi][c][t], or one
+    /// `pointwise::Panels` per position (`data` pointers), the layout the product kernel packs
+    /// its input into, so that the products read V as it is.
+    #[derive(Clone, Copy)]
+    pub(super) enum VOut<'a> {
+        Rows(*mut f32),
+        Panels(&'a [*mut f32; 36]),
+    }
+
+    /// `input_transform4` into `out`.
+    ///
+    /// # Safety
+    /// AVX2 + FMA; the caller asserted the input's size, and `out` holds V of `nr * tw` tiles.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn input_transform4_into(
+        x: &[f32],
+        (cin, h, w): (usize, usize, usize),
+        t0: usize,
+        nr: usize,
+        tw: usize,
+        out: VOut<'_>,
+    ) {
         let nt = nr * tw;
         let zero = _mm256_setzero_ps();
-        let vp = v.as_mut_ptr();
         let mut edge = [0f32; SPAN];
+        const B: usize = crate::ops::conv::pointwise::BLOCK;
+        // Each position's V.
+        let ptrs: [*mut f32; 36] = match out {
+            VOut::Rows(vp) => std::array::from_fn(|xi| vp.wrapping_add(xi * cin * nt)),
+            VOut::Panels(pp) => *pp,
+        };
+        let iota = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
         for c in 0..cin {
             let plane = x[c * h * w..].as_ptr();
             for r in 0..nr {
@@ -1065,13 +1162,43 @@ mod avx2 {
                             t[j] = o[a];
                         }
                     }
-                    // V[6a + b] = (B^T tmp[a][.])[b].
+                    // V[6a + b] = (B^T tmp[a][.])[b]: the 8 tiles' values at `at` of each
+                    // position, in panels split where they cross a block (the lanes from
+                    // `first` on, moved down, at `next`). Whole-vector stores where the lanes
+                    // past the tiles land on this position's V written later (channels in
+                    // order, a channel's tiles in order) or past the last tile (which the
+                    // products never store); element by element only where a vector would
+                    // leave this position's V (in panels: the last channel's row of a block).
                     let off = r * tw + tb;
+                    let (at, next, whole) = match out {
+                        VOut::Rows(_) => (c * nt + off, None, c * nt + off + L <= cin * nt),
+                        VOut::Panels(_) => {
+                            let (b, l) = (off / B, off % B);
+                            let first = lanes.min(B - l);
+                            let next = (first < lanes).then(|| {
+                                let shift = _mm256_add_epi32(iota, _mm256_set1_epi32(first as i32));
+                                (((b + 1) * cin + c) * B, shift)
+                            });
+                            ((b * cin + c) * B + l, next, c + 1 < cin || l + L <= B)
+                        }
+                    };
+                    let first = match out {
+                        VOut::Panels(_) => lanes.min(B - off % B),
+                        VOut::Rows(_) => lanes,
+                    };
                     for (a, ta) in tmp.iter().enumerate() {
                         let o = bt6(*ta);
                         for (b, ob) in o.iter().enumerate() {
-                            let at = ((6 * a + b) * cin + c) * nt + off;
-                            store_lanes(vp.add(at), *ob, lanes);
+                            let p = ptrs[6 * a + b];
+                            // SAFETY: the caller's V holds these tiles of every position.
+                            if whole {
+                                _mm256_storeu_ps(p.add(at), *ob);
+                            } else {
+                                store_lanes(p.add(at), *ob, first);
+                            }
+                            if let Some((nx, shift)) = next {
+                                _mm256_storeu_ps(p.add(nx), _mm256_permutevar8x32_ps(*ob, shift));
+                            }
                         }
                     }
                 }
@@ -1366,6 +1493,66 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    #[test]
+    fn v_in_panels_gives_the_bits_of_v_in_rows() {
+        // F(4x4) on the AVX2 product path: the input transform writing the product's packed
+        // layout (8-tile vectors split across 24-tile blocks, whole-vector stores spilling
+        // into what is written later) against V in rows packed by the product. Bands of
+        // several sizes (the last one shorter), row ends inside and across blocks, one and
+        // many channels, two images.
+        if !pointwise::available() {
+            return;
+        }
+        let n = 2;
+        for &(cin, cout, h, w) in &[
+            (1usize, 3usize, 36usize, 37usize),
+            (4, 6, 40, 37),
+            (9, 5, 45, 70),
+            (3, 4, 61, 100),
+            (17, 8, 33, 29),
+        ] {
+            let x: Vec<f32> = (0..n * cin * h * w)
+                .map(|i| ((i * 37 % 101) as f32) / 50.0 - 1.0)
+                .collect();
+            let wt: Vec<f32> = (0..cout * cin * 9)
+                .map(|i| ((i * 53 % 97) as f32) / 97.0 - 0.5)
+                .collect();
+            let res: Vec<f32> = (0..n * cout * h * w)
+                .map(|i| (i % 7) as f32 * 0.1)
+                .collect();
+            let bias: Vec<f32> = (0..cout).map(|o| o as f32 * 0.25 - 0.5).collect();
+            let epi = Epilogue {
+                bias: Some(&bias),
+                act: Act::LeakyRelu(0.01),
+            };
+            let pk = transform_packed(Tile::F4, &wt, cout, cin);
+            let xdims = (n, cin, h, w);
+            let run = |panels: bool| {
+                let mut out = vec![f32::NAN; n * cout * h * w];
+                let u = Transformed::Packed(&pk);
+                tiled(
+                    &F4X4,
+                    &x,
+                    xdims,
+                    u,
+                    cout,
+                    &mut out,
+                    &epi,
+                    Some(&res),
+                    panels,
+                );
+                out
+            };
+            let (a, b) = (run(true), run(false));
+            assert!(
+                a.iter().all(|v| v.is_finite()),
+                "{cin}->{cout} {h}x{w}: unwritten"
+            );
+            let same = a.iter().zip(&b).all(|(p, q)| p.to_bits() == q.to_bits());
+            assert!(same, "{cin}->{cout} {h}x{w}: V in panels differs");
         }
     }
 }
