@@ -1416,6 +1416,27 @@ mod tests {
         }
     }
 
+    /// n images of cin x h x w, 3x3 weights (cout, cin), a residual and a bias.
+    fn case(
+        n: usize,
+        cin: usize,
+        cout: usize,
+        h: usize,
+        w: usize,
+    ) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
+        let x = (0..n * cin * h * w)
+            .map(|i| ((i * 37 % 101) as f32) / 50.0 - 1.0)
+            .collect();
+        let wt = (0..cout * cin * 9)
+            .map(|i| ((i * 13 % 17) as f32) / 8.0 - 1.0)
+            .collect();
+        let res = (0..n * cout * h * w)
+            .map(|i| ((i * 7 % 11) as f32) / 5.0 - 1.0)
+            .collect();
+        let bias = (0..cout).map(|o| o as f32 * 0.25 - 0.5).collect();
+        (x, wt, res, bias)
+    }
+
     #[test]
     fn both_tiles_match_direct_sum_on_every_edge_case() {
         // Sizes below, at and around the tile sizes (partial tiles, maps narrower than a
@@ -1432,16 +1453,7 @@ mod tests {
             (6, 7, 13, 11),
             (4, 6, 40, 37),
         ] {
-            let x: Vec<f32> = (0..n * cin * h * w)
-                .map(|i| ((i * 37 % 101) as f32) / 50.0 - 1.0)
-                .collect();
-            let wt: Vec<f32> = (0..cout * cin * 9)
-                .map(|i| ((i * 13 % 17) as f32) / 8.0 - 1.0)
-                .collect();
-            let res: Vec<f32> = (0..n * cout * h * w)
-                .map(|i| ((i * 7 % 11) as f32) / 5.0 - 1.0)
-                .collect();
-            let bias: Vec<f32> = (0..cout).map(|o| o as f32 * 0.25 - 0.5).collect();
+            let (x, wt, res, bias) = case(n, cin, cout, h, w);
             let p = h * w;
             let want: Vec<f64> = (0..n)
                 .flat_map(|img| {
@@ -1514,16 +1526,7 @@ mod tests {
             (3, 4, 61, 100),
             (17, 8, 33, 29),
         ] {
-            let x: Vec<f32> = (0..n * cin * h * w)
-                .map(|i| ((i * 37 % 101) as f32) / 50.0 - 1.0)
-                .collect();
-            let wt: Vec<f32> = (0..cout * cin * 9)
-                .map(|i| ((i * 53 % 97) as f32) / 97.0 - 0.5)
-                .collect();
-            let res: Vec<f32> = (0..n * cout * h * w)
-                .map(|i| (i % 7) as f32 * 0.1)
-                .collect();
-            let bias: Vec<f32> = (0..cout).map(|o| o as f32 * 0.25 - 0.5).collect();
+            let (x, wt, res, bias) = case(n, cin, cout, h, w);
             let epi = Epilogue {
                 bias: Some(&bias),
                 act: Act::LeakyRelu(0.01),
