@@ -292,6 +292,8 @@ fn products_from_panels(
         unsafe {
             avx2::input_transform4_into(x, (cin, h, w), t0, nr, tw, avx2::VOut::Panels(&out))
         };
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = out;
         for ((pn, pk), mi) in panels.iter().zip(pk).zip(m.chunks_exact_mut(cout * nt)) {
             // SAFETY: the kernel's CPU checked; mi holds the cout rows of nt it writes.
             unsafe {
