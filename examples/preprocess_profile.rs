@@ -13,7 +13,7 @@ fn main() {
     };
     let rc = ResizeCrop::for_frame(&cfg, w, h).unwrap();
     let one = powerbev::bench::median_ms(|| {
-        std::hint::black_box(preprocess(&img, &rc));
+        std::hint::black_box(preprocess(&img, &rc).unwrap());
     });
     let whole = powerbev::bench::median_ms(|| {
         std::hint::black_box(resize_bilinear(&img, rc.resize.0, rc.resize.1));
@@ -22,7 +22,7 @@ fn main() {
         use rayon::prelude::*;
         let v: Vec<Vec<f32>> = (0..6)
             .into_par_iter()
-            .map(|_| preprocess(&img, &rc))
+            .map(|_| preprocess(&img, &rc).unwrap())
             .collect();
         std::hint::black_box(v);
     });

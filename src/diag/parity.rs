@@ -455,7 +455,7 @@ pub fn preprocess_case(f: &TensorFile, case_path: &std::path::Path) -> Result<Pr
     let img = images::load_rgb(&p)?;
     let cfg = crate::Config::long();
     let rc = images::ResizeCrop::for_frame(&cfg, img.width, img.height)?;
-    let ours = images::preprocess(&img, &rc);
+    let ours = images::preprocess(&img, &rc)?;
     let reference: Vec<f32> = f.f32("image")?.flatten_all()?.to_vec1()?;
     if ours.len() != reference.len() {
         return Err(Error::input(

@@ -251,7 +251,10 @@ unsafe fn horizontal_row_avx2(row: &[u8], taps: &[(usize, usize, &[i32])], dst: 
 
 /// Resize, crop (zero-filled outside the resized image, as PIL's crop), ToTensor and
 /// normalise: a (3, H, W) float tensor's data, channel-major.
-pub fn preprocess(img: &Rgb8, rc: &ResizeCrop) -> Vec<f32> {
+///
+/// An error (naming the image) if its data is shorter than its rows or the crop box is
+/// inverted.
+pub fn preprocess(img: &Rgb8, rc: &ResizeCrop) -> Result<Vec<f32>> {
     preprocess_view(img.view(), rc)
 }
 
@@ -260,11 +263,28 @@ pub fn preprocess(img: &Rgb8, rc: &ResizeCrop) -> Vec<f32> {
 /// above the crop are most of what a full resize would spend), each pass in i32 (PIL's own
 /// width: its sums stay below 2^31), the vertical pass over whole rows so that it vectorises,
 /// and the normalisation by a table of the 256 values of each channel.
-///
-/// Panics if `img.data` is shorter than its rows (callers check with `raw::buffer_len`).
-pub fn preprocess_view(img: RgbView, rc: &ResizeCrop) -> Vec<f32> {
+pub fn preprocess_view(img: RgbView, rc: &ResizeCrop) -> Result<Vec<f32>> {
     let (rw, rh) = rc.resize;
     let (l, t, r, b) = rc.crop;
+    if l > r || t > b {
+        return Err(Error::input(
+            "image crop",
+            format!("box {:?} is inverted", rc.crop),
+        ));
+    }
+    let need = crate::io::raw::buffer_len("image", img.width, img.height, img.stride)?;
+    if img.data.len() < need {
+        return Err(Error::input(
+            "image",
+            format!(
+                "{} bytes, below the {need} of {} rows of {} pixels {} bytes apart",
+                img.data.len(),
+                img.height,
+                img.width,
+                img.stride
+            ),
+        ));
+    }
     let (w, h) = (r - l, b - t);
     let lut: [[f32; 256]; 3] =
         std::array::from_fn(|c| std::array::from_fn(|v| (v as f32 / 255.0 - MEAN[c]) / STD[c]));
@@ -276,7 +296,7 @@ pub fn preprocess_view(img: RgbView, rc: &ResizeCrop) -> Vec<f32> {
     let (x0, x1) = (l.min(rw), r.min(rw));
     let (y0, y1) = (t.min(rh), b.min(rh));
     if x0 == x1 || y0 == y1 {
-        return out;
+        return Ok(out);
     }
     let cols = x1 - x0;
     let (bx, kx, sx) = coeffs(img.width, rw);
@@ -311,7 +331,7 @@ pub fn preprocess_view(img: RgbView, rc: &ResizeCrop) -> Vec<f32> {
             }
         }
     }
-    out
+    Ok(out)
 }
 
 /// Upstream `update_intrinsics`: scale, then subtract the crop from the principal point (f32).
@@ -395,7 +415,7 @@ mod tests {
                 scale: rw as f64 / sw as f64,
             };
             let want = plain(&img, &rc);
-            let got = preprocess(&img, &rc);
+            let got = preprocess(&img, &rc).unwrap();
             assert_eq!(got.len(), want.len(), "case {n}");
             for (i, (g, e)) in got.iter().zip(&want).enumerate() {
                 assert_eq!(g.to_bits(), e.to_bits(), "case {n} value {i}: {g} vs {e}");
@@ -423,7 +443,27 @@ mod tests {
             height: 21,
             stride,
         };
-        assert_eq!(preprocess_view(view, &rc), preprocess(&img, &rc));
+        assert_eq!(
+            preprocess_view(view, &rc).unwrap(),
+            preprocess(&img, &rc).unwrap()
+        );
+        // One byte short of the last row, a stride below a row, an inverted crop: errors.
+        let short = RgbView {
+            data: &padded[..stride * 20 + 3 * 37 - 1],
+            ..view
+        };
+        let err = preprocess_view(short, &rc).unwrap_err().to_string();
+        assert!(err.contains("image") && err.contains("bytes"), "{err}");
+        let narrow = RgbView {
+            stride: 3 * 37 - 1,
+            ..view
+        };
+        assert!(preprocess_view(narrow, &rc).is_err());
+        let inverted = ResizeCrop {
+            crop: (5, 1, 4, 7),
+            ..rc
+        };
+        assert!(preprocess(&img, &inverted).is_err());
     }
 
     #[test]

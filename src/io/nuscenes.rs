@@ -413,7 +413,7 @@ impl NuScenes {
             let rc = ResizeCrop::for_frame(cfg, img.width, img.height)?;
             let k = images::update_intrinsics(&k, &rc);
             intr.extend(k.iter().flatten());
-            image.extend(images::preprocess(&img, &rc));
+            image.extend(images::preprocess(&img, &rc)?);
             frame_files.push(path);
         }
         Ok((image, intr, extr, frame_files))

@@ -168,7 +168,8 @@ pub fn frame_input(
                 stride: c.stride,
             };
             Ok((
-                images::preprocess_view(img, &rc),
+                images::preprocess_view(img, &rc)
+                    .map_err(|e| Error::input(camera_item(cfg, i), e.to_string()))?,
                 images::update_intrinsics(&c.intrinsics, &rc),
             ))
         })

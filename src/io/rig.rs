@@ -128,7 +128,7 @@ impl Rig {
                 })?;
                 intr.extend(images::update_intrinsics(&k, &rc).iter().flatten());
                 extr.extend(e.iter().flatten());
-                image.extend(images::preprocess(&img, &rc));
+                image.extend(images::preprocess(&img, &rc)?);
             }
             let pose = |p: &Pose| EgoPose {
                 token: String::new(),
