@@ -71,19 +71,30 @@ fn pair2(g: &[f32], u: &mut [f32]) {
     }
 }
 
-/// The transformed weights of every (output, input) channel pair as rows: U[xi][o][c].
+/// The transformed weights of every (output, input) channel pair as rows: U[xi][o][c]. In
+/// parallel over blocks of output channels (each block's rows of every position by one task):
+/// made on first use, where it held up the first forward.
 fn rows(tile: Tile, w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
+    const OB: usize = 8;
     let aa = tile.transformed_len(1, 1);
     let mut u = vec![0f32; aa * cout * cin];
-    let mut vals = [0f32; 36];
-    for o in 0..cout {
-        for c in 0..cin {
-            pair(tile, &w[(o * cin + c) * 9..][..9], &mut vals[..aa]);
-            for (xi, &v) in vals[..aa].iter().enumerate() {
-                u[(xi * cout + o) * cin + c] = v;
-            }
+    let mut slabs: Vec<Vec<&mut [f32]>> = (0..cout.div_ceil(OB)).map(|_| Vec::new()).collect();
+    for plane in u.chunks_exact_mut((cout * cin).max(1)) {
+        for (b, slab) in plane.chunks_mut((OB * cin).max(1)).enumerate() {
+            slabs[b].push(slab);
         }
     }
+    slabs.into_par_iter().enumerate().for_each(|(b, mut slab)| {
+        let mut vals = [0f32; 36];
+        for (oi, o) in (b * OB..cout.min(b * OB + OB)).enumerate() {
+            for c in 0..cin {
+                pair(tile, &w[(o * cin + c) * 9..][..9], &mut vals[..aa]);
+                for (s, &v) in slab.iter_mut().zip(&vals[..aa]) {
+                    s[oi * cin + c] = v;
+                }
+            }
+        }
+    });
     u
 }
 
