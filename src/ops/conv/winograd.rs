@@ -154,7 +154,8 @@ const F4X4: Tiling = Tiling {
 };
 
 /// out (N, Cout, H, W) = epilogue(conv3x3(x (N, Cin, H, W), padding 1)) (+ residual) by the
-/// given tile size; `u` from [`transform_weights`] (F(2x2)) or [`transform_weights4`] (F(4x4)).
+/// given tile size; `u`: rows from [`transform_weights`] (F(2x2)) or [`transform_weights4`]
+/// (F(4x4)), or packed from [`transform_packed`] (the AVX2 product path).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn conv3x3(
     tile: Tile,
