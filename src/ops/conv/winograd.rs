@@ -47,7 +47,7 @@ const BAND_FLOATS: usize = 1 << 21;
 /// whole images (`whole_images`) instead of row bands.
 const WHOLE_IMAGE_TILES: usize = 64;
 
-/// U[xi][o][c] (16 x Cout x Cin) from weights (Cout, Cin, 3, 3).
+/// `U[xi][o][c]` (16 x Cout x Cin) from weights (Cout, Cin, 3, 3).
 pub fn transform_weights(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
     rows(Tile::F2, w, cout, cin)
 }
@@ -503,7 +503,7 @@ fn output_transform(
 // ---- F(4x4, 3x3): 36 products per 4x4 output tile instead of 144 (4x fewer than direct,
 // 1.78x fewer than F(2x2, 3x3)), with the standard points 0, +-1, +-2 and infinity.
 
-/// U[xi][o][c] (36 x Cout x Cin) = G g G^T from weights (Cout, Cin, 3, 3), computed in f64 and
+/// `U[xi][o][c]` (36 x Cout x Cin) = G g G^T from weights (Cout, Cin, 3, 3), computed in f64 and
 /// rounded once.
 pub fn transform_weights4(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
     rows(Tile::F4, w, cout, cin)
