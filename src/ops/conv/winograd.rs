@@ -176,7 +176,7 @@ pub(crate) fn conv3x3(
 
 /// The Winograd driver: bands of tile rows over all images in parallel; per band the input
 /// transform, a*a products M = U V, and the output transform, each output row written into its
-/// place in `out` with the epilogue applied while in cache. `panels`: F(4x4) on the AVX2
+/// place in `out` with the epilogue applied while in cache. `allow_panels`: F(4x4) on the AVX2
 /// product path takes V in the product's packed layout (`products_from_panels`; off only in
 /// the tests, for the oracle).
 #[allow(clippy::too_many_arguments)]
@@ -189,7 +189,7 @@ fn tiled(
     out: &mut [f32],
     epi: &Epilogue,
     residual: Option<&[f32]>,
-    panels: bool,
+    allow_panels: bool,
 ) {
     let aa = t.a * t.a;
     let (th, tw) = (h.div_ceil(t.m), w.div_ceil(t.m));
@@ -222,7 +222,7 @@ fn tiled(
     bands.par_iter().for_each(|&(img, t0)| {
         let nr = rows.min(th - t0);
         let nt = nr * tw;
-        let panels = packed.filter(|_| panels && t.a == 6);
+        let panels = packed.filter(|_| allow_panels && t.a == 6);
         SCRATCH.with(|scratch| {
             let mut scratch = scratch.borrow_mut();
             // V here unless it goes into panels.
@@ -1184,8 +1184,8 @@ mod avx2 {
                     // products never store); element by element only where a vector would
                     // leave this position's V (in panels: the last channel's row of a block).
                     let off = r * tw + tb;
-                    let (at, next, whole) = match out {
-                        VOut::Rows(_) => (c * nt + off, None, c * nt + off + L <= cin * nt),
+                    let (at, first, next, whole) = match out {
+                        VOut::Rows(_) => (c * nt + off, lanes, None, c * nt + off + L <= cin * nt),
                         VOut::Panels(_) => {
                             let (b, l) = (off / B, off % B);
                             let first = lanes.min(B - l);
@@ -1193,12 +1193,13 @@ mod avx2 {
                                 let shift = _mm256_add_epi32(iota, _mm256_set1_epi32(first as i32));
                                 (((b + 1) * cin + c) * B, shift)
                             });
-                            ((b * cin + c) * B + l, next, c + 1 < cin || l + L <= B)
+                            (
+                                (b * cin + c) * B + l,
+                                first,
+                                next,
+                                c + 1 < cin || l + L <= B,
+                            )
                         }
-                    };
-                    let first = match out {
-                        VOut::Panels(_) => lanes.min(B - off % B),
-                        VOut::Rows(_) => lanes,
                     };
                     for (a, ta) in tmp.iter().enumerate() {
                         let o = bt6(*ta);
