@@ -168,6 +168,7 @@ impl ConvOp {
 pub struct WeightCache {
     f2: std::sync::OnceLock<Vec<f32>>,
     f4: std::sync::OnceLock<Vec<f32>>,
+    f6: std::sync::OnceLock<Vec<f32>>,
     amx: std::sync::OnceLock<crate::ops::amx::PackedA>,
     amx_taps: std::sync::OnceLock<crate::ops::amx::PackedA>,
     amx_transposed: std::sync::OnceLock<crate::ops::amx::PackedA>,
@@ -176,6 +177,7 @@ pub struct WeightCache {
     /// The Winograd weights per tile position packed for the AVX2 product kernel.
     f2_avx2: std::sync::OnceLock<Vec<pointwise::Packed>>,
     f4_avx2: std::sync::OnceLock<Vec<pointwise::Packed>>,
+    f6_avx2: std::sync::OnceLock<Vec<pointwise::Packed>>,
     /// 1x1 weights packed for it.
     avx2: std::sync::OnceLock<pointwise::Packed>,
 }
@@ -185,6 +187,7 @@ impl std::fmt::Debug for WeightCache {
         f.debug_struct("WeightCache")
             .field("f2", &self.f2.get().is_some())
             .field("f4", &self.f4.get().is_some())
+            .field("f6", &self.f6.get().is_some())
             .field("amx", &self.amx.get().is_some())
             .field("amx_taps", &self.amx_taps.get().is_some())
             .field("amx_transposed", &self.amx_transposed.get().is_some())
@@ -192,6 +195,7 @@ impl std::fmt::Debug for WeightCache {
             .field("phases", &self.phases.get().is_some())
             .field("f2_avx2", &self.f2_avx2.get().is_some())
             .field("f4_avx2", &self.f4_avx2.get().is_some())
+            .field("f6_avx2", &self.f6_avx2.get().is_some())
             .field("avx2", &self.avx2.get().is_some())
             .finish()
     }
@@ -326,6 +330,14 @@ const F4_MIN_PIXELS: usize = 32 * 32;
 // 13x13 3.6-3.9 -> 2.6, 144->144 at 13x13 1.1-1.4 -> 0.7-0.8, 96->96 at 25x25 1.6 -> 1.0;
 // at 7x7 (4 tiles, products 4 columns wide) slower: 384->384 2.8 -> 5.2 ms.
 const F4_MIN_PIXELS_AVX2: usize = 13 * 13;
+// F(6x6) on the AVX2 product path, maps of at least 64 x 64 (the STconv's 100x100 and
+// 200x200): EPYC Zen 3, 2 threads, one process per build alternated 30 rounds, F(4x4) -> F(6x6)
+// per conv: 96->96 at 200x200 0.86, 210->96 at 200x200 0.87, 48->48 at 200x200 0.95, 96->96 at
+// 100x100 0.80; smaller maps lose to F(4x4) on their partial tiles (144->144 at 50x50 1.11,
+// 192->192 at 25x25 1.20). Not measured on AVX-512 CPUs (the `gemm` products), which keep
+// F(4x4). Its rounding error is about twice F(4x4)'s per conv: STconv + heads at full size
+// 3.4e-6 rel_l2 against torch f32 instead of 2.3e-6 (instances identical).
+const F6_MIN_SIDE_AVX2: usize = 64;
 /// Input channels from which a k x k conv runs on AMX in bf16 (one tile's k is 32).
 const AMX_MIN_CHANNELS: usize = 32;
 
@@ -388,6 +400,9 @@ impl ConvAlgo {
             F4_MIN_PIXELS
         };
         if winograd_shape && pairs >= F4_MIN_CHANNEL_PAIRS && pixels >= min_pixels {
+            if pointwise::available() && g.h.min(g.w) >= F6_MIN_SIDE_AVX2 {
+                return ConvAlgo::Winograd(Tile::F6);
+            }
             ConvAlgo::Winograd(Tile::F4)
         } else {
             ConvAlgo::Im2col
@@ -668,6 +683,7 @@ impl ConvOp {
                     let slot = self.cache.as_ref().map(|c| match tile {
                         Tile::F2 => &c.f2_avx2,
                         Tile::F4 => &c.f4_avx2,
+                        Tile::F6 => &c.f6_avx2,
                     });
                     let mut fresh = None;
                     let pk = cached(slot, &mut fresh, || {
@@ -684,11 +700,13 @@ impl ConvOp {
                     let slot = self.cache.as_ref().map(|c| match tile {
                         Tile::F2 => &c.f2,
                         Tile::F4 => &c.f4,
+                        Tile::F6 => &c.f6,
                     });
                     let mut fresh = None;
                     let u = cached(slot, &mut fresh, || match tile {
                         Tile::F2 => winograd::transform_weights(w, cout, cin),
                         Tile::F4 => winograd::transform_weights4(w, cout, cin),
+                        Tile::F6 => winograd::transform_weights6(w, cout, cin),
                     });
                     if u.len() != tile.transformed_len(cout, cin) {
                         candle_core::bail!(

@@ -9,15 +9,28 @@ fn winograd_matches_im2col() {
     // Odd and even sizes (partial edge tiles), channel counts around the gemm blocking, and
     // the fused epilogue after it; the im2col path is the oracle.
     let d = Device::Cpu;
-    for &(n, cin, cout, h, w, tile) in &[
-        (1usize, 64usize, 64usize, 100usize, 100usize, Tile::F4),
-        (2, 65, 70, 101, 103, Tile::F4),
-        (1, 210, 48, 100, 105, Tile::F4),
-        (1, 96, 100, 50, 50, Tile::F4),
-        (2, 97, 101, 51, 53, Tile::F4),
-        (3, 100, 96, 50, 51, Tile::F4),
-        (1, 72, 72, 50, 50, Tile::F4),
+    // The tile chosen without and with the AVX2 product path (F(6x6) there on maps of 64 x 64
+    // and more).
+    let avx2 = pointwise::available();
+    for &(n, cin, cout, h, w, tiles) in &[
+        (
+            1usize,
+            64usize,
+            64usize,
+            100usize,
+            100usize,
+            [Tile::F4, Tile::F6],
+        ),
+        (2, 65, 70, 101, 103, [Tile::F4, Tile::F6]),
+        (1, 210, 48, 100, 105, [Tile::F4, Tile::F6]),
+        (1, 48, 50, 64, 130, [Tile::F4, Tile::F6]),
+        (1, 50, 48, 63, 200, [Tile::F4, Tile::F4]),
+        (1, 96, 100, 50, 50, [Tile::F4, Tile::F4]),
+        (2, 97, 101, 51, 53, [Tile::F4, Tile::F4]),
+        (3, 100, 96, 50, 51, [Tile::F4, Tile::F4]),
+        (1, 72, 72, 50, 50, [Tile::F4, Tile::F4]),
     ] {
+        let tile = tiles[usize::from(avx2)];
         let x = Tensor::from_vec(rnd(n * cin * h * w, 5), (n, cin, h, w), &d).unwrap();
         let wt = Tensor::from_vec(rnd(cout * 9 * cin, 6), (cout, cin, 3, 3), &d).unwrap();
         let r = Tensor::from_vec(rnd(n * cout * h * w, 7), (n, cout, h, w), &d).unwrap();

@@ -1,12 +1,14 @@
-//! 3x3 stride-1 convolutions (padding 1) by Winograd's minimal filtering, F(2x2, 3x3) and
-//! F(4x4, 3x3): a 2x2 output tile costs 16 multiplies per (input, output) channel pair instead
-//! of 36 (2.25x fewer), a 4x4 tile 36 instead of 144 (4x). The STconv U-Nets are mostly such convolutions on 200x200 and
-//! 100x100 maps. The transforms only add, subtract and halve (no large constants), so the
-//! result stays within float32 rounding of the direct sum (the im2col path, kept as oracle).
+//! 3x3 stride-1 convolutions (padding 1) by Winograd's minimal filtering, F(2x2, 3x3),
+//! F(4x4, 3x3) and F(6x6, 3x3): a 2x2 output tile costs 16 multiplies per (input, output)
+//! channel pair instead of 36 (2.25x fewer), a 4x4 tile 36 instead of 144 (4x), a 6x6 tile 64
+//! instead of 324 (5.06x). The STconv U-Nets are mostly such convolutions on 200x200 and
+//! 100x100 maps. F(2x2) and F(4x4)'s transforms only add, subtract and scale by small powers of
+//! two, so the result stays within float32 rounding of the direct sum (the im2col path, kept as
+//! oracle); F(6x6)'s constants (up to 21/4, down to 1/32) round about twice as coarsely.
 //!
-//! Per band of tile rows of one image: V = B^T d B for every input tile and channel (16 or 36
-//! matrices of Cin x tiles), as many products M = U V with the transformed weights U = G g G^T
-//! (Cout x Cin each), and Y = A^T M A back into the output.
+//! Per band of tile rows of one image: V = B^T d B for every input tile and channel (16, 36 or
+//! 64 matrices of Cin x tiles), as many products M = U V with the transformed weights
+//! U = G g G^T (Cout x Cin each), and Y = A^T M A back into the output.
 
 use super::alloc_out;
 use super::epilogue::Epilogue;
@@ -19,6 +21,7 @@ use crate::ops::OutPtr;
 pub enum Tile {
     F2,
     F4,
+    F6,
 }
 
 impl Tile {
@@ -27,6 +30,7 @@ impl Tile {
         match self {
             Tile::F2 => 16 * cout * cin,
             Tile::F4 => 36 * cout * cin,
+            Tile::F6 => 64 * cout * cin,
         }
     }
 }
@@ -85,7 +89,7 @@ fn rows(tile: Tile, w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
         }
     }
     slabs.into_par_iter().enumerate().for_each(|(b, mut slab)| {
-        let mut vals = [0f32; 36];
+        let mut vals = [0f32; 64];
         for (oi, o) in (b * OB..cout.min(b * OB + OB)).enumerate() {
             for c in 0..cin {
                 pair(tile, &w[(o * cin + c) * 9..][..9], &mut vals[..aa]);
@@ -102,13 +106,14 @@ fn pair(tile: Tile, g: &[f32], u: &mut [f32]) {
     match tile {
         Tile::F2 => pair2(g, u),
         Tile::F4 => pair4(g, u),
+        Tile::F6 => pair6(g, u),
     }
 }
 
 /// The transformed weights packed per tile position for the AVX2 product kernel: the values
 /// of `pointwise::Packed::new` over each position's rows of [`transform_weights`] /
-/// [`transform_weights4`], made in parallel over blocks of output channels and without the
-/// rows (as large again: 4x the weights at F(4x4)).
+/// [`transform_weights4`] / [`transform_weights6`], made in parallel over blocks of output
+/// channels and without the rows (as large again: 4x the weights at F(4x4), 7.1x at F(6x6)).
 pub(crate) fn transform_packed(
     tile: Tile,
     w: &[f32],
@@ -153,9 +158,17 @@ const F4X4: Tiling = Tiling {
     output: output_transform4,
 };
 
+const F6X6: Tiling = Tiling {
+    m: 6,
+    a: 8,
+    input: input_transform6,
+    output: output_transform6,
+};
+
 /// out (N, Cout, H, W) = epilogue(conv3x3(x (N, Cin, H, W), padding 1)) (+ residual) by the
-/// given tile size; `u`: rows from [`transform_weights`] (F(2x2)) or [`transform_weights4`]
-/// (F(4x4)), or packed from [`transform_packed`] (the AVX2 product path).
+/// given tile size; `u`: rows from [`transform_weights`] (F(2x2)), [`transform_weights4`]
+/// (F(4x4)) or [`transform_weights6`] (F(6x6)), or packed from [`transform_packed`] (the AVX2
+/// product path).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn conv3x3(
     tile: Tile,
@@ -170,6 +183,7 @@ pub(crate) fn conv3x3(
     let t = match tile {
         Tile::F2 => &F2X2,
         Tile::F4 => &F4X4,
+        Tile::F6 => &F6X6,
     };
     tiled(t, x, dims, u, cout, out, epi, residual, true)
 }
@@ -215,6 +229,11 @@ fn tiled(
     // maps span whole images, so the products stay wide).
     let threads = rayon::current_num_threads().max(1);
     let rows = rows.min(th.div_ceil((2 * threads).div_ceil(n))).max(1);
+    let rows = if packed.is_some() {
+        snug_rows(rows, tw)
+    } else {
+        rows
+    };
     let bands: Vec<(usize, usize)> = (0..n)
         .flat_map(|img| (0..th).step_by(rows).map(move |t0| (img, t0)))
         .collect();
@@ -222,7 +241,7 @@ fn tiled(
     bands.par_iter().for_each(|&(img, t0)| {
         let nr = rows.min(th - t0);
         let nt = nr * tw;
-        let panels = packed.filter(|_| allow_panels && t.a == 6);
+        let panels = packed.filter(|_| allow_panels && t.a >= 6);
         SCRATCH.with(|scratch| {
             let mut scratch = scratch.borrow_mut();
             // V here unless it goes into panels.
@@ -235,7 +254,7 @@ fn tiled(
             // Every element of v is written by the input transform, of m by the products.
             let xi_img = &x[img * cin * p..(img + 1) * cin * p];
             match panels {
-                Some(pk) => products_from_panels(xi_img, (cin, h, w), (t0, nr, tw), pk, m),
+                Some(pk) => products_from_panels(t, xi_img, (cin, h, w), (t0, nr, tw), pk, m),
                 None => (t.input)(xi_img, (cin, h, w), t0, nr, tw, v),
             }
             for xi in (0..aa).filter(|_| panels.is_none()) {
@@ -271,38 +290,61 @@ fn tiled(
     });
 }
 
-/// F(4x4) on the AVX2 product path: the input transform writes V straight into the product
-/// kernel's packed layout (one `Panels` per tile position, kept per thread for bands of the
-/// same size), so the products skip their packing pass over V; then M = U V per position.
+/// Tile rows per band near `rows` (from half to the same) whose tiles fill the AVX2 product
+/// kernel's 24-column blocks best: it computes whole blocks, so 5 rows of 34 tiles (F(6x6) on a
+/// 200-wide map: 170 tiles in 8 blocks) waste 11 % of the products, 4 rows (136 in 6) 5.6 %.
+/// Ties go to more rows.
+fn snug_rows(rows: usize, tw: usize) -> usize {
+    let px = pointwise::BLOCK;
+    let waste = |r: usize| {
+        let nt = r * tw;
+        (nt.div_ceil(px) * px - nt) as f64 / nt as f64
+    };
+    (rows.div_ceil(2)..=rows)
+        .rev()
+        .min_by(|&a, &b| waste(a).total_cmp(&waste(b)).then(b.cmp(&a)))
+        .unwrap_or(rows)
+}
+
+/// F(4x4) and F(6x6) on the AVX2 product path: the input transform writes V straight into the
+/// product kernel's packed layout (one `Panels` per tile position, kept per thread for bands of
+/// every size), so the products skip their packing pass over V; then M = U V per position.
 fn products_from_panels(
+    t: &Tiling,
     x: &[f32],
     (cin, h, w): (usize, usize, usize),
     (t0, nr, tw): (usize, usize, usize),
     pk: &[pointwise::Packed],
     m: &mut [f32],
 ) {
-    let nt = nr * tw;
+    let (nt, aa, tm) = (nr * tw, t.a * t.a, t.m);
     let cout = pk[0].dims().0;
-    assert!(pointwise::available() && pk.len() == 36 && m.len() == 36 * cout * nt);
-    assert!(x.len() >= cin * h * w && 4 * tw >= w && 4 * (t0 + nr) <= h + 3);
+    assert!(pointwise::available() && (aa == 36 || aa == 64));
+    assert!(pk.len() == aa && m.len() == aa * cout * nt);
+    assert!(x.len() >= cin * h * w && tm * tw >= w && tm * (t0 + nr) < h + tm);
     let identity = Epilogue {
         bias: None,
         act: super::Act::None,
     };
     PANELS.with(|cell| {
         let mut panels = cell.borrow_mut();
-        if panels.len() != 36 {
-            *panels = (0..36).map(|_| pointwise::Panels::empty()).collect();
+        if panels.len() < aa {
+            panels.resize_with(aa, pointwise::Panels::empty);
         }
-        for pn in panels.iter_mut() {
+        for pn in panels[..aa].iter_mut() {
             pn.reset(cin, nt);
         }
-        let out: [*mut f32; 36] = std::array::from_fn(|i| panels[i].as_mut_ptr());
+        let out: Vec<*mut f32> = panels[..aa].iter_mut().map(|p| p.as_mut_ptr()).collect();
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX2 + FMA (`available`); the input's size asserted above; each panel holds
         // cin planes of nt tiles.
         unsafe {
-            avx2::input_transform4_into(x, (cin, h, w), t0, nr, tw, avx2::VOut::Panels(&out))
+            let vout = avx2::VOut::Panels(&out);
+            if aa == 36 {
+                avx2::input_transform4_into(x, (cin, h, w), t0, nr, tw, vout)
+            } else {
+                avx2::input_transform6_into(x, (cin, h, w), t0, nr, tw, vout)
+            }
         };
         #[cfg(not(target_arch = "x86_64"))]
         let _ = out;
@@ -519,17 +561,23 @@ fn pair4(g: &[f32], u: &mut [f32]) {
         [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
         [0.0, 0.0, 1.0],
     ];
-    // t = G g (6x3), then U = t G^T (6x6).
-    let mut t = [[0f64; 3]; 6];
-    for (i, row) in G.iter().enumerate() {
+    g_g_gt(&G, g, u)
+}
+
+/// U = G g G^T (A x A, row-major) of one 3x3 kernel g for an A x 3 matrix G, in f64, rounded
+/// once.
+fn g_g_gt<const A: usize>(gm: &[[f64; 3]; A], g: &[f32], u: &mut [f32]) {
+    // t = G g (A x 3), then U = t G^T.
+    let mut t = [[0f64; 3]; A];
+    for (i, row) in gm.iter().enumerate() {
         for j in 0..3 {
             t[i][j] = (0..3).map(|k| row[k] * g[k * 3 + j] as f64).sum();
         }
     }
-    for i in 0..6 {
-        for (j, gj) in G.iter().enumerate() {
+    for i in 0..A {
+        for (j, gj) in gm.iter().enumerate() {
             let v: f64 = (0..3).map(|k| t[i][k] * gj[k]).sum();
-            u[i * 6 + j] = v as f32;
+            u[i * A + j] = v as f32;
         }
     }
 }
@@ -764,6 +812,234 @@ fn output_transform4(
             avx2::output_transform4(m, cout, nr, tw, orows, w, emit)
         }
     }
+}
+
+// ---- F(6x6, 3x3): 64 products per 6x6 output tile, 1.27x fewer per output than F(4x4)'s 36
+// per 4x4 (5.06x fewer than direct), with the points 0, +-1, +-2, +-1/2 and infinity (Lavin &
+// Gray's matrices). Its rounding error is about twice F(4x4)'s (the transforms' constants
+// reach 21/4 and 1/32), still within float32 rounding of the sum for the maps it runs on.
+
+/// `U[xi][o][c]` (64 x Cout x Cin) = G g G^T from weights (Cout, Cin, 3, 3), computed in f64 and
+/// rounded once.
+pub fn transform_weights6(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
+    rows(Tile::F6, w, cout, cin)
+}
+
+/// U = G g G^T (8x8, row-major) of one 3x3 kernel g.
+fn pair6(g: &[f32], u: &mut [f32]) {
+    const G: [[f64; 3]; 8] = [
+        [1.0, 0.0, 0.0],
+        [-2.0 / 9.0, -2.0 / 9.0, -2.0 / 9.0],
+        [-2.0 / 9.0, 2.0 / 9.0, -2.0 / 9.0],
+        [1.0 / 90.0, 1.0 / 45.0, 2.0 / 45.0],
+        [1.0 / 90.0, -1.0 / 45.0, 2.0 / 45.0],
+        [32.0 / 45.0, 16.0 / 45.0, 8.0 / 45.0],
+        [32.0 / 45.0, -16.0 / 45.0, 8.0 / 45.0],
+        [0.0, 0.0, 1.0],
+    ];
+    g_g_gt(&G, g, u)
+}
+
+/// `bt8` and `at6` (F(6x6)'s 1-D transforms) for one value type: plain f32 here (the portable
+/// transforms), vectors in the AVX2 kernels; one body, so every path gives the same bits.
+macro_rules! tile6_ops {
+    ($v:ty, $set1:ident, $add:ident, $sub:ident, $mul:ident) => {
+        /// B^T d for eight values.
+        #[inline(always)]
+        #[allow(unused_unsafe)]
+        unsafe fn bt8(d: [$v; 8]) -> [$v; 8] {
+            let [d0, d1, d2, d3, d4, d5, d6, d7] = d;
+            // SAFETY: plain arithmetic (the vector forms: the caller's CPU features).
+            unsafe {
+                let k = |x: f32| $set1(x);
+                let o0 = $add($sub(d0, d6), $mul(k(5.25), $sub(d4, d2)));
+                let o7 = $add($sub(d7, d1), $mul(k(5.25), $sub(d3, d5)));
+                let t1 = $sub($add(d2, d6), $mul(k(4.25), d4));
+                let t2 = $sub($add(d1, d5), $mul(k(4.25), d3));
+                let (o1, o2) = ($add(t1, t2), $sub(t1, t2));
+                let t1 = $sub($add($mul(k(0.25), d2), d6), $mul(k(1.25), d4));
+                let t2 = $add($sub($mul(k(0.5), d1), $mul(k(2.5), d3)), $mul(k(2.0), d5));
+                let (o3, o4) = ($add(t1, t2), $sub(t1, t2));
+                let t1 = $add($sub($mul(k(4.0), d2), $mul(k(5.0), d4)), d6);
+                let t2 = $add($sub($mul(k(2.0), d1), $mul(k(2.5), d3)), $mul(k(0.5), d5));
+                let (o5, o6) = ($add(t1, t2), $sub(t1, t2));
+                [o0, o1, o2, o3, o4, o5, o6, o7]
+            }
+        }
+
+        /// A^T m (6 rows) for eight values.
+        #[inline(always)]
+        #[allow(unused_unsafe)]
+        unsafe fn at6(m: [$v; 8]) -> [$v; 6] {
+            let [m0, m1, m2, m3, m4, m5, m6, m7] = m;
+            // SAFETY: as in bt8.
+            unsafe {
+                let k = |x: f32| $set1(x);
+                let (ap, am) = ($add(m1, m2), $sub(m1, m2));
+                let (bp, bm) = ($add(m3, m4), $sub(m3, m4));
+                let (cp, cm) = ($add(m5, m6), $sub(m5, m6));
+                [
+                    $add($add($add(m0, ap), bp), cp),
+                    $add($add(am, $mul(k(2.0), bm)), $mul(k(0.5), cm)),
+                    $add($add(ap, $mul(k(4.0), bp)), $mul(k(0.25), cp)),
+                    $add($add(am, $mul(k(8.0), bm)), $mul(k(0.125), cm)),
+                    $add($add(ap, $mul(k(16.0), bp)), $mul(k(0.0625), cp)),
+                    $add($add($add(am, $mul(k(32.0), bm)), $mul(k(0.03125), cm)), m7),
+                ]
+            }
+        }
+    };
+}
+
+/// F(6x6)'s 1-D transforms on plain floats (the portable transforms).
+mod scalar6 {
+    #[inline(always)]
+    fn set1(x: f32) -> f32 {
+        x
+    }
+    #[inline(always)]
+    fn add(a: f32, b: f32) -> f32 {
+        a + b
+    }
+    #[inline(always)]
+    fn sub(a: f32, b: f32) -> f32 {
+        a - b
+    }
+    #[inline(always)]
+    fn mul(a: f32, b: f32) -> f32 {
+        a * b
+    }
+    tile6_ops!(f32, set1, add, sub, mul);
+
+    pub(super) fn b_t(d: [f32; 8]) -> [f32; 8] {
+        // SAFETY: plain arithmetic.
+        unsafe { bt8(d) }
+    }
+
+    pub(super) fn a_t(m: [f32; 8]) -> [f32; 6] {
+        // SAFETY: plain arithmetic.
+        unsafe { at6(m) }
+    }
+}
+
+/// V[xi][c][t] (xi = 8 * a + b) for the tiles of tile rows t0..t0+nr, tile by tile: each
+/// tile's 8x8 patch (input rows 6 * ty - 1 .., columns 6 * tx - 1 .., zeros outside), B^T
+/// along the patch rows, then along the columns. The oracle of the AVX2 kernel.
+fn input_transform6_portable(
+    x: &[f32],
+    (cin, h, w): (usize, usize, usize),
+    t0: usize,
+    nr: usize,
+    tw: usize,
+    v: &mut [f32],
+) {
+    let nt = nr * tw;
+    for c in 0..cin {
+        let plane = &x[c * h * w..(c + 1) * h * w];
+        for r in 0..nr {
+            for t in 0..tw {
+                let mut d = [[0f32; 8]; 8];
+                for (i, di) in d.iter_mut().enumerate() {
+                    let iy = (6 * (t0 + r) + i) as isize - 1;
+                    if iy < 0 || iy as usize >= h {
+                        continue;
+                    }
+                    for (j, dij) in di.iter_mut().enumerate() {
+                        let ix = (6 * t + j) as isize - 1;
+                        if ix >= 0 && (ix as usize) < w {
+                            *dij = plane[iy as usize * w + ix as usize];
+                        }
+                    }
+                }
+                let mut tmp = [[0f32; 8]; 8];
+                for j in 0..8 {
+                    let o = scalar6::b_t(std::array::from_fn(|i| d[i][j]));
+                    for (a, ta) in tmp.iter_mut().enumerate() {
+                        ta[j] = o[a];
+                    }
+                }
+                for (a, ta) in tmp.iter().enumerate() {
+                    for (b, &vb) in scalar6::b_t(*ta).iter().enumerate() {
+                        v[((8 * a + b) * cin + c) * nt + r * tw + t] = vb;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The output rows (o, oy < orows) from M[xi][o][t] by Y = A^T M A, handed to `emit`.
+fn output_transform6_portable(
+    m: &[f32],
+    cout: usize,
+    nr: usize,
+    tw: usize,
+    orows: usize,
+    w: usize,
+    emit: EmitRow,
+) {
+    let nt = nr * tw;
+    let mut lines = vec![0f32; 6 * 6 * tw];
+    for o in 0..cout {
+        for r in 0..nr {
+            for t in 0..tw {
+                let mm = |xi: usize| m[(xi * cout + o) * nt + r * tw + t];
+                let mut s = [[0f32; 8]; 6];
+                for j in 0..8 {
+                    let col = scalar6::a_t(std::array::from_fn(|i| mm(8 * i + j)));
+                    for (a, sa) in s.iter_mut().enumerate() {
+                        sa[j] = col[a];
+                    }
+                }
+                for (a, sa) in s.iter().enumerate() {
+                    lines[a * 6 * tw + 6 * t..][..6].copy_from_slice(&scalar6::a_t(*sa));
+                }
+            }
+            for a in 0..6 {
+                let oy = 6 * r + a;
+                if oy < orows {
+                    emit(o, oy, &lines[a * 6 * tw..a * 6 * tw + w]);
+                }
+            }
+        }
+    }
+}
+
+/// V as [`input_transform6_portable`] computes it, 8 tiles per vector on AVX2 (the same bits).
+fn input_transform6(
+    x: &[f32],
+    dims: (usize, usize, usize),
+    t0: usize,
+    nr: usize,
+    tw: usize,
+    v: &mut [f32],
+) {
+    if !avx2::available() {
+        return input_transform6_portable(x, dims, t0, nr, tw, v);
+    }
+    let (cin, h, w) = dims;
+    assert!(x.len() >= cin * h * w && v.len() >= 64 * cin * nr * tw);
+    assert!(6 * tw >= w && 6 * (t0 + nr) <= h + 5);
+    // SAFETY: AVX2 + FMA checked; the bounds the kernel's raw accesses rely on asserted.
+    unsafe { avx2::input_transform6(x, dims, t0, nr, tw, v) }
+}
+
+/// Output rows as [`output_transform6_portable`] computes them, on AVX2 (the same bits).
+fn output_transform6(
+    m: &[f32],
+    cout: usize,
+    nr: usize,
+    tw: usize,
+    orows: usize,
+    w: usize,
+    emit: EmitRow,
+) {
+    if !avx2::available() {
+        return output_transform6_portable(m, cout, nr, tw, orows, w, emit);
+    }
+    assert!(m.len() >= 64 * cout * nr * tw && 6 * tw >= w && orows <= 6 * nr);
+    // SAFETY: AVX2 + FMA checked; the bounds the kernel's raw reads rely on asserted.
+    unsafe { avx2::output_transform6(m, cout, nr, tw, orows, w, emit) }
 }
 
 /// `bt6` and `at4` on one vector type (the AVX-512 and AVX2 kernels' shared arithmetic): the
@@ -1015,10 +1291,10 @@ mod avx2 {
     /// buf[k] = element x0 + k of a row of w (zero outside it).
     #[cold]
     #[inline(never)]
-    unsafe fn edge_copy(buf: &mut [f32; SPAN], row: *const f32, x0: isize, w: usize) {
+    unsafe fn edge_copy<const N: usize>(buf: &mut [f32; N], row: *const f32, x0: isize, w: usize) {
         buf.fill(0.0);
         let lo = (-x0).max(0) as usize;
-        let hi = ((w as isize - x0).max(0) as usize).min(SPAN);
+        let hi = ((w as isize - x0).max(0) as usize).min(N);
         if lo < hi {
             // SAFETY: elements x0 + lo .. x0 + hi lie in 0 .. w, inside the caller's row.
             let src = unsafe { std::slice::from_raw_parts(row.offset(x0 + lo as isize), hi - lo) };
@@ -1110,7 +1386,71 @@ mod avx2 {
     #[derive(Clone, Copy)]
     pub(super) enum VOut<'a> {
         Rows(*mut f32),
-        Panels(&'a [*mut f32; 36]),
+        /// One pointer per tile position.
+        Panels(&'a [*mut f32]),
+    }
+
+    /// Where one channel's 8-tile vector (tiles `off` .. `off + lanes` of `nt`) goes in each
+    /// position's V: at `at` the first `first` lanes (`whole`: as a whole vector, the lanes past
+    /// them landing on V written later or past the last tile, which the products never store;
+    /// else element by element), and in panels, where the vector crosses a 24-tile block, the
+    /// rest moved down (the permute) at the next block's row.
+    #[derive(Clone, Copy)]
+    struct Slot {
+        at: usize,
+        first: usize,
+        next: Option<(usize, __m256i)>,
+        whole: bool,
+    }
+
+    #[inline(always)]
+    unsafe fn slot(
+        out: VOut<'_>,
+        (c, cin): (usize, usize),
+        nt: usize,
+        off: usize,
+        lanes: usize,
+    ) -> Slot {
+        const B: usize = crate::ops::conv::pointwise::BLOCK;
+        match out {
+            VOut::Rows(_) => Slot {
+                at: c * nt + off,
+                first: lanes,
+                next: None,
+                whole: c * nt + off + L <= cin * nt,
+            },
+            VOut::Panels(_) => {
+                let (b, l) = (off / B, off % B);
+                let first = lanes.min(B - l);
+                let next = (first < lanes).then(|| {
+                    let iota = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+                    let shift = _mm256_add_epi32(iota, _mm256_set1_epi32(first as i32));
+                    (((b + 1) * cin + c) * B, shift)
+                });
+                Slot {
+                    at: (b * cin + c) * B + l,
+                    first,
+                    next,
+                    whole: c + 1 < cin || l + L <= B,
+                }
+            }
+        }
+    }
+
+    /// Stores v at its slot of the position's V starting at p.
+    ///
+    /// # Safety
+    /// p's V holds the slot (the caller's sizes).
+    #[inline(always)]
+    unsafe fn put(p: *mut f32, s: Slot, v: __m256) {
+        if s.whole {
+            _mm256_storeu_ps(p.add(s.at), v);
+        } else {
+            store_lanes(p.add(s.at), v, s.first);
+        }
+        if let Some((nx, shift)) = s.next {
+            _mm256_storeu_ps(p.add(nx), _mm256_permutevar8x32_ps(v, shift));
+        }
     }
 
     /// `input_transform4` into `out`.
@@ -1129,23 +1469,23 @@ mod avx2 {
         let nt = nr * tw;
         let zero = _mm256_setzero_ps();
         let mut edge = [0f32; SPAN];
-        const B: usize = crate::ops::conv::pointwise::BLOCK;
         // Each position's V.
         let ptrs: [*mut f32; 36] = match out {
             VOut::Rows(vp) => std::array::from_fn(|xi| vp.wrapping_add(xi * cin * nt)),
-            VOut::Panels(pp) => *pp,
+            VOut::Panels(pp) => std::array::from_fn(|xi| pp[xi]),
         };
-        let iota = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        // d[i][j]: patch row i, column j, for 8 tiles; tmp[a][j] = (B^T d[.][j])[a]. Made once
+        // and overwritten whole per block (zeroed per block, they cost a `memset` each).
+        let (mut d, mut tmp) = ([[zero; 6]; 6], [[zero; 6]; 6]);
         for c in 0..cin {
             let plane = x[c * h * w..].as_ptr();
             for r in 0..nr {
                 for tb in (0..tw).step_by(L) {
                     let lanes = L.min(tw - tb);
-                    // d[i][j]: patch row i, column j, for 8 tiles.
-                    let mut d = [[zero; 6]; 6];
                     for (i, di) in d.iter_mut().enumerate() {
                         let iy = (4 * (t0 + r) + i) as isize - 1;
                         if iy < 0 || iy as usize >= h {
+                            *di = [zero; 6];
                             continue;
                         }
                         let row = plane.add(iy as usize * w);
@@ -1168,52 +1508,20 @@ mod avx2 {
                             di[4 * half..4 * half + count].copy_from_slice(&cols[..count]);
                         }
                     }
-                    // tmp[a][j] = (B^T d[.][j])[a].
-                    let mut tmp = [[zero; 6]; 6];
                     for j in 0..6 {
                         let o = bt6(std::array::from_fn(|i| d[i][j]));
                         for (a, t) in tmp.iter_mut().enumerate() {
                             t[j] = o[a];
                         }
                     }
-                    // V[6a + b] = (B^T tmp[a][.])[b]: the 8 tiles' values at `at` of each
-                    // position, in panels split where they cross a block (the lanes from
-                    // `first` on, moved down, at `next`). Whole-vector stores where the lanes
-                    // past the tiles land on this position's V written later (channels in
-                    // order, a channel's tiles in order) or past the last tile (which the
-                    // products never store); element by element only where a vector would
-                    // leave this position's V (in panels: the last channel's row of a block).
-                    let off = r * tw + tb;
-                    let (at, first, next, whole) = match out {
-                        VOut::Rows(_) => (c * nt + off, lanes, None, c * nt + off + L <= cin * nt),
-                        VOut::Panels(_) => {
-                            let (b, l) = (off / B, off % B);
-                            let first = lanes.min(B - l);
-                            let next = (first < lanes).then(|| {
-                                let shift = _mm256_add_epi32(iota, _mm256_set1_epi32(first as i32));
-                                (((b + 1) * cin + c) * B, shift)
-                            });
-                            (
-                                (b * cin + c) * B + l,
-                                first,
-                                next,
-                                c + 1 < cin || l + L <= B,
-                            )
-                        }
-                    };
+                    // V[6a + b] = (B^T tmp[a][.])[b]: the 8 tiles' values at their slot of
+                    // each position (rows, or panels split where they cross a block).
+                    let at = slot(out, (c, cin), nt, r * tw + tb, lanes);
                     for (a, ta) in tmp.iter().enumerate() {
                         let o = bt6(*ta);
                         for (b, ob) in o.iter().enumerate() {
-                            let p = ptrs[6 * a + b];
                             // SAFETY: the caller's V holds these tiles of every position.
-                            if whole {
-                                _mm256_storeu_ps(p.add(at), *ob);
-                            } else {
-                                store_lanes(p.add(at), *ob, first);
-                            }
-                            if let Some((nx, shift)) = next {
-                                _mm256_storeu_ps(p.add(nx), _mm256_permutevar8x32_ps(*ob, shift));
-                            }
+                            put(ptrs[6 * a + b], at, *ob);
                         }
                     }
                 }
@@ -1293,6 +1601,196 @@ mod avx2 {
             }
         }
     }
+
+    tile6_ops!(
+        __m256,
+        _mm256_set1_ps,
+        _mm256_add_ps,
+        _mm256_sub_ps,
+        _mm256_mul_ps
+    );
+
+    /// Row elements one block of 8 F(6x6) tiles reads: 6 per tile and the two after.
+    const SPAN6: usize = 6 * L + 2;
+
+    /// The 8 x 8 transpose: out[j] lane k = q[k] lane j.
+    #[inline(always)]
+    unsafe fn transpose8(q: [__m256; 8]) -> [__m256; 8] {
+        let t: [__m256; 8] = std::array::from_fn(|k| {
+            let (a, b) = (q[k & !1], q[k | 1]);
+            if k % 2 == 0 {
+                _mm256_unpacklo_ps(a, b)
+            } else {
+                _mm256_unpackhi_ps(a, b)
+            }
+        });
+        // u[4 h + m]: column m (low lane) and m + 4 (high lane) of rows 4 h .. 4 h + 4.
+        let u: [__m256; 8] = std::array::from_fn(|k| {
+            let (h, m) = (k / 4, k % 4);
+            let (a, b) = (t[4 * h + m / 2], t[4 * h + 2 + m / 2]);
+            if m % 2 == 0 {
+                _mm256_shuffle_ps::<0x44>(a, b)
+            } else {
+                _mm256_shuffle_ps::<0xEE>(a, b)
+            }
+        });
+        std::array::from_fn(|j| {
+            if j < 4 {
+                _mm256_permute2f128_ps::<0x20>(u[j], u[4 + j])
+            } else {
+                _mm256_permute2f128_ps::<0x31>(u[j - 4], u[j])
+            }
+        })
+    }
+
+    /// V[xi][c][t] as `input_transform6_portable` computes it, 8 tiles at a time: each patch
+    /// row's eight columns from one load per tile (its 8 elements) and an 8 x 8 transpose, then
+    /// B^T along the patch rows and along the columns.
+    ///
+    /// # Safety
+    /// AVX2 + FMA; the caller asserted the slices' sizes.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn input_transform6(
+        x: &[f32],
+        dims: (usize, usize, usize),
+        t0: usize,
+        nr: usize,
+        tw: usize,
+        v: &mut [f32],
+    ) {
+        // SAFETY: the caller's promises.
+        unsafe { input_transform6_into(x, dims, t0, nr, tw, VOut::Rows(v.as_mut_ptr())) }
+    }
+
+    /// `input_transform6` into `out` (rows, or the product kernel's panels).
+    ///
+    /// # Safety
+    /// AVX2 + FMA; the caller asserted the input's size, and `out` holds V of `nr * tw` tiles
+    /// (64 positions).
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn input_transform6_into(
+        x: &[f32],
+        (cin, h, w): (usize, usize, usize),
+        t0: usize,
+        nr: usize,
+        tw: usize,
+        out: VOut<'_>,
+    ) {
+        let nt = nr * tw;
+        let zero = _mm256_setzero_ps();
+        let mut edge = [0f32; SPAN6];
+        let ptrs: [*mut f32; 64] = match out {
+            VOut::Rows(vp) => std::array::from_fn(|xi| vp.wrapping_add(xi * cin * nt)),
+            VOut::Panels(pp) => std::array::from_fn(|xi| pp[xi]),
+        };
+        // d[i][j]: patch row i, column j, for 8 tiles; tmp[a][j] = (B^T d[.][j])[a]. Made once
+        // and overwritten whole per block (zeroed per block, they cost a `memset` each).
+        let (mut d, mut tmp) = ([[zero; 8]; 8], [[zero; 8]; 8]);
+        for c in 0..cin {
+            let plane = x[c * h * w..].as_ptr();
+            for r in 0..nr {
+                for tb in (0..tw).step_by(L) {
+                    let lanes = L.min(tw - tb);
+                    for (i, di) in d.iter_mut().enumerate() {
+                        let iy = (6 * (t0 + r) + i) as isize - 1;
+                        if iy < 0 || iy as usize >= h {
+                            *di = [zero; 8];
+                            continue;
+                        }
+                        let row = plane.add(iy as usize * w);
+                        // The 50 row elements the 8 tiles read, from x0 on: in place, or a
+                        // zero-padded copy at the row's ends.
+                        let x0 = 6 * tb as isize - 1;
+                        let p = if x0 >= 0 && x0 as usize + SPAN6 <= w {
+                            row.offset(x0)
+                        } else {
+                            edge_copy(&mut edge, row, x0, w);
+                            edge.as_ptr()
+                        };
+                        // SAFETY: p holds SPAN6 elements (6 k + 8 <= 50).
+                        let q: [__m256; 8] =
+                            std::array::from_fn(|k| unsafe { _mm256_loadu_ps(p.add(6 * k)) });
+                        *di = transpose8(q);
+                    }
+                    for j in 0..8 {
+                        let o = bt8(std::array::from_fn(|i| d[i][j]));
+                        for (a, t) in tmp.iter_mut().enumerate() {
+                            t[j] = o[a];
+                        }
+                    }
+                    // V[8a + b] = (B^T tmp[a][.])[b] at its slot of each position.
+                    let at = slot(out, (c, cin), nt, r * tw + tb, lanes);
+                    for (a, ta) in tmp.iter().enumerate() {
+                        for (b, ob) in bt8(*ta).iter().enumerate() {
+                            // SAFETY: the caller's V holds these tiles of all 64 positions.
+                            put(ptrs[8 * a + b], at, *ob);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The output rows from M (see the portable version), 8 tiles at a time: A^T along the
+    /// patch rows and the columns in registers, each output row's 6 x 8 results turned to one
+    /// vector per tile by an 8 x 8 transpose and stored 6 columns apart (each store's last two
+    /// lanes overwritten by the next tile's).
+    ///
+    /// # Safety
+    /// AVX2 + FMA; the caller asserted the slices' sizes.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn output_transform6(
+        m: &[f32],
+        cout: usize,
+        nr: usize,
+        tw: usize,
+        orows: usize,
+        w: usize,
+        emit: EmitRow,
+    ) {
+        let nt = nr * tw;
+        let zero = _mm256_setzero_ps();
+        let span = 6 * tw.next_multiple_of(L) + 2;
+        let mut lines = vec![0f32; 6 * span];
+        let mp = m.as_ptr();
+        for o in 0..cout {
+            for r in 0..nr {
+                for tb in (0..tw).step_by(L) {
+                    let lanes = L.min(tw - tb);
+                    let off = r * tw + tb;
+                    // s[a][j] = (A^T M[.][j])[a].
+                    let mut s = [[zero; 8]; 6];
+                    for j in 0..8 {
+                        let mm: [__m256; 8] = std::array::from_fn(|i| {
+                            let at = ((8 * i + j) * cout + o) * nt + off;
+                            // SAFETY: the tiles' values of this row of M (caller's sizes);
+                            // load_row clips to the `lanes` of them.
+                            unsafe { load_row(mp.add(at), 0, lanes) }
+                        });
+                        let t = at6(mm);
+                        for (a, sa) in s.iter_mut().enumerate() {
+                            sa[j] = t[a];
+                        }
+                    }
+                    for (a, sa) in s.iter().enumerate() {
+                        let y = at6(*sa);
+                        let tiles = transpose8([y[0], y[1], y[2], y[3], y[4], y[5], zero, zero]);
+                        let line = lines[a * span + 6 * tb..].as_mut_ptr();
+                        for (k, tv) in tiles.iter().enumerate() {
+                            // SAFETY: 6 (tb + k) + 8 <= span.
+                            _mm256_storeu_ps(line.add(6 * k), *tv);
+                        }
+                    }
+                }
+                for a in 0..6 {
+                    let oy = 6 * r + a;
+                    if oy < orows {
+                        emit(o, oy, &lines[a * span..a * span + w]);
+                    }
+                }
+            }
+        }
+    }
 }
 
 #[cfg(not(target_arch = "x86_64"))]
@@ -1312,6 +1810,27 @@ mod avx2 {
         unreachable!("AVX2 is x86-64 only")
     }
     pub(super) unsafe fn output_transform4(
+        _: &[f32],
+        _: usize,
+        _: usize,
+        _: usize,
+        _: usize,
+        _: usize,
+        _: EmitRow,
+    ) {
+        unreachable!("AVX2 is x86-64 only")
+    }
+    pub(super) unsafe fn input_transform6(
+        _: &[f32],
+        _: (usize, usize, usize),
+        _: usize,
+        _: usize,
+        _: usize,
+        _: &mut [f32],
+    ) {
+        unreachable!("AVX2 is x86-64 only")
+    }
+    pub(super) unsafe fn output_transform6(
         _: &[f32],
         _: usize,
         _: usize,
@@ -1466,7 +1985,9 @@ mod tests {
             (3, 5, 7, 9),
             (5, 3, 8, 8),
             (6, 7, 13, 11),
+            (3, 4, 6, 6),
             (4, 6, 40, 37),
+            (3, 4, 61, 70),
         ] {
             let (x, wt, res, bias) = case(n, cin, cout, h, w);
             let p = h * w;
@@ -1494,6 +2015,7 @@ mod tests {
             for (name, tile, u) in [
                 ("F(2x2)", Tile::F2, transform_weights(&wt, cout, cin)),
                 ("F(4x4)", Tile::F4, transform_weights4(&wt, cout, cin)),
+                ("F(6x6)", Tile::F6, transform_weights6(&wt, cout, cin)),
             ] {
                 let pk = transform_packed(tile, &wt, cout, cin);
                 // The packed form made directly is the rows packed.
@@ -1513,13 +2035,76 @@ mod tests {
                 }
             }
             for (name, avx2, got) in &runs {
+                // F(6x6)'s transforms (constants up to 21/4 and 1/32) amplify rounding about
+                // twice as much as F(4x4)'s: worst here 1.6e-5 against 8.7e-6.
+                let tol = if name.starts_with("F(6x6)") {
+                    3e-5
+                } else {
+                    1e-5
+                };
                 for (i, (&g, &e)) in got.iter().zip(&want).enumerate() {
                     assert!(
-                        (g as f64 - e).abs() <= 1e-5 * (1.0 + e.abs()),
+                        (g as f64 - e).abs() <= tol * (1.0 + e.abs()),
                         "{name} (AVX2 products: {avx2}) {cin}->{cout} {h}x{w} element {i}: {g} vs {e}"
                     );
                 }
             }
+        }
+    }
+
+    #[test]
+    fn f6_vector_transforms_equal_the_portable_ones_bit_for_bit() {
+        if !avx2::available() {
+            return;
+        }
+        // Widths around the 8-tile blocks and the in-place span (tw = 1, 7, 8, 9, 16, 17, and
+        // partial tiles), heights with partial tile rows, bands not starting at the top.
+        for &(cin, cout, h, w, t0, nr) in &[
+            (1usize, 1usize, 1usize, 1usize, 0usize, 1usize),
+            (2, 2, 7, 42, 0, 2),
+            (1, 3, 13, 48, 1, 1),
+            (2, 2, 8, 49, 0, 2),
+            (2, 3, 5, 50, 0, 1),
+            (3, 2, 19, 97, 1, 3),
+            (2, 2, 12, 96, 0, 2),
+            (3, 4, 20, 101, 1, 2),
+            (2, 5, 9, 200, 1, 1),
+        ] {
+            let tw = w.div_ceil(6);
+            let x: Vec<f32> = (0..cin * h * w)
+                .map(|i| ((i * 7919 % 1009) as f32) / 97.0 - 5.0)
+                .collect();
+            let nt = nr * tw;
+            let mut va = vec![f32::NAN; 64 * cin * nt];
+            let mut vb = va.clone();
+            input_transform6_portable(&x, (cin, h, w), t0, nr, tw, &mut va);
+            input_transform6(&x, (cin, h, w), t0, nr, tw, &mut vb);
+            assert!(
+                va.iter().all(|v| v.is_finite()),
+                "input transform {cin}x{h}x{w}: unwritten"
+            );
+            assert!(
+                va.iter().zip(&vb).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "input transform {cin}x{h}x{w} t0 {t0} nr {nr}"
+            );
+            let m: Vec<f32> = (0..64 * cout * nt)
+                .map(|i| ((i * 104729 % 2003) as f32) / 211.0 - 4.0)
+                .collect();
+            let orows = (6 * nr).min(h - (6 * t0).min(h));
+            let collect = |f: OutputTransform| {
+                let mut rows = Vec::new();
+                f(&m, cout, nr, tw, orows, w, &mut |o, oy, vals: &[f32]| {
+                    rows.push((o, oy, vals.iter().map(|v| v.to_bits()).collect::<Vec<_>>()))
+                });
+                rows
+            };
+            let want = collect(output_transform6_portable);
+            assert_eq!(want.len(), cout * orows);
+            assert_eq!(
+                want,
+                collect(output_transform6),
+                "output transform {cout}x{h}x{w} nr {nr}"
+            );
         }
     }
 
@@ -1546,31 +2131,33 @@ mod tests {
                 bias: Some(&bias),
                 act: Act::LeakyRelu(0.01),
             };
-            let pk = transform_packed(Tile::F4, &wt, cout, cin);
-            let xdims = (n, cin, h, w);
-            let run = |panels: bool| {
-                let mut out = vec![f32::NAN; n * cout * h * w];
-                let u = Transformed::Packed(&pk);
-                tiled(
-                    &F4X4,
-                    &x,
-                    xdims,
-                    u,
-                    cout,
-                    &mut out,
-                    &epi,
-                    Some(&res),
-                    panels,
+            for (tile, tiling) in [(Tile::F4, &F4X4), (Tile::F6, &F6X6)] {
+                let pk = transform_packed(tile, &wt, cout, cin);
+                let xdims = (n, cin, h, w);
+                let run = |panels: bool| {
+                    let mut out = vec![f32::NAN; n * cout * h * w];
+                    let u = Transformed::Packed(&pk);
+                    tiled(
+                        tiling,
+                        &x,
+                        xdims,
+                        u,
+                        cout,
+                        &mut out,
+                        &epi,
+                        Some(&res),
+                        panels,
+                    );
+                    out
+                };
+                let (a, b) = (run(true), run(false));
+                assert!(
+                    a.iter().all(|v| v.is_finite()),
+                    "{tile:?} {cin}->{cout} {h}x{w}: unwritten"
                 );
-                out
-            };
-            let (a, b) = (run(true), run(false));
-            assert!(
-                a.iter().all(|v| v.is_finite()),
-                "{cin}->{cout} {h}x{w}: unwritten"
-            );
-            let same = a.iter().zip(&b).all(|(p, q)| p.to_bits() == q.to_bits());
-            assert!(same, "{cin}->{cout} {h}x{w}: V in panels differs");
+                let same = a.iter().zip(&b).all(|(p, q)| p.to_bits() == q.to_bits());
+                assert!(same, "{tile:?} {cin}->{cout} {h}x{w}: V in panels differs");
+            }
         }
     }
 }
