@@ -1460,68 +1460,98 @@ mod avx2 {
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn input_transform4_into(
         x: &[f32],
-        (cin, h, w): (usize, usize, usize),
+        dims: (usize, usize, usize),
         t0: usize,
         nr: usize,
         tw: usize,
         out: VOut<'_>,
     ) {
-        let nt = nr * tw;
-        let zero = _mm256_setzero_ps();
-        let mut edge = [0f32; SPAN];
-        // Each position's V.
-        let ptrs: [*mut f32; 36] = match out {
-            VOut::Rows(vp) => std::array::from_fn(|xi| vp.wrapping_add(xi * cin * nt)),
-            VOut::Panels(pp) => std::array::from_fn(|xi| pp[xi]),
+        // Patch columns j = 4 half + m of 8 tiles: elements 4 t + j - 1 of the row, from 32
+        // consecutive values per half by `columns`.
+        let cols = |p: *const f32| {
+            let half = |h: usize| {
+                // SAFETY: p holds SPAN elements (4 h + 8 k + 8 <= 36).
+                columns(std::array::from_fn(|k| unsafe {
+                    _mm256_loadu_ps(p.add(4 * h + k * L))
+                }))
+            };
+            let (lo, hi) = (half(0), half(1));
+            [lo[0], lo[1], lo[2], lo[3], hi[0], hi[1]]
         };
+        // SAFETY: the caller's promises; `cols` reads SPAN elements from its row pointer.
+        unsafe { input_into::<6, SPAN>(x, dims, (t0, nr, tw), out, cols, |d| bt6(d)) }
+    }
+
+    /// The AVX2 input transforms' driver for A x A patches (F(A - 2 x A - 2)): per channel,
+    /// tile row and block of 8 tiles, each patch row's A columns by `cols` from the row's SP
+    /// elements the 8 tiles read (in place, or a zero-padded copy at the row's ends), B^T along
+    /// the patch rows and then along the columns (`bt`, the portable transforms' order), and
+    /// the 8 tiles' values at their slot of each position's V.
+    ///
+    /// # Safety
+    /// AVX2 + FMA; the caller asserted the input's size, and `out` holds V of `nr * tw` tiles
+    /// (A * A <= 64 positions).
+    #[inline(always)]
+    unsafe fn input_into<const A: usize, const SP: usize>(
+        x: &[f32],
+        (cin, h, w): (usize, usize, usize),
+        (t0, nr, tw): (usize, usize, usize),
+        out: VOut<'_>,
+        cols: impl Fn(*const f32) -> [__m256; A],
+        bt: impl Fn([__m256; A]) -> [__m256; A],
+    ) {
+        let (m, nt) = (A - 2, nr * tw);
+        let zero = _mm256_setzero_ps();
+        let mut edge = [0f32; SP];
+        // Each position's V.
+        let mut ptrs = [std::ptr::null_mut::<f32>(); 64];
+        for (xi, p) in ptrs.iter_mut().enumerate().take(A * A) {
+            *p = match out {
+                VOut::Rows(vp) => vp.wrapping_add(xi * cin * nt),
+                VOut::Panels(pp) => pp[xi],
+            };
+        }
         // d[i][j]: patch row i, column j, for 8 tiles; tmp[a][j] = (B^T d[.][j])[a]. Made once
         // and overwritten whole per block (zeroed per block, they cost a `memset` each).
-        let (mut d, mut tmp) = ([[zero; 6]; 6], [[zero; 6]; 6]);
+        let (mut d, mut tmp) = ([[zero; A]; A], [[zero; A]; A]);
         for c in 0..cin {
             let plane = x[c * h * w..].as_ptr();
             for r in 0..nr {
                 for tb in (0..tw).step_by(L) {
                     let lanes = L.min(tw - tb);
                     for (i, di) in d.iter_mut().enumerate() {
-                        let iy = (4 * (t0 + r) + i) as isize - 1;
+                        let iy = (m * (t0 + r) + i) as isize - 1;
                         if iy < 0 || iy as usize >= h {
-                            *di = [zero; 6];
+                            *di = [zero; A];
                             continue;
                         }
-                        let row = plane.add(iy as usize * w);
-                        // The 36 row elements the 8 tiles read, from x0 on: in place, or a
-                        // zero-padded copy at the row's ends.
-                        let x0 = 4 * tb as isize - 1;
-                        let p = if x0 >= 0 && x0 as usize + SPAN <= w {
-                            row.offset(x0)
+                        // SAFETY: row iy (0 <= iy < h) of channel c's plane.
+                        let row = unsafe { plane.add(iy as usize * w) };
+                        let x0 = (m * tb) as isize - 1;
+                        let p = if x0 >= 0 && x0 as usize + SP <= w {
+                            // SAFETY: elements x0 .. x0 + SP lie inside the row.
+                            unsafe { row.offset(x0) }
                         } else {
-                            edge_copy(&mut edge, row, x0, w);
+                            // SAFETY: the row holds w elements.
+                            unsafe { edge_copy(&mut edge, row, x0, w) };
                             edge.as_ptr()
                         };
-                        // Columns j = 4 half + m: elements 4 t + j - 1 of the row.
-                        for (half, count) in [(0usize, 4usize), (1, 2)] {
-                            let q: [__m256; 4] = std::array::from_fn(|k| {
-                                // SAFETY: p holds SPAN elements (4 half + 8 k + 8 <= 36).
-                                unsafe { _mm256_loadu_ps(p.add(4 * half + k * L)) }
-                            });
-                            let cols = columns(q);
-                            di[4 * half..4 * half + count].copy_from_slice(&cols[..count]);
-                        }
+                        *di = cols(p);
                     }
-                    for j in 0..6 {
-                        let o = bt6(std::array::from_fn(|i| d[i][j]));
+                    for j in 0..A {
+                        let o = bt(std::array::from_fn(|i| d[i][j]));
                         for (a, t) in tmp.iter_mut().enumerate() {
                             t[j] = o[a];
                         }
                     }
-                    // V[6a + b] = (B^T tmp[a][.])[b]: the 8 tiles' values at their slot of
-                    // each position (rows, or panels split where they cross a block).
-                    let at = slot(out, (c, cin), nt, r * tw + tb, lanes);
+                    // V[A a + b] = (B^T tmp[a][.])[b] at its slot of each position (rows, or
+                    // panels split where they cross a block).
+                    // SAFETY: AVX2 (the caller's).
+                    let at = unsafe { slot(out, (c, cin), nt, r * tw + tb, lanes) };
                     for (a, ta) in tmp.iter().enumerate() {
-                        let o = bt6(*ta);
-                        for (b, ob) in o.iter().enumerate() {
+                        for (b, ob) in bt(*ta).iter().enumerate() {
                             // SAFETY: the caller's V holds these tiles of every position.
-                            put(ptrs[6 * a + b], at, *ob);
+                            unsafe { put(ptrs[A * a + b], at, *ob) };
                         }
                     }
                 }
@@ -1545,9 +1575,53 @@ mod avx2 {
         w: usize,
         emit: EmitRow,
     ) {
-        let nt = nr * tw;
+        // Column 4t + b of the output row is y_b[t]: the 4 x 8 results interleaved into 32
+        // consecutive columns by unpacks and 128-bit lane permutes.
+        let store = |line: *mut f32, [y0, y1, y2, y3]: [__m256; 4]| {
+            let (p0, p1) = (_mm256_unpacklo_ps(y0, y1), _mm256_unpackhi_ps(y0, y1));
+            let (p2, p3) = (_mm256_unpacklo_ps(y2, y3), _mm256_unpackhi_ps(y2, y3));
+            let (pd, ps) = (_mm256_castps_pd, _mm256_castpd_ps);
+            // q0: tiles 0 | 4, q1: 1 | 5, q2: 2 | 6, q3: 3 | 7.
+            let q0 = ps(_mm256_unpacklo_pd(pd(p0), pd(p2)));
+            let q1 = ps(_mm256_unpackhi_pd(pd(p0), pd(p2)));
+            let q2 = ps(_mm256_unpacklo_pd(pd(p1), pd(p3)));
+            let q3 = ps(_mm256_unpackhi_pd(pd(p1), pd(p3)));
+            let out = [
+                _mm256_permute2f128_ps::<0x20>(q0, q1),
+                _mm256_permute2f128_ps::<0x20>(q2, q3),
+                _mm256_permute2f128_ps::<0x31>(q0, q1),
+                _mm256_permute2f128_ps::<0x31>(q2, q3),
+            ];
+            for (k, ov) in out.iter().enumerate() {
+                // SAFETY: 4 * tb + 8 k + 8 <= span (span rounds 4 tw up to 32).
+                unsafe { _mm256_storeu_ps(line.add(k * L), *ov) };
+            }
+        };
         let span = (4 * tw).next_multiple_of(4 * L);
-        let mut lines = vec![0f32; 4 * span];
+        // SAFETY: the caller's promises; `store` writes 32 values from its line pointer.
+        unsafe { output_from::<6, 4>(m, (cout, nr, tw), (orows, w), span, emit, |v| at4(v), store) }
+    }
+
+    /// The AVX2 output transforms' driver for A x A patches (M = A - 2): per output channel,
+    /// tile row and block of 8 tiles, A^T along the patch rows and then the columns (`at`),
+    /// each of the M output rows' 8 tiles' values written by `store` into a line buffer of
+    /// `span` (from column M tb on), and the rows handed to `emit`.
+    ///
+    /// # Safety
+    /// AVX2 + FMA; the caller asserted M's size; `store` writes at most `span - M tb` values.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn output_from<const A: usize, const M: usize>(
+        m: &[f32],
+        (cout, nr, tw): (usize, usize, usize),
+        (orows, w): (usize, usize),
+        span: usize,
+        emit: EmitRow,
+        at: impl Fn([__m256; A]) -> [__m256; M],
+        store: impl Fn(*mut f32, [__m256; M]),
+    ) {
+        let nt = nr * tw;
+        let mut lines = vec![0f32; M * span];
         let mp = m.as_ptr();
         for o in 0..cout {
             for r in 0..nr {
@@ -1555,45 +1629,25 @@ mod avx2 {
                     let lanes = L.min(tw - tb);
                     let off = r * tw + tb;
                     // s[a][j] = (A^T M[.][j])[a].
-                    let mut s = [[_mm256_setzero_ps(); 6]; 4];
-                    for j in 0..6 {
-                        let mm: [__m256; 6] = std::array::from_fn(|i| {
-                            let at = ((6 * i + j) * cout + o) * nt + off;
+                    let mut s = [[_mm256_setzero_ps(); A]; M];
+                    for j in 0..A {
+                        let mm: [__m256; A] = std::array::from_fn(|i| {
+                            let at = ((A * i + j) * cout + o) * nt + off;
                             // SAFETY: the tiles' values of this row of M (caller's sizes);
                             // load_row clips to the `lanes` of them.
                             unsafe { load_row(mp.add(at), 0, lanes) }
                         });
-                        let t = at4(mm);
+                        let t = at(mm);
                         for (a, sa) in s.iter_mut().enumerate() {
                             sa[j] = t[a];
                         }
                     }
                     for (a, sa) in s.iter().enumerate() {
-                        let [y0, y1, y2, y3] = at4(*sa);
-                        // Column 4t + b of the output row is y_b[t].
-                        let (p0, p1) = (_mm256_unpacklo_ps(y0, y1), _mm256_unpackhi_ps(y0, y1));
-                        let (p2, p3) = (_mm256_unpacklo_ps(y2, y3), _mm256_unpackhi_ps(y2, y3));
-                        let (pd, ps) = (_mm256_castps_pd, _mm256_castpd_ps);
-                        // q0: tiles 0 | 4, q1: 1 | 5, q2: 2 | 6, q3: 3 | 7.
-                        let q0 = ps(_mm256_unpacklo_pd(pd(p0), pd(p2)));
-                        let q1 = ps(_mm256_unpackhi_pd(pd(p0), pd(p2)));
-                        let q2 = ps(_mm256_unpacklo_pd(pd(p1), pd(p3)));
-                        let q3 = ps(_mm256_unpackhi_pd(pd(p1), pd(p3)));
-                        let out = [
-                            _mm256_permute2f128_ps::<0x20>(q0, q1),
-                            _mm256_permute2f128_ps::<0x20>(q2, q3),
-                            _mm256_permute2f128_ps::<0x31>(q0, q1),
-                            _mm256_permute2f128_ps::<0x31>(q2, q3),
-                        ];
-                        let line = lines[a * span + 4 * tb..].as_mut_ptr();
-                        for (k, ov) in out.iter().enumerate() {
-                            // SAFETY: 4 * tb + 8 k + 8 <= span (span rounds 4 tw up to 32).
-                            _mm256_storeu_ps(line.add(k * L), *ov);
-                        }
+                        store(lines[a * span + M * tb..].as_mut_ptr(), at(*sa));
                     }
                 }
-                for a in 0..4 {
-                    let oy = 4 * r + a;
+                for a in 0..M {
+                    let oy = M * r + a;
                     if oy < orows {
                         emit(o, oy, &lines[a * span..a * span + w]);
                     }
@@ -1670,65 +1724,22 @@ mod avx2 {
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn input_transform6_into(
         x: &[f32],
-        (cin, h, w): (usize, usize, usize),
+        dims: (usize, usize, usize),
         t0: usize,
         nr: usize,
         tw: usize,
         out: VOut<'_>,
     ) {
-        let nt = nr * tw;
-        let zero = _mm256_setzero_ps();
-        let mut edge = [0f32; SPAN6];
-        let ptrs: [*mut f32; 64] = match out {
-            VOut::Rows(vp) => std::array::from_fn(|xi| vp.wrapping_add(xi * cin * nt)),
-            VOut::Panels(pp) => std::array::from_fn(|xi| pp[xi]),
+        // Patch columns 0..8 of 8 tiles: one load of each tile's 8 elements (6 t - 1 on), then
+        // the 8 x 8 transpose.
+        let cols = |p: *const f32| {
+            // SAFETY: p holds SPAN6 elements (6 k + 8 <= 50).
+            transpose8(std::array::from_fn(|k| unsafe {
+                _mm256_loadu_ps(p.add(6 * k))
+            }))
         };
-        // d[i][j]: patch row i, column j, for 8 tiles; tmp[a][j] = (B^T d[.][j])[a]. Made once
-        // and overwritten whole per block (zeroed per block, they cost a `memset` each).
-        let (mut d, mut tmp) = ([[zero; 8]; 8], [[zero; 8]; 8]);
-        for c in 0..cin {
-            let plane = x[c * h * w..].as_ptr();
-            for r in 0..nr {
-                for tb in (0..tw).step_by(L) {
-                    let lanes = L.min(tw - tb);
-                    for (i, di) in d.iter_mut().enumerate() {
-                        let iy = (6 * (t0 + r) + i) as isize - 1;
-                        if iy < 0 || iy as usize >= h {
-                            *di = [zero; 8];
-                            continue;
-                        }
-                        let row = plane.add(iy as usize * w);
-                        // The 50 row elements the 8 tiles read, from x0 on: in place, or a
-                        // zero-padded copy at the row's ends.
-                        let x0 = 6 * tb as isize - 1;
-                        let p = if x0 >= 0 && x0 as usize + SPAN6 <= w {
-                            row.offset(x0)
-                        } else {
-                            edge_copy(&mut edge, row, x0, w);
-                            edge.as_ptr()
-                        };
-                        // SAFETY: p holds SPAN6 elements (6 k + 8 <= 50).
-                        let q: [__m256; 8] =
-                            std::array::from_fn(|k| unsafe { _mm256_loadu_ps(p.add(6 * k)) });
-                        *di = transpose8(q);
-                    }
-                    for j in 0..8 {
-                        let o = bt8(std::array::from_fn(|i| d[i][j]));
-                        for (a, t) in tmp.iter_mut().enumerate() {
-                            t[j] = o[a];
-                        }
-                    }
-                    // V[8a + b] = (B^T tmp[a][.])[b] at its slot of each position.
-                    let at = slot(out, (c, cin), nt, r * tw + tb, lanes);
-                    for (a, ta) in tmp.iter().enumerate() {
-                        for (b, ob) in bt8(*ta).iter().enumerate() {
-                            // SAFETY: the caller's V holds these tiles of all 64 positions.
-                            put(ptrs[8 * a + b], at, *ob);
-                        }
-                    }
-                }
-            }
-        }
+        // SAFETY: the caller's promises; `cols` reads SPAN6 elements from its row pointer.
+        unsafe { input_into::<8, SPAN6>(x, dims, (t0, nr, tw), out, cols, |d| bt8(d)) }
     }
 
     /// The output rows from M (see the portable version), 8 tiles at a time: A^T along the
@@ -1748,48 +1759,19 @@ mod avx2 {
         w: usize,
         emit: EmitRow,
     ) {
-        let nt = nr * tw;
-        let zero = _mm256_setzero_ps();
-        let span = 6 * tw.next_multiple_of(L) + 2;
-        let mut lines = vec![0f32; 6 * span];
-        let mp = m.as_ptr();
-        for o in 0..cout {
-            for r in 0..nr {
-                for tb in (0..tw).step_by(L) {
-                    let lanes = L.min(tw - tb);
-                    let off = r * tw + tb;
-                    // s[a][j] = (A^T M[.][j])[a].
-                    let mut s = [[zero; 8]; 6];
-                    for j in 0..8 {
-                        let mm: [__m256; 8] = std::array::from_fn(|i| {
-                            let at = ((8 * i + j) * cout + o) * nt + off;
-                            // SAFETY: the tiles' values of this row of M (caller's sizes);
-                            // load_row clips to the `lanes` of them.
-                            unsafe { load_row(mp.add(at), 0, lanes) }
-                        });
-                        let t = at6(mm);
-                        for (a, sa) in s.iter_mut().enumerate() {
-                            sa[j] = t[a];
-                        }
-                    }
-                    for (a, sa) in s.iter().enumerate() {
-                        let y = at6(*sa);
-                        let tiles = transpose8([y[0], y[1], y[2], y[3], y[4], y[5], zero, zero]);
-                        let line = lines[a * span + 6 * tb..].as_mut_ptr();
-                        for (k, tv) in tiles.iter().enumerate() {
-                            // SAFETY: 6 (tb + k) + 8 <= span.
-                            _mm256_storeu_ps(line.add(6 * k), *tv);
-                        }
-                    }
-                }
-                for a in 0..6 {
-                    let oy = 6 * r + a;
-                    if oy < orows {
-                        emit(o, oy, &lines[a * span..a * span + w]);
-                    }
-                }
+        // One vector per tile by the 8 x 8 transpose, stored 6 columns apart (each store's last
+        // two lanes overwritten by the next tile's).
+        let store = |line: *mut f32, y: [__m256; 6]| {
+            let zero = _mm256_setzero_ps();
+            let tiles = transpose8([y[0], y[1], y[2], y[3], y[4], y[5], zero, zero]);
+            for (k, tv) in tiles.iter().enumerate() {
+                // SAFETY: 6 (tb + k) + 8 <= span.
+                unsafe { _mm256_storeu_ps(line.add(6 * k), *tv) };
             }
-        }
+        };
+        let span = 6 * tw.next_multiple_of(L) + 2;
+        // SAFETY: the caller's promises; `store` writes 6 * 7 + 8 values from its line pointer.
+        unsafe { output_from::<8, 6>(m, (cout, nr, tw), (orows, w), span, emit, |v| at6(v), store) }
     }
 }
 
@@ -1899,6 +1881,54 @@ mod tests {
         out
     }
 
+    /// The vector transforms of F(m x m) against the portable ones, bit for bit, on cases
+    /// (cin, cout, h, w, first tile row, tile rows).
+    fn transforms_bit_for_bit(
+        m: usize,
+        cases: &[(usize, usize, usize, usize, usize, usize)],
+        (portable_in, vector_in): (InputTransform, InputTransform),
+        (portable_out, vector_out): (OutputTransform, OutputTransform),
+    ) {
+        let aa = (m + 2) * (m + 2);
+        for &(cin, cout, h, w, t0, nr) in cases {
+            let tw = w.div_ceil(m);
+            let x: Vec<f32> = (0..cin * h * w)
+                .map(|i| ((i * 7919 % 1009) as f32) / 97.0 - 5.0)
+                .collect();
+            let nt = nr * tw;
+            let mut va = vec![f32::NAN; aa * cin * nt];
+            let mut vb = va.clone();
+            portable_in(&x, (cin, h, w), t0, nr, tw, &mut va);
+            vector_in(&x, (cin, h, w), t0, nr, tw, &mut vb);
+            assert!(
+                va.iter().all(|v| v.is_finite()),
+                "F({m}) input transform {cin}x{h}x{w}: unwritten"
+            );
+            assert!(
+                va.iter().zip(&vb).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "F({m}) input transform {cin}x{h}x{w} t0 {t0} nr {nr}"
+            );
+            let mm: Vec<f32> = (0..aa * cout * nt)
+                .map(|i| ((i * 104729 % 2003) as f32) / 211.0 - 4.0)
+                .collect();
+            let orows = (m * nr).min(h - (m * t0).min(h));
+            let collect = |f: OutputTransform| {
+                let mut rows = Vec::new();
+                f(&mm, cout, nr, tw, orows, w, &mut |o, oy, vals: &[f32]| {
+                    rows.push((o, oy, vals.iter().map(|v| v.to_bits()).collect::<Vec<_>>()))
+                });
+                rows
+            };
+            let want = collect(portable_out);
+            assert_eq!(want.len(), cout * orows);
+            assert_eq!(
+                want,
+                collect(vector_out),
+                "F({m}) output transform {cout}x{h}x{w} nr {nr}"
+            );
+        }
+    }
+
     #[test]
     fn vector_transforms_equal_the_portable_ones_bit_for_bit() {
         // The AVX-512 kernels where the CPU has AVX-512, else the AVX2 ones.
@@ -1907,7 +1937,7 @@ mod tests {
         }
         // Widths around the 16- and 8-tile blocks (tw = 7, 8, 9, 15, 16, 17 and partial
         // tiles), heights with partial tile rows, bands not starting at the top.
-        for &(cin, cout, h, w, t0, nr) in &[
+        let cases = [
             (1usize, 1usize, 1usize, 1usize, 0usize, 1usize),
             (2, 2, 7, 29, 0, 2),
             (1, 3, 9, 32, 1, 1),
@@ -1917,37 +1947,13 @@ mod tests {
             (2, 2, 8, 64, 0, 2),
             (3, 4, 12, 67, 1, 2),
             (2, 5, 9, 130, 2, 1),
-        ] {
-            let tw = w.div_ceil(4);
-            let x: Vec<f32> = (0..cin * h * w)
-                .map(|i| ((i * 7919 % 1009) as f32) / 97.0 - 5.0)
-                .collect();
-            let nt = nr * tw;
-            let mut va = vec![f32::NAN; 36 * cin * nt];
-            let mut vb = va.clone();
-            input_transform4_portable(&x, (cin, h, w), t0, nr, tw, &mut va);
-            input_transform4(&x, (cin, h, w), t0, nr, tw, &mut vb);
-            assert!(
-                va.iter().zip(&vb).all(|(a, b)| a.to_bits() == b.to_bits()),
-                "input transform {cin}x{h}x{w} t0 {t0} nr {nr}"
-            );
-            let m: Vec<f32> = (0..36 * cout * nt)
-                .map(|i| ((i * 104729 % 2003) as f32) / 211.0 - 4.0)
-                .collect();
-            let orows = (4 * nr).min(h - 4 * t0.min(h / 4));
-            let collect = |f: OutputTransform| {
-                let mut rows = Vec::new();
-                f(&m, cout, nr, tw, orows, w, &mut |o, oy, vals: &[f32]| {
-                    rows.push((o, oy, vals.iter().map(|v| v.to_bits()).collect::<Vec<_>>()))
-                });
-                rows
-            };
-            assert_eq!(
-                collect(output_transform4_portable),
-                collect(output_transform4),
-                "output transform {cout}x{h}x{w} nr {nr}"
-            );
-        }
+        ];
+        transforms_bit_for_bit(
+            4,
+            &cases,
+            (input_transform4_portable, input_transform4),
+            (output_transform4_portable, output_transform4),
+        );
     }
 
     /// n images of cin x h x w, 3x3 weights (cout, cin), a residual and a bias.
@@ -2059,7 +2065,7 @@ mod tests {
         }
         // Widths around the 8-tile blocks and the in-place span (tw = 1, 7, 8, 9, 16, 17, and
         // partial tiles), heights with partial tile rows, bands not starting at the top.
-        for &(cin, cout, h, w, t0, nr) in &[
+        let cases = [
             (1usize, 1usize, 1usize, 1usize, 0usize, 1usize),
             (2, 2, 7, 42, 0, 2),
             (1, 3, 13, 48, 1, 1),
@@ -2069,43 +2075,13 @@ mod tests {
             (2, 2, 12, 96, 0, 2),
             (3, 4, 20, 101, 1, 2),
             (2, 5, 9, 200, 1, 1),
-        ] {
-            let tw = w.div_ceil(6);
-            let x: Vec<f32> = (0..cin * h * w)
-                .map(|i| ((i * 7919 % 1009) as f32) / 97.0 - 5.0)
-                .collect();
-            let nt = nr * tw;
-            let mut va = vec![f32::NAN; 64 * cin * nt];
-            let mut vb = va.clone();
-            input_transform6_portable(&x, (cin, h, w), t0, nr, tw, &mut va);
-            input_transform6(&x, (cin, h, w), t0, nr, tw, &mut vb);
-            assert!(
-                va.iter().all(|v| v.is_finite()),
-                "input transform {cin}x{h}x{w}: unwritten"
-            );
-            assert!(
-                va.iter().zip(&vb).all(|(a, b)| a.to_bits() == b.to_bits()),
-                "input transform {cin}x{h}x{w} t0 {t0} nr {nr}"
-            );
-            let m: Vec<f32> = (0..64 * cout * nt)
-                .map(|i| ((i * 104729 % 2003) as f32) / 211.0 - 4.0)
-                .collect();
-            let orows = (6 * nr).min(h - (6 * t0).min(h));
-            let collect = |f: OutputTransform| {
-                let mut rows = Vec::new();
-                f(&m, cout, nr, tw, orows, w, &mut |o, oy, vals: &[f32]| {
-                    rows.push((o, oy, vals.iter().map(|v| v.to_bits()).collect::<Vec<_>>()))
-                });
-                rows
-            };
-            let want = collect(output_transform6_portable);
-            assert_eq!(want.len(), cout * orows);
-            assert_eq!(
-                want,
-                collect(output_transform6),
-                "output transform {cout}x{h}x{w} nr {nr}"
-            );
-        }
+        ];
+        transforms_bit_for_bit(
+            6,
+            &cases,
+            (input_transform6_portable, input_transform6),
+            (output_transform6_portable, output_transform6),
+        );
     }
 
     #[test]
