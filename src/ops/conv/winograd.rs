@@ -47,6 +47,9 @@ pub(crate) enum Transformed<'a> {
 /// Scratch per band, in floats (V and M together): 8 MB, measured best among 2^17..2^23 on the
 /// STconv layers (examples/opbench, 2 threads).
 const BAND_FLOATS: usize = 1 << 21;
+/// The same for F(6x6) (its V and M are 64 / 36 of F(4x4)'s per tile): half, measured against
+/// 2^21 and 2^22 on the STconv's 200x200 maps.
+const F6_BAND_FLOATS: usize = 1 << 20;
 /// Maps of at most this many tiles per image (F(4x4): 32x32) on the AVX2 product path run
 /// whole images (`whole_images`) instead of row bands.
 const WHOLE_IMAGE_TILES: usize = 64;
@@ -224,13 +227,19 @@ fn tiled(
     if let Some(pk) = packed.filter(|_| th * tw <= WHOLE_IMAGE_TILES) {
         return whole_images(t, x, (n, cin, h, w), pk, cout, out, epi, residual);
     }
-    let rows = (BAND_FLOATS / (aa * (cin + cout) * tw).max(1)).clamp(1, th);
+    let budget = if t.a == 8 {
+        F6_BAND_FLOATS
+    } else {
+        BAND_FLOATS
+    };
+    let rows = (budget / (aa * (cin + cout) * tw).max(1)).clamp(1, th);
     // At least two bands per thread over all images, for balance (bands of a batch of small
     // maps span whole images, so the products stay wide).
     let threads = rayon::current_num_threads().max(1);
-    let rows = rows.min(th.div_ceil((2 * threads).div_ceil(n))).max(1);
+    let most = th.div_ceil((2 * threads).div_ceil(n)).max(1);
+    let rows = rows.min(most);
     let rows = if packed.is_some() {
-        snug_rows(rows, tw)
+        snug_rows(rows, most, tw)
     } else {
         rows
     };
@@ -290,19 +299,21 @@ fn tiled(
     });
 }
 
-/// Tile rows per band near `rows` (from half to the same) whose tiles fill the AVX2 product
-/// kernel's 24-column blocks best: it computes whole blocks, so 5 rows of 34 tiles (F(6x6) on a
-/// 200-wide map: 170 tiles in 8 blocks) waste 11 % of the products, 4 rows (136 in 6) 5.6 %.
-/// Ties go to more rows.
-fn snug_rows(rows: usize, tw: usize) -> usize {
+/// Tile rows per band near `rows` (from half of it to twice, at most `most`) whose tiles fill
+/// the AVX2 product kernel's 24-column blocks best: it computes whole blocks, so 5 rows of 34
+/// tiles (F(6x6) on a 200-wide map: 170 tiles in 8 blocks) waste 11 % of the products, 4 rows
+/// (136 in 6) 5.6 %. Ties go to the count nearest `rows`, then to the smaller.
+fn snug_rows(rows: usize, most: usize, tw: usize) -> usize {
     let px = pointwise::BLOCK;
     let waste = |r: usize| {
         let nt = r * tw;
         (nt.div_ceil(px) * px - nt) as f64 / nt as f64
     };
-    (rows.div_ceil(2)..=rows)
-        .rev()
-        .min_by(|&a, &b| waste(a).total_cmp(&waste(b)).then(b.cmp(&a)))
+    (rows.div_ceil(2)..=(2 * rows).min(most).max(rows))
+        .min_by(|&a, &b| {
+            let near = |r: usize| r.abs_diff(rows);
+            waste(a).total_cmp(&waste(b)).then(near(a).cmp(&near(b)))
+        })
         .unwrap_or(rows)
 }
 
