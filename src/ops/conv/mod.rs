@@ -331,8 +331,8 @@ const F4_MIN_PIXELS: usize = 32 * 32;
 // at 7x7 (4 tiles, products 4 columns wide) slower: 384->384 2.8 -> 5.2 ms.
 const F4_MIN_PIXELS_AVX2: usize = 13 * 13;
 // F(6x6) on the AVX2 product path, maps of at least 64 x 64 (the STconv's 100x100 and
-// 200x200): EPYC Zen 3, 2 threads, one process per build alternated 30 rounds, F(4x4) -> F(6x6)
-// per conv: 96->96 at 200x200 0.86, 210->96 at 200x200 0.87, 48->48 at 200x200 0.95, 96->96 at
+// 200x200): EPYC Zen 3, 2 threads, the two tiles side by side (a one-off switch), alternated 30
+// rounds, F(4x4) -> F(6x6) per conv: 96->96 at 200x200 0.86, 210->96 at 200x200 0.87, 48->48 at 200x200 0.95, 96->96 at
 // 100x100 0.80; smaller maps lose to F(4x4) on their partial tiles (144->144 at 50x50 1.11,
 // 192->192 at 25x25 1.20). Not measured on AVX-512 CPUs (the `gemm` products), which keep
 // F(4x4). Its rounding error is about twice F(4x4)'s per conv: STconv + heads at full size
