@@ -345,12 +345,17 @@ fn products_from_panels(
         for pn in panels[..aa].iter_mut() {
             pn.reset(cin, nt);
         }
-        let out: Vec<*mut f32> = panels[..aa].iter_mut().map(|p| p.as_mut_ptr()).collect();
+        // Each position's panel (on the stack: no allocation per band).
+        let mut ptrs = [std::ptr::null_mut::<f32>(); 64];
+        for (p, pn) in ptrs.iter_mut().zip(panels[..aa].iter_mut()) {
+            *p = pn.as_mut_ptr();
+        }
+        let out = &ptrs[..aa];
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX2 + FMA (`available`); the input's size asserted above; each panel holds
         // cin planes of nt tiles.
         unsafe {
-            let vout = avx2::VOut::Panels(&out);
+            let vout = avx2::VOut::Panels(out);
             if aa == 36 {
                 avx2::input_transform4_into(x, (cin, h, w), t0, nr, tw, vout)
             } else {
