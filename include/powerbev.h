@@ -102,6 +102,15 @@ int powerbev_engine_open_with(const char *weights_path, const char *device, uint
 void powerbev_engine_free(PowerbevEngine *e);
 
 /**
+ * Runs the network once on synthetic inputs, so that the weights' first-use forms and the
+ * first touch of the working buffers are paid now rather than by the first frame (which would
+ * otherwise take ~1.3x a steady step). Call after opening, before the first frame with a
+ * deadline; costs about one full forward; later results are unchanged. Thread-safe like
+ * powerbev_stream_push.
+ */
+int powerbev_engine_warm_up(const PowerbevEngine *e);
+
+/**
  * Cameras the model takes (0 for a NULL engine).
  */
 uint32_t powerbev_engine_n_cameras(const PowerbevEngine *e);

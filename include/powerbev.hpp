@@ -157,6 +157,10 @@ class Engine {
   Engine &operator=(const Engine &) = delete;
   ~Engine() { powerbev_engine_free(e_); }
 
+  /// One forward on synthetic inputs, so the first frame runs at the steady speed (the
+  /// weights' first-use forms are made now); about one full forward's time.
+  void warm_up() const { check(powerbev_engine_warm_up(e_)); }
+
   uint32_t n_cameras() const noexcept { return powerbev_engine_n_cameras(e_); }
   std::string camera_name(uint32_t i) const {
     const char *n = powerbev_engine_camera_name(e_, i);

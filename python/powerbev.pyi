@@ -68,6 +68,9 @@ class Engine:
     ) -> PredictionDict:
         """Upstream's inputs: image (B, S, N, 3, H, W) normalised, intrinsics (B, S, N, 3, 3),
         extrinsics (B, S, N, 4, 4) camera-to-ego, future_egomotion (B, S, 6)."""
+    def warm_up(self) -> None:
+        """One forward on synthetic inputs, so the first frame runs at the steady speed."""
+
     def stream(self) -> Stream:
         """A new stream for raw frames."""
 

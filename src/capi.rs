@@ -211,6 +211,19 @@ pub unsafe extern "C" fn powerbev_engine_free(e: *mut PowerbevEngine) {
     }
 }
 
+/// Runs the network once on synthetic inputs, so that the weights' first-use forms and the
+/// first touch of the working buffers are paid now rather than by the first frame (which would
+/// otherwise take ~1.3x a steady step). Call after opening, before the first frame with a
+/// deadline; costs about one full forward; later results are unchanged. Thread-safe like
+/// powerbev_stream_push.
+#[no_mangle]
+pub unsafe extern "C" fn powerbev_engine_warm_up(e: *const PowerbevEngine) -> c_int {
+    guard(|| {
+        let e = unsafe { reference(e, "e") }?;
+        e.engine.warm_up()
+    })
+}
+
 /// Cameras the model takes (0 for a NULL engine).
 #[no_mangle]
 pub unsafe extern "C" fn powerbev_engine_n_cameras(e: *const PowerbevEngine) -> u32 {

@@ -146,6 +146,19 @@ impl Engine {
         &self.cfg
     }
 
+    /// Runs the network once on synthetic inputs of the configuration's shapes, so that what
+    /// the first real call would pay on top of its steady time is paid now: the weights'
+    /// first-use forms (Winograd transforms, packing for the product kernels: made once per
+    /// conv and kept) and the first touch of the working buffers. Call it after loading and
+    /// before the first frame with a deadline (on the full config the first streaming
+    /// prediction after a cold load took ~1.3x the steady step on a 2-core EPYC). It costs
+    /// about one [`Engine::forward`]; later results are unchanged (the forms made are the ones
+    /// the first call would make), and no stream is touched.
+    pub fn warm_up(&self) -> Result<()> {
+        let x = crate::diag::bench::synthetic_inputs(&self.cfg, 1, 1)?;
+        self.forward(&x, None).map(|_| ())
+    }
+
     /// The network itself, for stage-level use (benchmarks, custom pipelines).
     pub fn model(&self) -> &PowerBev {
         &self.model

@@ -231,6 +231,16 @@ impl Engine {
         prediction_dict(py, self.inner.config(), &pred)
     }
 
+    /// warm_up() -> None
+    ///
+    /// Runs the network once on synthetic inputs, so that the weights' first-use forms and the
+    /// first touch of the working buffers are paid now and the first frame runs at the steady
+    /// speed. About one full forward's time; later results are unchanged.
+    fn warm_up(&self, py: Python<'_>) -> PyResult<()> {
+        let engine = self.inner.clone();
+        py.detach(move || engine.warm_up()).map_err(err)
+    }
+
     /// A new stream (one per camera rig) for raw frames.
     fn stream(&self) -> Stream {
         Stream {

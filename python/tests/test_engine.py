@@ -71,6 +71,18 @@ def test_predict_from_torch_equals_upstream(engine, case):
     assert np.array_equal(out2["instance"], out["instance"])
 
 
+def test_warmed_up_engine_equals_upstream(case):
+    # A fresh engine warmed up on synthetic inputs (other images, another rig) still gives
+    # upstream's result, bit for bit the cold engine's.
+    warm = powerbev.Engine(WEIGHTS, threads=2)
+    assert warm.warm_up() is None
+    out = warm.predict(*inputs(case))
+    check_against_reference(out, case)
+    cold = powerbev.Engine(WEIGHTS, threads=2).predict(*inputs(case))
+    assert np.array_equal(out["segmentation"], cold["segmentation"])
+    assert np.array_equal(out["instance_flow"], cold["instance_flow"])
+
+
 def test_parity_report(case):
     r = powerbev.parity(CASE)
     assert r["pass"] is True and r["instance"]["mismatched_cells"] == 0

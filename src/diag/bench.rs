@@ -113,6 +113,10 @@ pub struct Stages {
 /// What `powerbev bench` measures (its `--json`).
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Report {
+    /// The first warm-up forward: on an engine fresh from loading (and not warmed up,
+    /// [`Engine::warm_up`]) what the first call pays, the weights' first-use forms included.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub first_forward_ms: Option<f64>,
     pub forward_ms: Spread,
     pub stages_ms: Stages,
     pub postprocess_ms: f64,
@@ -245,8 +249,11 @@ pub fn run(engine: &Engine, inputs: &Inputs, runs: usize, warmup: usize) -> Resu
 }
 
 fn run_here(engine: &Engine, inputs: &Inputs, runs: usize, warmup: usize) -> Result<Report> {
+    let mut first = None;
     for _ in 0..warmup {
+        let t0 = Instant::now();
         engine.forward(inputs, None)?;
+        first.get_or_insert(t0.elapsed().as_secs_f64() * 1e3);
     }
     let mut total = Vec::new();
     let (mut enc, mut spl, mut wrp, mut stc, mut post) = (vec![], vec![], vec![], vec![], vec![]);
@@ -265,6 +272,7 @@ fn run_here(engine: &Engine, inputs: &Inputs, runs: usize, warmup: usize) -> Res
     let (streaming, st) = streaming_profile(engine, inputs, runs.max(1))?;
     let raw = raw_streaming_ms(engine, runs)?;
     Ok(Report {
+        first_forward_ms: first,
         forward_ms: stats(&mut total),
         stages_ms: Stages {
             encoder: median(enc),

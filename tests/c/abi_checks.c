@@ -1,6 +1,6 @@
 /* The C ABI's contract, tried from C: every bad argument gives status 2 and a message naming it,
  * freeing NULL is a no-op, a rejected frame leaves the stream usable, and two threads with a
- * stream each share one engine and get the single-threaded result.
+ * stream each share one engine and get the single-threaded result, as does a warmed-up engine.
  * Usage: abi_checks WEIGHTS RAW_DIR */
 #include <math.h>
 #include <pthread.h>
@@ -153,6 +153,20 @@ int main(int argc, char **argv) {
     expect(memcmp(jobs[i].ids, ref, cells * sizeof(int32_t)) == 0, 1, NULL,
            "threaded result equals the single-threaded one");
     free(jobs[i].ids);
+  }
+  /* A warmed-up engine (the first-use forms made on synthetic inputs) gives the same result. */
+  expect(powerbev_engine_warm_up(NULL), 2, "argument e", "warm-up of a NULL engine");
+  {
+    PowerbevEngine *w = NULL;
+    expect(powerbev_engine_open(argv[1], "cpu", 2, &w), 0, NULL, "open a second engine");
+    expect(powerbev_engine_warm_up(w), 0, NULL, "warm-up");
+    Job j = {w, &raw, (int32_t *)calloc(cells, sizeof(int32_t)), cells, -1};
+    run_stream(&j);
+    expect(j.status, 0, NULL, "stream after the warm-up");
+    expect(memcmp(j.ids, ref, cells * sizeof(int32_t)) == 0, 1, NULL,
+           "the warmed-up engine's result equals the cold one's");
+    free(j.ids);
+    powerbev_engine_free(w);
   }
   free(ref);
   raw_frames_free(&raw);
