@@ -22,6 +22,7 @@ int main(int argc, char **argv) {
                 powerbev::Engine::version().c_str(), engine.n_cameras(), g.frames, g.x, g.y);
     RawFrames raw;
     if (raw_frames_load(argv[2], engine.get(), &raw) != 0) return 1;
+    engine.warm_up();  // the first frame at the steady speed (the weights' forms made now)
     auto stream = engine.stream();
     for (uint32_t t = 0; t < raw.n_frames; t++) {
       auto p = stream.push(raw.frames[t]);
