@@ -323,7 +323,7 @@ impl Config {
         self.semantic_seg_weights.len()
     }
 
-    /// Spatial extent in metres (X_BOUND[1], Y_BOUND[1]), used by the warp and the NMS kernel.
+    /// Spatial extent in metres (`X_BOUND[1]`, `Y_BOUND[1]`), used by the warp and the NMS kernel.
     pub fn spatial_extent(&self) -> (f64, f64) {
         (self.lift.x_bound[1], self.lift.y_bound[1])
     }

@@ -1,5 +1,5 @@
 //! The paper's metrics, as upstream computes them: IoU per class (`IntersectionOverUnion`) and
-//! the temporally consistent panoptic metric (`PanopticMetric`: VPQ = pq[vehicle]).
+//! the temporally consistent panoptic metric (`PanopticMetric`: VPQ = `pq[vehicle]`).
 
 use std::collections::{BTreeMap, HashMap};
 

@@ -8,7 +8,7 @@
 //! 3. t>=1: each pixel takes the id found at (pixel + flow) in the previous frame (nearest
 //!    sampling, align_corners=True, zeros outside), times the frame's argmax class.
 //!
-//! Even NMS kernels (upstream crashes on them, e.g. X_BOUND[1] = 20) are replaced by the next
+//! Even NMS kernels (upstream crashes on them, e.g. `X_BOUND[1]` = 20) are replaced by the next
 //! odd size, so the max-pool stays centred.
 
 use crate::config::Config;
@@ -27,7 +27,7 @@ pub struct PostParams {
 }
 
 impl PostParams {
-    /// Upstream defaults: kernel round(350 / X_BOUND[1]) with Python's rounding (half to even).
+    /// Upstream defaults: kernel `round(350 / X_BOUND[1])` with Python's rounding (half to even).
     pub fn for_extent(x_extent: f64) -> Self {
         let k = (350.0 / x_extent).round_ties_even();
         let k = if k.is_finite() && k >= 1.0 {

@@ -1,6 +1,6 @@
 //! `powerbev predict`'s work as library calls: where the inputs come from ([`Source`] ->
 //! [`jobs`]: one [`Job`] per sample, with its output folder and, on an annotated nuScenes
-//! sample, its ground truth), and each job's outputs written atomically ([`write`]).
+//! sample, its ground truth), and each job's outputs written atomically (`write`).
 
 use crate::config::Config;
 use crate::engine::{Inputs, Prediction, Timings};

@@ -65,7 +65,7 @@ pub fn warp_theta(pose: &[f32; 6], extent: (f64, f64)) -> [f32; 6] {
 }
 
 /// Per past frame t (0..S-1), per batch item, the theta that warps frame t into the present:
-/// the composed motion flow[t] @ flow[t+1] @ ... @ flow[S-2].
+/// the composed motion `flow[t] @ flow[t+1] @ ... @ flow[S-2]`.
 pub fn cumulative_thetas(egomotion: &[Vec<[f32; 6]>], extent: (f64, f64)) -> Vec<Vec<[f32; 6]>> {
     let s = egomotion.first().map_or(0, |e| e.len());
     let mut per_t = vec![Vec::new(); s.saturating_sub(1)];

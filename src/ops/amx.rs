@@ -3,8 +3,8 @@
 //!
 //! C (m x n) = A (m x k) B (k x n), with A the conv's weights (cout x cin*kh*kw, packed once per
 //! conv) and B the activations of one band (cin*kh*kw x pixels, packed per band from the
-//! input or its im2col). Layout: A in 16 x 32 bf16 blocks [mb][kb] (tile rows of 64 bytes),
-//! B in 32 x 16 blocks [nb][kb] in the VNNI order `tdpbf16ps` reads (16 rows of k pairs, each
+//! input or its im2col). Layout: A in 16 x 32 bf16 blocks `[mb][kb]` (tile rows of 64 bytes),
+//! B in 32 x 16 blocks `[nb][kb]` in the VNNI order `tdpbf16ps` reads (16 rows of k pairs, each
 //! row n0 k0, n0 k1, n1 k0, ...), both zero-padded, so every tile load reads a whole owned
 //! block and one block's k sweep is contiguous. Four accumulator tiles (a 32 x 32 output
 //! block: two A tiles times two B tiles per k step) halve the tile loads per product.
@@ -156,7 +156,7 @@ fn aligned_offset(buf: &mut Vec<u16>, len: usize) -> usize {
     (addr.next_multiple_of(64) - addr) / 2
 }
 
-/// A (m x k) packed: blocks [mb][kb] of TM x TK bf16, 64-byte aligned. Weights are packed
+/// A (m x k) packed: blocks `[mb][kb]` of TM x TK bf16, 64-byte aligned. Weights are packed
 /// once per conv.
 pub struct PackedA {
     m: usize,
@@ -184,7 +184,7 @@ impl std::fmt::Debug for PackedA {
     }
 }
 
-/// B (k x n) packed: blocks [nb][kb] of TK/2 rows x TN pairs, VNNI order; borrowed from a
+/// B (k x n) packed: blocks `[nb][kb]` of TK/2 rows x TN pairs, VNNI order; borrowed from a
 /// scratch buffer (the conv paths pack one band at a time into a per-thread buffer).
 #[derive(Clone, Copy)]
 pub struct PackedB<'a> {
@@ -519,7 +519,7 @@ unsafe fn tail_rows<T: Fn(usize, usize, &mut [f32])>(
 }
 
 /// An input in the layout the in-place (implicit-GEMM) conv reads: bf16 channel pairs
-/// [pair][y][x][2] of the zero-padded image, so the B tile of kernel tap (ky, kx), 16 channel
+/// `[pair][y][x][2]` of the zero-padded image, so the B tile of kernel tap (ky, kx), 16 channel
 /// pairs and 16 output pixels is 16 rows of 64 contiguous bytes, one plane apart: loaded
 /// straight into a tile, no unfolding. Planes and rows start on cache lines, so the taps with
 /// kx < stride load aligned tiles (a tile row straddling two lines loads ~6x slower; storing
@@ -956,7 +956,7 @@ pub unsafe fn gemm_with<T: Fn(usize, usize, &mut [f32])>(
 }
 
 /// `gemm_raw` for rows `rows` of A only (the start a multiple of 16): dst rows `rows` (still
-/// at `dst + i * ldc`) = A[rows] b; `tail(i, ..)` with those row numbers. False (nothing
+/// at `dst + i * ldc`) = `A[rows] b`; `tail(i, ..)` with those row numbers. False (nothing
 /// written) as `gemm_raw`'s, or when the range does not start on a tile row of A.
 ///
 /// # Safety

@@ -147,7 +147,7 @@ unsafe fn linear_avx512(
     }
 }
 
-/// Relative error bound of [`swish_avx512_bf16`] (its test's bound): the fitted degree-4
+/// Relative error bound of `swish_avx512_bf16` (its test's bound): the fitted degree-4
 /// polynomial of 2^t on 0 <= t < 1 (2.7e-6 relative in f32), `vrcp14ps` without a Newton
 /// step (6.1e-5), the rounding of -x log2 e (up to 1.2e-5 relative in exp(-x) where
 /// |x| < 88) and of the products (a few 1e-7), with margin.

@@ -116,7 +116,7 @@ pub fn expand_depthwise_panels(
 }
 
 /// The block's 1x1 projection of [`expand_depthwise_panels`]'s output: per image
-/// sum_c w[o][c] scale[c] d[c] + bias (the squeeze-excitation folded into the image's
+/// `sum_c w[o][c] scale[c] d[c] + bias` (the squeeze-excitation folded into the image's
 /// weights, as the gemm path folds it) (+ residual), NCHW (N, cout, oh, ow). `op` gives the
 /// bias, activation and weight cache; `scale` is (N, C) or (N, C, 1, 1).
 pub fn project_panels(
