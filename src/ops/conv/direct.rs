@@ -258,13 +258,15 @@ mod avx2 {
                 for ky in 0..kh {
                     let line = &mut buf[(ci * kh + ky) * span..][..span];
                     match (row.oy + ky).checked_sub(pt).filter(|&iy| iy < h) {
+                        // Fixed-size moves, not `fill` / `copy_from_slice` (libc calls for
+                        // a column or two of padding: 1.6 % of STconv's samples).
                         Some(iy) => {
                             let src = &row.x[(ci * h + iy) * wd..][..n];
-                            line[..pl.min(span)].fill(0.0);
-                            line[pl..pl + n].copy_from_slice(src);
-                            line[pl + n..].fill(0.0);
+                            super::super::zero_short(&mut line[..pl.min(span)]);
+                            super::super::copy_short(&mut line[pl..pl + n], src);
+                            super::super::zero_short(&mut line[pl + n..]);
                         }
-                        None => line.fill(0.0),
+                        None => super::super::zero_short(line),
                     }
                 }
             }

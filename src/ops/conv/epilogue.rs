@@ -86,6 +86,15 @@ unsafe fn linear_vectorised(
         unsafe { linear_avx512(src, dst, n, b, act, r) };
         return true;
     }
+    #[cfg(target_arch = "x86_64")]
+    if act != Act::Swish && std::arch::is_x86_feature_detected!("avx2") {
+        if let Some(r) = r {
+            assert!(r.len() >= n);
+        }
+        // SAFETY: AVX2 checked; the pointers are the caller's promise.
+        unsafe { linear_avx2(src, dst, n, b, act, r) };
+        return true;
+    }
     let _ = (src, dst, n, b, act, r);
     false
 }
@@ -144,6 +153,61 @@ unsafe fn linear_avx512(
             y = _mm512_add_ps(y, unsafe { _mm512_maskz_loadu_ps(mask, r.as_ptr().add(i)) });
         }
         unsafe { _mm512_mask_storeu_ps(dst.add(i), mask, y) };
+    }
+}
+
+/// `linear_avx512` in 8 lanes, the tail by the portable loop's arithmetic (the same bits): on
+/// CPUs without AVX-512 the copying epilogue (`activate_into`, after every Winograd output
+/// transform) in one pass instead of a copy and a pass in place.
+///
+/// # Safety
+/// The CPU must support AVX2; `src` readable and `dst` writable for n elements (they may be
+/// the same buffer), `r` at least n long.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn linear_avx2(
+    src: *const f32,
+    dst: *mut f32,
+    n: usize,
+    b: f32,
+    act: Act,
+    r: Option<&[f32]>,
+) {
+    use std::arch::x86_64::*;
+    let s = match act {
+        Act::LeakyRelu(s) => s,
+        _ => 0.0,
+    };
+    let (bias, zero, slope) = (_mm256_set1_ps(b), _mm256_setzero_ps(), _mm256_set1_ps(s));
+    let body = n - n % 8;
+    for i in (0..body).step_by(8) {
+        // SAFETY: lanes i .. i + 8 of src, dst (and r) exist (i + 8 <= n).
+        let x = _mm256_add_ps(unsafe { _mm256_loadu_ps(src.add(i)) }, bias);
+        let mut y = match act {
+            Act::Relu => _mm256_max_ps(x, zero),
+            Act::LeakyRelu(_) => {
+                let pos = _mm256_cmp_ps::<_CMP_GE_OQ>(x, zero);
+                _mm256_blendv_ps(_mm256_mul_ps(x, slope), x, pos)
+            }
+            _ => x,
+        };
+        if let Some(r) = r {
+            y = _mm256_add_ps(y, unsafe { _mm256_loadu_ps(r.as_ptr().add(i)) });
+        }
+        unsafe { _mm256_storeu_ps(dst.add(i), y) };
+    }
+    for i in body..n {
+        // SAFETY: i < n.
+        let v = unsafe { *src.add(i) } + b;
+        // As the vector compares: max(x, 0) is 0 unless x > 0 (NaN and -0 included).
+        let y = match act {
+            Act::Relu if v > 0.0 => v,
+            Act::Relu => 0.0,
+            Act::LeakyRelu(_) if v >= 0.0 => v,
+            Act::LeakyRelu(_) => v * s,
+            _ => v,
+        };
+        unsafe { *dst.add(i) = r.map_or(y, |r| y + r[i]) };
     }
 }
 
@@ -474,6 +538,17 @@ mod tests {
                     let (mut a, mut b) = (xs.clone(), xs.clone());
                     activate_plane(&mut a, 0.75, act, r);
                     activate_plane_portable(&mut b, 0.75, act, r);
+                    // The AVX2 kernel where it is not the one dispatched (AVX-512 CPUs).
+                    #[cfg(target_arch = "x86_64")]
+                    if std::arch::is_x86_feature_detected!("avx2") {
+                        let mut d = vec![f32::NAN; n];
+                        // SAFETY: AVX2 checked; both buffers and res hold n elements.
+                        unsafe { linear_avx2(xs.as_ptr(), d.as_mut_ptr(), n, 0.75, act, r) };
+                        assert!(
+                            a.iter().zip(&d).all(|(x, y)| x.to_bits() == y.to_bits()),
+                            "{act:?} n {n}: the AVX2 kernel differs"
+                        );
+                    }
                     // The one-pass copy gives the in-place result's bits.
                     let mut c = vec![f32::NAN; n];
                     activate_into(&xs, &mut c, 0.75, act, r);

@@ -5,7 +5,7 @@
 use super::epilogue::Epilogue;
 use super::gemm::{matmul, Dst, View};
 use super::pointwise;
-use super::{alloc_out, zero_short, Geometry};
+use super::{alloc_out, copy_short, zero_short, Geometry};
 use crate::ops::amx;
 use crate::ops::OutPtr;
 use rayon::prelude::*;
@@ -355,7 +355,7 @@ pub(super) fn im2col(
         for (j, orow) in dstc.chunks_mut(ow).enumerate() {
             let iy = ((r0 + j) * s + ky) as isize - pt as isize;
             if iy < 0 || iy as usize >= h {
-                orow.fill(0.0);
+                zero_short(orow);
                 continue;
             }
             let srow = &src[iy as usize * wd..(iy as usize + 1) * wd];
@@ -366,7 +366,9 @@ pub(super) fn im2col(
             zero_short(&mut orow[hi..]);
             let off = lo * s + kx - pl;
             match s {
-                1 => orow[lo..hi].copy_from_slice(&srow[off..off + (hi - lo)]),
+                // Fixed-size moves: the rows are short (7 to 100 values in STconv), where a
+                // libc call per row cost more than the copy.
+                1 => copy_short(&mut orow[lo..hi], &srow[off..off + (hi - lo)]),
                 // The stem's stride 2: vector deinterleaves (one value at a time it was 3 ns a
                 // value, 13 ms of thread time per streaming step).
                 2 => super::depthwise::every_other(&mut orow[lo..hi], &srow[off..]),

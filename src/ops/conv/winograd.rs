@@ -1304,20 +1304,6 @@ mod avx2 {
     /// Row elements one block of 8 tiles reads: 4 per tile and the two after.
     const SPAN: usize = 4 * L + 4;
 
-    /// buf[k] = element x0 + k of a row of w (zero outside it).
-    #[cold]
-    #[inline(never)]
-    unsafe fn edge_copy<const N: usize>(buf: &mut [f32; N], row: *const f32, x0: isize, w: usize) {
-        buf.fill(0.0);
-        let lo = (-x0).max(0) as usize;
-        let hi = ((w as isize - x0).max(0) as usize).min(N);
-        if lo < hi {
-            // SAFETY: elements x0 + lo .. x0 + hi lie in 0 .. w, inside the caller's row.
-            let src = unsafe { std::slice::from_raw_parts(row.offset(x0 + lo as isize), hi - lo) };
-            buf[lo..hi].copy_from_slice(src);
-        }
-    }
-
     /// Elements x0 .. x0 + 8 of a row of w (zeros outside it).
     #[inline(always)]
     unsafe fn load_row(row: *const f32, x0: isize, w: usize) -> __m256 {
@@ -1482,20 +1468,40 @@ mod avx2 {
         tw: usize,
         out: VOut<'_>,
     ) {
-        // Patch columns j = 4 half + m of 8 tiles: elements 4 t + j - 1 of the row, from 32
-        // consecutive values per half by `columns`.
-        let cols = |p: *const f32| {
-            let half = |h: usize| {
-                // SAFETY: p holds SPAN elements (4 h + 8 k + 8 <= 36).
-                columns(std::array::from_fn(|k| unsafe {
-                    _mm256_loadu_ps(p.add(4 * h + k * L))
-                }))
-            };
+        // SAFETY: the caller's promises; `Cols4` reads SPAN elements from the block's start.
+        unsafe { input_into::<6, SPAN, Cols4>(x, dims, (t0, nr, tw), out, |d| bt6(d)) }
+    }
+
+    /// A patch row's A columns for 8 tiles, from the loads of 8 row elements at offsets
+    /// `o` from the block's first element (`ld(o)`: in place, or masked at the row's ends).
+    trait Cols<const A: usize> {
+        unsafe fn cols(ld: impl Fn(usize) -> __m256) -> [__m256; A];
+    }
+
+    /// F(4x4): patch columns j = 4 half + m of 8 tiles, elements 4 t + j - 1 of the row, from
+    /// 32 consecutive values per half by `columns`.
+    struct Cols4;
+
+    impl Cols<6> for Cols4 {
+        #[inline(always)]
+        unsafe fn cols(ld: impl Fn(usize) -> __m256) -> [__m256; 6] {
+            // SAFETY: AVX2 (the driver's caller); the loads stay in SPAN (4 h + 8 k + 8 <= 36).
+            let half = |h: usize| unsafe { columns(std::array::from_fn(|k| ld(4 * h + k * L))) };
             let (lo, hi) = (half(0), half(1));
             [lo[0], lo[1], lo[2], lo[3], hi[0], hi[1]]
-        };
-        // SAFETY: the caller's promises; `cols` reads SPAN elements from its row pointer.
-        unsafe { input_into::<6, SPAN>(x, dims, (t0, nr, tw), out, cols, |d| bt6(d)) }
+        }
+    }
+
+    /// F(6x6): patch columns 0..8 of 8 tiles, one load of each tile's 8 elements (6 t - 1
+    /// on), then the 8 x 8 transpose.
+    struct Cols6;
+
+    impl Cols<8> for Cols6 {
+        #[inline(always)]
+        unsafe fn cols(ld: impl Fn(usize) -> __m256) -> [__m256; 8] {
+            // SAFETY: AVX2 (the driver's caller); the loads stay in SPAN6 (6 k + 8 <= 50).
+            unsafe { transpose8(std::array::from_fn(|k| ld(6 * k))) }
+        }
     }
 
     /// The AVX2 input transforms' driver for A x A patches (F(A - 2 x A - 2)): per channel,
@@ -1508,17 +1514,17 @@ mod avx2 {
     /// AVX2 + FMA; the caller asserted the input's size, and `out` holds V of `nr * tw` tiles
     /// (A * A <= 64 positions).
     #[inline(always)]
-    unsafe fn input_into<const A: usize, const SP: usize>(
+    unsafe fn input_into<const A: usize, const SP: usize, C: Cols<A>>(
         x: &[f32],
         (cin, h, w): (usize, usize, usize),
         (t0, nr, tw): (usize, usize, usize),
         out: VOut<'_>,
-        cols: impl Fn(*const f32) -> [__m256; A],
         bt: impl Fn([__m256; A]) -> [__m256; A],
     ) {
         let (m, nt) = (A - 2, nr * tw);
         let zero = _mm256_setzero_ps();
-        let mut edge = [0f32; SP];
+        let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        let wv = _mm256_set1_epi32(w as i32);
         // Each position's V.
         let mut ptrs = [std::ptr::null_mut::<f32>(); 64];
         for (xi, p) in ptrs.iter_mut().enumerate().take(A * A) {
@@ -1544,15 +1550,25 @@ mod avx2 {
                         // SAFETY: row iy (0 <= iy < h) of channel c's plane.
                         let row = unsafe { plane.add(iy as usize * w) };
                         let x0 = (m * tb) as isize - 1;
-                        let p = if x0 >= 0 && x0 as usize + SP <= w {
+                        *di = if x0 >= 0 && x0 as usize + SP <= w {
                             // SAFETY: elements x0 .. x0 + SP lie inside the row.
-                            unsafe { row.offset(x0) }
+                            C::cols(|o| unsafe { _mm256_loadu_ps(row.offset(x0 + o as isize)) })
                         } else {
-                            // SAFETY: the row holds w elements.
-                            unsafe { edge_copy(&mut edge, row, x0, w) };
-                            edge.as_ptr()
+                            // At the row's ends each load takes the lanes inside the row
+                            // (a masked load touches no other; the rest read 0). A zero-padded
+                            // copy of the span first was 2 % of STconv: short moves, and loads
+                            // that could not be forwarded from the copy's stores.
+                            C::cols(|o| {
+                                let at = x0 + o as isize;
+                                let idx = _mm256_add_epi32(_mm256_set1_epi32(at as i32), lane);
+                                let inside = _mm256_and_si256(
+                                    _mm256_cmpgt_epi32(idx, _mm256_set1_epi32(-1)),
+                                    _mm256_cmpgt_epi32(wv, idx),
+                                );
+                                // SAFETY: only the lanes of elements 0 .. w of the row are read.
+                                unsafe { _mm256_maskload_ps(row.wrapping_offset(at), inside) }
+                            })
                         };
-                        *di = cols(p);
                     }
                     for j in 0..A {
                         let o = bt(std::array::from_fn(|i| d[i][j]));
@@ -1746,16 +1762,8 @@ mod avx2 {
         tw: usize,
         out: VOut<'_>,
     ) {
-        // Patch columns 0..8 of 8 tiles: one load of each tile's 8 elements (6 t - 1 on), then
-        // the 8 x 8 transpose.
-        let cols = |p: *const f32| {
-            // SAFETY: p holds SPAN6 elements (6 k + 8 <= 50).
-            transpose8(std::array::from_fn(|k| unsafe {
-                _mm256_loadu_ps(p.add(6 * k))
-            }))
-        };
-        // SAFETY: the caller's promises; `cols` reads SPAN6 elements from its row pointer.
-        unsafe { input_into::<8, SPAN6>(x, dims, (t0, nr, tw), out, cols, |d| bt8(d)) }
+        // SAFETY: the caller's promises; `Cols6` reads SPAN6 elements from the block's start.
+        unsafe { input_into::<8, SPAN6, Cols6>(x, dims, (t0, nr, tw), out, |d| bt8(d)) }
     }
 
     /// The output rows from M (see the portable version), 8 tiles at a time: A^T along the
