@@ -1505,8 +1505,8 @@ mod avx2 {
     }
 
     /// The AVX2 input transforms' driver for A x A patches (F(A - 2 x A - 2)): per channel,
-    /// tile row and block of 8 tiles, each patch row's A columns by `cols` from the row's SP
-    /// elements the 8 tiles read (in place, or a zero-padded copy at the row's ends), B^T along
+    /// tile row and block of 8 tiles, each patch row's A columns by `C::cols` from the row's SP
+    /// elements the 8 tiles read (in place, or by masked loads at the row's ends), B^T along
     /// the patch rows and then along the columns (`bt`, the portable transforms' order), and
     /// the 8 tiles' values at their slot of each position's V.
     ///
