@@ -63,8 +63,8 @@ pub(crate) fn activate_plane(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>)
     activate_plane_portable(p, b, act, r)
 }
 
-/// `linear_avx512` when the activation is piecewise linear and the CPU has AVX-512F; false
-/// (nothing done) otherwise.
+/// `linear_avx512` (or `linear_avx2` without AVX-512F) when the activation is piecewise
+/// linear and the CPU has the instructions; false (nothing done) otherwise.
 ///
 /// # Safety
 /// `src` readable and `dst` writable for n elements (they may be the same buffer).
@@ -78,22 +78,25 @@ unsafe fn linear_vectorised(
     r: Option<&[f32]>,
 ) -> bool {
     #[cfg(target_arch = "x86_64")]
-    if act != Act::Swish && std::arch::is_x86_feature_detected!("avx512f") {
-        if let Some(r) = r {
-            assert!(r.len() >= n);
+    if act != Act::Swish {
+        let (avx512, avx2) = (
+            std::arch::is_x86_feature_detected!("avx512f"),
+            std::arch::is_x86_feature_detected!("avx2"),
+        );
+        if avx512 || avx2 {
+            if let Some(r) = r {
+                assert!(r.len() >= n);
+            }
+            // SAFETY: the kernel's instructions checked; the pointers are the caller's promise.
+            unsafe {
+                if avx512 {
+                    linear_avx512(src, dst, n, b, act, r)
+                } else {
+                    linear_avx2(src, dst, n, b, act, r)
+                }
+            };
+            return true;
         }
-        // SAFETY: AVX-512F checked; the pointers are the caller's promise.
-        unsafe { linear_avx512(src, dst, n, b, act, r) };
-        return true;
-    }
-    #[cfg(target_arch = "x86_64")]
-    if act != Act::Swish && std::arch::is_x86_feature_detected!("avx2") {
-        if let Some(r) = r {
-            assert!(r.len() >= n);
-        }
-        // SAFETY: AVX2 checked; the pointers are the caller's promise.
-        unsafe { linear_avx2(src, dst, n, b, act, r) };
-        return true;
     }
     let _ = (src, dst, n, b, act, r);
     false
