@@ -52,7 +52,7 @@ fn run(cmd: &mut Command) -> String {
 }
 
 struct Fixture {
-    dir: PathBuf,
+    dir: common::TempDir,
     weights: PathBuf,
     raw: PathBuf,
     /// `predict --rig`'s instance ids, (frames, x, y).

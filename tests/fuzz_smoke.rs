@@ -107,6 +107,8 @@ fn ckpt_never_panics() {
         no_panic("ckpt", || {
             let _ = powerbev::Engine::from_file(&p, None, &Device::Cpu);
         });
+        // 15 MB a mutant: one at a time on disk.
+        std::fs::remove_file(&p).unwrap();
     }
 }
 

@@ -12,7 +12,7 @@ use std::collections::HashMap;
 fn edited(
     tag: &str,
     edit: impl Fn(&str, &mut safetensors::Dtype, &mut Vec<usize>, &mut Vec<u8>) -> bool,
-) -> std::path::PathBuf {
+) -> common::TempFile {
     let bytes = std::fs::read(case("small_b0.weights.safetensors")).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
@@ -30,7 +30,7 @@ fn edited(
         .map(|(n, dt, s, d)| (n.clone(), TensorView::new(*dt, s.clone(), d).unwrap()))
         .collect();
     let out = safetensors::serialize(&views, meta.metadata().clone()).unwrap();
-    let p = tmpdir(tag).join("w.safetensors");
+    let p = common::tmpfile(tag, "w.safetensors");
     std::fs::write(&p, out).unwrap();
     p
 }

@@ -22,11 +22,88 @@ pub fn case(name: &str) -> PathBuf {
     parity_dir().join(name)
 }
 
-pub fn tmpdir(tag: &str) -> PathBuf {
+/// A fresh directory for one test, removed when dropped unless the test is failing (then it
+/// stays for a look). Derefs to its path.
+pub struct TempDir(PathBuf);
+
+impl std::ops::Deref for TempDir {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<Path> for TempDir {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<std::ffi::OsStr> for TempDir {
+    fn as_ref(&self) -> &std::ffi::OsStr {
+        self.0.as_os_str()
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+}
+
+/// A file in its own [`TempDir`], removed with it. Derefs to the file's path.
+pub struct TempFile {
+    _dir: TempDir,
+    path: PathBuf,
+}
+
+impl std::ops::Deref for TempFile {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl AsRef<Path> for TempFile {
+    fn as_ref(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl AsRef<std::ffi::OsStr> for TempFile {
+    fn as_ref(&self) -> &std::ffi::OsStr {
+        self.path.as_os_str()
+    }
+}
+
+/// Path `name` in a fresh directory for `tag` (the file not yet written).
+pub fn tmpfile(tag: &str, name: &str) -> TempFile {
+    let dir = tmpdir(tag);
+    let path = dir.join(name);
+    TempFile { _dir: dir, path }
+}
+
+pub fn tmpdir(tag: &str) -> TempDir {
+    // Directories of earlier runs whose process is gone (a failed test's, or a static
+    // fixture's, which is never dropped) go first, so they do not pile up.
+    let prefix = format!("powerbev-test-{tag}-");
+    if let Ok(entries) = std::fs::read_dir(std::env::temp_dir()) {
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let pid = name
+                .strip_prefix(&prefix)
+                .and_then(|p| p.parse::<u32>().ok());
+            if pid.is_some_and(|p| !Path::new(&format!("/proc/{p}")).exists()) {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
+    }
     let d = std::env::temp_dir().join(format!("powerbev-test-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
-    d
+    TempDir(d)
 }
 
 /// A tensor of a case file, flattened, as int64 / float32 values.
