@@ -178,6 +178,8 @@ pub struct WeightCache {
     f2_avx2: std::sync::OnceLock<Vec<pointwise::Packed>>,
     f4_avx2: std::sync::OnceLock<Vec<pointwise::Packed>>,
     f6_avx2: std::sync::OnceLock<Vec<pointwise::Packed>>,
+    /// The upsampling's phases for F(7x7, 2x2).
+    f7_phases: std::sync::OnceLock<Vec<pointwise::Packed>>,
     /// 1x1 weights packed for it.
     avx2: std::sync::OnceLock<pointwise::Packed>,
 }
@@ -196,6 +198,7 @@ impl std::fmt::Debug for WeightCache {
             .field("f2_avx2", &self.f2_avx2.get().is_some())
             .field("f4_avx2", &self.f4_avx2.get().is_some())
             .field("f6_avx2", &self.f6_avx2.get().is_some())
+            .field("f7_phases", &self.f7_phases.get().is_some())
             .field("avx2", &self.avx2.get().is_some())
             .finish()
     }
@@ -302,6 +305,8 @@ pub enum ConvAlgo {
     InPlaceAmx,
     /// `Transposed` with its product in bf16 on AMX.
     TransposedAmx,
+    /// The upsampling by Winograd F(7x7, 2x2) (the AVX2 product path).
+    TransposedWinograd,
     Winograd(Tile),
     Transposed,
     /// Stride 1 with few channels (the heads), directly on AVX-512 or AVX2 (`direct`).
@@ -338,6 +343,15 @@ const F4_MIN_PIXELS_AVX2: usize = 13 * 13;
 // F(4x4). Its rounding error is about twice F(4x4)'s per conv: STconv + heads at full size
 // 3.4e-6 rel_l2 against torch f32 instead of 2.3e-6 (instances identical).
 const F6_MIN_SIDE_AVX2: usize = 64;
+// The upsampling (transposed 3x3, stride 2) by F(7x7, 2x2) on the AVX2 product path, inputs of
+// at least 64 x 64 (the STconv's 192->96 at 100x100). EPYC Zen 3, 2 threads: one thread in
+// isolation 192->96 44-53 ms against 50-57 for the phases by `gemm`, 288->96 at 50x50 the same
+// speed, 384->144 at 25x25 1.5-1.8x slower (partial tiles, and the 28x weights read by each
+// band); `stage_profile stconv` 0.965 (30 rounds, quartiles 0.92-1.02, a busy spell) with 100x100
+// inputs only, 0.954-0.975 with 50x50 too. Rounding: 192->96 at 50x50 rel_l2 6.3e-6 against
+// f64 (F(6x6) 3x3 convs 3.9-5.3e-6 on the same data, the phases 3.4e-7); STconv + heads at full
+// size 3.40e-6 -> 3.54e-6 against torch f32 (instances identical).
+const F7_MIN_SIDE_AVX2: usize = 64;
 /// Input channels from which a k x k conv runs on AMX in bf16 (one tile's k is 32).
 const AMX_MIN_CHANNELS: usize = 32;
 
@@ -348,6 +362,12 @@ impl ConvAlgo {
         if let Kind::Transposed { .. } = op.kind {
             return if amx && g.cin >= AMX_MIN_CHANNELS {
                 ConvAlgo::TransposedAmx
+            } else if op.fast_paths
+                && pointwise::available()
+                && transposed::is_upsampling(g)
+                && g.h.min(g.w) >= F7_MIN_SIDE_AVX2
+            {
+                ConvAlgo::TransposedWinograd
             } else {
                 ConvAlgo::Transposed
             };
@@ -574,6 +594,17 @@ impl ConvOp {
                 transposed::phases_f32(x, &g, wts, &epi, residual)
             }
             ConvAlgo::Transposed => transposed::transposed(x, &g, w, None, &epi, residual),
+            ConvAlgo::TransposedWinograd => {
+                let make = || transposed::winograd_phases(w, cin, cout);
+                let mut fresh = None;
+                let pk = cached(self.cache.as_ref().map(|c| &c.f7_phases), &mut fresh, make);
+                if pk.len() != 64 || pk.iter().any(|p| p.dims() != (4 * cout, cin)) {
+                    candle_core::bail!(
+                        "{NAME}: cached F(7x7) phase weights do not fit this kernel"
+                    );
+                }
+                transposed::phases_winograd(x, &g, pk, &epi, residual)
+            }
             ConvAlgo::TransposedAmx if transposed::is_upsampling(&g) => {
                 let make = || transposed::pack_phases(w, cin, cout);
                 let mut fresh = None;

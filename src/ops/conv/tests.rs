@@ -420,6 +420,8 @@ fn results_do_not_depend_on_the_thread_count() {
         // sized by the thread count.
         (1, 40, 24, 13, 11, ConvOp::new(2, [1; 4]).transposed(1)),
         (1, 144, 48, 25, 25, ConvOp::new(2, [1; 4]).transposed(1)),
+        // The upsampling by F(7x7, 2x2) (AVX2 products), bands over two images.
+        (2, 40, 24, 64, 70, ConvOp::new(2, [1; 4]).transposed(1)),
         (1, 96, 48, 25, 25, ConvOp::new(1, [1; 4])),
         (1, 128, 64, 13, 13, ConvOp::new(1, [1; 4])),
         (2, 24, 24, 30, 30, ConvOp::new(1, [1; 4])),
@@ -772,5 +774,102 @@ fn short_copies_and_fills_touch_exactly_their_range() {
             assert!(buf[at..at + n].iter().all(|&v| v == 0.0), "n {n} at {at}");
             assert!(buf[at + n..].iter().all(|&v| v == -7.0), "n {n} at {at}");
         }
+    }
+}
+
+/// The upsampling by F(7x7, 2x2) (the AVX2 product path) against candle's transposed conv in
+/// f64, with bias, activation and residual through the interleaving epilogue: maps smaller than
+/// a tile, partial tiles, whole images and row bands, two images; and the engine choosing it
+/// from 64 x 64 inputs on.
+#[test]
+fn upsampling_by_winograd_matches_candle() {
+    if !pointwise::available() {
+        return;
+    }
+    let d = Device::Cpu;
+    let f64_ = |t: &Tensor| t.to_dtype(candle_core::DType::F64).unwrap();
+    for &(n, cin, cout, h, w) in &[
+        (2usize, 5usize, 3usize, 1usize, 2usize),
+        (1, 6, 4, 7, 9),
+        (2, 24, 8, 15, 22),
+        (1, 40, 24, 50, 50),
+        (2, 16, 12, 64, 70),
+        (1, 48, 16, 100, 100),
+    ] {
+        let x = Tensor::from_vec(rnd(n * cin * h * w, 3), (n, cin, h, w), &d).unwrap();
+        let wt = Tensor::from_vec(rnd(cin * cout * 9, 4), (cin, cout, 3, 3), &d).unwrap();
+        let (oh, ow) = (2 * h, 2 * w);
+        let r = Tensor::from_vec(rnd(n * cout * oh * ow, 5), (n, cout, oh, ow), &d).unwrap();
+        let bias = rnd(cout, 6);
+        let b = Tensor::from_vec(bias.clone(), (1, cout, 1, 1), &d).unwrap();
+        let y = f64_(&x).conv_transpose2d(&f64_(&wt), 1, 1, 2, 1).unwrap();
+        let y = y.broadcast_add(&f64_(&b)).unwrap();
+        let want = (y.maximum(&(&y * 0.01).unwrap()).unwrap() + f64_(&r)).unwrap();
+        let op = ConvOp::new(2, [1; 4])
+            .transposed(1)
+            .act(Act::LeakyRelu(0.01));
+        let g = Geometry::new(
+            "test",
+            (n, cin, h, w),
+            (cin, cout, 3, 3),
+            2,
+            [1; 4],
+            op.kind,
+        )
+        .unwrap();
+        let wv = wt.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let xv = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let rv = r.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let epi = Epilogue {
+            bias: Some(&bias),
+            act: Act::LeakyRelu(0.01),
+        };
+        let pk = transposed::winograd_phases(&wv, cin, cout);
+        let got = transposed::phases_winograd(&xv, &g, &pk, &epi, Some(&rv));
+        let got = Tensor::from_vec(got, (n, cout, oh, ow), &d).unwrap();
+        // Rounding relative to the map's largest value (F(6x6)'s points: worst here 1.9e-5
+        // of it; a wrong phase, tap or tile would be off by 1e-2 or more).
+        let scale = want
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap();
+        let md = (f64_(&got) - &want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap();
+        let md = md.to_scalar::<f64>().unwrap();
+        assert!(
+            md <= 5e-5 * scale,
+            "{:?}: {md} of {scale}",
+            (n, cin, cout, h, w)
+        );
+        // Through the op: chosen from 64 x 64 inputs on, the same values.
+        let big = h.min(w) >= 64;
+        let algo = ConvAlgo::select(&op, &g);
+        assert_eq!(
+            algo == ConvAlgo::TransposedWinograd,
+            big,
+            "{algo:?} at {h}x{w}"
+        );
+        let op = op.bias(Some(Tensor::new(bias.as_slice(), &d).unwrap()));
+        let via_op = conv_residual(&x, &wt, &r, &op).unwrap();
+        let md = (f64_(&via_op) - &want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap();
+        let md = md.to_scalar::<f64>().unwrap();
+        let tol = if big { 5e-5 } else { 1e-6 };
+        assert!(
+            md <= tol * scale,
+            "{:?} via the op: {md} of {scale}",
+            (n, cin, cout, h, w)
+        );
     }
 }

@@ -2,7 +2,7 @@
 
 use super::epilogue::Epilogue;
 use super::gemm::{matmul_into, View};
-use super::{alloc_out, Geometry};
+use super::{alloc_out, pointwise, winograd, Geometry};
 use crate::ops::{amx, OutPtr};
 use rayon::prelude::*;
 
@@ -131,6 +131,75 @@ pub(super) fn phases_f32(
             }
         }
     });
+    out
+}
+
+/// The upsampling's four phases as one 2x2 conv of 4 Cout outputs (output 4 co + p for
+/// phase p = 2 py + px, so a channel's phases come out one after the other; a phase's unused
+/// taps zero), its weights transformed for F(7x7, 2x2) and packed for the AVX2 product kernel.
+pub(super) fn winograd_phases(w: &[f32], cin: usize, cout: usize) -> Vec<pointwise::Packed> {
+    let kernel = |o: usize, ci: usize| {
+        let (co, p) = (o / 4, o % 4);
+        let (ty, tx) = (PHASE_TAPS[p / 2], PHASE_TAPS[p % 2]);
+        std::array::from_fn(|k| {
+            let (dy, dx) = (k / 2, k % 2);
+            match (ty.get(dy), tx.get(dx)) {
+                (Some(&ky), Some(&kx)) => w[((ci * cout + co) * 3 + ky) * 3 + kx],
+                _ => 0.0,
+            }
+        })
+    };
+    winograd::transform_packed7(kernel, 4 * cout, cin)
+}
+
+/// The f32 upsampling by Winograd F(7x7, 2x2) (the AVX2 product path): the four phases as one
+/// 2x2 conv to 4 Cout channels (5.2 products per input pixel and channel pair instead of the
+/// phases' 9). Each band's rows come out channel by channel (`winograd::EmitRow`), so the even
+/// column phase's rows are kept until the odd one's arrive, and each output row is interleaved
+/// from the two with the epilogue: the phases never go through memory. `pk`: `winograd_phases`.
+pub(super) fn phases_winograd(
+    x: &[f32],
+    g: &Geometry,
+    pk: &[pointwise::Packed],
+    epi: &Epilogue<'_>,
+    residual: Option<&[f32]>,
+) -> Vec<f32> {
+    let Geometry {
+        n,
+        cin,
+        h,
+        w: wd,
+        cout,
+        oh,
+        ow,
+        ..
+    } = *g;
+    assert!(is_upsampling(g));
+    assert!(residual.is_none_or(|r| r.len() == n * cout * oh * ow));
+    let op = oh * ow;
+    let mut out = alloc_out(n * cout * op);
+    let dst = OutPtr(out.as_mut_ptr());
+    let sink = |img: usize, a0: usize, run: &mut dyn FnMut(winograd::EmitRow)| {
+        // The band's even column phase rows of the current channel and row phase.
+        let mut even: Vec<f32> = Vec::new();
+        run(&mut |o, r, vals: &[f32]| {
+            let (co, py, px) = (o / 4, o % 4 / 2, o % 2);
+            if px == 0 {
+                if even.len() < (r + 1) * wd {
+                    even.resize((r + 1) * wd, 0.0);
+                }
+                even[r * wd..(r + 1) * wd].copy_from_slice(&vals[..wd]);
+                return;
+            }
+            let at = (img * cout + co) * op + (2 * (a0 + r) + py) * ow;
+            // SAFETY: output row 2 (a0 + r) + py of channel co belongs to this band alone
+            // (bands cover disjoint input rows a0 + r < h), inside `out`.
+            let row = unsafe { std::slice::from_raw_parts_mut(dst.at(at), ow) };
+            let phases = (&even[r * wd..(r + 1) * wd], &vals[..wd]);
+            interleave_row(row, phases, epi, co, residual.map(|res| &res[at..]));
+        })
+    };
+    winograd::conv2x2(x, (n, cin, h, wd), pk, 4 * cout, &sink);
     out
 }
 

@@ -50,6 +50,11 @@ const BAND_FLOATS: usize = 1 << 21;
 /// The same for F(6x6) (its V and M are 64 / 36 of F(4x4)'s per tile): half, measured against
 /// 2^21 and 2^22 on the STconv's 200x200 maps.
 const F6_BAND_FLOATS: usize = 1 << 20;
+/// The same for F(7x7, 2x2), the upsampling's 4 Cout phases: its transformed weights are
+/// 28x the 3x3 kernel's (18.9 MB at 192->96), read again by every band, so bands are larger
+/// (measured against 2^21 and 2^23 in the STconv: 0.963 / 0.978 / 0.982 of the phases by
+/// `gemm`, within each other's noise).
+const F7_BAND_FLOATS: usize = 1 << 22;
 /// Maps of at most this many tiles per image (F(4x4): 32x32) on the AVX2 product path run
 /// whole images (`whole_images`) instead of row bands.
 const WHOLE_IMAGE_TILES: usize = 64;
@@ -131,8 +136,13 @@ pub(crate) fn transform_packed(
 
 /// Input transform: (image, (Cin, H, W), first tile row, tile rows, tiles per row, V).
 type InputTransform = fn(&[f32], (usize, usize, usize), usize, usize, usize, &mut [f32]);
-/// Receives output rows: (channel, row within the band, values).
-type EmitRow<'a> = &'a mut dyn FnMut(usize, usize, &[f32]);
+/// Receives output rows: (channel, row within the band, values); every row of a channel (in
+/// order) before the next channel's.
+pub(crate) type EmitRow<'a> = &'a mut dyn FnMut(usize, usize, &[f32]);
+/// Where a band's output rows go: called with (image, the band's first output row, the output
+/// transform), it runs the transform with its own `EmitRow` (one per band, so it may keep rows
+/// between calls).
+pub(crate) type BandSink<'a> = &'a (dyn Fn(usize, usize, &mut dyn FnMut(EmitRow)) + Sync);
 /// Output transform: (M, Cout, tile rows, tiles per row, output rows, W, emit).
 type OutputTransform = fn(&[f32], usize, usize, usize, usize, usize, EmitRow);
 
@@ -166,6 +176,13 @@ const F6X6: Tiling = Tiling {
     a: 8,
     input: input_transform6,
     output: output_transform6,
+};
+
+const F7X2: Tiling = Tiling {
+    m: 7,
+    a: 8,
+    input: input_transform7,
+    output: output_transform7,
 };
 
 /// out (N, Cout, H, W) = epilogue(conv3x3(x (N, Cin, H, W), padding 1)) (+ residual) by the
@@ -208,10 +225,36 @@ fn tiled(
     residual: Option<&[f32]>,
     allow_panels: bool,
 ) {
+    let p = h * w;
+    assert_eq!(out.len(), n * cout * p);
+    assert!(residual.is_none_or(|r| r.len() == n * cout * p));
+    let dst = OutPtr(out.as_mut_ptr());
+    let sink = |img: usize, oy0: usize, run: &mut dyn FnMut(EmitRow)| {
+        run(&mut |o, oy, vals: &[f32]| {
+            let off = (img * cout + o) * p + (oy0 + oy) * w;
+            // SAFETY: output row oy0 + oy (< h) of channel o belongs to this band alone
+            // (bands cover disjoint tile rows), and lies inside `out` (asserted above).
+            let row = unsafe { std::slice::from_raw_parts_mut(dst.at(off), w) };
+            epi.apply_into(vals, row, o, residual.map(|r| &r[off..off + w]));
+        })
+    };
+    tiled_into(t, x, (n, cin, h, w), u, cout, &sink, allow_panels)
+}
+
+/// `tiled`'s bands with their output rows handed to `sink` (rows oy0 + oy < h, each row of
+/// every channel once).
+fn tiled_into(
+    t: &Tiling,
+    x: &[f32],
+    (n, cin, h, w): (usize, usize, usize, usize),
+    u: Transformed,
+    cout: usize,
+    sink: BandSink,
+    allow_panels: bool,
+) {
     let aa = t.a * t.a;
     let (th, tw) = (h.div_ceil(t.m), w.div_ceil(t.m));
     let p = h * w;
-    assert_eq!(out.len(), n * cout * p);
     assert_eq!(x.len(), n * cin * p);
     let (u, packed) = match u {
         Transformed::Rows(u) => (u, None),
@@ -223,11 +266,12 @@ fn tiled(
             pointwise::available() && pk.len() == aa && pk.iter().all(|p| p.dims() == (cout, cin))
         ),
     }
-    assert!(residual.is_none_or(|r| r.len() == n * cout * p));
     if let Some(pk) = packed.filter(|_| th * tw <= WHOLE_IMAGE_TILES) {
-        return whole_images(t, x, (n, cin, h, w), pk, cout, out, epi, residual);
+        return whole_images(t, x, (n, cin, h, w), pk, cout, sink);
     }
-    let budget = if t.a == 8 {
+    let budget = if t.m == 7 {
+        F7_BAND_FLOATS
+    } else if t.a == 8 {
         F6_BAND_FLOATS
     } else {
         BAND_FLOATS
@@ -246,7 +290,6 @@ fn tiled(
     let bands: Vec<(usize, usize)> = (0..n)
         .flat_map(|img| (0..th).step_by(rows).map(move |t0| (img, t0)))
         .collect();
-    let dst = OutPtr(out.as_mut_ptr());
     bands.par_iter().for_each(|&(img, t0)| {
         let nr = rows.min(th - t0);
         let nt = nr * tw;
@@ -288,12 +331,8 @@ fn tiled(
             }
             let oy0 = t.m * t0;
             let orows = (t.m * nr).min(h - oy0);
-            (t.output)(m, cout, nr, tw, orows, w, &mut |o, oy, vals: &[f32]| {
-                let off = (img * cout + o) * p + (oy0 + oy) * w;
-                // SAFETY: output row oy0 + oy (< h) of channel o belongs to this band alone
-                // (bands cover disjoint tile rows), and lies inside `out` (asserted above).
-                let row = unsafe { std::slice::from_raw_parts_mut(dst.at(off), w) };
-                epi.apply_into(vals, row, o, residual.map(|r| &r[off..off + w]));
+            sink(img, oy0, &mut |emit| {
+                (t.output)(m, cout, nr, tw, orows, w, emit)
             });
         });
     });
@@ -356,10 +395,10 @@ fn products_from_panels(
         // cin planes of nt tiles.
         unsafe {
             let vout = avx2::VOut::Panels(out);
-            if aa == 36 {
-                avx2::input_transform4_into(x, (cin, h, w), t0, nr, tw, vout)
-            } else {
-                avx2::input_transform6_into(x, (cin, h, w), t0, nr, tw, vout)
+            match tm {
+                4 => avx2::input_transform4_into(x, (cin, h, w), t0, nr, tw, vout),
+                6 => avx2::input_transform6_into(x, (cin, h, w), t0, nr, tw, vout),
+                _ => avx2::input_transform7_into(x, (cin, h, w), t0, nr, tw, vout),
             }
         };
         #[cfg(not(target_arch = "x86_64"))]
@@ -419,16 +458,13 @@ fn product_avx2(pk: &pointwise::Packed, v: &[f32], m: &mut [f32], nt: usize) {
 /// transform. Row bands of a 25x25 map were two tile rows, 14 columns per product, every band
 /// re-reading all the transformed weights (5 MB at 192 channels). The same arithmetic per tile
 /// as the bands (the products' sums depend on cin alone), so the same bits.
-#[allow(clippy::too_many_arguments)]
 fn whole_images(
     t: &Tiling,
     x: &[f32],
     (n, cin, h, w): (usize, usize, usize, usize),
     packed: &[pointwise::Packed],
     cout: usize,
-    out: &mut [f32],
-    epi: &Epilogue,
-    residual: Option<&[f32]>,
+    sink: BandSink,
 ) {
     let (aa, p) = (t.a * t.a, h * w);
     let (th, tw) = (h.div_ceil(t.m), w.div_ceil(t.m));
@@ -441,13 +477,7 @@ fn whole_images(
             .zip(v.par_chunks(cin * nt))
             .zip(packed.par_iter())
             .for_each(|((mi, vi), pk)| product_avx2(pk, vi, mi, nt));
-        let out_img = &mut out[img * cout * p..(img + 1) * cout * p];
-        let res_img = residual.map(|r| &r[img * cout * p..(img + 1) * cout * p]);
-        (t.output)(&m, cout, th, tw, h, w, &mut |o, oy, vals: &[f32]| {
-            let off = o * p + oy * w;
-            let r = res_img.map(|r| &r[off..off + w]);
-            epi.apply_into(vals, &mut out_img[off..off + w], o, r);
-        });
+        sink(img, 0, &mut |emit| (t.output)(&m, cout, th, tw, h, w, emit));
     }
 }
 
@@ -904,6 +934,29 @@ macro_rules! tile6_ops {
                 ]
             }
         }
+
+        /// A^T m (7 rows) of F(7x7, 2x2), whose 8 points (and so B^T) are F(6x6, 3x3)'s.
+        #[inline(always)]
+        #[allow(unused_unsafe, dead_code)]
+        unsafe fn at7(m: [$v; 8]) -> [$v; 7] {
+            let [m0, m1, m2, m3, m4, m5, m6, m7] = m;
+            // SAFETY: as in bt8.
+            unsafe {
+                let k = |x: f32| $set1(x);
+                let (ap, am) = ($add(m1, m2), $sub(m1, m2));
+                let (bp, bm) = ($add(m3, m4), $sub(m3, m4));
+                let (cp, cm) = ($add(m5, m6), $sub(m5, m6));
+                [
+                    $add($add($add(m0, ap), bp), cp),
+                    $add($add(am, $mul(k(2.0), bm)), $mul(k(0.5), cm)),
+                    $add($add(ap, $mul(k(4.0), bp)), $mul(k(0.25), cp)),
+                    $add($add(am, $mul(k(8.0), bm)), $mul(k(0.125), cm)),
+                    $add($add(ap, $mul(k(16.0), bp)), $mul(k(0.0625), cp)),
+                    $add($add(am, $mul(k(32.0), bm)), $mul(k(0.03125), cm)),
+                    $add($add($add(ap, $mul(k(64.0), bp)), $mul(k(0.015625), cp)), m7),
+                ]
+            }
+        }
     };
 }
 
@@ -936,6 +989,11 @@ mod scalar6 {
         // SAFETY: plain arithmetic.
         unsafe { at6(m) }
     }
+
+    pub(super) fn a_t7(m: [f32; 8]) -> [f32; 7] {
+        // SAFETY: plain arithmetic.
+        unsafe { at7(m) }
+    }
 }
 
 /// V[xi][c][t] (xi = 8 * a + b) for the tiles of tile rows t0..t0+nr, tile by tile: each
@@ -943,10 +1001,21 @@ mod scalar6 {
 /// along the patch rows, then along the columns. The oracle of the AVX2 kernel.
 fn input_transform6_portable(
     x: &[f32],
-    (cin, h, w): (usize, usize, usize),
+    dims: (usize, usize, usize),
     t0: usize,
     nr: usize,
     tw: usize,
+    v: &mut [f32],
+) {
+    patches8_portable(x, dims, (t0, nr, tw), (6, 1), v)
+}
+
+/// V of 8x8 patches `m` apart from (-off, -off) on (F(6x6, 3x3): 6, 1; F(7x7, 2x2): 7, 0).
+fn patches8_portable(
+    x: &[f32],
+    (cin, h, w): (usize, usize, usize),
+    (t0, nr, tw): (usize, usize, usize),
+    (m, off): (usize, isize),
     v: &mut [f32],
 ) {
     let nt = nr * tw;
@@ -956,12 +1025,12 @@ fn input_transform6_portable(
             for t in 0..tw {
                 let mut d = [[0f32; 8]; 8];
                 for (i, di) in d.iter_mut().enumerate() {
-                    let iy = (6 * (t0 + r) + i) as isize - 1;
+                    let iy = (m * (t0 + r) + i) as isize - off;
                     if iy < 0 || iy as usize >= h {
                         continue;
                     }
                     for (j, dij) in di.iter_mut().enumerate() {
-                        let ix = (6 * t + j) as isize - 1;
+                        let ix = (m * t + j) as isize - off;
                         if ix >= 0 && (ix as usize) < w {
                             *dij = plane[iy as usize * w + ix as usize];
                         }
@@ -994,27 +1063,38 @@ fn output_transform6_portable(
     w: usize,
     emit: EmitRow,
 ) {
+    outputs8_portable::<6>(m, (cout, nr, tw), (orows, w), scalar6::a_t, emit)
+}
+
+/// Output rows from 8x8 M tiles by `at` (M outputs per patch row).
+fn outputs8_portable<const M: usize>(
+    m: &[f32],
+    (cout, nr, tw): (usize, usize, usize),
+    (orows, w): (usize, usize),
+    at: fn([f32; 8]) -> [f32; M],
+    emit: EmitRow,
+) {
     let nt = nr * tw;
-    let mut lines = vec![0f32; 6 * 6 * tw];
+    let mut lines = vec![0f32; M * M * tw];
     for o in 0..cout {
         for r in 0..nr {
             for t in 0..tw {
                 let mm = |xi: usize| m[(xi * cout + o) * nt + r * tw + t];
-                let mut s = [[0f32; 8]; 6];
+                let mut s = [[0f32; 8]; M];
                 for j in 0..8 {
-                    let col = scalar6::a_t(std::array::from_fn(|i| mm(8 * i + j)));
+                    let col = at(std::array::from_fn(|i| mm(8 * i + j)));
                     for (a, sa) in s.iter_mut().enumerate() {
                         sa[j] = col[a];
                     }
                 }
                 for (a, sa) in s.iter().enumerate() {
-                    lines[a * 6 * tw + 6 * t..][..6].copy_from_slice(&scalar6::a_t(*sa));
+                    lines[a * M * tw + M * t..][..M].copy_from_slice(&at(*sa));
                 }
             }
-            for a in 0..6 {
-                let oy = 6 * r + a;
+            for a in 0..M {
+                let oy = M * r + a;
                 if oy < orows {
-                    emit(o, oy, &lines[a * 6 * tw..a * 6 * tw + w]);
+                    emit(o, oy, &lines[a * M * tw..a * M * tw + w]);
                 }
             }
         }
@@ -1056,6 +1136,103 @@ fn output_transform6(
     assert!(m.len() >= 64 * cout * nr * tw && 6 * tw >= w && orows <= 6 * nr);
     // SAFETY: AVX2 + FMA checked; the bounds the kernel's raw reads rely on asserted.
     unsafe { avx2::output_transform6(m, cout, nr, tw, orows, w, emit) }
+}
+
+// ---- F(7x7, 2x2): a 2x2 kernel (no padding) on F(6x6, 3x3)'s 8 points, 64 products per
+// 7x7 output tile instead of 196 (3.06x fewer). The 8-point B^T depends on the points alone,
+// so F(6x6)'s input transform serves, its patches 7 apart; A^T (7 x 8) and G (8 x 2) are this
+// tile's. The upsampling's four output phases are 2x2 kernels (`transposed::phases_winograd`).
+
+/// U = G g G^T (8x8, row-major) of one 2x2 kernel g (row-major), in f64, rounded once. G's
+/// rows are F(6x6)'s scale per point times (1, p) (the point at infinity: (0, 1)).
+fn pair7(g: &[f32], u: &mut [f32]) {
+    const S: [f64; 8] = [
+        1.0,
+        -2.0 / 9.0,
+        -2.0 / 9.0,
+        1.0 / 90.0,
+        1.0 / 90.0,
+        32.0 / 45.0,
+        32.0 / 45.0,
+        1.0,
+    ];
+    const P: [f64; 7] = [0.0, 1.0, -1.0, 2.0, -2.0, 0.5, -0.5];
+    let gm: [[f64; 2]; 8] = std::array::from_fn(|i| {
+        if i < 7 {
+            [S[i], S[i] * P[i]]
+        } else {
+            [0.0, 1.0]
+        }
+    });
+    let t: [[f64; 2]; 8] = std::array::from_fn(|i| {
+        std::array::from_fn(|j| gm[i][0] * g[j] as f64 + gm[i][1] * g[2 + j] as f64)
+    });
+    for i in 0..8 {
+        for (j, gj) in gm.iter().enumerate() {
+            u[i * 8 + j] = (t[i][0] * gj[0] + t[i][1] * gj[1]) as f32;
+        }
+    }
+}
+
+/// F(7x7, 2x2)'s V: `patches8_portable` 7 apart from (0, 0), on AVX2 where present (the same
+/// bits).
+fn input_transform7(
+    x: &[f32],
+    dims: (usize, usize, usize),
+    t0: usize,
+    nr: usize,
+    tw: usize,
+    v: &mut [f32],
+) {
+    if !avx2::available() {
+        return patches8_portable(x, dims, (t0, nr, tw), (7, 0), v);
+    }
+    let (cin, h, w) = dims;
+    assert!(x.len() >= cin * h * w && v.len() >= 64 * cin * nr * tw);
+    assert!(7 * tw >= w && 7 * (t0 + nr) <= h + 6);
+    // SAFETY: AVX2 + FMA checked; the bounds the kernel's raw accesses rely on asserted.
+    unsafe { avx2::input_transform7(x, dims, t0, nr, tw, v) }
+}
+
+/// F(7x7, 2x2)'s output rows (`outputs8_portable` by A^T 7 x 8), on AVX2 where present.
+fn output_transform7(
+    m: &[f32],
+    cout: usize,
+    nr: usize,
+    tw: usize,
+    orows: usize,
+    w: usize,
+    emit: EmitRow,
+) {
+    if !avx2::available() {
+        return outputs8_portable::<7>(m, (cout, nr, tw), (orows, w), scalar6::a_t7, emit);
+    }
+    assert!(m.len() >= 64 * cout * nr * tw && 7 * tw >= w && orows <= 7 * nr);
+    // SAFETY: AVX2 + FMA checked; the bounds the kernel's raw reads rely on asserted.
+    unsafe { avx2::output_transform7(m, cout, nr, tw, orows, w, emit) }
+}
+
+/// F(7x7, 2x2)'s weights packed per tile position for the AVX2 product kernel, from the
+/// kernel of each (output, input) pair (`kernel(o, c)`: 2x2, row-major).
+pub(crate) fn transform_packed7(
+    kernel: impl Fn(usize, usize) -> [f32; 4] + Sync,
+    cout: usize,
+    cin: usize,
+) -> Vec<pointwise::Packed> {
+    pointwise::Packed::many(64, (cout, cin), |o, c, vals| pair7(&kernel(o, c), vals))
+}
+
+/// conv2x2(x (N, Cin, H, W)) to Cout channels, no padding before and zeros after (output
+/// (y, x) reads x[y .. y + 2][x .. x + 2]), by F(7x7, 2x2) with the AVX2 products, its rows
+/// handed to `sink`; `pk` from [`transform_packed7`].
+pub(crate) fn conv2x2(
+    x: &[f32],
+    dims: (usize, usize, usize, usize),
+    pk: &[pointwise::Packed],
+    cout: usize,
+    sink: BandSink,
+) {
+    tiled_into(&F7X2, x, dims, Transformed::Packed(pk), cout, sink, true)
 }
 
 /// `bt6` and `at4` on one vector type (the AVX-512 and AVX2 kernels' shared arithmetic): the
@@ -1469,7 +1646,7 @@ mod avx2 {
         out: VOut<'_>,
     ) {
         // SAFETY: the caller's promises; `Cols4` reads SPAN elements from the block's start.
-        unsafe { input_into::<6, SPAN, Cols4>(x, dims, (t0, nr, tw), out, |d| bt6(d)) }
+        unsafe { input_into::<6, SPAN, Cols4>(x, dims, (t0, nr, tw), (4, 1), out, |d| bt6(d)) }
     }
 
     /// A patch row's A columns for 8 tiles, from the loads of 8 row elements at offsets
@@ -1504,7 +1681,7 @@ mod avx2 {
         }
     }
 
-    /// The AVX2 input transforms' driver for A x A patches (F(A - 2 x A - 2)): per channel,
+    /// The AVX2 input transforms' driver for A x A patches `m` apart from (-off, -off): per channel,
     /// tile row and block of 8 tiles, each patch row's A columns by `C::cols` from the row's SP
     /// elements the 8 tiles read (in place, or by masked loads at the row's ends), B^T along
     /// the patch rows and then along the columns (`bt`, the portable transforms' order), and
@@ -1518,10 +1695,11 @@ mod avx2 {
         x: &[f32],
         (cin, h, w): (usize, usize, usize),
         (t0, nr, tw): (usize, usize, usize),
+        (m, off): (usize, isize),
         out: VOut<'_>,
         bt: impl Fn([__m256; A]) -> [__m256; A],
     ) {
-        let (m, nt) = (A - 2, nr * tw);
+        let nt = nr * tw;
         let zero = _mm256_setzero_ps();
         let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
         let wv = _mm256_set1_epi32(w as i32);
@@ -1542,14 +1720,14 @@ mod avx2 {
                 for tb in (0..tw).step_by(L) {
                     let lanes = L.min(tw - tb);
                     for (i, di) in d.iter_mut().enumerate() {
-                        let iy = (m * (t0 + r) + i) as isize - 1;
+                        let iy = (m * (t0 + r) + i) as isize - off;
                         if iy < 0 || iy as usize >= h {
                             *di = [zero; A];
                             continue;
                         }
                         // SAFETY: row iy (0 <= iy < h) of channel c's plane.
                         let row = unsafe { plane.add(iy as usize * w) };
-                        let x0 = (m * tb) as isize - 1;
+                        let x0 = (m * tb) as isize - off;
                         *di = if x0 >= 0 && x0 as usize + SP <= w {
                             // SAFETY: elements x0 .. x0 + SP lie inside the row.
                             C::cols(|o| unsafe { _mm256_loadu_ps(row.offset(x0 + o as isize)) })
@@ -1698,6 +1876,20 @@ mod avx2 {
 
     /// Row elements one block of 8 F(6x6) tiles reads: 6 per tile and the two after.
     const SPAN6: usize = 6 * L + 2;
+    /// ... and of 8 F(7x7, 2x2) tiles: 7 per tile and the one after.
+    const SPAN7: usize = 7 * L + 1;
+
+    /// F(7x7, 2x2): patch columns 0..8 of 8 tiles, one load of each tile's 8 elements (7 t
+    /// on), then the 8 x 8 transpose.
+    struct Cols7;
+
+    impl Cols<8> for Cols7 {
+        #[inline(always)]
+        unsafe fn cols(ld: impl Fn(usize) -> __m256) -> [__m256; 8] {
+            // SAFETY: AVX2 (the driver's caller); the loads stay in SPAN7 (7 k + 8 <= 57).
+            unsafe { transpose8(std::array::from_fn(|k| ld(7 * k))) }
+        }
+    }
 
     /// The 8 x 8 transpose: out[j] lane k = q[k] lane j.
     #[inline(always)]
@@ -1763,7 +1955,41 @@ mod avx2 {
         out: VOut<'_>,
     ) {
         // SAFETY: the caller's promises; `Cols6` reads SPAN6 elements from the block's start.
-        unsafe { input_into::<8, SPAN6, Cols6>(x, dims, (t0, nr, tw), out, |d| bt8(d)) }
+        unsafe { input_into::<8, SPAN6, Cols6>(x, dims, (t0, nr, tw), (6, 1), out, |d| bt8(d)) }
+    }
+
+    /// `input_transform7_into` V's rows.
+    ///
+    /// # Safety
+    /// AVX2 + FMA; the caller asserted the slices' sizes.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn input_transform7(
+        x: &[f32],
+        dims: (usize, usize, usize),
+        t0: usize,
+        nr: usize,
+        tw: usize,
+        v: &mut [f32],
+    ) {
+        // SAFETY: the caller's promises.
+        unsafe { input_transform7_into(x, dims, t0, nr, tw, VOut::Rows(v.as_mut_ptr())) }
+    }
+
+    /// F(7x7, 2x2)'s V: F(6x6)'s B^T on 8x8 patches 7 apart from (0, 0) (no padding before).
+    ///
+    /// # Safety
+    /// As `input_transform6_into`.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn input_transform7_into(
+        x: &[f32],
+        dims: (usize, usize, usize),
+        t0: usize,
+        nr: usize,
+        tw: usize,
+        out: VOut<'_>,
+    ) {
+        // SAFETY: the caller's promises; `Cols7` reads SPAN7 elements from the block's start.
+        unsafe { input_into::<8, SPAN7, Cols7>(x, dims, (t0, nr, tw), (7, 0), out, |d| bt8(d)) }
     }
 
     /// The output rows from M (see the portable version), 8 tiles at a time: A^T along the
@@ -1796,6 +2022,33 @@ mod avx2 {
         let span = 6 * tw.next_multiple_of(L) + 2;
         // SAFETY: the caller's promises; `store` writes 6 * 7 + 8 values from its line pointer.
         unsafe { output_from::<8, 6>(m, (cout, nr, tw), (orows, w), span, emit, |v| at6(v), store) }
+    }
+
+    /// F(7x7, 2x2)'s output rows as `output_transform6` makes F(6x6)'s, 7 columns per tile.
+    ///
+    /// # Safety
+    /// AVX2 + FMA; the caller asserted the slices' sizes.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn output_transform7(
+        m: &[f32],
+        cout: usize,
+        nr: usize,
+        tw: usize,
+        orows: usize,
+        w: usize,
+        emit: EmitRow,
+    ) {
+        let store = |line: *mut f32, y: [__m256; 7]| {
+            let zero = _mm256_setzero_ps();
+            let tiles = transpose8([y[0], y[1], y[2], y[3], y[4], y[5], y[6], zero]);
+            for (k, tv) in tiles.iter().enumerate() {
+                // SAFETY: 7 (tb + k) + 8 <= span.
+                unsafe { _mm256_storeu_ps(line.add(7 * k), *tv) };
+            }
+        };
+        let span = 7 * tw.next_multiple_of(L) + 1;
+        // SAFETY: the caller's promises; `store` writes 7 * 7 + 8 values from its line pointer.
+        unsafe { output_from::<8, 7>(m, (cout, nr, tw), (orows, w), span, emit, |v| at7(v), store) }
     }
 }
 
@@ -1837,6 +2090,27 @@ mod avx2 {
         unreachable!("AVX2 is x86-64 only")
     }
     pub(super) unsafe fn output_transform6(
+        _: &[f32],
+        _: usize,
+        _: usize,
+        _: usize,
+        _: usize,
+        _: usize,
+        _: EmitRow,
+    ) {
+        unreachable!("AVX2 is x86-64 only")
+    }
+    pub(super) unsafe fn input_transform7(
+        _: &[f32],
+        _: (usize, usize, usize),
+        _: usize,
+        _: usize,
+        _: usize,
+        _: &mut [f32],
+    ) {
+        unreachable!("AVX2 is x86-64 only")
+    }
+    pub(super) unsafe fn output_transform7(
         _: &[f32],
         _: usize,
         _: usize,
@@ -1905,15 +2179,15 @@ mod tests {
         out
     }
 
-    /// The vector transforms of F(m x m) against the portable ones, bit for bit, on cases
-    /// (cin, cout, h, w, first tile row, tile rows).
+    /// The vector transforms of F(m x m) (patches a x a) against the portable ones, bit for
+    /// bit, on cases (cin, cout, h, w, first tile row, tile rows).
     fn transforms_bit_for_bit(
-        m: usize,
+        (m, a): (usize, usize),
         cases: &[(usize, usize, usize, usize, usize, usize)],
         (portable_in, vector_in): (InputTransform, InputTransform),
         (portable_out, vector_out): (OutputTransform, OutputTransform),
     ) {
-        let aa = (m + 2) * (m + 2);
+        let aa = a * a;
         for &(cin, cout, h, w, t0, nr) in cases {
             let tw = w.div_ceil(m);
             let x: Vec<f32> = (0..cin * h * w)
@@ -1973,7 +2247,7 @@ mod tests {
             (2, 5, 9, 130, 2, 1),
         ];
         transforms_bit_for_bit(
-            4,
+            (4, 6),
             &cases,
             (input_transform4_portable, input_transform4),
             (output_transform4_portable, output_transform4),
@@ -2101,7 +2375,7 @@ mod tests {
             (2, 5, 9, 200, 1, 1),
         ];
         transforms_bit_for_bit(
-            6,
+            (6, 8),
             &cases,
             (input_transform6_portable, input_transform6),
             (output_transform6_portable, output_transform6),
@@ -2157,6 +2431,128 @@ mod tests {
                 );
                 let same = a.iter().zip(&b).all(|(p, q)| p.to_bits() == q.to_bits());
                 assert!(same, "{tile:?} {cin}->{cout} {h}x{w}: V in panels differs");
+            }
+        }
+    }
+
+    #[test]
+    fn f7_vector_transforms_equal_the_portable_ones_bit_for_bit() {
+        if !avx2::available() {
+            return;
+        }
+        // Widths around the 8-tile blocks and the in-place span (tw = 1, 7, 8, 9, 15, 16, 17,
+        // and partial tiles), heights with partial tile rows, bands not starting at the top.
+        let cases = [
+            (1usize, 1usize, 1usize, 1usize, 0usize, 1usize),
+            (2, 2, 7, 49, 0, 1),
+            (1, 3, 15, 56, 1, 1),
+            (2, 2, 8, 57, 0, 2),
+            (2, 3, 5, 50, 0, 1),
+            (3, 2, 22, 100, 1, 2),
+            (2, 2, 14, 112, 0, 2),
+            (3, 4, 20, 113, 1, 2),
+            (2, 5, 9, 200, 1, 1),
+        ];
+        transforms_bit_for_bit(
+            (7, 8),
+            &cases,
+            (input_transform7_portable, input_transform7),
+            (output_transform7_portable, output_transform7),
+        );
+    }
+
+    fn input_transform7_portable(
+        x: &[f32],
+        dims: (usize, usize, usize),
+        t0: usize,
+        nr: usize,
+        tw: usize,
+        v: &mut [f32],
+    ) {
+        patches8_portable(x, dims, (t0, nr, tw), (7, 0), v)
+    }
+
+    fn output_transform7_portable(
+        m: &[f32],
+        cout: usize,
+        nr: usize,
+        tw: usize,
+        orows: usize,
+        w: usize,
+        emit: EmitRow,
+    ) {
+        outputs8_portable::<7>(m, (cout, nr, tw), (orows, w), scalar6::a_t7, emit)
+    }
+
+    #[test]
+    fn f7_2x2_conv_matches_direct_sum_on_every_edge_case() {
+        // The 2x2 conv (output (y, x) from inputs y, y + 1 and x, x + 1, zeros past the ends)
+        // against the sum in f64: maps smaller than a tile, partial tiles, whole images (at
+        // most `WHOLE_IMAGE_TILES` tiles) and row bands, two images; V in panels and in rows.
+        if !pointwise::available() {
+            return;
+        }
+        let n = 2;
+        for &(cin, cout, h, w) in &[
+            (3usize, 2usize, 1usize, 1usize),
+            (2, 3, 2, 5),
+            (4, 5, 7, 7),
+            (3, 4, 8, 15),
+            (6, 7, 13, 11),
+            (5, 9, 56, 56),
+            (3, 4, 61, 70),
+            (9, 10, 100, 100),
+        ] {
+            let (x, _, _, _) = case(n, cin, cout, h, w);
+            let k: Vec<[f32; 4]> = (0..cout * cin)
+                .map(|i| std::array::from_fn(|j| (((i * 4 + j) * 13 % 17) as f32) / 8.0 - 1.0))
+                .collect();
+            let p = h * w;
+            let mut want = vec![0f64; n * cout * p];
+            for img in 0..n {
+                for o in 0..cout {
+                    for y in 0..h {
+                        for xx in 0..w {
+                            let mut s = 0f64;
+                            for c in 0..cin {
+                                for (j, &kv) in k[o * cin + c].iter().enumerate() {
+                                    let (iy, ix) = (y + j / 2, xx + j % 2);
+                                    if iy < h && ix < w {
+                                        let xv = x[((img * cin + c) * h + iy) * w + ix];
+                                        s += xv as f64 * kv as f64;
+                                    }
+                                }
+                            }
+                            want[((img * cout + o) * h + y) * w + xx] = s;
+                        }
+                    }
+                }
+            }
+            let pk = transform_packed7(|o, c| k[o * cin + c], cout, cin);
+            for panels in [true, false] {
+                let got = std::sync::Mutex::new(vec![f32::NAN; n * cout * p]);
+                let sink = |img: usize, oy0: usize, run: &mut dyn FnMut(EmitRow)| {
+                    let mut rows = Vec::new();
+                    run(&mut |o, oy, vals: &[f32]| rows.push((o, oy0 + oy, vals.to_vec())));
+                    let mut got = got.lock().unwrap();
+                    for (o, y, vals) in rows {
+                        assert_eq!(vals.len(), w);
+                        got[((img * cout + o) * h + y) * w..][..w].copy_from_slice(&vals);
+                    }
+                };
+                let u = Transformed::Packed(&pk);
+                tiled_into(&F7X2, &x, (n, cin, h, w), u, cout, &sink, panels);
+                let got = got.into_inner().unwrap();
+                // Rounding relative to the map's largest value: the transforms spread it over
+                // a tile (worst here 2.0e-5 of it); a wrong tap or tile would be off by 1e-2
+                // or more of it.
+                let scale = want.iter().fold(0f64, |m, e| m.max(e.abs()));
+                for (i, (&g, &e)) in got.iter().zip(&want).enumerate() {
+                    assert!(
+                        (g as f64 - e).abs() <= 5e-5 * scale,
+                        "{cin}->{cout} {h}x{w} (panels {panels}) element {i}: {g} vs {e}"
+                    );
+                }
             }
         }
     }
