@@ -344,11 +344,11 @@ const F4_MIN_PIXELS_AVX2: usize = 13 * 13;
 // 3.4e-6 rel_l2 against torch f32 instead of 2.3e-6 (instances identical).
 const F6_MIN_SIDE_AVX2: usize = 64;
 // The upsampling (transposed 3x3, stride 2) by F(7x7, 2x2) on the AVX2 product path, inputs of
-// at least 64 x 64 (the STconv's 192->96 at 100x100). EPYC Zen 3, 2 threads: one thread in
-// isolation 192->96 44-53 ms against 50-57 for the phases by `gemm`, 288->96 at 50x50 the same
-// speed, 384->144 at 25x25 1.5-1.8x slower (partial tiles, and the 28x weights read by each
-// band); `stage_profile stconv` 0.965 (30 rounds, quartiles 0.92-1.02, a busy spell) with 100x100
-// inputs only, 0.954-0.975 with 50x50 too. Rounding: 192->96 at 50x50 rel_l2 6.3e-6 against
+// at least 64 x 64 (the STconv's 192->96 at 100x100). EPYC Zen 3: one thread, in isolation,
+// 192->96 44-46 ms against 52-57 for the phases by `gemm`, 288->96 at 50x50 the same speed,
+// 384->144 at 25x25 1.5-1.8x slower (partial tiles, and the 28x weights read by each band);
+// `stage_profile stconv` (2 threads) 0.965 (30 rounds, quartiles 0.92-1.02, a busy spell) with
+// 100x100 inputs only, 0.954-0.975 with 50x50 too (within each other's noise). Rounding: 192->96 at 50x50 rel_l2 6.3e-6 against
 // f64 (F(6x6) 3x3 convs 3.9-5.3e-6 on the same data, the phases 3.4e-7); STconv + heads at full
 // size 3.40e-6 -> 3.54e-6 against torch f32 (instances identical).
 const F7_MIN_SIDE_AVX2: usize = 64;

@@ -1669,15 +1669,16 @@ mod avx2 {
         }
     }
 
-    /// F(6x6): patch columns 0..8 of 8 tiles, one load of each tile's 8 elements (6 t - 1
-    /// on), then the 8 x 8 transpose.
-    struct Cols6;
+    /// 8x8 patches S apart (F(6x6, 3x3): 6, F(7x7, 2x2): 7): patch columns 0..8 of 8 tiles,
+    /// one load of each tile's 8 elements (from S t - off on), then the 8 x 8 transpose.
+    struct Cols8<const S: usize>;
 
-    impl Cols<8> for Cols6 {
+    impl<const S: usize> Cols<8> for Cols8<S> {
         #[inline(always)]
         unsafe fn cols(ld: impl Fn(usize) -> __m256) -> [__m256; 8] {
-            // SAFETY: AVX2 (the driver's caller); the loads stay in SPAN6 (6 k + 8 <= 50).
-            unsafe { transpose8(std::array::from_fn(|k| ld(6 * k))) }
+            // SAFETY: AVX2 (the driver's caller); the loads stay in the span of 8 S + 8 - S
+            // (SPAN6, SPAN7).
+            unsafe { transpose8(std::array::from_fn(|k| ld(S * k))) }
         }
     }
 
@@ -1879,18 +1880,6 @@ mod avx2 {
     /// ... and of 8 F(7x7, 2x2) tiles: 7 per tile and the one after.
     const SPAN7: usize = 7 * L + 1;
 
-    /// F(7x7, 2x2): patch columns 0..8 of 8 tiles, one load of each tile's 8 elements (7 t
-    /// on), then the 8 x 8 transpose.
-    struct Cols7;
-
-    impl Cols<8> for Cols7 {
-        #[inline(always)]
-        unsafe fn cols(ld: impl Fn(usize) -> __m256) -> [__m256; 8] {
-            // SAFETY: AVX2 (the driver's caller); the loads stay in SPAN7 (7 k + 8 <= 57).
-            unsafe { transpose8(std::array::from_fn(|k| ld(7 * k))) }
-        }
-    }
-
     /// The 8 x 8 transpose: out[j] lane k = q[k] lane j.
     #[inline(always)]
     unsafe fn transpose8(q: [__m256; 8]) -> [__m256; 8] {
@@ -1954,8 +1943,8 @@ mod avx2 {
         tw: usize,
         out: VOut<'_>,
     ) {
-        // SAFETY: the caller's promises; `Cols6` reads SPAN6 elements from the block's start.
-        unsafe { input_into::<8, SPAN6, Cols6>(x, dims, (t0, nr, tw), (6, 1), out, |d| bt8(d)) }
+        // SAFETY: the caller's promises; `Cols8` reads SPAN6 elements from the block's start.
+        unsafe { input_into::<8, SPAN6, Cols8<6>>(x, dims, (t0, nr, tw), (6, 1), out, |d| bt8(d)) }
     }
 
     /// `input_transform7_into` V's rows.
@@ -1988,8 +1977,8 @@ mod avx2 {
         tw: usize,
         out: VOut<'_>,
     ) {
-        // SAFETY: the caller's promises; `Cols7` reads SPAN7 elements from the block's start.
-        unsafe { input_into::<8, SPAN7, Cols7>(x, dims, (t0, nr, tw), (7, 0), out, |d| bt8(d)) }
+        // SAFETY: the caller's promises; `Cols8` reads SPAN7 elements from the block's start.
+        unsafe { input_into::<8, SPAN7, Cols8<7>>(x, dims, (t0, nr, tw), (7, 0), out, |d| bt8(d)) }
     }
 
     /// The output rows from M (see the portable version), 8 tiles at a time: A^T along the
