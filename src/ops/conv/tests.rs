@@ -788,6 +788,10 @@ fn upsampling_by_winograd_matches_candle() {
     }
     let d = Device::Cpu;
     let f64_ = |t: &Tensor| t.to_dtype(candle_core::DType::F64).unwrap();
+    let max_abs = |t: &Tensor| {
+        let m = t.abs().unwrap().max_all().unwrap();
+        m.to_scalar::<f64>().unwrap()
+    };
     for &(n, cin, cout, h, w) in &[
         (2usize, 5usize, 3usize, 1usize, 2usize),
         (1, 6, 4, 7, 9),
@@ -829,20 +833,8 @@ fn upsampling_by_winograd_matches_candle() {
         let got = Tensor::from_vec(got, (n, cout, oh, ow), &d).unwrap();
         // Rounding relative to the map's largest value (F(6x6)'s points: worst here 1.9e-5
         // of it; a wrong phase, tap or tile would be off by 1e-2 or more).
-        let scale = want
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f64>()
-            .unwrap();
-        let md = (f64_(&got) - &want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap();
-        let md = md.to_scalar::<f64>().unwrap();
+        let scale = max_abs(&want);
+        let md = max_abs(&(f64_(&got) - &want).unwrap());
         assert!(
             md <= 5e-5 * scale,
             "{:?}: {md} of {scale}",
@@ -858,13 +850,7 @@ fn upsampling_by_winograd_matches_candle() {
         );
         let op = op.bias(Some(Tensor::new(bias.as_slice(), &d).unwrap()));
         let via_op = conv_residual(&x, &wt, &r, &op).unwrap();
-        let md = (f64_(&via_op) - &want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap();
-        let md = md.to_scalar::<f64>().unwrap();
+        let md = max_abs(&(f64_(&via_op) - &want).unwrap());
         let tol = if big { 5e-5 } else { 1e-6 };
         assert!(
             md <= tol * scale,
