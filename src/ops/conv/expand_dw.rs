@@ -50,11 +50,16 @@ pub struct DwPanels {
     ow: usize,
 }
 
+/// Whether the expansion's products run in bf16 (`Precision::Bf16` where the CPU has a bf16
+/// product kernel); f32 otherwise, whatever the CPU has.
+fn bf16_expansion(expand: &ConvOp) -> bool {
+    expand.precision.effective() == Precision::Bf16 && amx::kernel().is_some()
+}
+
 /// Whether the expansion runs on the AVX2 1x1 kernel here (f32 on a CPU without AVX-512,
 /// or bf16 without AMX), the path that can leave its output as panels.
 fn avx2_expansion(expand: &ConvOp) -> bool {
-    let bf16 = expand.precision.effective() == Precision::Bf16 && amx::kernel().is_some();
-    !bf16 && pointwise::available()
+    !bf16_expansion(expand) && pointwise::available()
 }
 
 /// [`expand_depthwise`] with the depthwise output left as packed panels for the block's 1x1
@@ -308,7 +313,8 @@ impl CustomOp3 for ExpandDw<'_> {
             act: self.expand.act,
         };
         let p = h * w;
-        let bf16 = !avx2_expansion(self.expand);
+        // Not `!avx2_expansion`: f32 on AVX-512 CPUs takes `gemm`, never the bf16 products.
+        let bf16 = bf16_expansion(self.expand);
         let mut fresh = None;
         let packed = bf16.then(|| {
             let slot = self.expand.cache.as_ref().map(|c| &c.amx);
