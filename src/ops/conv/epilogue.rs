@@ -236,11 +236,47 @@ pub const SWISH_BF16_REL_ERR: f64 = 1.5e-4;
 #[target_feature(enable = "avx512f,avx512dq")]
 unsafe fn swish_avx512_bf16(p: &mut [f32], b: f32, r: Option<&[f32]>) {
     use std::arch::x86_64::*;
+    // Four vectors per step, interleaved (as in `swish_avx512`); the tail one at a time.
+    const V: usize = 4;
     let n = p.len();
     if let Some(r) = r {
         assert!(r.len() >= n);
     }
     let bias = _mm512_set1_ps(b);
+    let full = n / (16 * V) * (16 * V);
+    let ptr = p.as_mut_ptr();
+    for i in (0..full).step_by(16 * V) {
+        let x: [__m512; V] =
+            std::array::from_fn(|j| _mm512_add_ps(_mm512_loadu_ps(ptr.add(i + 16 * j)), bias));
+        let s = swish_bf16_v(x);
+        for (j, mut s) in s.into_iter().enumerate() {
+            if let Some(r) = r {
+                s = _mm512_add_ps(s, _mm512_loadu_ps(r.as_ptr().add(i + 16 * j)));
+            }
+            _mm512_storeu_ps(ptr.add(i + 16 * j), s);
+        }
+    }
+    for i in (full..n).step_by(16) {
+        let w = 16.min(n - i);
+        let mask: __mmask16 = if w == 16 { 0xffff } else { (1 << w) - 1 };
+        let x = _mm512_add_ps(_mm512_maskz_loadu_ps(mask, ptr.add(i)), bias);
+        let [mut s] = swish_bf16_v([x]);
+        if let Some(r) = r {
+            s = _mm512_add_ps(s, _mm512_maskz_loadu_ps(mask, r.as_ptr().add(i)));
+        }
+        _mm512_mask_storeu_ps(ptr.add(i), mask, s);
+    }
+}
+
+/// [`swish_avx512_bf16`]'s arithmetic on V vectors at once (the same operations per lane
+/// whatever V).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512dq")]
+#[inline]
+unsafe fn swish_bf16_v<const V: usize>(
+    x: [std::arch::x86_64::__m512; V],
+) -> [std::arch::x86_64::__m512; V] {
+    use std::arch::x86_64::*;
     let one = _mm512_set1_ps(1.0);
     let neg_log2e = _mm512_set1_ps(-std::f32::consts::LOG2_E);
     let lo = _mm512_set1_ps(-125.0);
@@ -253,23 +289,18 @@ unsafe fn swish_avx512_bf16(p: &mut [f32], b: f32, r: Option<&[f32]>) {
         1.000_002_6,
     ]
     .map(|v| _mm512_set1_ps(v));
-    for i in (0..n).step_by(16) {
-        let w = 16.min(n - i);
-        let mask: __mmask16 = if w == 16 { 0xffff } else { (1 << w) - 1 };
-        let x = _mm512_add_ps(_mm512_maskz_loadu_ps(mask, p.as_ptr().add(i)), bias);
-        let y = _mm512_max_ps(_mm512_mul_ps(x, neg_log2e), lo);
-        let t = _mm512_reduce_ps::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(y);
-        let mut q = c[0];
-        for &ci in &c[1..] {
-            q = _mm512_fmadd_ps(q, t, ci);
-        }
-        let e = _mm512_scalef_ps(q, y);
-        let mut s = _mm512_mul_ps(x, _mm512_rcp14_ps(_mm512_add_ps(one, e)));
-        if let Some(r) = r {
-            s = _mm512_add_ps(s, _mm512_maskz_loadu_ps(mask, r.as_ptr().add(i)));
-        }
-        _mm512_mask_storeu_ps(p.as_mut_ptr().add(i), mask, s);
+    let y: [__m512; V] = std::array::from_fn(|j| _mm512_max_ps(_mm512_mul_ps(x[j], neg_log2e), lo));
+    let t: [__m512; V] = std::array::from_fn(|j| {
+        _mm512_reduce_ps::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(y[j])
+    });
+    let mut q = [c[0]; V];
+    for &ci in &c[1..] {
+        q = std::array::from_fn(|j| _mm512_fmadd_ps(q[j], t[j], ci));
     }
+    std::array::from_fn(|j| {
+        let e = _mm512_scalef_ps(q[j], y[j]);
+        _mm512_mul_ps(x[j], _mm512_rcp14_ps(_mm512_add_ps(one, e)))
+    })
 }
 
 /// p = swish(p + b) (+ r) on AVX2 + FMA (CPUs without AVX-512), four 8-lane vectors per step
@@ -381,11 +412,48 @@ pub(crate) unsafe fn swish_v<const V: usize>(
 #[target_feature(enable = "avx512f")]
 unsafe fn swish_avx512(p: &mut [f32], b: f32, r: Option<&[f32]>) {
     use std::arch::x86_64::*;
+    // Four vectors per step, their operations interleaved: one vector's swish is a chain of
+    // ~18 dependent operations, which one vector per iteration left latency-bound.
+    const V: usize = 4;
     let n = p.len();
     if let Some(r) = r {
         assert!(r.len() >= n);
     }
     let bias = _mm512_set1_ps(b);
+    let full = n / (16 * V) * (16 * V);
+    let ptr = p.as_mut_ptr();
+    for i in (0..full).step_by(16 * V) {
+        let x: [__m512; V] =
+            std::array::from_fn(|j| _mm512_add_ps(_mm512_loadu_ps(ptr.add(i + 16 * j)), bias));
+        let s = swish_exact_v(x);
+        for (j, mut s) in s.into_iter().enumerate() {
+            if let Some(r) = r {
+                s = _mm512_add_ps(s, _mm512_loadu_ps(r.as_ptr().add(i + 16 * j)));
+            }
+            _mm512_storeu_ps(ptr.add(i + 16 * j), s);
+        }
+    }
+    for i in (full..n).step_by(16) {
+        let w = 16.min(n - i);
+        let mask: __mmask16 = if w == 16 { 0xffff } else { (1 << w) - 1 };
+        let x = _mm512_add_ps(_mm512_maskz_loadu_ps(mask, ptr.add(i)), bias);
+        let [mut s] = swish_exact_v([x]);
+        if let Some(r) = r {
+            s = _mm512_add_ps(s, _mm512_maskz_loadu_ps(mask, r.as_ptr().add(i)));
+        }
+        _mm512_mask_storeu_ps(ptr.add(i), mask, s);
+    }
+}
+
+/// [`swish_avx512`]'s arithmetic on V vectors at once (the same operations per lane whatever
+/// V, so the same bits).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn swish_exact_v<const V: usize>(
+    x: [std::arch::x86_64::__m512; V],
+) -> [std::arch::x86_64::__m512; V] {
+    use std::arch::x86_64::*;
     let one = _mm512_set1_ps(1.0);
     let two = _mm512_set1_ps(2.0);
     let log2e = _mm512_set1_ps(std::f32::consts::LOG2_E);
@@ -393,32 +461,31 @@ unsafe fn swish_avx512(p: &mut [f32], b: f32, r: Option<&[f32]>) {
     let c: [__m512; 6] =
         [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0].map(|v| _mm512_set1_ps(v));
     let (lo_clamp, hi_clamp) = (_mm512_set1_ps(-100.0), _mm512_set1_ps(88.0));
-    for i in (0..n).step_by(16) {
-        let w = 16.min(n - i);
-        let mask: __mmask16 = if w == 16 { 0xffff } else { (1 << w) - 1 };
-        let x = _mm512_add_ps(_mm512_maskz_loadu_ps(mask, p.as_ptr().add(i)), bias);
-        let nx = _mm512_sub_ps(_mm512_setzero_ps(), x);
-        let nx = _mm512_min_ps(_mm512_max_ps(nx, lo_clamp), hi_clamp);
-        // e = exp(-x) = 2^k * exp(t), k = round(-x log2 e), t = -x - k ln 2.
-        let k = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
-            _mm512_mul_ps(nx, log2e),
-        );
-        let t = _mm512_fnmadd_ps(k, ln2_lo, _mm512_fnmadd_ps(k, ln2_hi, nx));
-        let mut q = c[0];
-        for &ci in &c[1..] {
-            q = _mm512_fmadd_ps(q, t, ci);
-        }
-        let e = _mm512_scalef_ps(_mm512_fmadd_ps(q, t, one), k);
+    let nx: [__m512; V] = std::array::from_fn(|j| {
+        let nx = _mm512_sub_ps(_mm512_setzero_ps(), x[j]);
+        _mm512_min_ps(_mm512_max_ps(nx, lo_clamp), hi_clamp)
+    });
+    // e = exp(-x) = 2^k * exp(t), k = round(-x log2 e), t = -x - k ln 2.
+    let k: [__m512; V] = std::array::from_fn(|j| {
+        _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(
+            nx[j], log2e,
+        ))
+    });
+    let t: [__m512; V] = std::array::from_fn(|j| {
+        _mm512_fnmadd_ps(k[j], ln2_lo, _mm512_fnmadd_ps(k[j], ln2_hi, nx[j]))
+    });
+    let mut q = [c[0]; V];
+    for &ci in &c[1..] {
+        q = std::array::from_fn(|j| _mm512_fmadd_ps(q[j], t[j], ci));
+    }
+    std::array::from_fn(|j| {
+        let e = _mm512_scalef_ps(_mm512_fmadd_ps(q[j], t[j], one), k[j]);
         // 1 / (1 + e): reciprocal estimate (14 bits) and one Newton step (about 28 bits).
         let d = _mm512_add_ps(one, e);
         let y0 = _mm512_rcp14_ps(d);
         let y = _mm512_mul_ps(y0, _mm512_fnmadd_ps(d, y0, two));
-        let mut s = _mm512_mul_ps(x, y);
-        if let Some(r) = r {
-            s = _mm512_add_ps(s, _mm512_maskz_loadu_ps(mask, r.as_ptr().add(i)));
-        }
-        _mm512_mask_storeu_ps(p.as_mut_ptr().add(i), mask, s);
-    }
+        _mm512_mul_ps(x[j], y)
+    })
 }
 
 #[inline(always)]
