@@ -15,6 +15,14 @@ use rayon::prelude::*;
 
 /// Expanded floats per task (a multiple-of-16 channel chunk of one image; 1 MB, half of L2).
 const CHUNK_FLOATS: usize = 1 << 18;
+/// The same for the f32 expansion by `gemm` (AVX-512 CPUs), which packs the image's whole
+/// input again for every chunk's product, so fewer and larger chunks pay there: a Xeon with
+/// AMX (2 MB L2 per core), `stage_profile encoder f32` alternated 20 rounds, against 2^18 floats
+/// and 64 channels: 2^20 floats and up to 512 channels 0.950, 1024 channels 0.954; 2^19 and
+/// 256 0.928 (12 rounds), one chunk per image 0.993. On AMX (bf16) the chunk size measured
+/// within noise (0.97-0.99), so it keeps the 1 MB chunks.
+const GEMM_CHUNK_FLOATS: usize = 1 << 20;
+const GEMM_CHUNK_MAX: usize = 512;
 
 thread_local! {
     /// Per-thread expanded-chunk buffer, grown on demand and reused across blocks.
@@ -359,7 +367,11 @@ impl CustomOp3 for ExpandDw<'_> {
         };
         // Chunks from the geometry alone (so the result does not depend on the thread count),
         // multiples of 16 (AMX tile rows).
-        let chunk = (CHUNK_FLOATS / p.max(1) / 16 * 16).clamp(16, 64);
+        let (budget, most) = match (packed, pw) {
+            (None, None) => (GEMM_CHUNK_FLOATS, GEMM_CHUNK_MAX),
+            _ => (CHUNK_FLOATS, 64),
+        };
+        let chunk = (budget / p.max(1) / 16 * 16).clamp(16, most);
         let tasks = super::chunk_tasks(n, ce, chunk);
         let geo = PlaneGeo {
             h,

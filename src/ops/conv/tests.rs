@@ -555,6 +555,8 @@ fn expand_depthwise_matches_the_composition() {
         (3, 16, 96, 9, 7, 3, 2, [0, 1, 0, 1]),
         (1, 33, 50, 30, 40, 5, 1, [2; 4]),
         (1, 8, 32, 130, 131, 3, 1, [1; 4]),
+        // More channels than the `gemm` path's largest chunk (512): a chunk and a tail.
+        (2, 16, 600, 6, 7, 3, 1, [1; 4]),
     ] {
         let x = Tensor::from_vec(rnd(n * cin * h * w, 81), (n, cin, h, w), &d).unwrap();
         let we = Tensor::from_vec(rnd(ce * cin, 82), (ce, cin, 1, 1), &d).unwrap();
