@@ -63,6 +63,46 @@ pub(crate) fn activate_plane(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>)
     activate_plane_portable(p, b, act, r)
 }
 
+/// The AVX-512 swish loops' driver: p = f(p + b) (+ r), four vectors per step with their
+/// operations interleaved (one vector's swish is a chain of ~15-18 dependent operations, which
+/// one vector per iteration left latency-bound), the masked tail one vector at a time; `$f` is
+/// the vector swish, generic over the vector count (the same operations per lane either way).
+#[cfg(target_arch = "x86_64")]
+macro_rules! swish_loop_avx512 {
+    ($p:expr, $b:expr, $r:expr, $f:ident) => {{
+        use std::arch::x86_64::*;
+        const V: usize = 4;
+        let (p, r): (&mut [f32], Option<&[f32]>) = ($p, $r);
+        let n = p.len();
+        if let Some(r) = r {
+            assert!(r.len() >= n);
+        }
+        let bias = _mm512_set1_ps($b);
+        let full = n / (16 * V) * (16 * V);
+        let ptr = p.as_mut_ptr();
+        for i in (0..full).step_by(16 * V) {
+            let x: [__m512; V] =
+                std::array::from_fn(|j| _mm512_add_ps(_mm512_loadu_ps(ptr.add(i + 16 * j)), bias));
+            for (j, mut s) in $f(x).into_iter().enumerate() {
+                if let Some(r) = r {
+                    s = _mm512_add_ps(s, _mm512_loadu_ps(r.as_ptr().add(i + 16 * j)));
+                }
+                _mm512_storeu_ps(ptr.add(i + 16 * j), s);
+            }
+        }
+        for i in (full..n).step_by(16) {
+            let w = 16.min(n - i);
+            let mask: __mmask16 = if w == 16 { 0xffff } else { (1 << w) - 1 };
+            let x = _mm512_add_ps(_mm512_maskz_loadu_ps(mask, ptr.add(i)), bias);
+            let [mut s] = $f([x]);
+            if let Some(r) = r {
+                s = _mm512_add_ps(s, _mm512_maskz_loadu_ps(mask, r.as_ptr().add(i)));
+            }
+            _mm512_mask_storeu_ps(ptr.add(i), mask, s);
+        }
+    }};
+}
+
 /// `linear_avx512` (or `linear_avx2` without AVX-512F) when the activation is piecewise
 /// linear and the CPU has the instructions; false (nothing done) otherwise.
 ///
@@ -235,37 +275,7 @@ pub const SWISH_BF16_REL_ERR: f64 = 1.5e-4;
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512dq")]
 unsafe fn swish_avx512_bf16(p: &mut [f32], b: f32, r: Option<&[f32]>) {
-    use std::arch::x86_64::*;
-    // Four vectors per step, interleaved (as in `swish_avx512`); the tail one at a time.
-    const V: usize = 4;
-    let n = p.len();
-    if let Some(r) = r {
-        assert!(r.len() >= n);
-    }
-    let bias = _mm512_set1_ps(b);
-    let full = n / (16 * V) * (16 * V);
-    let ptr = p.as_mut_ptr();
-    for i in (0..full).step_by(16 * V) {
-        let x: [__m512; V] =
-            std::array::from_fn(|j| _mm512_add_ps(_mm512_loadu_ps(ptr.add(i + 16 * j)), bias));
-        let s = swish_bf16_v(x);
-        for (j, mut s) in s.into_iter().enumerate() {
-            if let Some(r) = r {
-                s = _mm512_add_ps(s, _mm512_loadu_ps(r.as_ptr().add(i + 16 * j)));
-            }
-            _mm512_storeu_ps(ptr.add(i + 16 * j), s);
-        }
-    }
-    for i in (full..n).step_by(16) {
-        let w = 16.min(n - i);
-        let mask: __mmask16 = if w == 16 { 0xffff } else { (1 << w) - 1 };
-        let x = _mm512_add_ps(_mm512_maskz_loadu_ps(mask, ptr.add(i)), bias);
-        let [mut s] = swish_bf16_v([x]);
-        if let Some(r) = r {
-            s = _mm512_add_ps(s, _mm512_maskz_loadu_ps(mask, r.as_ptr().add(i)));
-        }
-        _mm512_mask_storeu_ps(ptr.add(i), mask, s);
-    }
+    swish_loop_avx512!(p, b, r, swish_bf16_v)
 }
 
 /// [`swish_avx512_bf16`]'s arithmetic on V vectors at once (the same operations per lane
@@ -411,38 +421,7 @@ pub(crate) unsafe fn swish_v<const V: usize>(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn swish_avx512(p: &mut [f32], b: f32, r: Option<&[f32]>) {
-    use std::arch::x86_64::*;
-    // Four vectors per step, their operations interleaved: one vector's swish is a chain of
-    // ~18 dependent operations, which one vector per iteration left latency-bound.
-    const V: usize = 4;
-    let n = p.len();
-    if let Some(r) = r {
-        assert!(r.len() >= n);
-    }
-    let bias = _mm512_set1_ps(b);
-    let full = n / (16 * V) * (16 * V);
-    let ptr = p.as_mut_ptr();
-    for i in (0..full).step_by(16 * V) {
-        let x: [__m512; V] =
-            std::array::from_fn(|j| _mm512_add_ps(_mm512_loadu_ps(ptr.add(i + 16 * j)), bias));
-        let s = swish_exact_v(x);
-        for (j, mut s) in s.into_iter().enumerate() {
-            if let Some(r) = r {
-                s = _mm512_add_ps(s, _mm512_loadu_ps(r.as_ptr().add(i + 16 * j)));
-            }
-            _mm512_storeu_ps(ptr.add(i + 16 * j), s);
-        }
-    }
-    for i in (full..n).step_by(16) {
-        let w = 16.min(n - i);
-        let mask: __mmask16 = if w == 16 { 0xffff } else { (1 << w) - 1 };
-        let x = _mm512_add_ps(_mm512_maskz_loadu_ps(mask, ptr.add(i)), bias);
-        let [mut s] = swish_exact_v([x]);
-        if let Some(r) = r {
-            s = _mm512_add_ps(s, _mm512_maskz_loadu_ps(mask, r.as_ptr().add(i)));
-        }
-        _mm512_mask_storeu_ps(ptr.add(i), mask, s);
-    }
+    swish_loop_avx512!(p, b, r, swish_exact_v)
 }
 
 /// [`swish_avx512`]'s arithmetic on V vectors at once (the same operations per lane whatever
