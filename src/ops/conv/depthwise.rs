@@ -676,21 +676,27 @@ unsafe fn block_in_place<const K: usize, const R: usize, const C: usize>(
         }
     }
     let mut acc = [[_mm512_setzero_ps(); C]; R];
-    for ky in 0..K {
-        let mut rows = [src.zeros.as_ptr(); R];
-        for (r, row) in rows.iter_mut().enumerate() {
-            if let Some(iy) = (oy + r + ky).checked_sub(pt).filter(|&iy| iy < h) {
-                *row = src.plane[iy * w..].as_ptr();
-            }
-        }
+    // Input row by input row (oy + t, t < R + K - 1), each vector loaded once and added into
+    // every output row it reaches (ky = t - r): per output still row-major over the kernel,
+    // so the same bits, with half the loads of a load per output row and tap.
+    for t in 0..R + K - 1 {
+        let row = match (oy + t).checked_sub(pt).filter(|&iy| iy < h) {
+            Some(iy) => src.plane[iy * w..].as_ptr(),
+            None => src.zeros.as_ptr(),
+        };
         for kx in 0..K {
-            let wv = _mm512_set1_ps(taps[ky * K + kx]);
-            for (acc, row) in acc.iter_mut().zip(&rows) {
-                for (c, a) in acc.iter_mut().enumerate() {
-                    let x0 = (xb + c * LANES_512 + kx) as isize - pl as isize;
-                    // SAFETY: the unmasked lanes are columns 0 .. w of a plane row or of the
-                    // zero row; masked-off lanes are not read, wherever they point.
-                    let v = unsafe { _mm512_maskz_loadu_ps(masks[c][kx], row.wrapping_offset(x0)) };
+            let v: [__m512; C] = std::array::from_fn(|c| {
+                let x0 = (xb + c * LANES_512 + kx) as isize - pl as isize;
+                // SAFETY: the unmasked lanes are columns 0 .. w of a plane row or of the zero
+                // row; masked-off lanes are not read, wherever they point.
+                unsafe { _mm512_maskz_loadu_ps(masks[c][kx], row.wrapping_offset(x0)) }
+            });
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let Some(ky) = t.checked_sub(r).filter(|&ky| ky < K) else {
+                    continue;
+                };
+                let wv = _mm512_set1_ps(taps[ky * K + kx]);
+                for (a, &v) in acc.iter_mut().zip(&v) {
                     *a = _mm512_add_ps(*a, _mm512_mul_ps(wv, v));
                 }
             }
@@ -713,21 +719,31 @@ macro_rules! block_sums {
         let (sc, taps): (&[f32], &[f32; 25]) = ($sc, $taps);
         let (oy, xb, rw, half) = ($oy, $xb, $rw, $half);
         let mut acc = [[$zero; _]; _];
-        for ky in 0..$k {
+        let rows_out = acc.len();
+        // Padded row by padded row (oy S + t), each vector loaded once and added into every
+        // output row it reaches (ky = t - r S): per output still row-major over the kernel.
+        for t in 0..(rows_out - 1) * $s + $k {
             for kx in 0..$k {
-                let wv = $set1(taps[ky * $k + kx]);
                 let off = if $s == 1 {
                     xb + kx
                 } else {
                     (kx % 2) * half + xb + kx / 2
                 };
+                let row = (oy * $s + t) * rw + off;
+                // A row of C vectors (acc[0]'s type).
+                let mut v = acc[0];
+                for (c, v) in v.iter_mut().enumerate() {
+                    let i = row + c * $lanes;
+                    debug_assert!(i + $lanes <= sc.len());
+                    // SAFETY: in the padded plane (the caller's promise).
+                    *v = unsafe { $load(sc.as_ptr().add(i)) };
+                }
                 for (r, acc) in acc.iter_mut().enumerate() {
-                    let row = ((oy + r) * $s + ky) * rw + off;
-                    for (c, a) in acc.iter_mut().enumerate() {
-                        let i = row + c * $lanes;
-                        debug_assert!(i + $lanes <= sc.len());
-                        // SAFETY: in the padded plane (the caller's promise).
-                        let v = unsafe { $load(sc.as_ptr().add(i)) };
+                    let Some(ky) = t.checked_sub(r * $s).filter(|&ky| ky < $k) else {
+                        continue;
+                    };
+                    let wv = $set1(taps[ky * $k + kx]);
+                    for (a, &v) in acc.iter_mut().zip(&v) {
                         *a = $add(*a, $mul(wv, v));
                     }
                 }
