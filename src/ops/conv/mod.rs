@@ -182,6 +182,8 @@ pub struct WeightCache {
     f7_phases: std::sync::OnceLock<Vec<pointwise::Packed>>,
     /// 1x1 weights packed for it.
     avx2: std::sync::OnceLock<pointwise::Packed>,
+    /// The squeeze-excitation's 1x1 weights transposed (cin x cout), for `PointwiseBatched`.
+    transposed: std::sync::OnceLock<Vec<f32>>,
 }
 
 impl std::fmt::Debug for WeightCache {
@@ -200,6 +202,7 @@ impl std::fmt::Debug for WeightCache {
             .field("f6_avx2", &self.f6_avx2.get().is_some())
             .field("f7_phases", &self.f7_phases.get().is_some())
             .field("avx2", &self.avx2.get().is_some())
+            .field("transposed", &self.transposed.get().is_some())
             .finish()
     }
 }
@@ -641,7 +644,13 @@ impl ConvOp {
                 // another path for one row than for several, so an image's squeeze-excitation,
                 // and through it the encoder's output, depended on its batch.
                 let mut out = vec![0f32; n * cout];
-                let wt = transpose(w, cout, cin);
+                // Transposed once per conv (it was 1.3 % of the encoder, every call).
+                let mut fresh = None;
+                let slot = self.cache.as_ref().map(|c| &c.transposed);
+                let wt = cached(slot, &mut fresh, || transpose(w, cout, cin));
+                if wt.len() != cout * cin {
+                    candle_core::bail!("{NAME}: cached transposed weights do not fit this kernel");
+                }
                 for (o, xi) in out.chunks_exact_mut(cout).zip(x.chunks_exact(cin)) {
                     for (&xv, wrow) in xi.iter().zip(wt.chunks_exact(cout)) {
                         for (ov, &wv) in o.iter_mut().zip(wrow) {
