@@ -267,12 +267,12 @@ fn plane_rows(
                 if s == 1 {
                     let off = lo + kx - pl;
                     let src = &irow[off..off + (hi - lo)];
-                    for (ov, iv) in orow[lo..hi].iter_mut().zip(src) {
-                        *ov += wv * iv;
+                    for (ov, &iv) in orow[lo..hi].iter_mut().zip(src) {
+                        *ov = wv.mul_add(iv, *ov);
                     }
                 } else {
                     for ox in lo..hi {
-                        orow[ox] += wv * irow[ox * s + kx - pl];
+                        orow[ox] = wv.mul_add(irow[ox * s + kx - pl], orow[ox]);
                     }
                 }
             }
@@ -466,8 +466,11 @@ unsafe fn every_other_avx512(dst: &mut [f32], src: &[f32]) {
 
 /// K x K, stride S (1 or 2), portable: the plane padded (`pad_plane`), then each block of
 /// `LANES` output columns sums its K*K taps in registers and is stored once. The taps are added
-/// in the same order as `plane_rows` (row-major over the kernel, from zero, a product then a
-/// sum; padding adds exact zeros), so both give the same bits.
+/// in the same order as `plane_rows` (row-major over the kernel, from zero, one fused
+/// multiply-add per tap; padding adds exact zeros), so both give the same bits. Fused, not a
+/// product then a sum: once the register blocks loaded each input vector once, the 5x5
+/// kernels were bound by the two operations per tap (Xeon with AMX, `dwbench` 5x5 0.86-1.37 ->
+/// 0.70-1.29 ms; `stage_profile encoder` alternated 14 rounds: f32 0.950, bf16 0.935).
 fn plane_blocked<const K: usize, const S: usize>(
     plane: &[f32],
     ker: &[f32],
@@ -498,7 +501,7 @@ fn plane_blocked<const K: usize, const S: usize>(
                         continue;
                     };
                     for l in 0..LANES {
-                        acc[l] += wv * src[l];
+                        acc[l] = wv.mul_add(src[l], acc[l]);
                     }
                 }
             }
@@ -697,7 +700,7 @@ unsafe fn block_in_place<const K: usize, const R: usize, const C: usize>(
                 };
                 let wv = _mm512_set1_ps(taps[ky * K + kx]);
                 for (a, &v) in acc.iter_mut().zip(&v) {
-                    *a = _mm512_add_ps(*a, _mm512_mul_ps(wv, v));
+                    *a = _mm512_fmadd_ps(wv, v, *a);
                 }
             }
         }
@@ -707,11 +710,11 @@ unsafe fn block_in_place<const K: usize, const R: usize, const C: usize>(
 }
 
 /// The sums of one register block of the padded-plane kernels (R rows x C vectors of `lanes`
-/// columns from output (oy, xb)), on one vector type: per tap a product then a sum, row-major
-/// over the kernel, as `plane_blocked` adds them (so every width gives the same bits).
+/// columns from output (oy, xb)), on one vector type: per tap one fused multiply-add,
+/// row-major over the kernel, as `plane_blocked` adds them (so every width gives the same bits).
 macro_rules! block_sums {
     (
-        ($zero:expr, $set1:ident, $load:ident, $add:ident, $mul:ident),
+        ($zero:expr, $set1:ident, $load:ident, $fma:ident),
         $lanes:expr,
         ($k:ident, $s:ident),
         ($sc:expr, $taps:expr, ($oy:expr, $xb:expr, $rw:expr, $half:expr))
@@ -744,7 +747,7 @@ macro_rules! block_sums {
                     };
                     let wv = $set1(taps[ky * $k + kx]);
                     for (a, &v) in acc.iter_mut().zip(&v) {
-                        *a = $add(*a, $mul(wv, v));
+                        *a = $fma(wv, v, *a);
                     }
                 }
             }
@@ -772,8 +775,7 @@ unsafe fn block_avx512<const K: usize, const S: usize, const R: usize, const C: 
             _mm512_setzero_ps(),
             _mm512_set1_ps,
             _mm512_loadu_ps,
-            _mm512_add_ps,
-            _mm512_mul_ps
+            _mm512_fmadd_ps
         ),
         LANES_512,
         (K, S),
@@ -818,7 +820,7 @@ unsafe fn plane_blocked_avx2<const K: usize, const S: usize>(
 }
 
 /// Output rows oy .. oy + R, columns xb .. xb + 8 C (clipped to ow) of `plane_blocked_avx2`:
-/// per tap a product then a sum, row-major over the kernel, as `plane_blocked`.
+/// per tap one fused multiply-add, row-major over the kernel, as `plane_blocked`.
 ///
 /// # Safety
 /// AVX2; the padded plane `sc` holds every row and column read; `o` holds rows oy + R - 1.
@@ -837,8 +839,7 @@ unsafe fn block_avx2<const K: usize, const S: usize, const R: usize, const C: us
             _mm256_setzero_ps(),
             _mm256_set1_ps,
             _mm256_loadu_ps,
-            _mm256_add_ps,
-            _mm256_mul_ps
+            _mm256_fmadd_ps
         ),
         LANES,
         (K, S),
@@ -1076,6 +1077,47 @@ mod tests {
                 got_bits, rows,
                 "the default kernel differs from the row pass"
             );
+            // The AVX2 kernel too where `Wide` is the AVX-512 one.
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                let geo = PlaneGeo {
+                    h,
+                    w,
+                    pt: pad[0],
+                    pl: pad[2],
+                    oh,
+                    ow,
+                };
+                let mut scratch = Vec::new();
+                for pi in 0..n * c {
+                    let plane = &xs[pi * h * w..(pi + 1) * h * w];
+                    let ker = &ks[(pi % c) * k * k..][..k * k];
+                    let mut o = vec![f32::NAN; oh * ow];
+                    // SAFETY: AVX2 and FMA checked.
+                    unsafe {
+                        match (k, s) {
+                            (3, 1) => {
+                                plane_blocked_avx2::<3, 1>(plane, ker, &geo, &mut o, &mut scratch)
+                            }
+                            (3, _) => {
+                                plane_blocked_avx2::<3, 2>(plane, ker, &geo, &mut o, &mut scratch)
+                            }
+                            (5, 1) => {
+                                plane_blocked_avx2::<5, 1>(plane, ker, &geo, &mut o, &mut scratch)
+                            }
+                            _ => plane_blocked_avx2::<5, 2>(plane, ker, &geo, &mut o, &mut scratch),
+                        }
+                    }
+                    let ob: Vec<u32> = o.iter().map(|v| v.to_bits()).collect();
+                    assert_eq!(
+                        ob,
+                        rows[pi * oh * ow..(pi + 1) * oh * ow],
+                        "AVX2 and row-pass kernels differ for {h}x{w} k{k} s{s} {pad:?}"
+                    );
+                }
+            }
         }
     }
 
