@@ -175,23 +175,32 @@ impl PlaneKernel {
         let (kh, kw, s) = (self.kh, self.kw, self.stride);
         let blocked = self.kernel != DwKernel::Rows && s <= 2 && kh == kw && (kh == 3 || kh == 5);
         let mut done = false;
+        // AVX-512: swish applied to the sums in registers before the one store (a pass over
+        // the plane less), with the arithmetic `activate_plane` would use: the same bits.
+        let mut activated = false;
         #[cfg(target_arch = "x86_64")]
         if blocked
             && self.kernel == DwKernel::Wide
             && std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512dq")
         {
-            // SAFETY: the CPU has AVX-512F (checked above).
+            let fused = (act == Act::Swish).then(|| {
+                let bf16 = crate::runtime::precision().effective() == super::Precision::Bf16;
+                (bias.unwrap_or(0.0), bf16)
+            });
+            // SAFETY: the CPU has AVX-512F and -DQ (checked above).
             unsafe {
                 match (kh, s) {
-                    (3, 1) => plane_in_place_avx512::<3>(plane, ker, geo, o, scratch),
-                    (3, _) => plane_blocked_avx512::<3, 2>(plane, ker, geo, o, scratch),
+                    (3, 1) => plane_in_place_avx512::<3>(plane, ker, geo, o, scratch, fused),
+                    (3, _) => plane_blocked_avx512::<3, 2>(plane, ker, geo, o, scratch, fused),
                     // 5x5 measured faster padded (dwbench: 0.93-1.27 ms in place vs
                     // 0.96-1.0 padded on the 14x30 and 28x60 maps).
-                    (5, 1) => plane_blocked_avx512::<5, 1>(plane, ker, geo, o, scratch),
-                    _ => plane_blocked_avx512::<5, 2>(plane, ker, geo, o, scratch),
+                    (5, 1) => plane_blocked_avx512::<5, 1>(plane, ker, geo, o, scratch, fused),
+                    _ => plane_blocked_avx512::<5, 2>(plane, ker, geo, o, scratch, fused),
                 }
             }
             done = true;
+            activated = fused.is_some();
         }
         #[cfg(target_arch = "x86_64")]
         if !done
@@ -223,7 +232,7 @@ impl PlaneKernel {
                 }
             }
         }
-        if bias.is_some() || act != Act::None {
+        if !activated && (bias.is_some() || act != Act::None) {
             activate_plane(o, bias.unwrap_or(0.0), act, None);
         }
     }
@@ -518,13 +527,14 @@ fn plane_blocked<const K: usize, const S: usize>(
 /// # Safety
 /// The CPU must support AVX-512F.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
+#[target_feature(enable = "avx512f,avx512dq")]
 unsafe fn plane_blocked_avx512<const K: usize, const S: usize>(
     plane: &[f32],
     ker: &[f32],
     g: &PlaneGeo,
     o: &mut [f32],
     scratch: &mut Vec<f32>,
+    fused: Fused,
 ) {
     let (oh, ow) = (g.oh, g.ow);
     let (rw, half) = pad_plane::<K, S>(plane, g, scratch);
@@ -539,7 +549,7 @@ unsafe fn plane_blocked_avx512<const K: usize, const S: usize>(
             by_rows_cols!(
                 r,
                 c,
-                block_avx512::<K, S>(sc, &taps, (oy, xb, rw, half, ow), o)
+                block_avx512::<K, S>(sc, &taps, (oy, xb, rw, half, ow), o, fused)
             )
         }
     });
@@ -583,20 +593,38 @@ macro_rules! by_rows_cols {
 }
 use by_rows_cols;
 
+/// Swish fused into the AVX-512 kernels' stores: (bias, the bf16 path's swish), or None.
+type Fused = Option<(f32, bool)>;
+
 /// Stores a block's sums: row r, vector c to output row oy + r, columns xb + 16 c on (masked
-/// to ow).
+/// to ow); with `fused`, swish(sum + bias) instead, by the vector swish `activate_plane` runs
+/// on this thread (the exact one, or the bf16 path's).
 ///
 /// # Safety
-/// AVX-512F; `o` holds the plane's output rows oy .. oy + R of ow columns.
+/// AVX-512F and -DQ; `o` holds the plane's output rows oy .. oy + R of ow columns.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
+#[target_feature(enable = "avx512f,avx512dq")]
 #[inline]
 unsafe fn store_block<const R: usize, const C: usize>(
     acc: &[[std::arch::x86_64::__m512; C]; R],
     (oy, xb, ow): (usize, usize, usize),
     o: &mut [f32],
+    fused: Fused,
 ) {
+    use super::epilogue::{swish_bf16_v, swish_exact_v};
     use std::arch::x86_64::*;
+    let mut acc = *acc;
+    if let Some((b, bf16)) = fused {
+        let bv = _mm512_set1_ps(b);
+        for row in acc.iter_mut() {
+            let x = row.map(|v| _mm512_add_ps(v, bv));
+            *row = if bf16 {
+                swish_bf16_v(x)
+            } else {
+                swish_exact_v(x)
+            };
+        }
+    }
     for (r, acc) in acc.iter().enumerate() {
         for (c, a) in acc.iter().enumerate() {
             let x0 = xb + c * LANES_512;
@@ -619,13 +647,14 @@ unsafe fn store_block<const R: usize, const C: usize>(
 /// # Safety
 /// The CPU must support AVX-512F.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
+#[target_feature(enable = "avx512f,avx512dq")]
 unsafe fn plane_in_place_avx512<const K: usize>(
     plane: &[f32],
     ker: &[f32],
     g: &PlaneGeo,
     o: &mut [f32],
     zeros: &mut Vec<f32>,
+    fused: Fused,
 ) {
     let (oh, ow, w) = (g.oh, g.ow, g.w);
     if zeros.len() < w {
@@ -641,7 +670,7 @@ unsafe fn plane_in_place_avx512<const K: usize>(
     for_each_block(oh, ow, LANES_512, |r, c, oy, xb| {
         // SAFETY: AVX-512F (the caller's promise); loads are masked to the plane's columns,
         // rows outside it read the zero row, stores are masked to ow.
-        unsafe { by_rows_cols!(r, c, block_in_place::<K>(&src, &taps, (oy, xb), o)) }
+        unsafe { by_rows_cols!(r, c, block_in_place::<K>(&src, &taps, (oy, xb), o, fused)) }
     });
 }
 
@@ -658,13 +687,14 @@ struct Src<'a> {
 /// # Safety
 /// AVX-512F; `o` holds the plane's oh x ow outputs.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
+#[target_feature(enable = "avx512f,avx512dq")]
 #[inline]
 unsafe fn block_in_place<const K: usize, const R: usize, const C: usize>(
     src: &Src<'_>,
     taps: &[f32; 25],
     (oy, xb): (usize, usize),
     o: &mut [f32],
+    fused: Fused,
 ) {
     use std::arch::x86_64::*;
     let PlaneGeo {
@@ -706,7 +736,7 @@ unsafe fn block_in_place<const K: usize, const R: usize, const C: usize>(
         }
     }
     // SAFETY: AVX-512F (the caller's promise); the block's rows are the plane's.
-    unsafe { store_block(&acc, (oy, xb, ow), o) }
+    unsafe { store_block(&acc, (oy, xb, ow), o, fused) }
 }
 
 /// The sums of one register block of the padded-plane kernels (R rows x C vectors of `lanes`
@@ -761,13 +791,14 @@ macro_rules! block_sums {
 /// # Safety
 /// AVX-512F; the padded plane `sc` holds every row and column read; `o` holds rows oy + R - 1.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
+#[target_feature(enable = "avx512f,avx512dq")]
 #[inline]
 unsafe fn block_avx512<const K: usize, const S: usize, const R: usize, const C: usize>(
     sc: &[f32],
     taps: &[f32; 25],
     (oy, xb, rw, half, ow): (usize, usize, usize, usize, usize),
     o: &mut [f32],
+    fused: Fused,
 ) {
     use std::arch::x86_64::*;
     let acc: [[__m512; C]; R] = block_sums!(
@@ -782,7 +813,7 @@ unsafe fn block_avx512<const K: usize, const S: usize, const R: usize, const C: 
         (sc, taps, (oy, xb, rw, half))
     );
     // SAFETY: AVX-512F (the caller's promise); the block's rows are the plane's.
-    unsafe { store_block(&acc, (oy, xb, ow), o) }
+    unsafe { store_block(&acc, (oy, xb, ow), o, fused) }
 }
 
 /// `plane_blocked` on AVX2 + FMA (CPUs without AVX-512), the same bits: R output rows x C
@@ -1117,6 +1148,65 @@ mod tests {
                         "AVX2 and row-pass kernels differ for {h}x{w} k{k} s{s} {pad:?}"
                     );
                 }
+            }
+        }
+    }
+
+    /// With a bias and swish, the AVX-512 kernels apply them to the sums in registers; the
+    /// result equals the row pass followed by `activate_plane`, bit for bit, on the f32 path
+    /// and on a bf16 engine's workers (its cheaper swish) alike.
+    #[test]
+    fn fused_swish_matches_the_separate_pass() {
+        let dev = Device::Cpu;
+        let run = |x: &Tensor, k: &Tensor, b: &Tensor, s: usize, pad: Pad, kernel| -> Vec<u32> {
+            let op = Depthwise {
+                stride: s,
+                pad,
+                bias: Some(b.clone()),
+                act: Act::Swish,
+                kernel,
+                pooled: None,
+            };
+            let y = x.apply_op2_no_bwd(k, &op).unwrap();
+            let y: Vec<f32> = y.flatten_all().unwrap().to_vec1().unwrap();
+            y.iter().map(|v| v.to_bits()).collect()
+        };
+        for precision in [
+            crate::runtime::Precision::F32,
+            crate::runtime::Precision::Bf16,
+        ] {
+            let rt = crate::runtime::Runtime::new(
+                &crate::runtime::EngineOptions::default()
+                    .threads(2)
+                    .precision(precision),
+            )
+            .unwrap();
+            for &(h, w, k, s, pad) in &[
+                (13usize, 45usize, 3usize, 1usize, [1usize; 4]),
+                (11, 70, 5, 2, [1, 2, 1, 2]),
+                (10, 33, 5, 1, [2; 4]),
+                (15, 96, 3, 2, [0, 1, 0, 1]),
+            ] {
+                let (n, c) = (2, 3);
+                let xs: Vec<f32> = (0..n * c * h * w)
+                    .map(|i| ((i * 37 % 101) as f32) / 10.0 - 5.0)
+                    .collect();
+                let ks: Vec<f32> = (0..c * k * k)
+                    .map(|i| ((i * 13 % 17) as f32) / 8.0 - 1.0)
+                    .collect();
+                let x = Tensor::from_vec(xs, (n, c, h, w), &dev).unwrap();
+                let kt = Tensor::from_vec(ks, (c, 1, k, k), &dev).unwrap();
+                let b = Tensor::from_vec(vec![0.5f32, -0.25, 0.0], c, &dev).unwrap();
+                let (rows, wide) = rt.install(|| {
+                    (
+                        run(&x, &kt, &b, s, pad, DwKernel::Rows),
+                        run(&x, &kt, &b, s, pad, DwKernel::Wide),
+                    )
+                });
+                assert!(
+                    rows == wide,
+                    "{precision:?}: fused swish differs for {h}x{w} k{k} s{s}"
+                );
             }
         }
     }

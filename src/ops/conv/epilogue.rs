@@ -283,7 +283,7 @@ unsafe fn swish_avx512_bf16(p: &mut [f32], b: f32, r: Option<&[f32]>) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512dq")]
 #[inline]
-unsafe fn swish_bf16_v<const V: usize>(
+pub(crate) unsafe fn swish_bf16_v<const V: usize>(
     x: [std::arch::x86_64::__m512; V],
 ) -> [std::arch::x86_64::__m512; V] {
     use std::arch::x86_64::*;
@@ -429,7 +429,7 @@ unsafe fn swish_avx512(p: &mut [f32], b: f32, r: Option<&[f32]>) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
-unsafe fn swish_exact_v<const V: usize>(
+pub(crate) unsafe fn swish_exact_v<const V: usize>(
     x: [std::arch::x86_64::__m512; V],
 ) -> [std::arch::x86_64::__m512; V] {
     use std::arch::x86_64::*;
