@@ -184,10 +184,8 @@ impl PlaneKernel {
             && std::arch::is_x86_feature_detected!("avx512f")
             && std::arch::is_x86_feature_detected!("avx512dq")
         {
-            let fused = (act == Act::Swish).then(|| {
-                let bf16 = crate::runtime::precision().effective() == super::Precision::Bf16;
-                (bias.unwrap_or(0.0), bf16)
-            });
+            let fused =
+                (act == Act::Swish).then(|| (bias.unwrap_or(0.0), super::epilogue::bf16_swish()));
             // SAFETY: the CPU has AVX-512F and -DQ (checked above).
             unsafe {
                 match (kh, s) {

@@ -32,14 +32,28 @@ fn map_plane<F: Fn(f32) -> f32>(p: &mut [f32], b: f32, r: Option<&[f32]>, f: F) 
 /// On threads whose products run in bf16 (`runtime::precision`, effective), swish takes
 /// [`swish_avx512_bf16`] instead: about 1e-4 relative error, 30x below the bf16 rounding every
 /// value meets at the next product, in 12 arithmetic instructions per vector instead of 20.
+/// Whether swish on this thread takes the bf16 path's cheaper AVX-512 form (a bf16 engine's
+/// workers, AVX-512F and -DQ), as [`activate_plane`] and the depthwise kernels' fused swish
+/// decide it.
+#[inline]
+pub(crate) fn bf16_swish() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        crate::runtime::precision().effective() == super::Precision::Bf16
+            && std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512dq")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
 #[inline]
 pub(crate) fn activate_plane(p: &mut [f32], b: f32, act: Act, r: Option<&[f32]>) {
     #[cfg(target_arch = "x86_64")]
     if act == Act::Swish && std::arch::is_x86_feature_detected!("avx512f") {
-        let bf16 = crate::runtime::precision().effective() == super::Precision::Bf16;
-        // SAFETY: the CPU has AVX-512F (checked just above).
+        // SAFETY: the CPU has AVX-512F (checked just above), and -DQ where `bf16_swish` holds.
         unsafe {
-            if bf16 && std::arch::is_x86_feature_detected!("avx512dq") {
+            if bf16_swish() {
                 swish_avx512_bf16(p, b, r)
             } else {
                 swish_avx512(p, b, r)
