@@ -413,6 +413,123 @@ unsafe fn store_block(
     unsafe { copy_tiles(acc, &partial, (m, dst, ldc)) };
 }
 
+/// The conv epilogue applied as a block's sums leave the tiles (`conv_row`): per output
+/// channel i, y = act(c + bias[i]) (+ residual[i]), `act` piecewise linear; the operations of
+/// `epilogue::linear_avx512`, so the same bits as storing the sums and running it after. One
+/// pass: the sums go through a 4 KB scratch in L1 instead of the output planes (16 rows per
+/// tile store, each in another channel plane) and back.
+#[derive(Clone, Copy)]
+pub struct TileEpilogue<'a> {
+    pub bias: Option<&'a [f32]>,
+    pub act: crate::ops::conv::Act,
+    /// The residual, laid out as the destination (channel i at `+ i * ldc`).
+    pub residual: Option<*const f32>,
+}
+
+impl TileEpilogue<'_> {
+    /// Whether `epilogue_block` computes `act` here (piecewise linear, AVX-512F).
+    pub fn supports(act: crate::ops::conv::Act) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        return act != crate::ops::conv::Act::Swish
+            && std::arch::is_x86_feature_detected!("avx512f");
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = act;
+            false
+        }
+    }
+}
+
+/// The accumulators tmm0-3 into acc slots 0-3 (16 x 16 each, rows 64 bytes apart).
+///
+/// # Safety
+/// After a sweep (tiles configured).
+#[inline(always)]
+unsafe fn store_to_scratch(acc: &mut [f32; 4 * TM * TN]) {
+    let p = acc.as_mut_ptr();
+    // SAFETY: four 1 KB slots of `acc`.
+    unsafe {
+        std::arch::asm!(
+            "tilestored [{p} + {s}*1], tmm0",
+            "tilestored [{p1} + {s}*1], tmm1",
+            "tilestored [{p2} + {s}*1], tmm2",
+            "tilestored [{p3} + {s}*1], tmm3",
+            p = in(reg) p, p1 = in(reg) p.add(256), p2 = in(reg) p.add(512),
+            p3 = in(reg) p.add(768), s = in(reg) 64usize,
+            options(nostack),
+        );
+    }
+}
+
+/// dst block (`rows` tile rows from tile row mb, `cols` tiles from column j0; m x n, row
+/// stride ldc) = `e` applied to the sums in acc slots 2 r + c.
+///
+/// # Safety
+/// AVX-512F; the block inside the destination (and the residual, laid out alike); `e.bias`
+/// at least m long.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn epilogue_block(
+    acc: &[f32; 4 * TM * TN],
+    (mb, rows): (usize, usize),
+    (j0, cols): (usize, usize),
+    (m, n): (usize, usize),
+    (dst, ldc): (*mut f32, usize),
+    e: &TileEpilogue<'_>,
+) {
+    use crate::ops::conv::Act;
+    use std::arch::x86_64::*;
+    let zero = _mm512_setzero_ps();
+    let slope = _mm512_set1_ps(match e.act {
+        Act::LeakyRelu(s) => s,
+        _ => 0.0,
+    });
+    let masks: [__mmask16; 2] = std::array::from_fn(|c| {
+        let w = TN.min(n.saturating_sub(j0 + c * TN));
+        if w == TN {
+            0xffff
+        } else {
+            (1u16 << w) - 1
+        }
+    });
+    for r in 0..rows {
+        let i0 = (mb + r) * TM;
+        for ri in 0..TM.min(m - i0) {
+            let i = i0 + ri;
+            let bias = _mm512_set1_ps(e.bias.map_or(0.0, |b| b[i]));
+            for (c, &mask) in masks.iter().enumerate().take(cols) {
+                let j = j0 + c * TN;
+                let src = acc.as_ptr().add((2 * r + c) * TM * TN + ri * TN);
+                let x = _mm512_add_ps(_mm512_loadu_ps(src), bias);
+                let mut y = match e.act {
+                    Act::Relu => _mm512_max_ps(x, zero),
+                    Act::LeakyRelu(_) => {
+                        let pos = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, zero);
+                        _mm512_mask_blend_ps(pos, _mm512_mul_ps(x, slope), x)
+                    }
+                    _ => x,
+                };
+                if let Some(res) = e.residual {
+                    y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(mask, res.add(i * ldc + j)));
+                }
+                _mm512_mask_storeu_ps(dst.add(i * ldc + j), mask, y);
+            }
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn epilogue_block(
+    _: &[f32; 4 * TM * TN],
+    _: (usize, usize),
+    _: (usize, usize),
+    _: (usize, usize),
+    _: (*mut f32, usize),
+    _: &TileEpilogue<'_>,
+) {
+    unreachable!("AVX-512 is x86-64 only")
+}
+
 /// Copies accumulator slots t (16 x 16 at acc[t * 256]) to their destinations (i0, j, w).
 ///
 /// # Safety
@@ -764,16 +881,50 @@ pub fn pack_a_taps(
     pack_a(&wt, cout, k, k)
 }
 
+/// Appends the cache lines of `bytes` bytes from `p` to `lines` for `prefetch_line` (bit 0:
+/// for writing).
+#[inline(always)]
+pub fn push_lines(lines: &mut Vec<usize>, p: *const u8, bytes: usize, write: bool) {
+    let (mut at, end) = (p as usize & !63, p as usize + bytes);
+    while at < end {
+        lines.push(at | write as usize);
+        at += 64;
+    }
+}
+
+/// Asks for the cache line `l` (from `push_lines`) in L1 ahead of use (`prefetchw` for
+/// writing, so a later store does not wait for the line): the in-place conv's input rows,
+/// residual and output segments lie in separate channel planes, a short row of each, which
+/// the hardware prefetchers do not see coming.
+#[inline(always)]
+fn prefetch_line(l: usize) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: prefetches never fault and change no architectural state.
+    unsafe {
+        if l & 1 == 1 {
+            std::arch::asm!("prefetchw [{}]", in(reg) l & !63, options(nostack, readonly, preserves_flags));
+        } else {
+            std::arch::asm!("prefetcht0 [{}]", in(reg) l, options(nostack, readonly, preserves_flags));
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = l;
+}
+
 /// One output row's product of the in-place conv: dst row segment (all cout channels, columns
 /// 0 .. ow of output row `oy`) = A (taps) x the pair planes' tiles. `dst` points at column 0
-/// of channel 0 of that row, channels `ldc` apart; `tail(co, x0, seg)` gets each stored segment.
+/// of channel 0 of that row, channels `ldc` apart; `tail(co, x0, seg)` gets each stored
+/// segment, unless `fused` is given and runs here (AMX, `TileEpilogue::supports`): then the
+/// sums leave the tiles through it and `tail` is not called. `pre(block, blocks, lines)`
+/// before each block's sweep may list cache lines (`push_lines`) to prefetch during it.
 ///
 /// # Safety
 /// `kern` available; `tail` runs no rayon work (as `gemm_raw`'s); `x` made by `pair_planes`
 /// or `PairPlanes::ring` for this conv (its padding, stride and kw: every tap's tile in
 /// bounds) and holding padded rows oy * s .. oy * s + kh (whole planes: hp > oy * s + kh - 1;
 /// a ring: hp >= kh, those rows filled); `dst` valid for the row's cout x ow elements, no one
-/// else accessing them.
+/// else accessing them; `fused`'s residual, when given, readable for the same elements.
+#[allow(clippy::too_many_arguments)]
 pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
     kern: Kernel,
     a: &PackedA,
@@ -781,7 +932,10 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
     (kh, kw, oy, ow): (usize, usize, usize, usize),
     (dst, ldc): (*mut f32, usize),
     tail: &T,
+    fused: Option<&TileEpilogue<'_>>,
+    pre: &dyn Fn(usize, usize, &mut Vec<usize>),
 ) {
+    let fused = fused.filter(|e| kern == Kernel::Amx && TileEpilogue::supports(e.act));
     let m = a.m;
     let cbs = x.pairs / (TK / 2);
     let kbs = kh * kw * cbs;
@@ -807,11 +961,17 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
     if kern == Kernel::Amx {
         load_config();
     }
+    let blocks_in_row = mbs.div_ceil(2) * nbs.div_ceil(2);
+    let mut lines = Vec::with_capacity(256);
     for mb in (0..mbs).step_by(2) {
         let rows = 2.min(mbs - mb);
         let pa = |r: usize| a.data()[((mb + r.min(rows - 1)) * kbs) * BLOCK..].as_ptr();
         for nb in (0..nbs).step_by(2) {
             let cols = 2.min(nbs - nb);
+            lines.clear();
+            if kern == Kernel::Amx {
+                pre(mb / 2 * nbs.div_ceil(2) + nb / 2, blocks_in_row, &mut lines);
+            }
             let (px0, px1) = (nb * TN * 4, (nb + cols - 1) * TN * 4);
             let place = (dst, ldc);
             // SAFETY: the kernel is available (the caller's promise); A pointers start kbs
@@ -821,8 +981,14 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
                 match kern {
                     Kernel::Amx => {
                         let pas = [pa(0), pa(1)];
-                        sweep_in_place((rows, cols), pas, base, [px0, px1], &offs, stride);
-                        store_block(&mut acc, (mb, rows), (nb * TN, cols), (m, ow), place);
+                        sweep_in_place((rows, cols), pas, base, [px0, px1], &offs, stride, &lines);
+                        if let Some(e) = fused {
+                            store_to_scratch(&mut acc);
+                            let blk = ((mb, rows), (nb * TN, cols));
+                            epilogue_block(&acc, blk.0, blk.1, (m, ow), place, e);
+                        } else {
+                            store_block(&mut acc, (mb, rows), (nb * TN, cols), (m, ow), place);
+                        }
                     }
                     Kernel::Avx512Bf16 => dp_block(
                         &mut acc,
@@ -836,8 +1002,10 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
             }
         }
         let i1 = ((mb + rows) * TM).min(m);
-        // SAFETY: this channel pair's rows of the output row, all stored above.
-        unsafe { tail_rows((mb * TM, i1, ow), (dst, ldc), tail) };
+        if fused.is_none() {
+            // SAFETY: this channel pair's rows of the output row, all stored above.
+            unsafe { tail_rows((mb * TM, i1, ow), (dst, ldc), tail) };
+        }
     }
     if kern == Kernel::Amx {
         // SAFETY: AMX is in use on this thread (configured above).
@@ -860,9 +1028,13 @@ unsafe fn sweep_in_place(
     [px0, px1]: [usize; 2],
     offs: &[usize],
     stride: usize,
+    lines: &[usize],
 ) {
     use std::arch::asm;
     let s = 64usize;
+    // The prefetches spread over the k steps (a burst fills the line fill buffers and stalls).
+    let per_step = lines.len().div_ceil(offs.len().max(1));
+    let mut lines = lines.chunks(per_step.max(1));
     unsafe {
         asm!(
             "tilezero tmm0",
@@ -872,6 +1044,9 @@ unsafe fn sweep_in_place(
             options(nostack, nomem)
         );
         for (i, &o) in offs.iter().enumerate() {
+            for &l in lines.next().unwrap_or(&[]) {
+                prefetch_line(l);
+            }
             let (pa0, pa1) = (a0.add(i * BLOCK), a1.add(i * BLOCK));
             let (pb0, pb1) = (base.add(px0 + o), base.add(px1 + o));
             match (rows, cols) {
@@ -1033,7 +1208,7 @@ unsafe fn gemm_rows_with<T: Fn(usize, usize, &mut [f32])>(
                 match kern {
                     Kernel::Amx => {
                         let pas = [pa(0), pa(1)];
-                        sweep_in_place((rows, cols), pas, base, [px(0), px(1)], &offs, 64);
+                        sweep_in_place((rows, cols), pas, base, [px(0), px(1)], &offs, 64, &[]);
                         store_block(&mut acc, (mb, rows), (nb * TN, cols), (m, n), place);
                     }
                     Kernel::Avx512Bf16 => dp_block(
@@ -1092,6 +1267,94 @@ pub fn gemm_avx512bf16(a: &PackedA, b: PackedB<'_>, c: &mut [f32], ldc: usize) -
 mod tests {
     use super::*;
     use crate::diag::rnd;
+
+    /// The in-place conv's epilogue applied as the sums leave the tiles (`TileEpilogue`)
+    /// equals storing them and running the conv epilogue after, bit for bit: every
+    /// piecewise-linear activation, with and without bias and residual, channel counts that
+    /// leave a partial tile row and pair, a row that leaves a partial tile column and pair.
+    #[test]
+    fn tile_epilogue_equals_the_separate_pass() {
+        use crate::ops::conv::epilogue::Epilogue;
+        use crate::ops::conv::Act;
+        if kernel() != Some(Kernel::Amx) || !TileEpilogue::supports(Act::Relu) {
+            return;
+        }
+        for &(cin, cout, h, wd) in &[
+            (40usize, 40usize, 4usize, 37usize),
+            (64, 96, 3, 50),
+            (32, 7, 3, 16),
+        ] {
+            let (kh, kw, pad) = (3, 3, [1usize; 4]);
+            let x = rnd(cin * h * wd, 41);
+            let w = rnd(cout * cin * kh * kw, 42);
+            let bias = rnd(cout, 43);
+            let res = rnd(cout * h * wd, 44);
+            let pairs = cin.div_ceil(32) * 16;
+            let a = pack_a_taps(&w, (cout, cin, kh, kw), pairs * 2);
+            let planes = pair_planes(&x, (cin, h, wd), pad, (pairs, 1), Vec::new());
+            let p = h * wd;
+            for act in [Act::None, Act::Relu, Act::LeakyRelu(0.01)] {
+                for (b, r) in [
+                    (None, None),
+                    (Some(&bias[..]), None),
+                    (Some(&bias[..]), Some(&res)),
+                ] {
+                    let epi = Epilogue { bias: b, act };
+                    let (mut want, mut got) = (vec![f32::NAN; cout * p], vec![f32::NAN; cout * p]);
+                    for oy in 0..h {
+                        let base = oy * wd;
+                        let tail = |co: usize, x0: usize, seg: &mut [f32]| {
+                            let rr = r.map(|r| &r[base + co * p + x0..][..seg.len()]);
+                            epi.apply(seg, co, rr);
+                        };
+                        let fused = TileEpilogue {
+                            bias: b,
+                            act,
+                            residual: r.map(|r| r[base..].as_ptr()),
+                        };
+                        // SAFETY: AMX available; whole planes for this conv (every row
+                        // held); each output row's cout x wd elements inside the buffers.
+                        unsafe {
+                            let (dw, dg) =
+                                (want.as_mut_ptr().add(base), got.as_mut_ptr().add(base));
+                            let dims = (kh, kw, oy, wd);
+                            conv_row(
+                                Kernel::Amx,
+                                &a,
+                                &planes,
+                                dims,
+                                (dw, p),
+                                &tail,
+                                None,
+                                &|_, _, _| {},
+                            );
+                            conv_row(
+                                Kernel::Amx,
+                                &a,
+                                &planes,
+                                dims,
+                                (dg, p),
+                                &|_, _, _| {},
+                                Some(&fused),
+                                &|_, _, _| {},
+                            );
+                        }
+                    }
+                    let same = want
+                        .iter()
+                        .zip(&got)
+                        .all(|(x, y)| x.to_bits() == y.to_bits());
+                    assert!(
+                        same,
+                        "{:?} {act:?} bias {} residual {}",
+                        (cin, cout, h, wd),
+                        b.is_some(),
+                        r.is_some()
+                    );
+                }
+            }
+        }
+    }
 
     #[test]
     fn bf16_rounding_is_nearest_even() {

@@ -213,6 +213,83 @@ unsafe fn linear_avx512(
     }
 }
 
+/// dst = act(interleave(even, odd) + b) (+ r): the two phases' vectors paired by a two-source
+/// permute, then `linear_avx512`'s operations.
+///
+/// # Safety
+/// AVX-512F; even at least ceil(n / 2), odd at least n / 2 and r (when given) at least n long,
+/// n = dst.len().
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn interleave_linear_avx512(
+    (even, odd): (&[f32], &[f32]),
+    dst: &mut [f32],
+    b: f32,
+    act: Act,
+    r: Option<&[f32]>,
+) {
+    use std::arch::x86_64::*;
+    let n = dst.len();
+    let (bias, zero) = (_mm512_set1_ps(b), _mm512_setzero_ps());
+    let slope = _mm512_set1_ps(match act {
+        Act::LeakyRelu(s) => s,
+        _ => 0.0,
+    });
+    // Lanes 2i <- even[i], 2i + 1 <- odd[i] (index bit 4 picks the second source).
+    let lo = _mm512_set_epi32(23, 7, 22, 6, 21, 5, 20, 4, 19, 3, 18, 2, 17, 1, 16, 0);
+    let hi = _mm512_set_epi32(31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8);
+    let f = |x: __m512, i: usize, mask: __mmask16| {
+        let x = _mm512_add_ps(x, bias);
+        let mut y = match act {
+            Act::Relu => _mm512_max_ps(x, zero),
+            Act::LeakyRelu(_) => {
+                let neg = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, zero);
+                _mm512_mask_blend_ps(neg, _mm512_mul_ps(x, slope), x)
+            }
+            _ => x,
+        };
+        if let Some(r) = r {
+            // SAFETY: lanes i .. i + popcount(mask) of r exist (r.len() >= n).
+            y = _mm512_add_ps(y, unsafe { _mm512_maskz_loadu_ps(mask, r.as_ptr().add(i)) });
+        }
+        y
+    };
+    for i in (0..n).step_by(32) {
+        let w = 32.min(n - i);
+        let (we, wo) = (w.div_ceil(2), w / 2);
+        let (me, mo) = (mask_pair(we).0, mask_pair(wo).0);
+        // SAFETY: the masked lanes lie inside even / odd (lengths checked by the caller).
+        let (e, d) = unsafe {
+            (
+                _mm512_maskz_loadu_ps(me, even.as_ptr().add(i / 2)),
+                _mm512_maskz_loadu_ps(mo, odd.as_ptr().add(i / 2)),
+            )
+        };
+        let (m0, m1) = mask_pair(w);
+        let y0 = f(_mm512_permutex2var_ps(e, lo, d), i, m0);
+        // SAFETY: lanes i .. i + w of dst exist.
+        unsafe { _mm512_mask_storeu_ps(dst.as_mut_ptr().add(i), m0, y0) };
+        if w > 16 {
+            let y1 = f(_mm512_permutex2var_ps(e, hi, d), i + 16, m1);
+            // SAFETY: as above.
+            unsafe { _mm512_mask_storeu_ps(dst.as_mut_ptr().add(i + 16), m1, y1) };
+        }
+    }
+}
+
+/// The masks of the two 16-lane halves of a run of w <= 32 elements.
+#[inline(always)]
+fn mask_pair(w: usize) -> (u16, u16) {
+    let m = |k: usize| {
+        if k >= 16 {
+            0xffff
+        } else {
+            ((1u32 << k) - 1) as u16
+        }
+    };
+    (m(w.min(16)), m(w.saturating_sub(16)))
+}
+
 /// `linear_avx512` in 8 lanes, the tail by the portable loop's arithmetic (the same bits): on
 /// CPUs without AVX-512 the copying epilogue (`activate_into`, after every Winograd output
 /// transform) in one pass instead of a copy and a pass in place.
@@ -516,6 +593,31 @@ impl Epilogue<'_> {
         activate_into(src, dst, self.bias.map_or(0.0, |b| b[co]), self.act, r);
     }
 
+    /// dst = the epilogue applied to even and odd interleaved (dst[2 i] = even[i], dst[2 i + 1]
+    /// = odd[i]) in one pass, on AVX-512 for the piecewise-linear activations (the operations
+    /// of `linear_avx512` per element, so the same bits as interleaving first); false
+    /// (nothing written) elsewhere.
+    pub(crate) fn interleave_into(
+        &self,
+        (even, odd): (&[f32], &[f32]),
+        dst: &mut [f32],
+        co: usize,
+        r: Option<&[f32]>,
+    ) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        if self.act != Act::Swish && std::arch::is_x86_feature_detected!("avx512f") {
+            let n = dst.len();
+            assert!(even.len() >= n.div_ceil(2) && odd.len() >= n / 2);
+            assert!(r.is_none_or(|r| r.len() >= n));
+            let b = self.bias.map_or(0.0, |b| b[co]);
+            // SAFETY: AVX-512F checked; the lengths just above.
+            unsafe { interleave_linear_avx512((even, odd), dst, b, self.act, r) };
+            return true;
+        }
+        let _ = (even, odd, dst, co, r);
+        false
+    }
+
     pub(crate) fn is_identity(&self) -> bool {
         self.bias.is_none() && self.act == Act::None
     }
@@ -620,6 +722,48 @@ mod tests {
                         let same = x.to_bits() == y.to_bits()
                             || (x.is_nan() && y.is_nan())
                             || (act == Act::Relu && *x == 0.0 && *y == 0.0);
+                        assert!(same, "{act:?} n {n} element {i}: {x} vs {y}");
+                    }
+                }
+            }
+        }
+    }
+
+    /// The upsampling's one-pass interleave + epilogue equals interleaving, then the epilogue,
+    /// bit for bit (NaN and the leaky edge at zero included), over lengths that leave every
+    /// tail of the 32-element steps, odd ones too.
+    #[test]
+    fn interleaved_epilogue_equals_the_two_passes() {
+        for n in [0usize, 1, 2, 15, 16, 17, 31, 32, 33, 47, 64, 100, 201] {
+            let half = n.div_ceil(2);
+            let v = |seed: usize| -> Vec<f32> {
+                (0..half)
+                    .map(|i| match (i + seed) % 23 {
+                        0 => f32::NAN,
+                        1 => -0.75, // + bias 0.75: exactly zero
+                        _ => (((i + seed) * 7919 % 211) as f32 - 105.0) * 0.031,
+                    })
+                    .collect()
+            };
+            let (even, odd) = (v(0), v(5));
+            let res: Vec<f32> = (0..n).map(|i| (i % 5) as f32 * 0.5 - 1.0).collect();
+            let bias = [0.3, 0.75];
+            for act in [Act::None, Act::Relu, Act::LeakyRelu(0.01)] {
+                let epi = Epilogue {
+                    bias: Some(&bias),
+                    act,
+                };
+                for r in [None, Some(&res[..])] {
+                    let mut want: Vec<f32> = (0..n)
+                        .map(|i| if i % 2 == 0 { even[i / 2] } else { odd[i / 2] })
+                        .collect();
+                    epi.apply(&mut want, 1, r);
+                    let mut got = vec![f32::INFINITY; n];
+                    if !epi.interleave_into((&even, &odd), &mut got, 1, r) {
+                        continue; // no AVX-512 here: the two passes run
+                    }
+                    for (i, (x, y)) in got.iter().zip(&want).enumerate() {
+                        let same = x.to_bits() == y.to_bits() || (x.is_nan() && y.is_nan());
                         assert!(same, "{act:?} n {n} element {i}: {x} vs {y}");
                     }
                 }

@@ -72,6 +72,7 @@ pub(super) fn conv(
     let dst = OutPtr(out.as_mut_ptr());
     let band = band_rows(n, oh);
     let bands = oh.div_ceil(band);
+    let fuse = amx::TileEpilogue::supports(epi.act) && epi.bias.is_none_or(|b| b.len() >= cout);
     (0..n * bands).into_par_iter().for_each(|t| {
         with_ring_buffers(|buf, tmp| {
             let (img, b) = (t / bands, t % bands);
@@ -89,6 +90,47 @@ pub(super) fn conv(
                     let r = residual.map(|r| &r[base + co * p + x0..][..seg.len()]);
                     epi.apply(seg, co, r);
                 };
+                // Fetched while the tiles work: the next block's output (and residual)
+                // segments, and the next output row's new input rows split over this row's
+                // blocks.
+                let new_rows = if oy + 1 < ((b + 1) * band).min(oh) {
+                    hi.max((oy + 1) * stride)..(oy + 1) * stride + kh
+                } else {
+                    0..0
+                };
+                // The row's output and residual at channel 0 (plain pointers: prefetch
+                // addresses are never dereferenced).
+                let out_row = dst.0.wrapping_add(base) as *const f32;
+                let res_row = residual.map(|r| r.as_ptr().wrapping_add(base));
+                let pre = |bi: usize, nblocks: usize, lines: &mut Vec<usize>| {
+                    let nbp = ow.div_ceil(32);
+                    if bi + 1 < nblocks {
+                        let (c0, x0) = (((bi + 1) / nbp) * 32, ((bi + 1) % nbp) * 32);
+                        let wb = 32.min(ow - x0) * 4;
+                        for co in c0..(c0 + 32).min(cout) {
+                            let at = co * p + x0;
+                            amx::push_lines(lines, out_row.wrapping_add(at) as *const u8, wb, true);
+                            if let Some(r) = res_row {
+                                amx::push_lines(lines, r.wrapping_add(at) as *const u8, wb, false);
+                            }
+                        }
+                    }
+                    let (ca, cb) = (bi * cin / nblocks, (bi + 1) * cin / nblocks);
+                    for yp in new_rows.clone() {
+                        let Some(y) = yp.checked_sub(pad[0]).filter(|&y| y < h) else {
+                            continue;
+                        };
+                        for ci in ca..cb {
+                            let row = xi.as_ptr().wrapping_add((ci * h + y) * w) as *const u8;
+                            amx::push_lines(lines, row, w * 4, false);
+                        }
+                    }
+                };
+                let fused = fuse.then(|| amx::TileEpilogue {
+                    bias: epi.bias,
+                    act: epi.act,
+                    residual: residual.map(|r| r[base..].as_ptr()),
+                });
                 // SAFETY: `kern` is this CPU's bf16 kernel; the ring holds padded rows
                 // oy * s .. oy * s + kh (kh slots, filled just above) of planes padded for this
                 // conv; this task alone writes output row oy of every channel of image img
@@ -101,6 +143,8 @@ pub(super) fn conv(
                         (kh, kw, oy, ow),
                         (dst.at(base), p),
                         &tail,
+                        fused.as_ref(),
+                        &pre,
                     )
                 };
             }

@@ -212,11 +212,15 @@ fn interleave_row(
     co: usize,
     residual: Option<&[f32]>,
 ) {
+    let r = residual.map(|r| &r[..o.len()]);
+    if epi.interleave_into((even, odd), o, co, r) {
+        return;
+    }
     for ((pair, &e), &d) in o.chunks_exact_mut(2).zip(even).zip(odd) {
         pair[0] = e;
         pair[1] = d;
     }
-    epi.apply(o, co, residual.map(|r| &r[..o.len()]));
+    epi.apply(o, co, r);
 }
 
 /// The upsampling (`is_upsampling`) on AMX without a scatter: each output phase is a forward
@@ -265,9 +269,38 @@ pub(super) fn phases_amx(
                 ring.fill_rows(xi, (cin, h, wd), pad, next.max(a)..a + 2, tmp);
                 next = a + 2;
                 for (py, ty) in PHASE_TAPS.iter().enumerate() {
+                    let oy = 2 * a + py;
                     for (px, tx) in PHASE_TAPS.iter().enumerate() {
                         let p = 2 * py + px;
                         let (kh, kw) = (ty.len(), tx.len());
+                        // Fetched while the tiles work (split over the two phases' blocks):
+                        // output row oy and its residual for the interleave below; in the last
+                        // step the next input row the ring converts.
+                        let next_row = (p == 3 && a + 2 < h).then_some(a + 2);
+                        let pre = |bi: usize, nblocks: usize, lines: &mut Vec<usize>| {
+                            let part = px * nblocks + bi;
+                            let (c0, c1) = (
+                                part * cout / (2 * nblocks),
+                                (part + 1) * cout / (2 * nblocks),
+                            );
+                            for co in c0..c1 {
+                                let at = (img * cout + co) * op + oy * ow;
+                                let o = dst.0.wrapping_add(at) as *const u8;
+                                amx::push_lines(lines, o, ow * 4, true);
+                                if let Some(r) = residual {
+                                    let rp = r.as_ptr().wrapping_add(at) as *const u8;
+                                    amx::push_lines(lines, rp, ow * 4, false);
+                                }
+                            }
+                            if let Some(y) = next_row {
+                                let (ca, cb) = (bi * cin / nblocks, (bi + 1) * cin / nblocks);
+                                for ci in ca..cb {
+                                    let row =
+                                        xi.as_ptr().wrapping_add(ci * hw + y * wd) as *const u8;
+                                    amx::push_lines(lines, row, wd * 4, false);
+                                }
+                            }
+                        };
                         // SAFETY: `kern` is this CPU's bf16 kernel (the caller's); the ring
                         // holds padded rows a, a + 1 (the bottom/right padding the 2-tap
                         // phases read); `ph` holds cout rows of wd for phase px.
@@ -279,10 +312,11 @@ pub(super) fn phases_amx(
                                 (kh, kw, a, wd),
                                 (ph.as_mut_ptr().add(px * cout * wd), wd),
                                 &|_, _, _| {},
+                                None,
+                                &pre,
                             )
                         };
                     }
-                    let oy = 2 * a + py;
                     for co in 0..cout {
                         let at = (img * cout + co) * op + oy * ow;
                         // SAFETY: this task alone writes output rows 2a, 2a + 1 of image
