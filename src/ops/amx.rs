@@ -414,7 +414,7 @@ unsafe fn store_block(
 }
 
 /// The conv epilogue applied as a block's sums leave the tiles (`conv_row`): per output
-/// channel i, y = act(c + bias[i]) (+ residual[i]), `act` piecewise linear; the operations of
+/// channel i, `y = act(c + bias[i]) (+ residual[i])`, `act` piecewise linear; the operations of
 /// `epilogue::linear_avx512`, so the same bits as storing the sums and running it after. One
 /// pass: the sums go through a 4 KB scratch in L1 instead of the output planes (16 rows per
 /// tile store, each in another channel plane) and back.
