@@ -881,34 +881,115 @@ pub fn pack_a_taps(
     pack_a(&wt, cout, k, k)
 }
 
-/// Appends the cache lines of `bytes` bytes from `p` to `lines` for `prefetch_line` (bit 0:
-/// for writing).
-#[inline(always)]
-pub fn push_lines(lines: &mut Vec<usize>, p: *const u8, bytes: usize, write: bool) {
-    let (mut at, end) = (p as usize & !63, p as usize + bytes);
-    while at < end {
-        lines.push(at | write as usize);
-        at += 64;
+/// Cache lines to prefetch during one block's sweep (`conv_row`'s `pre`): up to four
+/// streams, each `rows` segments of `bytes` bytes `stride` bytes apart (a short row in each of
+/// several channel planes, which the hardware prefetchers do not follow). Described, not
+/// listed: the sweep walks them a few lines per k step.
+#[derive(Clone, Copy, Default)]
+pub struct Prefetch {
+    streams: [Stream; 4],
+    n: usize,
+}
+
+#[derive(Clone, Copy, Default)]
+struct Stream {
+    at: usize,
+    bytes: usize,
+    stride: usize,
+    rows: usize,
+    write: bool,
+}
+
+impl Prefetch {
+    /// Adds `rows` segments of `bytes` bytes from `p`, `stride` bytes apart (`write`: for
+    /// writing, `prefetchw`); ignored past four streams.
+    pub fn push(&mut self, p: *const u8, bytes: usize, stride: usize, rows: usize, write: bool) {
+        if self.n < self.streams.len() && rows > 0 && bytes > 0 {
+            let at = p as usize;
+            self.streams[self.n] = Stream {
+                at,
+                bytes,
+                stride,
+                rows,
+                write,
+            };
+            self.n += 1;
+        }
+    }
+
+    /// About how many lines the streams cover (for spreading them over the k steps).
+    fn lines(&self) -> usize {
+        self.streams[..self.n]
+            .iter()
+            .map(|s| s.rows * (s.bytes / 64 + 1))
+            .sum()
     }
 }
 
-/// Asks for the cache line `l` (from `push_lines`) in L1 ahead of use (`prefetchw` for
-/// writing, so a later store does not wait for the line): the in-place conv's input rows,
-/// residual and output segments lie in separate channel planes, a short row of each, which
-/// the hardware prefetchers do not see coming.
+/// Walks a `Prefetch` line by line.
+struct PrefetchCursor {
+    p: Prefetch,
+    s: usize,
+    row: usize,
+    at: usize,
+    end: usize,
+}
+
+impl PrefetchCursor {
+    fn new(p: &Prefetch) -> Self {
+        let mut c = PrefetchCursor {
+            p: *p,
+            s: 0,
+            row: 0,
+            at: 0,
+            end: 0,
+        };
+        c.start_row();
+        c
+    }
+
+    fn start_row(&mut self) {
+        if let Some(st) = self.p.streams[..self.p.n].get(self.s) {
+            let a = st.at + self.row * st.stride;
+            (self.at, self.end) = (a & !63, a + st.bytes);
+        }
+    }
+
+    /// Issues up to `k` prefetches.
+    #[inline(always)]
+    fn issue(&mut self, k: usize) {
+        for _ in 0..k {
+            if self.s >= self.p.n {
+                return;
+            }
+            prefetch_line(self.at, self.p.streams[self.s].write);
+            self.at += 64;
+            if self.at >= self.end {
+                self.row += 1;
+                if self.row >= self.p.streams[self.s].rows {
+                    (self.s, self.row) = (self.s + 1, 0);
+                }
+                self.start_row();
+            }
+        }
+    }
+}
+
+/// Asks for the cache line at `l` in L1 ahead of use (`prefetchw` for writing, so a later
+/// store does not wait for the line).
 #[inline(always)]
-fn prefetch_line(l: usize) {
+fn prefetch_line(l: usize, write: bool) {
     #[cfg(target_arch = "x86_64")]
     // SAFETY: prefetches never fault and change no architectural state.
     unsafe {
-        if l & 1 == 1 {
-            std::arch::asm!("prefetchw [{}]", in(reg) l & !63, options(nostack, readonly, preserves_flags));
+        if write {
+            std::arch::asm!("prefetchw [{}]", in(reg) l, options(nostack, readonly, preserves_flags));
         } else {
             std::arch::asm!("prefetcht0 [{}]", in(reg) l, options(nostack, readonly, preserves_flags));
         }
     }
     #[cfg(not(target_arch = "x86_64"))]
-    let _ = l;
+    let _ = (l, write);
 }
 
 /// One output row's product of the in-place conv: dst row segment (all cout channels, columns
@@ -916,7 +997,7 @@ fn prefetch_line(l: usize) {
 /// of channel 0 of that row, channels `ldc` apart; `tail(co, x0, seg)` gets each stored
 /// segment, unless `fused` is given and runs here (AMX, `TileEpilogue::supports`): then the
 /// sums leave the tiles through it and `tail` is not called. `pre(block, blocks, lines)`
-/// before each block's sweep may list cache lines (`push_lines`) to prefetch during it.
+/// before each block's sweep may describe cache lines to prefetch during it.
 ///
 /// # Safety
 /// `kern` available; `tail` runs no rayon work (as `gemm_raw`'s); `x` made by `pair_planes`
@@ -933,7 +1014,7 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
     (dst, ldc): (*mut f32, usize),
     tail: &T,
     fused: Option<&TileEpilogue<'_>>,
-    pre: &dyn Fn(usize, usize, &mut Vec<usize>),
+    pre: &dyn Fn(usize, usize, &mut Prefetch),
 ) {
     let fused = fused.filter(|e| kern == Kernel::Amx && TileEpilogue::supports(e.act));
     let m = a.m;
@@ -962,13 +1043,12 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
         load_config();
     }
     let blocks_in_row = mbs.div_ceil(2) * nbs.div_ceil(2);
-    let mut lines = Vec::with_capacity(256);
     for mb in (0..mbs).step_by(2) {
         let rows = 2.min(mbs - mb);
         let pa = |r: usize| a.data()[((mb + r.min(rows - 1)) * kbs) * BLOCK..].as_ptr();
         for nb in (0..nbs).step_by(2) {
             let cols = 2.min(nbs - nb);
-            lines.clear();
+            let mut lines = Prefetch::default();
             if kern == Kernel::Amx {
                 pre(mb / 2 * nbs.div_ceil(2) + nb / 2, blocks_in_row, &mut lines);
             }
@@ -1028,13 +1108,13 @@ unsafe fn sweep_in_place(
     [px0, px1]: [usize; 2],
     offs: &[usize],
     stride: usize,
-    lines: &[usize],
+    lines: &Prefetch,
 ) {
     use std::arch::asm;
     let s = 64usize;
     // The prefetches spread over the k steps (a burst fills the line fill buffers and stalls).
-    let per_step = lines.len().div_ceil(offs.len().max(1));
-    let mut lines = lines.chunks(per_step.max(1));
+    let per_step = lines.lines().div_ceil(offs.len().max(1));
+    let mut lines = PrefetchCursor::new(lines);
     unsafe {
         asm!(
             "tilezero tmm0",
@@ -1044,9 +1124,7 @@ unsafe fn sweep_in_place(
             options(nostack, nomem)
         );
         for (i, &o) in offs.iter().enumerate() {
-            for &l in lines.next().unwrap_or(&[]) {
-                prefetch_line(l);
-            }
+            lines.issue(per_step);
             let (pa0, pa1) = (a0.add(i * BLOCK), a1.add(i * BLOCK));
             let (pb0, pb1) = (base.add(px0 + o), base.add(px1 + o));
             match (rows, cols) {
@@ -1208,7 +1286,15 @@ unsafe fn gemm_rows_with<T: Fn(usize, usize, &mut [f32])>(
                 match kern {
                     Kernel::Amx => {
                         let pas = [pa(0), pa(1)];
-                        sweep_in_place((rows, cols), pas, base, [px(0), px(1)], &offs, 64, &[]);
+                        sweep_in_place(
+                            (rows, cols),
+                            pas,
+                            base,
+                            [px(0), px(1)],
+                            &offs,
+                            64,
+                            &Prefetch::default(),
+                        );
                         store_block(&mut acc, (mb, rows), (nb * TN, cols), (m, n), place);
                     }
                     Kernel::Avx512Bf16 => dp_block(

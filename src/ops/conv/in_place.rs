@@ -102,17 +102,15 @@ pub(super) fn conv(
                 // addresses are never dereferenced).
                 let out_row = dst.0.wrapping_add(base) as *const f32;
                 let res_row = residual.map(|r| r.as_ptr().wrapping_add(base));
-                let pre = |bi: usize, nblocks: usize, lines: &mut Vec<usize>| {
+                let pre = |bi: usize, nblocks: usize, pf: &mut amx::Prefetch| {
                     let nbp = ow.div_ceil(32);
                     if bi + 1 < nblocks {
                         let (c0, x0) = (((bi + 1) / nbp) * 32, ((bi + 1) % nbp) * 32);
-                        let wb = 32.min(ow - x0) * 4;
-                        for co in c0..(c0 + 32).min(cout) {
-                            let at = co * p + x0;
-                            amx::push_lines(lines, out_row.wrapping_add(at) as *const u8, wb, true);
-                            if let Some(r) = res_row {
-                                amx::push_lines(lines, r.wrapping_add(at) as *const u8, wb, false);
-                            }
+                        let (wb, rows) = (32.min(ow - x0) * 4, 32.min(cout - c0));
+                        let at = c0 * p + x0;
+                        pf.push(out_row.wrapping_add(at) as *const u8, wb, p * 4, rows, true);
+                        if let Some(r) = res_row {
+                            pf.push(r.wrapping_add(at) as *const u8, wb, p * 4, rows, false);
                         }
                     }
                     let (ca, cb) = (bi * cin / nblocks, (bi + 1) * cin / nblocks);
@@ -120,10 +118,8 @@ pub(super) fn conv(
                         let Some(y) = yp.checked_sub(pad[0]).filter(|&y| y < h) else {
                             continue;
                         };
-                        for ci in ca..cb {
-                            let row = xi.as_ptr().wrapping_add((ci * h + y) * w) as *const u8;
-                            amx::push_lines(lines, row, w * 4, false);
-                        }
+                        let row = xi.as_ptr().wrapping_add((ca * h + y) * w) as *const u8;
+                        pf.push(row, w * 4, h * w * 4, cb - ca, false);
                     }
                 };
                 let fused = fuse.then(|| amx::TileEpilogue {

@@ -277,28 +277,21 @@ pub(super) fn phases_amx(
                         // output row oy and its residual for the interleave below; in the last
                         // step the next input row the ring converts.
                         let next_row = (p == 3 && a + 2 < h).then_some(a + 2);
-                        let pre = |bi: usize, nblocks: usize, lines: &mut Vec<usize>| {
+                        let pre = |bi: usize, nblocks: usize, pf: &mut amx::Prefetch| {
                             let part = px * nblocks + bi;
-                            let (c0, c1) = (
-                                part * cout / (2 * nblocks),
-                                (part + 1) * cout / (2 * nblocks),
-                            );
-                            for co in c0..c1 {
-                                let at = (img * cout + co) * op + oy * ow;
-                                let o = dst.0.wrapping_add(at) as *const u8;
-                                amx::push_lines(lines, o, ow * 4, true);
-                                if let Some(r) = residual {
-                                    let rp = r.as_ptr().wrapping_add(at) as *const u8;
-                                    amx::push_lines(lines, rp, ow * 4, false);
-                                }
+                            let c0 = part * cout / (2 * nblocks);
+                            let c1 = (part + 1) * cout / (2 * nblocks);
+                            let at = (img * cout + c0) * op + oy * ow;
+                            let o = dst.0.wrapping_add(at) as *const u8;
+                            pf.push(o, ow * 4, op * 4, c1 - c0, true);
+                            if let Some(r) = residual {
+                                let rp = r.as_ptr().wrapping_add(at) as *const u8;
+                                pf.push(rp, ow * 4, op * 4, c1 - c0, false);
                             }
                             if let Some(y) = next_row {
                                 let (ca, cb) = (bi * cin / nblocks, (bi + 1) * cin / nblocks);
-                                for ci in ca..cb {
-                                    let row =
-                                        xi.as_ptr().wrapping_add(ci * hw + y * wd) as *const u8;
-                                    amx::push_lines(lines, row, wd * 4, false);
-                                }
+                                let row = xi.as_ptr().wrapping_add(ca * hw + y * wd) as *const u8;
+                                pf.push(row, wd * 4, hw * 4, cb - ca, false);
                             }
                         };
                         // SAFETY: `kern` is this CPU's bf16 kernel (the caller's); the ring
