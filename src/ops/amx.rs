@@ -1039,6 +1039,11 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
         })
         .collect();
     let mut acc = [0f32; 4 * TM * TN];
+    // The fused epilogue's two scratch blocks (one being stored, one being read) and the
+    // block whose epilogue is still to run.
+    let mut scratch = [[0f32; 4 * TM * TN]; 2];
+    type Block = ((usize, usize), (usize, usize));
+    let (mut pending, mut pending_slot): (Option<(usize, Block)>, usize) = (None, 0);
     if kern == Kernel::Amx {
         load_config();
     }
@@ -1063,9 +1068,16 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
                         let pas = [pa(0), pa(1)];
                         sweep_in_place((rows, cols), pas, base, [px0, px1], &offs, stride, &lines);
                         if let Some(e) = fused {
-                            store_to_scratch(&mut acc);
-                            let blk = ((mb, rows), (nb * TN, cols));
-                            epilogue_block(&acc, blk.0, blk.1, (m, ow), place, e);
+                            // The previous block's epilogue after this block's sweep in
+                            // program order: its vector work runs while the tile unit works
+                            // through this sweep (the tiles cannot be stored before it ends).
+                            if let Some((slot, blk)) = pending.take() {
+                                epilogue_block(&scratch[slot], blk.0, blk.1, (m, ow), place, e);
+                            }
+                            let slot = pending_slot;
+                            pending_slot ^= 1;
+                            store_to_scratch(&mut scratch[slot]);
+                            pending = Some((slot, ((mb, rows), (nb * TN, cols))));
                         } else {
                             store_block(&mut acc, (mb, rows), (nb * TN, cols), (m, ow), place);
                         }
@@ -1086,6 +1098,10 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
             // SAFETY: this channel pair's rows of the output row, all stored above.
             unsafe { tail_rows((mb * TM, i1, ow), (dst, ldc), tail) };
         }
+    }
+    if let (Some((slot, blk)), Some(e)) = (pending, fused) {
+        // SAFETY: the last block's sums, stored above; its destination the row's.
+        unsafe { epilogue_block(&scratch[slot], blk.0, blk.1, (m, ow), (dst, ldc), e) };
     }
     if kern == Kernel::Amx {
         // SAFETY: AMX is in use on this thread (configured above).
