@@ -530,6 +530,57 @@ unsafe fn epilogue_block(
     unreachable!("AVX-512 is x86-64 only")
 }
 
+/// One output block: (tile row mb, tile rows) and (first column, tile columns).
+type BlockAt = ((usize, usize), (usize, usize));
+
+/// The fused epilogue's stores: each block's sums into one of two L1 scratch blocks, and its
+/// epilogue run after the next block's sweep in program order, so the vector work overlaps
+/// the tile products (the tiles themselves cannot be stored before their sweep ends).
+struct FusedStores<'e> {
+    e: &'e TileEpilogue<'e>,
+    scratch: [[f32; 4 * TM * TN]; 2],
+    pending: Option<(usize, BlockAt)>,
+    slot: usize,
+}
+
+impl<'e> FusedStores<'e> {
+    fn new(e: &'e TileEpilogue<'e>) -> Self {
+        FusedStores {
+            e,
+            scratch: [[0.0; 4 * TM * TN]; 2],
+            pending: None,
+            slot: 0,
+        }
+    }
+
+    /// After block `blk`'s sweep: the previous block's epilogue, then this block's sums into
+    /// the other scratch block.
+    ///
+    /// # Safety
+    /// After a sweep (tiles configured); the blocks inside the m x n destination (and the
+    /// residual, laid out alike); AVX-512F (`TileEpilogue::supports`).
+    unsafe fn after_sweep(&mut self, blk: BlockAt, mn: (usize, usize), place: (*mut f32, usize)) {
+        // SAFETY: the caller's promises.
+        unsafe {
+            self.finish(mn, place);
+            store_to_scratch(&mut self.scratch[self.slot]);
+        }
+        self.pending = Some((self.slot, blk));
+        self.slot ^= 1;
+    }
+
+    /// The pending block's epilogue (the last one, once the sweeps are done).
+    ///
+    /// # Safety
+    /// As `after_sweep`'s.
+    unsafe fn finish(&mut self, mn: (usize, usize), place: (*mut f32, usize)) {
+        if let Some((slot, (rows, cols))) = self.pending.take() {
+            // SAFETY: the caller's promises; the slot holds that block's sums.
+            unsafe { epilogue_block(&self.scratch[slot], rows, cols, mn, place, self.e) };
+        }
+    }
+}
+
 /// Copies accumulator slots t (16 x 16 at acc[t * 256]) to their destinations (i0, j, w).
 ///
 /// # Safety
@@ -1039,11 +1090,7 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
         })
         .collect();
     let mut acc = [0f32; 4 * TM * TN];
-    // The fused epilogue's two scratch blocks (one being stored, one being read) and the
-    // block whose epilogue is still to run.
-    let mut scratch = [[0f32; 4 * TM * TN]; 2];
-    type Block = ((usize, usize), (usize, usize));
-    let (mut pending, mut pending_slot): (Option<(usize, Block)>, usize) = (None, 0);
+    let mut stores = fused.map(FusedStores::new);
     if kern == Kernel::Amx {
         load_config();
     }
@@ -1067,17 +1114,8 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
                     Kernel::Amx => {
                         let pas = [pa(0), pa(1)];
                         sweep_in_place((rows, cols), pas, base, [px0, px1], &offs, stride, &lines);
-                        if let Some(e) = fused {
-                            // The previous block's epilogue after this block's sweep in
-                            // program order: its vector work runs while the tile unit works
-                            // through this sweep (the tiles cannot be stored before it ends).
-                            if let Some((slot, blk)) = pending.take() {
-                                epilogue_block(&scratch[slot], blk.0, blk.1, (m, ow), place, e);
-                            }
-                            let slot = pending_slot;
-                            pending_slot ^= 1;
-                            store_to_scratch(&mut scratch[slot]);
-                            pending = Some((slot, ((mb, rows), (nb * TN, cols))));
+                        if let Some(st) = stores.as_mut() {
+                            st.after_sweep(((mb, rows), (nb * TN, cols)), (m, ow), place);
                         } else {
                             store_block(&mut acc, (mb, rows), (nb * TN, cols), (m, ow), place);
                         }
@@ -1094,14 +1132,14 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
             }
         }
         let i1 = ((mb + rows) * TM).min(m);
-        if fused.is_none() {
+        if stores.is_none() {
             // SAFETY: this channel pair's rows of the output row, all stored above.
             unsafe { tail_rows((mb * TM, i1, ow), (dst, ldc), tail) };
         }
     }
-    if let (Some((slot, blk)), Some(e)) = (pending, fused) {
+    if let Some(st) = stores.as_mut() {
         // SAFETY: the last block's sums, stored above; its destination the row's.
-        unsafe { epilogue_block(&scratch[slot], blk.0, blk.1, (m, ow), (dst, ldc), e) };
+        unsafe { st.finish((m, ow), (dst, ldc)) };
     }
     if kern == Kernel::Amx {
         // SAFETY: AMX is in use on this thread (configured above).
@@ -1201,10 +1239,11 @@ pub unsafe fn gemm_raw<T: Fn(usize, usize, &mut [f32])>(
     b: PackedB<'_>,
     (dst, ldc): (*mut f32, usize),
     tail: &T,
+    fused: Option<&TileEpilogue<'_>>,
 ) -> bool {
     match kernel() {
         // SAFETY: the kernel is available (kernel() checked it); the rest is the caller's.
-        Some(kern) => unsafe { gemm_with(kern, a, b, (dst, ldc), tail) },
+        Some(kern) => unsafe { gemm_rows_with(kern, a, 0..a.m, b, (dst, ldc), tail, fused) },
         None => false,
     }
 }
@@ -1221,7 +1260,7 @@ pub unsafe fn gemm_with<T: Fn(usize, usize, &mut [f32])>(
     tail: &T,
 ) -> bool {
     // SAFETY: the caller's promises, for all of A's rows.
-    unsafe { gemm_rows_with(kern, a, 0..a.m, b, place, tail) }
+    unsafe { gemm_rows_with(kern, a, 0..a.m, b, place, tail, None) }
 }
 
 /// `gemm_raw` for rows `rows` of A only (the start a multiple of 16): dst rows `rows` (still
@@ -1236,10 +1275,11 @@ pub unsafe fn gemm_rows_raw<T: Fn(usize, usize, &mut [f32])>(
     b: PackedB<'_>,
     place: (*mut f32, usize),
     tail: &T,
+    fused: Option<&TileEpilogue<'_>>,
 ) -> bool {
     match kernel() {
         // SAFETY: the kernel is available (kernel() checked it); the rest is the caller's.
-        Some(kern) => unsafe { gemm_rows_with(kern, a, rows, b, place, tail) },
+        Some(kern) => unsafe { gemm_rows_with(kern, a, rows, b, place, tail, fused) },
         None => false,
     }
 }
@@ -1255,7 +1295,9 @@ unsafe fn gemm_rows_with<T: Fn(usize, usize, &mut [f32])>(
     b: PackedB<'_>,
     (dst, ldc): (*mut f32, usize),
     tail: &T,
+    fused: Option<&TileEpilogue<'_>>,
 ) -> bool {
+    let fused = fused.filter(|e| kern == Kernel::Amx && TileEpilogue::supports(e.act));
     if a.k != b.k || !range.start.is_multiple_of(TM) || range.end > a.m {
         return false;
     }
@@ -1282,6 +1324,7 @@ unsafe fn gemm_rows_with<T: Fn(usize, usize, &mut [f32])>(
     // B's k blocks of one column block follow each other (1 KB), rows 64 bytes apart.
     let offs: Vec<usize> = (0..kbs).map(|i| i * BLOCK * 2).collect();
     let base = b.data.as_ptr() as *const u8;
+    let mut stores = fused.map(FusedStores::new);
     if kern == Kernel::Amx {
         load_config();
     }
@@ -1302,16 +1345,38 @@ unsafe fn gemm_rows_with<T: Fn(usize, usize, &mut [f32])>(
                 match kern {
                     Kernel::Amx => {
                         let pas = [pa(0), pa(1)];
-                        sweep_in_place(
-                            (rows, cols),
-                            pas,
-                            base,
-                            [px(0), px(1)],
-                            &offs,
-                            64,
-                            &Prefetch::default(),
-                        );
-                        store_block(&mut acc, (mb, rows), (nb * TN, cols), (m, n), place);
+                        // Fused: the next block's output (and residual) lines fetched during
+                        // this sweep, as `conv_row`'s caller does.
+                        let mut pf = Prefetch::default();
+                        if let Some(e) = fused {
+                            let (nm, nn) = if nb + 2 < nbs {
+                                (mb, nb + 2)
+                            } else {
+                                (mb + 2, 0)
+                            };
+                            let (i0, j0) = (nm * TM, nn * TN);
+                            if i0 < m {
+                                let (wb, rs) = (32.min(n - j0) * 4, 32.min(m - i0));
+                                let at = i0 * ldc + j0;
+                                pf.push(dst.wrapping_add(at) as *const u8, wb, ldc * 4, rs, true);
+                                if let Some(r) = e.residual {
+                                    pf.push(
+                                        r.wrapping_add(at) as *const u8,
+                                        wb,
+                                        ldc * 4,
+                                        rs,
+                                        false,
+                                    );
+                                }
+                            }
+                        }
+                        let pxs = [px(0), px(1)];
+                        sweep_in_place((rows, cols), pas, base, pxs, &offs, 64, &pf);
+                        if let Some(st) = stores.as_mut() {
+                            st.after_sweep(((mb, rows), (nb * TN, cols)), (m, n), place);
+                        } else {
+                            store_block(&mut acc, (mb, rows), (nb * TN, cols), (m, n), place);
+                        }
                     }
                     Kernel::Avx512Bf16 => dp_block(
                         &mut acc,
@@ -1326,7 +1391,13 @@ unsafe fn gemm_rows_with<T: Fn(usize, usize, &mut [f32])>(
         }
         // SAFETY: rows of this channel pair, all stored above.
         let i1 = ((mb + rows) * TM).min(m);
-        unsafe { tail_rows((mb * TM, i1, n), (dst, ldc), tail) };
+        if stores.is_none() {
+            unsafe { tail_rows((mb * TM, i1, n), (dst, ldc), tail) };
+        }
+    }
+    if let Some(st) = stores.as_mut() {
+        // SAFETY: the last block's sums, stored above, inside the destination.
+        unsafe { st.finish((m, n), (dst, ldc)) };
     }
     if kern == Kernel::Amx {
         // SAFETY: AMX is in use on this thread (configured above).
@@ -1343,7 +1414,7 @@ pub fn gemm(a: &PackedA, b: PackedB<'_>, c: &mut [f32], ldc: usize) -> Option<()
         return None;
     }
     // SAFETY: the check above keeps the writes inside the exclusively borrowed slice.
-    unsafe { gemm_raw(a, b, (c.as_mut_ptr(), ldc), &|_, _, _| {}) }.then_some(())
+    unsafe { gemm_raw(a, b, (c.as_mut_ptr(), ldc), &|_, _, _| {}, None) }.then_some(())
 }
 
 /// `gemm` on the AVX512-BF16 kernel whatever the CPU's best (None without AVX512-BF16).
@@ -1453,6 +1524,36 @@ mod tests {
                         b.is_some(),
                         r.is_some()
                     );
+                    // The packed product (the 1x1 and unfolded convs) likewise, over all of
+                    // A's rows and over rows from the second tile row on.
+                    let mut buf = Vec::new();
+                    let pb = pack_b(&x, (cin, p, p), None, &mut buf);
+                    let wa = pack_a(&w[..cout * cin], cout, cin, cin);
+                    for rows in [0..cout, 16.min(cout)..cout] {
+                        let tail = |co: usize, j: usize, seg: &mut [f32]| {
+                            epi.apply(seg, co, r.map(|r| &r[co * p + j..][..seg.len()]));
+                        };
+                        let fused = TileEpilogue {
+                            bias: b,
+                            act,
+                            residual: r.map(|r| r.as_ptr()),
+                        };
+                        let (mut want, mut got) = (vec![0f32; cout * p], vec![0f32; cout * p]);
+                        // SAFETY: AMX available; cout x p destinations, the residual alike.
+                        unsafe {
+                            let none = &|_: usize, _: usize, _: &mut [f32]| {};
+                            let rs = rows.clone();
+                            gemm_rows_raw(&wa, rs, pb, (want.as_mut_ptr(), p), &tail, None);
+                            let rs = rows.clone();
+                            let f = Some(&fused);
+                            gemm_rows_raw(&wa, rs, pb, (got.as_mut_ptr(), p), none, f);
+                        }
+                        let same = want
+                            .iter()
+                            .zip(&got)
+                            .all(|(x, y)| x.to_bits() == y.to_bits());
+                        assert!(same, "gemm {:?} {act:?} rows {rows:?}", (cin, cout, p));
+                    }
                 }
             }
         }

@@ -574,7 +574,7 @@ pub(crate) struct Epilogue<'a> {
     pub act: Act,
 }
 
-impl Epilogue<'_> {
+impl<'a> Epilogue<'a> {
     /// act(row + bias[co]) (+ residual row) in place.
     #[inline]
     pub(crate) fn apply(&self, row: &mut [f32], co: usize, residual: Option<&[f32]>) {
@@ -616,6 +616,19 @@ impl Epilogue<'_> {
         }
         let _ = (even, odd, dst, co, r);
         false
+    }
+
+    /// This epilogue as the AMX products apply it when their sums leave the tiles (None where
+    /// they cannot: swish, no AVX-512), with the residual laid out as the destination.
+    pub(crate) fn tile_epilogue(
+        &self,
+        residual: Option<*const f32>,
+    ) -> Option<crate::ops::amx::TileEpilogue<'a>> {
+        crate::ops::amx::TileEpilogue::supports(self.act).then_some(crate::ops::amx::TileEpilogue {
+            bias: self.bias,
+            act: self.act,
+            residual,
+        })
     }
 
     pub(crate) fn is_identity(&self) -> bool {

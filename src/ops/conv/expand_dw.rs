@@ -508,7 +508,7 @@ fn expand_chunk(
             let d = ebuf.as_mut_ptr().wrapping_sub(c0 * p);
             // SAFETY: AMX checked (`packed`); rows c0 .. c0 + rows of p floats at d + co * p
             // are exactly ebuf, this thread's; the tail runs no rayon work.
-            let done = unsafe { amx::gemm_rows_raw(pa, c0..c0 + rows, pb, (d, p), &tail) };
+            let done = unsafe { amx::gemm_rows_raw(pa, c0..c0 + rows, pb, (d, p), &tail, None) };
             debug_assert!(done, "AMX refused a product it was checked for");
         }
         (None, Some(pw), _) => {

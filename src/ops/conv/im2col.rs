@@ -199,7 +199,8 @@ pub(super) fn banded(
                         let r = residual.map(|r| &r[base + co * p + j..][..seg.len()]);
                         epi.apply(seg, co, r);
                     };
-                    let done = unsafe { amx::gemm_raw(pa, pb, (d, p), &tail) };
+                    let fused = epi.tile_epilogue(residual.map(|r| r[base..].as_ptr()));
+                    let done = unsafe { amx::gemm_raw(pa, pb, (d, p), &tail, fused.as_ref()) };
                     debug_assert!(done, "AMX refused a product it was checked for");
                 });
                 return;
@@ -320,7 +321,11 @@ fn amx_channel_chunks(
         // SAFETY: this task alone writes output channels `rows` of image img (rows of p
         // elements from `base`, inside `out`); AMX was checked by the caller (`packed`), and
         // the tail runs no rayon work.
-        let done = unsafe { amx::gemm_rows_raw(pa, rows, pbs[img], (dst.at(base), p), &tail) };
+        let fused = epi.tile_epilogue(residual.map(|r| r[base..].as_ptr()));
+        let done = unsafe {
+            let place = (dst.at(base), p);
+            amx::gemm_rows_raw(pa, rows, pbs[img], place, &tail, fused.as_ref())
+        };
         debug_assert!(done, "AMX refused a product it was checked for");
     });
 }

@@ -380,7 +380,7 @@ pub(super) fn transposed(
                             // SAFETY: AMX checked above; this task alone writes columns
                             // j0 .. j0 + bw of the m rows of `cols` (row stride hw).
                             let place = (unsafe { dst.at(j0) }, hw);
-                            let done = unsafe { amx::gemm_raw(pa, pb, place, &|_, _, _| {}) };
+                            let done = unsafe { amx::gemm_raw(pa, pb, place, &|_, _, _| {}, None) };
                             debug_assert!(done);
                         });
                     });
