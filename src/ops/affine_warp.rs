@@ -41,7 +41,11 @@ fn base_coords(n: usize) -> Vec<f32> {
 /// 16-pixel groups whose 2x2 windows slide one source column per pixel (`sliding_groups`:
 /// 68-86 % of the groups for the bench's small rotations) take four vector loads per channel
 /// instead of 64 scalar ones, the same bits; the bench's warp stage 10.7 -> 9.4 ms (medians
-/// of 5 alternations; the rest is the memory traffic and the present frame's copy).
+/// of 5 alternations; the rest is the memory traffic and the present frame's copy). The other
+/// groups and the row's tail gather their taps (`gather_group`, the same bits too): 2 x 64
+/// planes of 200 x 200, 2 threads, medians of 30, two alternations: identity 8.7-8.9 -> 6.3
+/// ms (no group slides on the grid), a translation 8.4 -> 5.7-6.7, a small rotation 7.1-7.3 ->
+/// 5.0-5.4.
 pub(crate) fn warp_planes(
     src: &[f32],
     (c, h, w): (usize, usize, usize),
@@ -72,6 +76,28 @@ fn warp_planes_with(
     (0..h).into_par_iter().for_each(|y| {
         let row_taps = &taps[y * w..(y + 1) * w];
         let row_groups = &groups[y * (w / LANES)..(y + 1) * (w / LANES)];
+        // The other groups (and the row's tail), gathered: per group of up to 16 pixels its
+        // four taps' offsets and weights as four rows of 16 (zeros past the row's end).
+        let gathered: Vec<([i32; 4 * LANES], [f32; 4 * LANES])> = if vector {
+            (0..w.div_ceil(LANES))
+                .map(|g| {
+                    let (mut idx, mut v) = ([0i32; 4 * LANES], [0f32; 4 * LANES]);
+                    let slides = row_groups.get(g).is_some_and(|s| s.is_some());
+                    if !slides {
+                        let px = &row_taps[g * LANES..((g + 1) * LANES).min(w)];
+                        for (i, (offs, ws)) in px.iter().enumerate() {
+                            for k in 0..4 {
+                                idx[k * LANES + i] = offs[k] as i32;
+                                v[k * LANES + i] = ws[k];
+                            }
+                        }
+                    }
+                    (idx, v)
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
         // The sliding groups' weights as four rows of 16 (zeros for the others, unused).
         let row_weights: Vec<[f32; 4 * LANES]> = row_groups
             .iter()
@@ -102,6 +128,15 @@ fn warp_planes_with(
                         sliding_group(plane, o0, w, &row_weights[g], &mut row[x0..x0 + LANES])
                     };
                     x0 += LANES;
+                    continue;
+                }
+                if vector && x0 % LANES == 0 {
+                    let n = LANES.min(w - x0);
+                    let (idx, wts) = &gathered[x0 / LANES];
+                    // SAFETY: `vector` (AVX-512F) held; the offsets index the plane (taps
+                    // outside it have offset 0, weight 0); n <= 16 outputs at x0.
+                    unsafe { gather_group(plane, idx, wts, &mut row[x0..x0 + n]) };
+                    x0 += n;
                     continue;
                 }
                 let (offs, ws) = &row_taps[x0];
@@ -210,6 +245,38 @@ unsafe fn sliding_group(plane: &[f32], o0: usize, w: usize, wts: &[f32; 64], out
 
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn sliding_group(_: &[f32], _: usize, _: usize, _: &[f32; 64], _: &mut [f32]) {
+    unreachable!("vector_available() is false off x86-64")
+}
+
+/// `out` (up to 16 pixels) = the scalar loop's sum for pixels whose taps do not slide (the
+/// grid-aligned and strongly rotated cases, the row's tail): each tap's 16 source values by
+/// one gather, then the same products and additions in the same order, so the same bits.
+///
+/// # Safety
+/// AVX-512F; every offset in `idx` inside `plane` (masked-off lanes are not read).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn gather_group(plane: &[f32], idx: &[i32; 64], wts: &[f32; 64], out: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let n = out.len();
+    assert!(n <= LANES && plane.len() <= i32::MAX as usize);
+    let mask: __mmask16 = if n == LANES { 0xffff } else { (1u16 << n) - 1 };
+    let mut v = _mm512_setzero_ps();
+    for k in 0..4 {
+        // SAFETY: 16 offsets and weights per tap in the arrays; the offsets inside the plane.
+        unsafe {
+            let ix = _mm512_loadu_si512(idx.as_ptr().add(k * LANES) as *const _);
+            let p = _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), mask, ix, plane.as_ptr());
+            let wk = _mm512_loadu_ps(wts.as_ptr().add(k * LANES));
+            v = _mm512_add_ps(v, _mm512_mul_ps(p, wk));
+        }
+    }
+    // SAFETY: n lanes of out.
+    unsafe { _mm512_mask_storeu_ps(out.as_mut_ptr(), mask, v) };
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn gather_group(_: &[f32], _: &[i32; 64], _: &[f32; 64], _: &mut [f32]) {
     unreachable!("vector_available() is false off x86-64")
 }
 
