@@ -1226,12 +1226,15 @@ unsafe fn sweep_in_place(
 
 /// dst (m x n at `dst + i * ldc + j`) = a b with this process's bf16 kernel (`kernel()`), each
 /// finished row of 16-channel blocks then handed to `tail(i, 0, row)` while it is in cache (the
-/// conv epilogue: bias, activation, residual). False (nothing written) when no bf16 kernel runs
-/// here or the operands do not chain; the caller then runs the f32 path.
+/// conv epilogue: bias, activation, residual), or, when `fused` is given and runs here (AMX,
+/// `TileEpilogue::supports`), that epilogue applied as the sums leave the tiles instead of
+/// `tail`. False (nothing written) when no bf16 kernel runs here or the operands do not chain;
+/// the caller then runs the f32 path.
 ///
 /// # Safety
 /// `dst` must be valid for writes of the m x n elements, and no one else may access them
-/// during the call.
+/// during the call; `fused`'s residual, when given, readable for the same elements (laid out
+/// as `dst`).
 /// `tail` must not run rayon work: a task stolen onto this thread in the middle would load its
 /// own tile configuration over this one's.
 pub unsafe fn gemm_raw<T: Fn(usize, usize, &mut [f32])>(
