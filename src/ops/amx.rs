@@ -477,13 +477,7 @@ unsafe fn epilogue_block(
     (dst, ldc): (*mut f32, usize),
     e: &TileEpilogue<'_>,
 ) {
-    use crate::ops::conv::Act;
     use std::arch::x86_64::*;
-    let zero = _mm512_setzero_ps();
-    let slope = _mm512_set1_ps(match e.act {
-        Act::LeakyRelu(s) => s,
-        _ => 0.0,
-    });
     let masks: [__mmask16; 2] = std::array::from_fn(|c| {
         let w = TN.min(n.saturating_sub(j0 + c * TN));
         if w == TN {
@@ -501,14 +495,7 @@ unsafe fn epilogue_block(
                 let j = j0 + c * TN;
                 let src = acc.as_ptr().add((2 * r + c) * TM * TN + ri * TN);
                 let x = _mm512_add_ps(_mm512_loadu_ps(src), bias);
-                let mut y = match e.act {
-                    Act::Relu => _mm512_max_ps(x, zero),
-                    Act::LeakyRelu(_) => {
-                        let pos = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, zero);
-                        _mm512_mask_blend_ps(pos, _mm512_mul_ps(x, slope), x)
-                    }
-                    _ => x,
-                };
+                let mut y = crate::ops::conv::epilogue::linear_act_v(x, e.act);
                 if let Some(res) = e.residual {
                     y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(mask, res.add(i * ldc + j)));
                 }
@@ -1100,9 +1087,9 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
         let pa = |r: usize| a.data()[((mb + r.min(rows - 1)) * kbs) * BLOCK..].as_ptr();
         for nb in (0..nbs).step_by(2) {
             let cols = 2.min(nbs - nb);
-            let mut lines = Prefetch::default();
+            let mut pf = Prefetch::default();
             if kern == Kernel::Amx {
-                pre(mb / 2 * nbs.div_ceil(2) + nb / 2, blocks_in_row, &mut lines);
+                pre(mb / 2 * nbs.div_ceil(2) + nb / 2, blocks_in_row, &mut pf);
             }
             let (px0, px1) = (nb * TN * 4, (nb + cols - 1) * TN * 4);
             let place = (dst, ldc);
@@ -1113,7 +1100,7 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
                 match kern {
                     Kernel::Amx => {
                         let pas = [pa(0), pa(1)];
-                        sweep_in_place((rows, cols), pas, base, [px0, px1], &offs, stride, &lines);
+                        sweep_in_place((rows, cols), pas, base, [px0, px1], &offs, stride, &pf);
                         if let Some(st) = stores.as_mut() {
                             st.after_sweep(((mb, rows), (nb * TN, cols)), (m, ow), place);
                         } else {
@@ -1162,13 +1149,13 @@ unsafe fn sweep_in_place(
     [px0, px1]: [usize; 2],
     offs: &[usize],
     stride: usize,
-    lines: &Prefetch,
+    pf: &Prefetch,
 ) {
     use std::arch::asm;
     let s = 64usize;
     // The prefetches spread over the k steps (a burst fills the line fill buffers and stalls).
-    let per_step = lines.lines().div_ceil(offs.len().max(1));
-    let mut lines = PrefetchCursor::new(lines);
+    let per_step = pf.lines().div_ceil(offs.len().max(1));
+    let mut pf = PrefetchCursor::new(pf);
     unsafe {
         asm!(
             "tilezero tmm0",
@@ -1178,7 +1165,7 @@ unsafe fn sweep_in_place(
             options(nostack, nomem)
         );
         for (i, &o) in offs.iter().enumerate() {
-            lines.issue(per_step);
+            pf.issue(per_step);
             let (pa0, pa1) = (a0.add(i * BLOCK), a1.add(i * BLOCK));
             let (pb0, pb1) = (base.add(px0 + o), base.add(px1 + o));
             match (rows, cols) {

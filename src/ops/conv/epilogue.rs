@@ -188,28 +188,43 @@ unsafe fn linear_avx512(
     r: Option<&[f32]>,
 ) {
     use std::arch::x86_64::*;
-    let (bias, zero) = (_mm512_set1_ps(b), _mm512_setzero_ps());
-    let slope = _mm512_set1_ps(match act {
-        Act::LeakyRelu(s) => s,
-        _ => 0.0,
-    });
+    let bias = _mm512_set1_ps(b);
     for i in (0..n).step_by(16) {
         let w = 16.min(n - i);
         let mask: __mmask16 = if w == 16 { 0xffff } else { (1 << w) - 1 };
         // SAFETY: lanes i .. i + w of src, dst (and r) exist; masked-off lanes are not touched.
         let x = _mm512_add_ps(unsafe { _mm512_maskz_loadu_ps(mask, src.add(i)) }, bias);
-        let mut y = match act {
-            Act::Relu => _mm512_max_ps(x, zero),
-            Act::LeakyRelu(_) => {
-                let neg = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, zero);
-                _mm512_mask_blend_ps(neg, _mm512_mul_ps(x, slope), x)
-            }
-            _ => x,
-        };
+        let mut y = linear_act_v(x, act);
         if let Some(r) = r {
             y = _mm512_add_ps(y, unsafe { _mm512_maskz_loadu_ps(mask, r.as_ptr().add(i)) });
         }
         unsafe { _mm512_mask_storeu_ps(dst.add(i), mask, y) };
+    }
+}
+
+/// The piecewise-linear activations on one vector: ReLU as max(x, 0), leaky ReLU as x where
+/// x >= 0 else x * slope, anything else (none) as x. The one definition the AVX-512 epilogues
+/// share (`linear_avx512`, the upsampling's interleave, the AMX tile epilogue), so they agree
+/// bit for bit.
+///
+/// # Safety
+/// AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+pub(crate) unsafe fn linear_act_v(
+    x: std::arch::x86_64::__m512,
+    act: Act,
+) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    let zero = _mm512_setzero_ps();
+    match act {
+        Act::Relu => _mm512_max_ps(x, zero),
+        Act::LeakyRelu(s) => {
+            let pos = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, zero);
+            _mm512_mask_blend_ps(pos, _mm512_mul_ps(x, _mm512_set1_ps(s)), x)
+        }
+        _ => x,
     }
 }
 
@@ -230,24 +245,13 @@ unsafe fn interleave_linear_avx512(
 ) {
     use std::arch::x86_64::*;
     let n = dst.len();
-    let (bias, zero) = (_mm512_set1_ps(b), _mm512_setzero_ps());
-    let slope = _mm512_set1_ps(match act {
-        Act::LeakyRelu(s) => s,
-        _ => 0.0,
-    });
+    let bias = _mm512_set1_ps(b);
     // Lanes 2i <- even[i], 2i + 1 <- odd[i] (index bit 4 picks the second source).
     let lo = _mm512_set_epi32(23, 7, 22, 6, 21, 5, 20, 4, 19, 3, 18, 2, 17, 1, 16, 0);
     let hi = _mm512_set_epi32(31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8);
     let f = |x: __m512, i: usize, mask: __mmask16| {
         let x = _mm512_add_ps(x, bias);
-        let mut y = match act {
-            Act::Relu => _mm512_max_ps(x, zero),
-            Act::LeakyRelu(_) => {
-                let neg = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(x, zero);
-                _mm512_mask_blend_ps(neg, _mm512_mul_ps(x, slope), x)
-            }
-            _ => x,
-        };
+        let mut y = linear_act_v(x, act);
         if let Some(r) = r {
             // SAFETY: lanes i .. i + popcount(mask) of r exist (r.len() >= n).
             y = _mm512_add_ps(y, unsafe { _mm512_maskz_loadu_ps(mask, r.as_ptr().add(i)) });
