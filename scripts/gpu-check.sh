@@ -73,8 +73,15 @@ for p in post_long post_many; do
   [ -f "$PARITY/$p.case.safetensors" ] && \
     run "parity_$p" "$BIN" --device "$DEV" parity --case "$PARITY/$p.case.safetensors" --json
 done
+# bf16 products (cuBLAS GemmEx on the tensor cores, f32 accumulation): parity judged on the
+# outputs (the bf16 bound), the error of every tensor reported.
+[ -f "$PARITY/small_b0.case.safetensors" ] && \
+  run parity_small_b0_bf16 "$BIN" --device "$DEV" --precision bf16 parity --case "$PARITY/small_b0.case.safetensors" --json
+[ -f "$ROOT/fixtures/golden_odd.case.safetensors" ] && \
+  run parity_golden_odd_bf16 "$BIN" --device "$DEV" --precision bf16 parity --case "$ROOT/fixtures/golden_odd.case.safetensors" --json
 [ -z "${SKIP_BENCH:-}" ] && run bench_long_cuda "$BIN" --device "$DEV" bench --random-weights --preset long --runs "${RUNS:-10}" --warmup 2 --json
 [ -z "${SKIP_BENCH:-}" ] && run bench_short_cuda "$BIN" --device "$DEV" bench --random-weights --preset short --runs "${RUNS:-10}" --warmup 2 --json
+[ -z "${SKIP_BENCH:-}" ] && run bench_long_cuda_bf16 "$BIN" --device "$DEV" --precision bf16 bench --random-weights --preset long --runs "${RUNS:-10}" --warmup 2 --json
 [ -n "${CPU_BENCH:-}" ] && \
   run bench_long_cpu "$BIN" --device cpu bench --random-weights --preset long --runs 3 --json
 
@@ -114,7 +121,7 @@ for n in sorted(os.listdir(d)):
         worst = max(vals) if vals else (float("nan"), "")
         print(f"{n[7:-5]:<18} {str(r.get('pass')):<5} {worst[0]:.2e} {worst[1]}")
 print("\nbench                 forward median  streaming/frame  post   peak RSS")
-for n in ("bench_long_cuda", "bench_short_cuda", "bench_long_cpu"):
+for n in ("bench_long_cuda", "bench_short_cuda", "bench_long_cuda_bf16", "bench_long_cpu"):
     r = load(n)
     if r:
         print(f"{n:<21} {r['forward_ms']['median']:9.1f} ms   {r['streaming_frame_ms']:9.1f} ms  "

@@ -123,11 +123,11 @@ impl Engine {
     }
 
     /// The precision the network's products run in: the runtime's where it takes effect (bf16
-    /// on a CPU with AMX), f32 otherwise (the CUDA kernels are f32 for now).
+    /// on a CPU with AMX, and on CUDA: cuBLAS GemmEx on the tensor cores), f32 otherwise.
     pub fn precision(&self) -> crate::runtime::Precision {
         match self.device {
             Device::Cpu => self.runtime.options().precision.effective(),
-            _ => crate::runtime::Precision::F32,
+            _ => self.runtime.options().precision,
         }
     }
 

@@ -1,8 +1,11 @@
 //! The CUDA side of the custom ops: the PTX that build.rs compiles from `kernels.cu`, launch
-//! helpers, and a row-major view of cuBLAS's sgemm (plain FP32: no TF32).
+//! helpers, and a row-major view of cuBLAS's products: sgemm (plain FP32: no TF32), or GemmEx
+//! on bf16 operands with f32 accumulation and an f32 result (`--precision bf16`).
 
 use candle_core::cuda_backend::cudarc::cublas::{sys, Gemm, GemmConfig, StridedBatchedConfig};
-use candle_core::cuda_backend::cudarc::driver::{CudaView, DevicePtr, DevicePtrMut, LaunchConfig};
+use candle_core::cuda_backend::cudarc::driver::{
+    CudaSlice, CudaView, DevicePtr, DevicePtrMut, LaunchConfig,
+};
 use candle_core::cuda_backend::{CudaDevice, WrapErr};
 use candle_core::{CudaStorage, Layout, Storage, Tensor};
 
@@ -138,5 +141,118 @@ pub fn sgemm_rm<A: DevicePtr<f32>, B: DevicePtr<f32>, C: DevicePtrMut<f32>>(
     let blas = dev.cublas_handle();
     // SAFETY: the callers size a, b and c for these dimensions and strides.
     unsafe { blas.gemm_strided_batched(cfg, b, a, c) }.w()?;
+    Ok(())
+}
+
+/// An operand of [`gemm_rm`]: f32 as stored, or a bf16 copy ([`to_bf16`]).
+pub enum Operand<'a> {
+    F32(CudaView<'a, f32>),
+    Bf16(CudaView<'a, u16>),
+}
+
+impl<'a> Operand<'a> {
+    /// Elements `r` of `f32`, or of its bf16 copy where there is one.
+    pub fn of(
+        f32: &'a CudaView<'a, f32>,
+        bf16: Option<&'a CudaSlice<u16>>,
+        r: std::ops::Range<usize>,
+    ) -> Operand<'a> {
+        match bf16 {
+            Some(b) => Operand::Bf16(b.slice(r)),
+            None => Operand::F32(f32.slice(r)),
+        }
+    }
+}
+
+/// x rounded to bf16 (nearest even) on the device, as u16 bits.
+pub fn to_bf16(dev: &CudaDevice, x: &CudaView<'_, f32>) -> candle_core::Result<CudaSlice<u16>> {
+    let n = x.len();
+    // SAFETY: every element is written by the kernel below.
+    let y = unsafe { dev.alloc::<u16>(n.max(1))? };
+    launch!(dev, "pb_to_bf16", n, [x, &y], [n as i64]);
+    Ok(y)
+}
+
+/// [`sgemm_rm`] on either operand kind: both f32 (sgemm), or both bf16 (GemmEx on the tensor
+/// cores, f32 accumulation, C in f32).
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_rm<C: DevicePtrMut<f32>>(
+    dev: &CudaDevice,
+    (m, n, k): (usize, usize, usize),
+    a: &Operand<'_>,
+    a_km: bool,
+    stride_a: usize,
+    b: &Operand<'_>,
+    stride_b: usize,
+    c: &mut C,
+    stride_c: usize,
+    batch: usize,
+) -> candle_core::Result<()> {
+    let (a, b) = match (a, b) {
+        (Operand::F32(a), Operand::F32(b)) => {
+            return sgemm_rm(
+                dev,
+                (m, n, k),
+                a,
+                a_km,
+                stride_a,
+                b,
+                stride_b,
+                c,
+                stride_c,
+                batch,
+            )
+        }
+        (Operand::Bf16(a), Operand::Bf16(b)) => (a, b),
+        _ => candle_core::bail!("gemm: operands of two precisions"),
+    };
+    let int = |v: usize| -> candle_core::Result<i32> {
+        i32::try_from(v)
+            .map_err(|_| candle_core::Error::Msg(format!("gemm: dimension {v} too large")))
+    };
+    let (mi, ni, ki, bi) = (int(m)?, int(n)?, int(k)?, int(batch)?);
+    let stream = dev.cuda_stream();
+    let blas = dev.cublas_handle();
+    let (pa, _ga) = a.device_ptr(&stream);
+    let (pb, _gb) = b.device_ptr(&stream);
+    let (pc, _gc) = c.device_ptr_mut(&stream);
+    let (alpha, beta) = (1.0f32, 0.0f32);
+    let bf = sys::cudaDataType_t::CUDA_R_16BF;
+    // Column-major view as in `sgemm_rm`: C^T (n x m) = B^T (n x k) * op(A)^T (k x m).
+    let transb = if a_km {
+        sys::cublasOperation_t::CUBLAS_OP_T
+    } else {
+        sys::cublasOperation_t::CUBLAS_OP_N
+    };
+    // SAFETY: the callers size a, b and c for these dimensions and strides; the pointers stay
+    // valid while the guards live (to the end of this function).
+    unsafe {
+        candle_core::cuda_backend::cudarc::cublas::result::gemm_strided_batched_ex(
+            *blas.handle(),
+            sys::cublasOperation_t::CUBLAS_OP_N,
+            transb,
+            ni,
+            mi,
+            ki,
+            (&alpha) as *const f32 as *const _,
+            pb as *const _,
+            bf,
+            ni,
+            stride_b as i64,
+            pa as *const _,
+            bf,
+            if a_km { mi } else { ki },
+            stride_a as i64,
+            (&beta) as *const f32 as *const _,
+            pc as *mut _,
+            sys::cudaDataType_t::CUDA_R_32F,
+            ni,
+            stride_c as i64,
+            bi,
+            sys::cublasComputeType_t::CUBLAS_COMPUTE_32F,
+            sys::cublasGemmAlgo_t::CUBLAS_GEMM_DEFAULT,
+        )
+    }
+    .w()?;
     Ok(())
 }

@@ -233,3 +233,16 @@ extern "C" __global__ void pb_upsample_bilinear(const float* __restrict__ x,
         y[i] = __fadd_rn(__fmul_rn(r0, 1.0f - wx), __fmul_rn(r1, wx));
     }
 }
+
+// y = x rounded to bfloat16 (nearest, ties to even; NaN stays a quiet NaN), as the bits: the
+// operands of the bf16 products (cuBLAS GemmEx on the tensor cores, f32 accumulation).
+extern "C" __global__ void pb_to_bf16(const float* __restrict__ x, uint16_t* __restrict__ y,
+                                      int64_t n) {
+    for (int64_t i = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; i < n;
+         i += (int64_t)gridDim.x * blockDim.x) {
+        const uint32_t b = __float_as_uint(x[i]);
+        y[i] = (b & 0x7fffffffu) > 0x7f800000u
+                   ? (uint16_t)((b >> 16) | 0x40u)
+                   : (uint16_t)((b + 0x7fffu + ((b >> 16) & 1u)) >> 16);
+    }
+}

@@ -17,7 +17,7 @@ impl ConvOp {
         lw: &Layout,
         residual: Option<(&candle_core::CudaStorage, &Layout)>,
     ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
-        use crate::ops::cuda::{launch, sgemm_rm, view, with_held};
+        use crate::ops::cuda::{gemm_rm, launch, to_bf16, view, with_held, Operand};
         use candle_core::backend::BackendStorage;
         let name = NAME;
         let dev = sx.device().clone();
@@ -48,15 +48,27 @@ impl ConvOp {
         }
         // SAFETY: every element is written below before anything reads it.
         let mut out = unsafe { dev.alloc::<f32>(total.max(1))? };
+        // `--precision bf16`: the products' operands rounded to bf16 (the weights and the input
+        // once per call, an unfolded input per image), f32 accumulation and output; the
+        // epilogue stays f32.
+        let bf16 = self.precision == super::Precision::Bf16;
+        let half = |v: &candle_core::cuda_backend::cudarc::driver::CudaView<'_, f32>| {
+            bf16.then(|| to_bf16(&dev, v)).transpose()
+        };
+        // The input itself is an operand of the 1x1 and transposed products only.
+        let direct_input = g.is_pointwise() || matches!(self.kind, Kind::Transposed { .. });
+        let wb = half(&w)?;
+        let xb = if direct_input { half(&x)? } else { None };
         if let Kind::Transposed { .. } = self.kind {
             let (kh, kw) = (g.kh, g.kw);
             let hw = h * wd;
             let m = cout * kh * kw;
             let mut cols = unsafe { dev.alloc::<f32>((m * hw).max(1))? };
             for img in 0..n {
-                let xi = x.slice(img * cin * hw..(img + 1) * cin * hw);
+                let xi = Operand::of(&x, xb.as_ref(), img * cin * hw..(img + 1) * cin * hw);
+                let wo = Operand::of(&w, wb.as_ref(), 0..w.len());
                 // cols (m x hw) = W^T (W stored cin x m) * x_img (cin x hw).
-                sgemm_rm(&dev, (m, hw, cin), &w, true, 0, &xi, 0, &mut cols, 0, 1)?;
+                gemm_rm(&dev, (m, hw, cin), &wo, true, 0, &xi, 0, &mut cols, 0, 1)?;
                 let mut oi = out.slice_mut(img * cout * p..(img + 1) * cout * p);
                 launch!(
                     dev,
@@ -101,26 +113,28 @@ impl ConvOp {
                                 [&w, &sc, &ws],
                                 [n as i32, cout as i32, cin as i32]
                             );
-                            sgemm_rm(
+                            let wsv = ws.slice(0..n * cout * cin);
+                            let wsb = half(&wsv)?;
+                            gemm_rm(
                                 &dev,
                                 (cout, p, cin),
-                                &ws,
+                                &Operand::of(&wsv, wsb.as_ref(), 0..n * cout * cin),
                                 false,
                                 cout * cin,
-                                &x,
+                                &Operand::of(&x, xb.as_ref(), 0..x.len()),
                                 cin * p,
                                 &mut out,
                                 cout * p,
                                 n,
                             )
                         }
-                        None => sgemm_rm(
+                        None => gemm_rm(
                             &dev,
                             (cout, p, cin),
-                            &w,
+                            &Operand::of(&w, wb.as_ref(), 0..w.len()),
                             false,
                             0,
-                            &x,
+                            &Operand::of(&x, xb.as_ref(), 0..x.len()),
                             cin * p,
                             &mut out,
                             cout * p,
@@ -143,7 +157,13 @@ impl ConvOp {
                         ]
                     );
                     let mut oi = out.slice_mut(img * cout * p..(img + 1) * cout * p);
-                    sgemm_rm(&dev, (cout, p, k), &w, false, 0, &col, 0, &mut oi, 0, 1)?;
+                    let cv = col.slice(0..k * p);
+                    let cb = half(&cv)?;
+                    let (wo, co) = (
+                        Operand::of(&w, wb.as_ref(), 0..w.len()),
+                        Operand::of(&cv, cb.as_ref(), 0..k * p),
+                    );
+                    gemm_rm(&dev, (cout, p, k), &wo, false, 0, &co, 0, &mut oi, 0, 1)?;
                 }
             }
         }
