@@ -57,7 +57,12 @@ impl ConvOp {
         };
         // The input itself is an operand of the 1x1 and transposed products only.
         let direct_input = g.is_pointwise() || matches!(self.kind, Kind::Transposed { .. });
-        let wb = half(&w)?;
+        // With the squeeze scale the product's weights are the per-image scaled ones.
+        let wb = if self.in_scale.is_some() {
+            None
+        } else {
+            half(&w)?
+        };
         let xb = if direct_input { half(&x)? } else { None };
         if let Kind::Transposed { .. } = self.kind {
             let (kh, kw) = (g.kh, g.kw);
