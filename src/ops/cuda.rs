@@ -94,6 +94,11 @@ pub fn with_held_u32<R>(
     }
 }
 
+/// A product dimension as cuBLAS takes it.
+fn int(v: usize) -> candle_core::Result<i32> {
+    i32::try_from(v).map_err(|_| candle_core::Error::Msg(format!("gemm: dimension {v} too large")))
+}
+
 /// Row-major, batched: C_i (m x n) = op(A_i) (m x k) * B_i (k x n), C and B with row stride n.
 /// `a_km`: A is stored (k x m) row-major (op = transpose); otherwise (m x k). Strides in
 /// elements between batch items (0: shared).
@@ -110,10 +115,6 @@ pub fn sgemm_rm<A: DevicePtr<f32>, B: DevicePtr<f32>, C: DevicePtrMut<f32>>(
     stride_c: usize,
     batch: usize,
 ) -> candle_core::Result<()> {
-    let int = |v: usize| -> candle_core::Result<i32> {
-        i32::try_from(v)
-            .map_err(|_| candle_core::Error::Msg(format!("gemm: dimension {v} too large")))
-    };
     // Column-major view: C^T (n x m) = B^T (n x k) * op(A)^T (k x m).
     let gemm = GemmConfig {
         transa: sys::cublasOperation_t::CUBLAS_OP_N,
@@ -205,10 +206,6 @@ pub fn gemm_rm<C: DevicePtrMut<f32>>(
         }
         (Operand::Bf16(a), Operand::Bf16(b)) => (a, b),
         _ => candle_core::bail!("gemm: operands of two precisions"),
-    };
-    let int = |v: usize| -> candle_core::Result<i32> {
-        i32::try_from(v)
-            .map_err(|_| candle_core::Error::Msg(format!("gemm: dimension {v} too large")))
     };
     let (mi, ni, ki, bi) = (int(m)?, int(n)?, int(k)?, int(batch)?);
     let stream = dev.cuda_stream();

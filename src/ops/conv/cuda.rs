@@ -69,9 +69,9 @@ impl ConvOp {
             let hw = h * wd;
             let m = cout * kh * kw;
             let mut cols = unsafe { dev.alloc::<f32>((m * hw).max(1))? };
+            let wo = Operand::of(&w, wb.as_ref(), 0..w.len());
             for img in 0..n {
                 let xi = Operand::of(&x, xb.as_ref(), img * cin * hw..(img + 1) * cin * hw);
-                let wo = Operand::of(&w, wb.as_ref(), 0..w.len());
                 // cols (m x hw) = W^T (W stored cin x m) * x_img (cin x hw).
                 gemm_rm(&dev, (m, hw, cin), &wo, true, 0, &xi, 0, &mut cols, 0, 1)?;
                 let mut oi = out.slice_mut(img * cout * p..(img + 1) * cout * p);
