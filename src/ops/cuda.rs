@@ -2,6 +2,7 @@
 //! helpers, and a row-major view of cuBLAS's products: sgemm (plain FP32: no TF32), or GemmEx
 //! on bf16 operands with f32 accumulation and an f32 result (`--precision bf16`).
 
+use super::cuda_plan::ColMajorGemm;
 use candle_core::cuda_backend::cudarc::cublas::{sys, Gemm, GemmConfig, StridedBatchedConfig};
 use candle_core::cuda_backend::cudarc::driver::{
     CudaSlice, CudaView, DevicePtr, DevicePtrMut, LaunchConfig,
@@ -34,13 +35,13 @@ macro_rules! launch {
 }
 pub(crate) use launch;
 
-/// One thread per element, grid-stride loops in the kernels cap the grid.
+/// One thread per element, grid-stride loops in the kernels cap the grid
+/// ([`launch_dims`](super::cuda_plan::launch_dims)).
 pub fn launch_cfg(total: usize) -> LaunchConfig {
-    const THREADS: usize = 256;
-    let blocks = total.div_ceil(THREADS).clamp(1, 1 << 20) as u32;
+    let (blocks, threads) = super::cuda_plan::launch_dims(total);
     LaunchConfig {
         grid_dim: (blocks, 1, 1),
-        block_dim: (THREADS as u32, 1, 1),
+        block_dim: (threads, 1, 1),
         shared_mem_bytes: 0,
     }
 }
@@ -101,7 +102,8 @@ fn int(v: usize) -> candle_core::Result<i32> {
 
 /// Row-major, batched: C_i (m x n) = op(A_i) (m x k) * B_i (k x n), C and B with row stride n.
 /// `a_km`: A is stored (k x m) row-major (op = transpose); otherwise (m x k). Strides in
-/// elements between batch items (0: shared).
+/// elements between batch items (0: shared). The column-major arguments are
+/// [`ColMajorGemm::row_major`]'s.
 #[allow(clippy::too_many_arguments)]
 pub fn sgemm_rm<A: DevicePtr<f32>, B: DevicePtr<f32>, C: DevicePtrMut<f32>>(
     dev: &CudaDevice,
@@ -115,34 +117,39 @@ pub fn sgemm_rm<A: DevicePtr<f32>, B: DevicePtr<f32>, C: DevicePtrMut<f32>>(
     stride_c: usize,
     batch: usize,
 ) -> candle_core::Result<()> {
-    // Column-major view: C^T (n x m) = B^T (n x k) * op(A)^T (k x m).
+    let g = ColMajorGemm::row_major((m, n, k), a_km, stride_a, stride_b, stride_c, batch);
     let gemm = GemmConfig {
         transa: sys::cublasOperation_t::CUBLAS_OP_N,
-        transb: if a_km {
-            sys::cublasOperation_t::CUBLAS_OP_T
-        } else {
-            sys::cublasOperation_t::CUBLAS_OP_N
-        },
-        m: int(n)?,
-        n: int(m)?,
-        k: int(k)?,
+        transb: op(g.trans_b),
+        m: int(g.m)?,
+        n: int(g.n)?,
+        k: int(g.k)?,
         alpha: 1.0f32,
-        lda: int(n)?,
-        ldb: int(if a_km { m } else { k })?,
+        lda: int(g.lda)?,
+        ldb: int(g.ldb)?,
         beta: 0.0f32,
-        ldc: int(n)?,
+        ldc: int(g.ldc)?,
     };
     let cfg = StridedBatchedConfig {
         gemm,
-        batch_size: int(batch)?,
-        stride_a: stride_b as i64,
-        stride_b: stride_a as i64,
-        stride_c: stride_c as i64,
+        batch_size: int(g.batch)?,
+        stride_a: g.stride_a as i64,
+        stride_b: g.stride_b as i64,
+        stride_c: g.stride_c as i64,
     };
     let blas = dev.cublas_handle();
-    // SAFETY: the callers size a, b and c for these dimensions and strides.
+    // SAFETY: the callers size a, b and c for these dimensions and strides; cuBLAS's first
+    // operand is our B (see `ColMajorGemm`).
     unsafe { blas.gemm_strided_batched(cfg, b, a, c) }.w()?;
     Ok(())
+}
+
+fn op(transpose: bool) -> sys::cublasOperation_t {
+    if transpose {
+        sys::cublasOperation_t::CUBLAS_OP_T
+    } else {
+        sys::cublasOperation_t::CUBLAS_OP_N
+    }
 }
 
 /// An operand of [`gemm_rm`]: f32 as stored, or a bf16 copy ([`to_bf16`]).
@@ -207,7 +214,7 @@ pub fn gemm_rm<C: DevicePtrMut<f32>>(
         (Operand::Bf16(a), Operand::Bf16(b)) => (a, b),
         _ => candle_core::bail!("gemm: operands of two precisions"),
     };
-    let (mi, ni, ki, bi) = (int(m)?, int(n)?, int(k)?, int(batch)?);
+    let g = ColMajorGemm::row_major((m, n, k), a_km, stride_a, stride_b, stride_c, batch);
     let stream = dev.cuda_stream();
     let blas = dev.cublas_handle();
     let (pa, _ga) = a.device_ptr(&stream);
@@ -215,37 +222,32 @@ pub fn gemm_rm<C: DevicePtrMut<f32>>(
     let (pc, _gc) = c.device_ptr_mut(&stream);
     let (alpha, beta) = (1.0f32, 0.0f32);
     let bf = sys::cudaDataType_t::CUDA_R_16BF;
-    // Column-major view as in `sgemm_rm`: C^T (n x m) = B^T (n x k) * op(A)^T (k x m).
-    let transb = if a_km {
-        sys::cublasOperation_t::CUBLAS_OP_T
-    } else {
-        sys::cublasOperation_t::CUBLAS_OP_N
-    };
     // SAFETY: the callers size a, b and c for these dimensions and strides; the pointers stay
-    // valid while the guards live (to the end of this function).
+    // valid while the guards live (to the end of this function). cuBLAS's first operand is
+    // our B (see `ColMajorGemm`).
     unsafe {
         candle_core::cuda_backend::cudarc::cublas::result::gemm_strided_batched_ex(
             *blas.handle(),
             sys::cublasOperation_t::CUBLAS_OP_N,
-            transb,
-            ni,
-            mi,
-            ki,
+            op(g.trans_b),
+            int(g.m)?,
+            int(g.n)?,
+            int(g.k)?,
             (&alpha) as *const f32 as *const _,
             pb as *const _,
             bf,
-            ni,
-            stride_b as i64,
+            int(g.lda)?,
+            g.stride_a as i64,
             pa as *const _,
             bf,
-            if a_km { mi } else { ki },
-            stride_a as i64,
+            int(g.ldb)?,
+            g.stride_b as i64,
             (&beta) as *const f32 as *const _,
             pc as *mut _,
             sys::cudaDataType_t::CUDA_R_32F,
-            ni,
-            stride_c as i64,
-            bi,
+            int(g.ldc)?,
+            g.stride_c as i64,
+            int(g.batch)?,
             sys::cublasComputeType_t::CUBLAS_COMPUTE_32F,
             sys::cublasGemmAlgo_t::CUBLAS_GEMM_DEFAULT,
         )

@@ -8,6 +8,9 @@ pub mod amx;
 pub mod conv;
 #[cfg(feature = "cuda")]
 pub(crate) mod cuda;
+pub mod cuda_plan;
+#[cfg(test)]
+mod kernels_on_host;
 pub mod pool;
 pub mod softmax;
 pub mod splat;

@@ -30,8 +30,9 @@ pub fn upsample_bilinear(
     })
 }
 
-/// Source taps (i0, i1, weight of i1) of every output index along one axis.
-fn taps(
+/// Source taps (i0, i1, weight of i1) of every output index along one axis (the CUDA side
+/// uploads the same ones).
+pub(super) fn taps(
     n_in: usize,
     n_out: usize,
     align_corners: bool,

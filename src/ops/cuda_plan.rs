@@ -1,0 +1,66 @@
+//! What the CUDA side hands the driver and cuBLAS, computed without CUDA: the launch shape of
+//! every kernel in `kernels.cu` and the column-major arguments of a row-major product. Kept out
+//! of the `cuda` feature so the host tests (`kernels_on_host`) check the very arithmetic the
+//! GPU path runs, with `kernels.cu` compiled for the CPU.
+
+/// Threads per block of every launch.
+pub const THREADS: usize = 256;
+/// The most blocks a launch asks for; the kernels' grid-stride loops cover the rest.
+pub const MAX_BLOCKS: usize = 1 << 20;
+
+/// (blocks, threads per block) for a kernel over `total` elements: one thread per element up
+/// to the grid cap.
+pub fn launch_dims(total: usize) -> (u32, u32) {
+    let blocks = total.div_ceil(THREADS).clamp(1, MAX_BLOCKS) as u32;
+    (blocks, THREADS as u32)
+}
+
+/// A row-major batched product C_i (m x n) = op(A_i) (m x k) * B_i (k x n) as cuBLAS's
+/// column-major `gemmStridedBatched` takes it: C^T (n x m) = B^T (n x k) * op(A)^T (k x m), so
+/// cuBLAS's first operand is our B (never transposed) and its second our A.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ColMajorGemm {
+    /// cuBLAS's `transb`: our A is stored (k x m) row-major and read transposed.
+    pub trans_b: bool,
+    /// cuBLAS's m, n, k.
+    pub m: usize,
+    pub n: usize,
+    pub k: usize,
+    pub lda: usize,
+    pub ldb: usize,
+    pub ldc: usize,
+    /// Element strides between batch items of cuBLAS's A (our B), B (our A) and C.
+    pub stride_a: usize,
+    pub stride_b: usize,
+    pub stride_c: usize,
+    pub batch: usize,
+}
+
+impl ColMajorGemm {
+    /// The arguments for C (m x n, row stride n) = op(A) * B (k x n, row stride n), A stored
+    /// (k x m) when `a_km`, else (m x k); strides in elements between batch items (0: one
+    /// operand shared by every item).
+    #[allow(clippy::too_many_arguments)]
+    pub fn row_major(
+        (m, n, k): (usize, usize, usize),
+        a_km: bool,
+        stride_a: usize,
+        stride_b: usize,
+        stride_c: usize,
+        batch: usize,
+    ) -> ColMajorGemm {
+        ColMajorGemm {
+            trans_b: a_km,
+            m: n,
+            n: m,
+            k,
+            lda: n,
+            ldb: if a_km { m } else { k },
+            ldc: n,
+            stride_a: stride_b,
+            stride_b: stride_a,
+            stride_c,
+            batch,
+        }
+    }
+}

@@ -1,0 +1,1103 @@
+//! `kernels.cu` run on the CPU: every kernel compiled as host C++ (`kernels_host.h` stands in
+//! for the CUDA built-ins) and called once per (block, thread) of its launch, with the launch
+//! shape the GPU path uses ([`launch_dims`]) and again with a small grid that makes every
+//! thread loop. The products go through a column-major reference of cuBLAS's
+//! `gemmStridedBatched`, fed the arguments the GPU path computes ([`ColMajorGemm`]), in the
+//! sequence `conv/cuda.rs` runs. Oracles: candle's stock CPU convs, and the engine's CPU ops
+//! where the GPU kernel promises their bits (warp, upsampling, splat, bf16 rounding).
+//!
+//! No GPU has run these kernels yet; this checks their index arithmetic, launch coverage and
+//! the row-major-to-cuBLAS mapping here, so a GPU session spends its minutes on the GPU. It
+//! needs a C++ compiler (`CXX`, else `c++`); `POWERBEV_SKIP_HOST_KERNELS=1` skips it.
+
+use super::affine_warp::affine_warp;
+use super::conv::{apply_act, Act};
+use super::cuda_plan::{launch_dims, ColMajorGemm};
+use super::splat::{splat, SplatIndex};
+use super::upsample::{taps, upsample_bilinear};
+use candle_core::{Device, Tensor};
+use std::ffi::{c_void, CString};
+use std::sync::{Arc, OnceLock};
+
+type SetThread = unsafe extern "C" fn(u32, u32, u32, u32);
+type Im2col =
+    unsafe extern "C" fn(*const f32, *mut f32, i32, i32, i32, i32, i32, i32, i32, i32, i32, i32);
+type Epilogue =
+    unsafe extern "C" fn(*mut f32, *const f32, *const f32, i32, i64, i64, i32, f32, i32, i32);
+type ScaleWeights = unsafe extern "C" fn(*const f32, *const f32, *mut f32, i32, i32, i32);
+type Col2im =
+    unsafe extern "C" fn(*const f32, *mut f32, i32, i32, i32, i32, i32, i32, i32, i32, i32, i32);
+type Depthwise = unsafe extern "C" fn(
+    *const f32,
+    *const f32,
+    *const f32,
+    *mut f32,
+    i32,
+    i32,
+    i32,
+    i32,
+    i32,
+    i32,
+    i32,
+    i32,
+    i32,
+    i32,
+    i32,
+    i32,
+    f32,
+    i32,
+);
+type Splat = unsafe extern "C" fn(
+    *const f32,
+    *const f32,
+    *const i32,
+    *const i32,
+    *mut f32,
+    i32,
+    i32,
+    i32,
+    i32,
+    i32,
+    i32,
+);
+type Warp = unsafe extern "C" fn(*const f32, *const f32, *mut f32, i32, i32, i32, i32);
+type Upsample = unsafe extern "C" fn(
+    *const f32,
+    *const i32,
+    *const f32,
+    *const i32,
+    *const f32,
+    *mut f32,
+    i32,
+    i32,
+    i32,
+    i32,
+    i32,
+);
+type ToBf16 = unsafe extern "C" fn(*const f32, *mut u16, i64);
+
+/// The host build of `kernels.cu`, loaded once per test process.
+struct Kernels {
+    set_thread: SetThread,
+    im2col: Im2col,
+    epilogue: Epilogue,
+    scale_weights: ScaleWeights,
+    col2im: Col2im,
+    depthwise: Depthwise,
+    splat: Splat,
+    warp: Warp,
+    upsample: Upsample,
+    to_bf16: ToBf16,
+}
+
+fn compile() -> Result<Kernels, String> {
+    let src = concat!(env!("CARGO_MANIFEST_DIR"), "/src/ops");
+    let dir = std::env::temp_dir().join(format!("powerbev-kernels-host-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let so = dir.join("libpowerbev_kernels_host.so");
+    let cxx = std::env::var("CXX").unwrap_or_else(|_| "c++".into());
+    let out = std::process::Command::new(&cxx)
+        .args([
+            "-std=c++17",
+            "-O1",
+            "-ffp-contract=off",
+            "-fPIC",
+            "-shared",
+            "-x",
+            "c++",
+        ])
+        .arg("-include")
+        .arg(format!("{src}/kernels_host.h"))
+        .arg(format!("{src}/kernels.cu"))
+        .arg("-o")
+        .arg(&so)
+        .output()
+        .map_err(|e| format!("{cxx}: {e} (a C++ compiler is needed; CXX names another)"))?;
+    if !out.status.success() {
+        return Err(format!(
+            "{cxx} failed on kernels.cu:\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        ));
+    }
+    let path = CString::new(so.to_string_lossy().as_bytes()).map_err(|e| e.to_string())?;
+    // SAFETY: a library this function just built; it runs no initialisers beyond its statics.
+    let handle = unsafe { libc::dlopen(path.as_ptr(), libc::RTLD_NOW | libc::RTLD_LOCAL) };
+    if handle.is_null() {
+        return Err(format!("dlopen {}", so.display()));
+    }
+    let sym = |name: &str| -> Result<*mut c_void, String> {
+        let c = CString::new(name).map_err(|e| e.to_string())?;
+        // SAFETY: a valid handle and a NUL-terminated name.
+        let p = unsafe { libc::dlsym(handle, c.as_ptr()) };
+        if p.is_null() {
+            Err(format!("kernels.cu has no `{name}`"))
+        } else {
+            Ok(p)
+        }
+    };
+    // SAFETY: each symbol is the extern "C" function of that name in kernels.cu (or the
+    // shim), whose parameter list the type spells out.
+    unsafe {
+        Ok(Kernels {
+            set_thread: std::mem::transmute::<*mut c_void, SetThread>(sym("pb_host_set_thread")?),
+            im2col: std::mem::transmute::<*mut c_void, Im2col>(sym("pb_im2col")?),
+            epilogue: std::mem::transmute::<*mut c_void, Epilogue>(sym("pb_epilogue")?),
+            scale_weights: std::mem::transmute::<*mut c_void, ScaleWeights>(sym(
+                "pb_scale_weights",
+            )?),
+            col2im: std::mem::transmute::<*mut c_void, Col2im>(sym("pb_col2im")?),
+            depthwise: std::mem::transmute::<*mut c_void, Depthwise>(sym("pb_depthwise")?),
+            splat: std::mem::transmute::<*mut c_void, Splat>(sym("pb_splat")?),
+            warp: std::mem::transmute::<*mut c_void, Warp>(sym("pb_affine_warp")?),
+            upsample: std::mem::transmute::<*mut c_void, Upsample>(sym("pb_upsample_bilinear")?),
+            to_bf16: std::mem::transmute::<*mut c_void, ToBf16>(sym("pb_to_bf16")?),
+        })
+    }
+}
+
+/// The kernels, or None when skipped on purpose; a failed build fails the test.
+fn kernels() -> Option<&'static Kernels> {
+    static K: OnceLock<Result<Kernels, String>> = OnceLock::new();
+    if std::env::var_os("POWERBEV_SKIP_HOST_KERNELS").is_some_and(|v| v == "1") {
+        eprintln!("kernels_on_host: skipped (POWERBEV_SKIP_HOST_KERNELS=1)");
+        return None;
+    }
+    match K.get_or_init(compile) {
+        Ok(k) => Some(k),
+        Err(e) => panic!("kernels.cu on the host: {e}"),
+    }
+}
+
+/// The launches each kernel is run under: the engine's, and 3 blocks of 32 threads (every
+/// thread's grid-stride loop takes many steps).
+#[derive(Clone, Copy, Debug)]
+enum Grid {
+    Engine,
+    Small,
+}
+
+const GRIDS: [Grid; 2] = [Grid::Engine, Grid::Small];
+
+/// Calls `kernel` once per (block, thread) of the launch over `total` elements.
+fn launch(k: &Kernels, grid: Grid, total: usize, mut kernel: impl FnMut()) {
+    let (blocks, threads) = match grid {
+        Grid::Engine => launch_dims(total),
+        Grid::Small => (3, 32),
+    };
+    for b in 0..blocks {
+        for t in 0..threads {
+            // SAFETY: sets the shim's thread-local built-ins.
+            unsafe { (k.set_thread)(b, t, blocks, threads) };
+            kernel();
+        }
+    }
+}
+
+/// cuBLAS's column-major strided-batched product as its documentation defines it, from the
+/// arguments `g` (first operand never transposed): C_i = A_i (m x k) * op(B_i) (k x n).
+/// Indexing panics where an argument reaches past its buffer.
+fn cublas_gemm(g: &ColMajorGemm, a: &[f32], b: &[f32], c: &mut [f32]) {
+    for bi in 0..g.batch {
+        for j in 0..g.n {
+            for i in 0..g.m {
+                let mut s = 0f64;
+                for l in 0..g.k {
+                    let av = a[bi * g.stride_a + i + l * g.lda];
+                    let bv = if g.trans_b {
+                        b[bi * g.stride_b + j + l * g.ldb]
+                    } else {
+                        b[bi * g.stride_b + l + j * g.ldb]
+                    };
+                    s += av as f64 * bv as f64;
+                }
+                c[bi * g.stride_c + i + j * g.ldc] = s as f32;
+            }
+        }
+    }
+}
+
+/// `ops::cuda::sgemm_rm` with the reference product: cuBLAS's first operand is our B.
+#[allow(clippy::too_many_arguments)]
+fn gemm_rm(
+    mnk: (usize, usize, usize),
+    a: &[f32],
+    a_km: bool,
+    stride_a: usize,
+    b: &[f32],
+    stride_b: usize,
+    c: &mut [f32],
+    stride_c: usize,
+    batch: usize,
+) {
+    let g = ColMajorGemm::row_major(mnk, a_km, stride_a, stride_b, stride_c, batch);
+    cublas_gemm(&g, b, a, c);
+}
+
+fn rng(seed: u64) -> impl FnMut() -> f32 {
+    let mut s = seed;
+    move || {
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    }
+}
+
+fn random(n: usize, seed: u64) -> Vec<f32> {
+    let mut r = rng(seed);
+    (0..n).map(|_| r()).collect()
+}
+
+fn to_vec(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1().unwrap()
+}
+
+fn assert_close(got: &[f32], want: &[f32], what: &str) {
+    assert_eq!(got.len(), want.len(), "{what}: lengths");
+    let scale = want.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        assert!(
+            (g - w).abs() <= 2e-6 * scale,
+            "{what}: element {i}: {g} vs {w} (largest |value| {scale})"
+        );
+    }
+}
+
+/// The epilogue kernel over `y` (N, C, P) as `conv/cuda.rs` launches it.
+fn run_epilogue(
+    k: &Kernels,
+    grid: Grid,
+    y: &mut [f32],
+    (c, p): (usize, usize),
+    bias: Option<&[f32]>,
+    res: Option<&[f32]>,
+    act: Act,
+) {
+    let (code, slope) = super::conv::act_code(act);
+    if bias.is_none() && res.is_none() && code == 0 {
+        return; // conv/cuda.rs skips the launch
+    }
+    let total = y.len();
+    let fallback = y.as_ptr();
+    let (b, r) = (
+        bias.map_or(fallback, |b| b.as_ptr()),
+        res.map_or(fallback, |r| r.as_ptr()),
+    );
+    let yp = y.as_mut_ptr();
+    launch(k, grid, total, || unsafe {
+        (k.epilogue)(
+            yp,
+            b,
+            r,
+            c as i32,
+            p as i64,
+            total as i64,
+            code,
+            slope,
+            bias.is_some() as i32,
+            res.is_some() as i32,
+        )
+    });
+}
+
+/// act(conv + bias) + residual with candle's stock ops; `pad` (top, bottom, left, right).
+#[allow(clippy::too_many_arguments)]
+fn candle_conv(
+    x: &Tensor,
+    w: &Tensor,
+    stride: usize,
+    pad: [usize; 4],
+    bias: Option<&[f32]>,
+    act: Act,
+    res: Option<&Tensor>,
+    groups: usize,
+) -> Vec<f32> {
+    let xp = x
+        .pad_with_zeros(2, pad[0], pad[1])
+        .unwrap()
+        .pad_with_zeros(3, pad[2], pad[3])
+        .unwrap();
+    let mut y = xp.conv2d(w, 0, stride, 1, groups).unwrap();
+    if let Some(b) = bias {
+        let bt = Tensor::from_slice(b, (1, b.len(), 1, 1), &Device::Cpu).unwrap();
+        y = y.broadcast_add(&bt).unwrap();
+    }
+    y = apply_act(&y, act).unwrap();
+    if let Some(r) = res {
+        y = (y + r).unwrap();
+    }
+    to_vec(&y)
+}
+
+struct ConvCase {
+    n: usize,
+    cin: usize,
+    hw: (usize, usize),
+    cout: usize,
+    k: usize,
+    stride: usize,
+    pad: [usize; 4],
+    act: Act,
+    bias: bool,
+    residual: bool,
+}
+
+#[test]
+fn convs_by_im2col_and_the_cublas_mapping_match_candle() {
+    let Some(kern) = kernels() else { return };
+    let cases = [
+        ConvCase {
+            n: 2,
+            cin: 3,
+            hw: (9, 11),
+            cout: 5,
+            k: 3,
+            stride: 1,
+            pad: [1; 4],
+            act: Act::LeakyRelu(0.01),
+            bias: true,
+            residual: true,
+        },
+        ConvCase {
+            n: 1,
+            cin: 4,
+            hw: (10, 7),
+            cout: 6,
+            k: 3,
+            stride: 2,
+            pad: [0, 1, 0, 1],
+            act: Act::Swish,
+            bias: true,
+            residual: false,
+        },
+        ConvCase {
+            n: 2,
+            cin: 5,
+            hw: (8, 8),
+            cout: 3,
+            k: 5,
+            stride: 2,
+            pad: [2, 2, 1, 2],
+            act: Act::Relu,
+            bias: false,
+            residual: true,
+        },
+        ConvCase {
+            n: 1,
+            cin: 2,
+            hw: (6, 5),
+            cout: 4,
+            k: 3,
+            stride: 1,
+            pad: [1; 4],
+            act: Act::None,
+            bias: false,
+            residual: false,
+        },
+        // 1x1: one batched product over the images.
+        ConvCase {
+            n: 3,
+            cin: 6,
+            hw: (5, 7),
+            cout: 4,
+            k: 1,
+            stride: 1,
+            pad: [0; 4],
+            act: Act::None,
+            bias: true,
+            residual: true,
+        },
+    ];
+    for (ci, c) in cases.iter().enumerate() {
+        let (h, w) = c.hw;
+        let oh = (h + c.pad[0] + c.pad[1] - c.k) / c.stride + 1;
+        let ow = (w + c.pad[2] + c.pad[3] - c.k) / c.stride + 1;
+        let p = oh * ow;
+        let x = random(c.n * c.cin * h * w, 1 + ci as u64);
+        let wt = random(c.cout * c.cin * c.k * c.k, 50 + ci as u64);
+        let bias = c.bias.then(|| random(c.cout, 90 + ci as u64));
+        let res = c
+            .residual
+            .then(|| random(c.n * c.cout * p, 130 + ci as u64));
+        let xt = Tensor::from_slice(&x, (c.n, c.cin, h, w), &Device::Cpu).unwrap();
+        let wtt = Tensor::from_slice(&wt, (c.cout, c.cin, c.k, c.k), &Device::Cpu).unwrap();
+        let rt = res
+            .as_ref()
+            .map(|r| Tensor::from_slice(r, (c.n, c.cout, oh, ow), &Device::Cpu).unwrap());
+        let want = candle_conv(
+            &xt,
+            &wtt,
+            c.stride,
+            c.pad,
+            bias.as_deref(),
+            c.act,
+            rt.as_ref(),
+            1,
+        );
+        let mut outs = Vec::new();
+        for grid in GRIDS {
+            let mut out = vec![f32::NAN; c.n * c.cout * p];
+            if c.k == 1 {
+                gemm_rm(
+                    (c.cout, p, c.cin),
+                    &wt,
+                    false,
+                    0,
+                    &x,
+                    c.cin * p,
+                    &mut out,
+                    c.cout * p,
+                    c.n,
+                );
+            } else {
+                let kk = c.cin * c.k * c.k;
+                let mut col = vec![f32::NAN; kk * p];
+                for img in 0..c.n {
+                    let xi = x[img * c.cin * h * w..].as_ptr();
+                    let cp = col.as_mut_ptr();
+                    launch(kern, grid, kk * p, || unsafe {
+                        (kern.im2col)(
+                            xi,
+                            cp,
+                            c.cin as i32,
+                            h as i32,
+                            w as i32,
+                            c.k as i32,
+                            c.k as i32,
+                            c.stride as i32,
+                            c.pad[0] as i32,
+                            c.pad[2] as i32,
+                            oh as i32,
+                            ow as i32,
+                        )
+                    });
+                    let oi = &mut out[img * c.cout * p..(img + 1) * c.cout * p];
+                    gemm_rm((c.cout, p, kk), &wt, false, 0, &col, 0, oi, 0, 1);
+                }
+            }
+            run_epilogue(
+                kern,
+                grid,
+                &mut out,
+                (c.cout, p),
+                bias.as_deref(),
+                res.as_deref(),
+                c.act,
+            );
+            assert_close(&out, &want, &format!("conv case {ci} ({grid:?} grid)"));
+            outs.push(out);
+        }
+        assert_eq!(outs[0], outs[1], "conv case {ci}: the two launches differ");
+    }
+}
+
+#[test]
+fn transposed_convs_by_product_and_col2im_match_candle() {
+    let Some(kern) = kernels() else { return };
+    // (n, cin, h, w, cout, k, stride, padding, output_padding, act, bias, residual)
+    let cases = [
+        (2, 4, 5, 6, 3, 3, 2, 1, 1, Act::LeakyRelu(0.01), true, true), // the STconv's upsampling
+        (1, 3, 4, 4, 2, 4, 2, 1, 0, Act::None, true, false),
+        (1, 2, 3, 5, 2, 3, 1, 0, 0, Act::Relu, false, true),
+    ];
+    for (ci, &(n, cin, h, w, cout, k, s, pad, opad, act, has_b, has_r)) in cases.iter().enumerate()
+    {
+        let oh = (h - 1) * s + k + opad - 2 * pad;
+        let ow = (w - 1) * s + k + opad - 2 * pad;
+        let (p, hw, m) = (oh * ow, h * w, cout * k * k);
+        let x = random(n * cin * hw, 200 + ci as u64);
+        let wt = random(cin * cout * k * k, 240 + ci as u64); // (in, out, kh, kw)
+        let bias = has_b.then(|| random(cout, 280 + ci as u64));
+        let res = has_r.then(|| random(n * cout * p, 320 + ci as u64));
+        let xt = Tensor::from_slice(&x, (n, cin, h, w), &Device::Cpu).unwrap();
+        let wtt = Tensor::from_slice(&wt, (cin, cout, k, k), &Device::Cpu).unwrap();
+        let mut y = xt.conv_transpose2d(&wtt, pad, opad, s, 1).unwrap();
+        if let Some(b) = &bias {
+            let bt = Tensor::from_slice(b, (1, cout, 1, 1), &Device::Cpu).unwrap();
+            y = y.broadcast_add(&bt).unwrap();
+        }
+        y = apply_act(&y, act).unwrap();
+        if let Some(r) = &res {
+            y = (y + Tensor::from_slice(r, (n, cout, oh, ow), &Device::Cpu).unwrap()).unwrap();
+        }
+        let want = to_vec(&y);
+        let mut outs = Vec::new();
+        for grid in GRIDS {
+            let mut out = vec![f32::NAN; n * cout * p];
+            let mut cols = vec![f32::NAN; m * hw];
+            for img in 0..n {
+                // cols (m x hw) = W^T (W stored cin x m) * x_img (cin x hw).
+                gemm_rm(
+                    (m, hw, cin),
+                    &wt,
+                    true,
+                    0,
+                    &x[img * cin * hw..(img + 1) * cin * hw],
+                    0,
+                    &mut cols,
+                    0,
+                    1,
+                );
+                let (cp, op) = (cols.as_ptr(), out[img * cout * p..].as_mut_ptr());
+                launch(kern, grid, cout * p, || unsafe {
+                    (kern.col2im)(
+                        cp,
+                        op,
+                        cout as i32,
+                        h as i32,
+                        w as i32,
+                        k as i32,
+                        k as i32,
+                        s as i32,
+                        pad as i32,
+                        pad as i32,
+                        oh as i32,
+                        ow as i32,
+                    )
+                });
+            }
+            run_epilogue(
+                kern,
+                grid,
+                &mut out,
+                (cout, p),
+                bias.as_deref(),
+                res.as_deref(),
+                act,
+            );
+            assert_close(
+                &out,
+                &want,
+                &format!("transposed case {ci} ({grid:?} grid)"),
+            );
+            outs.push(out);
+        }
+        assert_eq!(
+            outs[0], outs[1],
+            "transposed case {ci}: the two launches differ"
+        );
+    }
+}
+
+#[test]
+fn depthwise_kernel_matches_candle_grouped_conv() {
+    let Some(kern) = kernels() else { return };
+    // (n, c, h, w, k, stride, pad (t, b, l, r), act, bias)
+    let cases = [
+        (2, 5, 9, 10, 3, 1, [1, 1, 1, 1], Act::Swish, true),
+        (1, 4, 11, 8, 5, 2, [1, 2, 2, 1], Act::Relu, false),
+        (1, 3, 7, 7, 3, 2, [0, 1, 0, 1], Act::None, true),
+    ];
+    for (ci, &(n, c, h, w, k, s, pad, act, has_b)) in cases.iter().enumerate() {
+        let oh = (h + pad[0] + pad[1] - k) / s + 1;
+        let ow = (w + pad[2] + pad[3] - k) / s + 1;
+        let x = random(n * c * h * w, 400 + ci as u64);
+        let kt = random(c * k * k, 440 + ci as u64);
+        let bias = has_b.then(|| random(c, 480 + ci as u64));
+        let xt = Tensor::from_slice(&x, (n, c, h, w), &Device::Cpu).unwrap();
+        let ktt = Tensor::from_slice(&kt, (c, 1, k, k), &Device::Cpu).unwrap();
+        let want = candle_conv(&xt, &ktt, s, pad, bias.as_deref(), act, None, c);
+        let (code, slope) = super::conv::act_code(act);
+        let total = n * c * oh * ow;
+        let mut outs = Vec::new();
+        for grid in GRIDS {
+            let mut out = vec![f32::NAN; total];
+            let op = out.as_mut_ptr();
+            let bp = bias.as_ref().map_or(kt.as_ptr(), |b| b.as_ptr());
+            launch(kern, grid, total, || unsafe {
+                (kern.depthwise)(
+                    x.as_ptr(),
+                    kt.as_ptr(),
+                    bp,
+                    op,
+                    n as i32,
+                    c as i32,
+                    h as i32,
+                    w as i32,
+                    k as i32,
+                    k as i32,
+                    s as i32,
+                    pad[0] as i32,
+                    pad[2] as i32,
+                    oh as i32,
+                    ow as i32,
+                    code,
+                    slope,
+                    has_b as i32,
+                )
+            });
+            assert_close(&out, &want, &format!("depthwise case {ci} ({grid:?} grid)"));
+            outs.push(out);
+        }
+        assert_eq!(
+            outs[0], outs[1],
+            "depthwise case {ci}: the two launches differ"
+        );
+    }
+}
+
+#[test]
+fn squeeze_scaled_pointwise_matches_the_definition() {
+    let Some(kern) = kernels() else { return };
+    let (n, cin, cout, p) = (3, 7, 5, 11);
+    let x = random(n * cin * p, 500);
+    let wt = random(cout * cin, 501);
+    let sc = random(n * cin, 502);
+    for grid in GRIDS {
+        let mut ws = vec![f32::NAN; n * cout * cin];
+        let wp = ws.as_mut_ptr();
+        launch(kern, grid, n * cout * cin, || unsafe {
+            (kern.scale_weights)(
+                wt.as_ptr(),
+                sc.as_ptr(),
+                wp,
+                n as i32,
+                cout as i32,
+                cin as i32,
+            )
+        });
+        let mut out = vec![f32::NAN; n * cout * p];
+        gemm_rm(
+            (cout, p, cin),
+            &ws,
+            false,
+            cout * cin,
+            &x,
+            cin * p,
+            &mut out,
+            cout * p,
+            n,
+        );
+        let mut want = vec![0f32; n * cout * p];
+        for b in 0..n {
+            for o in 0..cout {
+                for q in 0..p {
+                    let s: f64 = (0..cin)
+                        .map(|k| {
+                            (wt[o * cin + k] * sc[b * cin + k]) as f64
+                                * x[(b * cin + k) * p + q] as f64
+                        })
+                        .sum();
+                    want[(b * cout + o) * p + q] = s as f32;
+                }
+            }
+        }
+        assert_close(&out, &want, &format!("scaled 1x1 ({grid:?} grid)"));
+    }
+}
+
+#[test]
+fn cublas_mapping_gives_row_major_products() {
+    // Batched, with a shared (stride 0) A, for both storages of A: against the row-major
+    // definition C[i][j] = sum_l op(A)[i][l] B[l][j].
+    let (m, n, k, batch) = (5, 7, 3, 3);
+    for a_km in [false, true] {
+        for shared_a in [false, true] {
+            let sa = if shared_a { 0 } else { m * k };
+            let a = random(if shared_a { m * k } else { batch * m * k }, 600);
+            let b = random(batch * k * n, 601);
+            let mut c = vec![f32::NAN; batch * m * n];
+            gemm_rm((m, n, k), &a, a_km, sa, &b, k * n, &mut c, m * n, batch);
+            for bi in 0..batch {
+                for i in 0..m {
+                    for j in 0..n {
+                        let s: f64 = (0..k)
+                            .map(|l| {
+                                let av = if a_km {
+                                    a[bi * sa + l * m + i]
+                                } else {
+                                    a[bi * sa + i * k + l]
+                                };
+                                av as f64 * b[bi * k * n + l * n + j] as f64
+                            })
+                            .sum();
+                        let got = c[bi * m * n + i * n + j];
+                        assert!(
+                            (got as f64 - s).abs() < 1e-6,
+                            "a_km {a_km} shared {shared_a}: C[{bi}][{i}][{j}] {got} vs {s}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn warp_kernel_equals_the_cpu_warp_bit_for_bit() {
+    let Some(kern) = kernels() else { return };
+    let (c, h, w) = (3, 13, 17);
+    let (sn, cs) = (0.3f32.sin(), 0.3f32.cos());
+    let thetas: Vec<[f32; 6]> = vec![
+        [1.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+        [1.0, 0.0, 0.137, 0.0, 1.0, -0.21],
+        [cs, -sn, 0.05, sn, cs, 0.02],
+        [0.7, 0.1, -0.3, -0.2, 1.3, 0.4],
+        [1.0, 0.0, 3.0, 0.0, 1.0, 0.0], // every tap outside: zeros
+    ];
+    let b = thetas.len();
+    let x = random(b * c * h * w, 700);
+    let xt = Tensor::from_slice(&x, (b, c, h, w), &Device::Cpu).unwrap();
+    let want = to_vec(&affine_warp(&xt, thetas.clone()).unwrap());
+    let flat: Vec<f32> = thetas.iter().flatten().copied().collect();
+    for grid in GRIDS {
+        let mut out = vec![f32::NAN; b * c * h * w];
+        let op = out.as_mut_ptr();
+        launch(kern, grid, out.len(), || unsafe {
+            (kern.warp)(
+                x.as_ptr(),
+                flat.as_ptr(),
+                op,
+                b as i32,
+                c as i32,
+                h as i32,
+                w as i32,
+            )
+        });
+        let diff = out
+            .iter()
+            .zip(&want)
+            .position(|(g, w)| g.to_bits() != w.to_bits());
+        assert_eq!(diff, None, "warp ({grid:?} grid): first differing element");
+    }
+}
+
+#[test]
+fn upsampling_kernel_equals_the_cpu_upsampling_bit_for_bit() {
+    let Some(kern) = kernels() else { return };
+    // (h, w, oh, ow, align_corners, scale): the STconv's x2 (its doubling fast path on the
+    // CPU), align_corners resizes up and down.
+    let cases = [
+        (6, 9, 12, 18, false, Some((2.0, 2.0))),
+        (7, 5, 13, 11, true, None),
+        (6, 9, 10, 4, false, None),
+        (1, 4, 3, 8, true, None),
+    ];
+    let planes = 4;
+    for (ci, &(h, w, oh, ow, ac, sc)) in cases.iter().enumerate() {
+        let x = random(planes * h * w, 800 + ci as u64);
+        let xt = Tensor::from_slice(&x, (1, planes, h, w), &Device::Cpu).unwrap();
+        let want = to_vec(&upsample_bilinear(&xt, (oh, ow), ac, sc).unwrap());
+        // Packed as upsample.rs's cuda_fwd packs them.
+        let pack = |t: Vec<(usize, usize, f32)>| -> (Vec<i32>, Vec<f32>) {
+            (
+                t.iter()
+                    .flat_map(|&(a, b, _)| [a as i32, b as i32])
+                    .collect(),
+                t.iter().map(|&(_, _, wt)| wt).collect(),
+            )
+        };
+        let (yi, yw) = pack(taps(h, oh, ac, sc.map(|s| s.0)));
+        let (xi, xw) = pack(taps(w, ow, ac, sc.map(|s| s.1)));
+        for grid in GRIDS {
+            let mut out = vec![f32::NAN; planes * oh * ow];
+            let op = out.as_mut_ptr();
+            launch(kern, grid, out.len(), || unsafe {
+                (kern.upsample)(
+                    x.as_ptr(),
+                    yi.as_ptr(),
+                    yw.as_ptr(),
+                    xi.as_ptr(),
+                    xw.as_ptr(),
+                    op,
+                    planes as i32,
+                    h as i32,
+                    w as i32,
+                    oh as i32,
+                    ow as i32,
+                )
+            });
+            let diff = out
+                .iter()
+                .zip(&want)
+                .position(|(g, w)| g.to_bits() != w.to_bits());
+            assert_eq!(
+                diff, None,
+                "upsampling case {ci} ({grid:?} grid): first differing element"
+            );
+        }
+    }
+}
+
+#[test]
+fn splat_kernel_equals_the_cpu_splat_bit_for_bit() {
+    let Some(kern) = kernels() else { return };
+    let (samples, cameras, d, h, w, gx, gy) = (2, 3, 5, 4, 7, 10, 9);
+    for c in [6, 37] {
+        let (m, p) = (samples * cameras, h * w);
+        let mut r = rng(900 + c as u64);
+        let cells: Vec<i32> = (0..m * d * p)
+            .map(|_| {
+                let v = ((r() + 1.0) * 0.5 * (gx * gy + 20) as f32) as usize;
+                if v >= gx * gy {
+                    -1
+                } else {
+                    v as i32
+                }
+            })
+            .collect();
+        let depth: Vec<f32> = (0..m * d * p).map(|_| (r() + 1.0) * 0.5).collect();
+        let ctx = random(m * c * p, 950 + c as u64);
+        let index = SplatIndex {
+            cells: Arc::new(cells),
+            samples,
+            cameras,
+            depth: d,
+            pixels: p,
+            grid: (gx, gy),
+            device_csr: None,
+        };
+        let dt = Tensor::from_slice(&depth, (m, d, h, w), &Device::Cpu).unwrap();
+        let ct = Tensor::from_slice(&ctx, (m, c, h, w), &Device::Cpu).unwrap();
+        let want = to_vec(&splat(&dt, &ct, &index).unwrap());
+        let (offsets, points) = index.inverted();
+        let (offsets, points): (Vec<i32>, Vec<i32>) = (
+            offsets.iter().map(|&v| v as i32).collect(),
+            points.iter().map(|&v| v as i32).collect(),
+        );
+        let cells_n = gx * gy;
+        for grid in GRIDS {
+            let mut out = vec![f32::NAN; samples * c * cells_n];
+            let op = out.as_mut_ptr();
+            launch(kern, grid, out.len(), || unsafe {
+                (kern.splat)(
+                    depth.as_ptr(),
+                    ctx.as_ptr(),
+                    offsets.as_ptr(),
+                    points.as_ptr(),
+                    op,
+                    samples as i32,
+                    cameras as i32,
+                    d as i32,
+                    p as i32,
+                    c as i32,
+                    cells_n as i32,
+                )
+            });
+            let diff = out
+                .iter()
+                .zip(&want)
+                .position(|(g, w)| g.to_bits() != w.to_bits());
+            assert_eq!(
+                diff, None,
+                "splat c={c} ({grid:?} grid): first differing element"
+            );
+        }
+    }
+}
+
+#[test]
+fn bf16_rounding_kernel_rounds_to_nearest_even() {
+    let Some(kern) = kernels() else { return };
+    // By hand: ties go to the even neighbour, above a tie up, NaN stays a quiet NaN.
+    let by_hand: [(u32, u16); 8] = [
+        (0x3f80_0000, 0x3f80), // 1.0
+        (0x3f80_8000, 0x3f80), // tie, even below: down
+        (0x3f81_8000, 0x3f82), // tie, odd below: up
+        (0x3f80_8001, 0x3f81), // above the tie: up
+        (0x7f7f_ffff, 0x7f80), // the largest float rounds to infinity
+        (0x8000_0001, 0x8000), // the smallest negative subnormal to -0
+        (0x7f80_0001, 0x7fc0), // a signalling NaN made quiet
+        (0xff80_0000, 0xff80), // -inf
+    ];
+    let mut bits: Vec<u32> = by_hand.iter().map(|&(b, _)| b).collect();
+    let mut s = 77u64;
+    for _ in 0..20000 {
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        bits.push((s >> 32) as u32);
+    }
+    let x: Vec<f32> = bits.iter().map(|&b| f32::from_bits(b)).collect();
+    for grid in GRIDS {
+        let mut y = vec![0u16; x.len()];
+        let yp = y.as_mut_ptr();
+        launch(kern, grid, x.len(), || unsafe {
+            (kern.to_bf16)(x.as_ptr(), yp, x.len() as i64)
+        });
+        for (i, &(_, want)) in by_hand.iter().enumerate() {
+            assert_eq!(y[i], want, "{:#010x} ({grid:?} grid)", bits[i]);
+        }
+        for (i, (&v, &got)) in x.iter().zip(&y).enumerate() {
+            let want = half::bf16::from_f32(v).to_bits();
+            let nan = v.is_nan() && half::bf16::from_bits(got).is_nan();
+            assert!(
+                got == want || nan,
+                "element {i} ({:#010x}): {got:#06x} vs {want:#06x}",
+                bits[i]
+            );
+        }
+    }
+}
+
+#[test]
+fn epilogue_kernel_applies_bias_activation_then_residual() {
+    let Some(kern) = kernels() else { return };
+    let (n, c, p) = (2, 3, 5);
+    let y0 = random(n * c * p, 1000);
+    let bias = random(c, 1001);
+    let res = random(n * c * p, 1002);
+    for act in [Act::None, Act::Relu, Act::LeakyRelu(0.1), Act::Swish] {
+        for (hb, hr) in [(true, true), (true, false), (false, true), (false, false)] {
+            let want: Vec<f32> = (0..n * c * p)
+                .map(|i| {
+                    let v = y0[i] + if hb { bias[(i / p) % c] } else { 0.0 };
+                    let v = match act {
+                        Act::None => v,
+                        Act::Relu => v.max(0.0),
+                        Act::LeakyRelu(s) => {
+                            if v >= 0.0 {
+                                v
+                            } else {
+                                v * s
+                            }
+                        }
+                        Act::Swish => v / (1.0 + (-v).exp()),
+                    };
+                    v + if hr { res[i] } else { 0.0 }
+                })
+                .collect();
+            for grid in GRIDS {
+                let mut y = y0.clone();
+                run_epilogue(
+                    kern,
+                    grid,
+                    &mut y,
+                    (c, p),
+                    hb.then_some(&bias[..]),
+                    hr.then_some(&res[..]),
+                    act,
+                );
+                assert_close(
+                    &y,
+                    &want,
+                    &format!("epilogue {act:?} bias {hb} residual {hr} ({grid:?} grid)"),
+                );
+            }
+        }
+    }
+}
+
+/// `s` split at the commas outside brackets, trimmed, empty pieces dropped.
+fn split_top(s: &str) -> Vec<String> {
+    let (mut depth, mut cur, mut out) = (0i32, String::new(), Vec::new());
+    for ch in s.chars() {
+        match ch {
+            '(' | '[' | '{' => depth += 1,
+            ')' | ']' | '}' => depth -= 1,
+            ',' if depth == 0 => {
+                out.push(std::mem::take(&mut cur));
+                continue;
+            }
+            _ => {}
+        }
+        cur.push(ch);
+    }
+    out.push(cur);
+    out.into_iter()
+        .map(|p| p.split_whitespace().collect::<Vec<_>>().join(" "))
+        .filter(|p| !p.is_empty())
+        .collect()
+}
+
+/// From `open` (just past an opening bracket), the text up to its matching close.
+fn bracketed(s: &str) -> &str {
+    let mut depth = 1;
+    for (i, ch) in s.char_indices() {
+        match ch {
+            '(' | '[' | '{' => depth += 1,
+            ')' | ']' | '}' => {
+                depth -= 1;
+                if depth == 0 {
+                    return &s[..i];
+                }
+            }
+            _ => {}
+        }
+    }
+    panic!("unbalanced brackets after {:?}", &s[..s.len().min(40)]);
+}
+
+#[test]
+fn launch_sites_match_the_kernel_signatures() {
+    // Every `launch!` in the CUDA side (compiled only with the `cuda` feature) against the
+    // parameter list of its kernel in kernels.cu: as many device buffers as pointer parameters,
+    // as many scalars as the rest, each scalar's width the parameter's (`as i32` for int,
+    // `as i64` for int64_t; an uncast scalar is a variable named as the parameter it fills).
+    let root = env!("CARGO_MANIFEST_DIR");
+    let cu = std::fs::read_to_string(format!("{root}/src/ops/kernels.cu")).unwrap();
+    let mut sigs = std::collections::HashMap::new();
+    for part in cu.split("extern \"C\" __global__ void ").skip(1) {
+        let name = part[..part.find('(').unwrap()].trim().to_string();
+        let params: Vec<(String, String)> =
+            split_top(bracketed(&part[part.find('(').unwrap() + 1..]))
+                .iter()
+                .map(|p| {
+                    let p = p.replace("__restrict__", "");
+                    let (ty, pname) = p.rsplit_once([' ', '*']).unwrap();
+                    let ty = if p.contains('*') {
+                        "ptr".to_string()
+                    } else {
+                        ty.trim().replace("const ", "")
+                    };
+                    (ty, pname.trim().to_string())
+                })
+                .collect();
+        sigs.insert(name, params);
+    }
+    assert!(sigs.len() >= 9, "kernels.cu: {} kernels found", sigs.len());
+    let mut files = vec![];
+    let mut dirs = vec![std::path::PathBuf::from(format!("{root}/src"))];
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                dirs.push(p);
+            } else if p.extension().is_some_and(|x| x == "rs") {
+                files.push(p);
+            }
+        }
+    }
+    let mut sites = 0;
+    let mut launched = std::collections::HashSet::new();
+    for f in files {
+        let text = std::fs::read_to_string(&f).unwrap();
+        for (at, _) in text.match_indices("launch!(") {
+            let args = split_top(bracketed(&text[at + "launch!(".len()..]));
+            if args.len() != 5 || !args[1].starts_with('"') {
+                continue; // the macro's definition
+            }
+            let name = args[1].trim_matches('"');
+            let where_ = format!("{}: launch of {name}", f.display());
+            let params = sigs
+                .get(name)
+                .unwrap_or_else(|| panic!("{where_}: no such kernel"));
+            let bufs = split_top(&args[3][1..args[3].len() - 1]);
+            let scalars = split_top(&args[4][1..args[4].len() - 1]);
+            let (ptrs, rest): (Vec<_>, Vec<_>) = params.iter().partition(|(t, _)| t == "ptr");
+            assert_eq!(bufs.len(), ptrs.len(), "{where_}: buffers {bufs:?}");
+            assert!(
+                params[..ptrs.len()].iter().all(|(t, _)| t == "ptr"),
+                "{name}: buffers first"
+            );
+            assert_eq!(scalars.len(), rest.len(), "{where_}: scalars {scalars:?}");
+            for (s, (ty, pname)) in scalars.iter().zip(rest) {
+                let ok = match s.rsplit_once(" as ") {
+                    Some((_, "i32")) => ty == "int",
+                    Some((_, "i64")) => ty == "int64_t",
+                    Some((_, other)) => panic!("{where_}: scalar {s} cast to {other}"),
+                    None => s == pname,
+                };
+                assert!(ok, "{where_}: scalar `{s}` for parameter `{ty} {pname}`");
+            }
+            sites += 1;
+            launched.insert(name.to_string());
+        }
+    }
+    assert!(sites >= 9, "{sites} launch sites found");
+    let unlaunched: Vec<_> = sigs.keys().filter(|k| !launched.contains(*k)).collect();
+    assert!(
+        unlaunched.is_empty(),
+        "kernels never launched: {unlaunched:?}"
+    );
+}
