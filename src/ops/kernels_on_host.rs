@@ -178,7 +178,10 @@ enum Grid {
 
 const GRIDS: [Grid; 2] = [Grid::Engine, Grid::Small];
 
-/// Calls `kernel` once per (block, thread) of the launch over `total` elements.
+/// Calls `kernel` once per (block, thread) of the launch over `total` elements. (Every kernel
+/// call in the tests below is `unsafe`: each passes buffers sized for its launch's shapes, as
+/// the GPU path sizes them, in the parameter order of `kernels.cu`, which
+/// `launch_sites_match_the_kernel_signatures` checks for the GPU path's own calls.)
 fn launch(k: &Kernels, grid: Grid, total: usize, mut kernel: impl FnMut()) {
     let (blocks, threads) = match grid {
         Grid::Engine => launch_dims(total),
@@ -261,6 +264,28 @@ fn assert_close(got: &[f32], want: &[f32], what: &str) {
             "{what}: element {i}: {g} vs {w} (largest |value| {scale})"
         );
     }
+}
+
+/// `run` under each launch of [`GRIDS`], which must agree bit for bit (every element is one
+/// thread's, so the launch shape cannot change a result); the first one's result.
+fn on_each_grid(what: &str, mut run: impl FnMut(Grid) -> Vec<f32>) -> Vec<f32> {
+    let outs: Vec<Vec<f32>> = GRIDS.iter().map(|&g| run(g)).collect();
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(
+        bits(&outs[0]),
+        bits(&outs[1]),
+        "{what}: the two launches differ"
+    );
+    outs.into_iter().next().unwrap_or_default()
+}
+
+fn assert_same_bits(got: &[f32], want: &[f32], what: &str) {
+    assert_eq!(got.len(), want.len(), "{what}: lengths");
+    let diff = got
+        .iter()
+        .zip(want)
+        .position(|(g, w)| g.to_bits() != w.to_bits());
+    assert_eq!(diff, None, "{what}: first differing element");
 }
 
 /// The epilogue kernel over `y` (N, C, P) as `conv/cuda.rs` launches it.
@@ -434,8 +459,8 @@ fn convs_by_im2col_and_the_cublas_mapping_match_candle() {
             rt.as_ref(),
             1,
         );
-        let mut outs = Vec::new();
-        for grid in GRIDS {
+        let what = format!("conv case {ci}");
+        let out = on_each_grid(&what, |grid| {
             let mut out = vec![f32::NAN; c.n * c.cout * p];
             if c.k == 1 {
                 gemm_rm(
@@ -484,10 +509,9 @@ fn convs_by_im2col_and_the_cublas_mapping_match_candle() {
                 res.as_deref(),
                 c.act,
             );
-            assert_close(&out, &want, &format!("conv case {ci} ({grid:?} grid)"));
-            outs.push(out);
-        }
-        assert_eq!(outs[0], outs[1], "conv case {ci}: the two launches differ");
+            out
+        });
+        assert_close(&out, &want, &what);
     }
 }
 
@@ -521,8 +545,8 @@ fn transposed_convs_by_product_and_col2im_match_candle() {
             y = (y + Tensor::from_slice(r, (n, cout, oh, ow), &Device::Cpu).unwrap()).unwrap();
         }
         let want = to_vec(&y);
-        let mut outs = Vec::new();
-        for grid in GRIDS {
+        let what = format!("transposed case {ci}");
+        let out = on_each_grid(&what, |grid| {
             let mut out = vec![f32::NAN; n * cout * p];
             let mut cols = vec![f32::NAN; m * hw];
             for img in 0..n {
@@ -565,17 +589,9 @@ fn transposed_convs_by_product_and_col2im_match_candle() {
                 res.as_deref(),
                 act,
             );
-            assert_close(
-                &out,
-                &want,
-                &format!("transposed case {ci} ({grid:?} grid)"),
-            );
-            outs.push(out);
-        }
-        assert_eq!(
-            outs[0], outs[1],
-            "transposed case {ci}: the two launches differ"
-        );
+            out
+        });
+        assert_close(&out, &want, &what);
     }
 }
 
@@ -599,8 +615,8 @@ fn depthwise_kernel_matches_candle_grouped_conv() {
         let want = candle_conv(&xt, &ktt, s, pad, bias.as_deref(), act, None, c);
         let (code, slope) = super::conv::act_code(act);
         let total = n * c * oh * ow;
-        let mut outs = Vec::new();
-        for grid in GRIDS {
+        let what = format!("depthwise case {ci}");
+        let out = on_each_grid(&what, |grid| {
             let mut out = vec![f32::NAN; total];
             let op = out.as_mut_ptr();
             let bp = bias.as_ref().map_or(kt.as_ptr(), |b| b.as_ptr());
@@ -626,13 +642,9 @@ fn depthwise_kernel_matches_candle_grouped_conv() {
                     has_b as i32,
                 )
             });
-            assert_close(&out, &want, &format!("depthwise case {ci} ({grid:?} grid)"));
-            outs.push(out);
-        }
-        assert_eq!(
-            outs[0], outs[1],
-            "depthwise case {ci}: the two launches differ"
-        );
+            out
+        });
+        assert_close(&out, &want, &what);
     }
 }
 
@@ -643,7 +655,20 @@ fn squeeze_scaled_pointwise_matches_the_definition() {
     let x = random(n * cin * p, 500);
     let wt = random(cout * cin, 501);
     let sc = random(n * cin, 502);
-    for grid in GRIDS {
+    let mut want = vec![0f32; n * cout * p];
+    for b in 0..n {
+        for o in 0..cout {
+            for q in 0..p {
+                let s: f64 = (0..cin)
+                    .map(|k| {
+                        (wt[o * cin + k] * sc[b * cin + k]) as f64 * x[(b * cin + k) * p + q] as f64
+                    })
+                    .sum();
+                want[(b * cout + o) * p + q] = s as f32;
+            }
+        }
+    }
+    let out = on_each_grid("scaled 1x1", |grid| {
         let mut ws = vec![f32::NAN; n * cout * cin];
         let wp = ws.as_mut_ptr();
         launch(kern, grid, n * cout * cin, || unsafe {
@@ -668,22 +693,9 @@ fn squeeze_scaled_pointwise_matches_the_definition() {
             cout * p,
             n,
         );
-        let mut want = vec![0f32; n * cout * p];
-        for b in 0..n {
-            for o in 0..cout {
-                for q in 0..p {
-                    let s: f64 = (0..cin)
-                        .map(|k| {
-                            (wt[o * cin + k] * sc[b * cin + k]) as f64
-                                * x[(b * cin + k) * p + q] as f64
-                        })
-                        .sum();
-                    want[(b * cout + o) * p + q] = s as f32;
-                }
-            }
-        }
-        assert_close(&out, &want, &format!("scaled 1x1 ({grid:?} grid)"));
-    }
+        out
+    });
+    assert_close(&out, &want, "scaled 1x1");
 }
 
 #[test]
@@ -740,7 +752,8 @@ fn warp_kernel_equals_the_cpu_warp_bit_for_bit() {
     let xt = Tensor::from_slice(&x, (b, c, h, w), &Device::Cpu).unwrap();
     let want = to_vec(&affine_warp(&xt, thetas.clone()).unwrap());
     let flat: Vec<f32> = thetas.iter().flatten().copied().collect();
-    for grid in GRIDS {
+    let what = "warp".to_string();
+    let out = on_each_grid(&what, |grid| {
         let mut out = vec![f32::NAN; b * c * h * w];
         let op = out.as_mut_ptr();
         launch(kern, grid, out.len(), || unsafe {
@@ -754,12 +767,9 @@ fn warp_kernel_equals_the_cpu_warp_bit_for_bit() {
                 w as i32,
             )
         });
-        let diff = out
-            .iter()
-            .zip(&want)
-            .position(|(g, w)| g.to_bits() != w.to_bits());
-        assert_eq!(diff, None, "warp ({grid:?} grid): first differing element");
-    }
+        out
+    });
+    assert_same_bits(&out, &want, &what);
 }
 
 #[test]
@@ -789,7 +799,8 @@ fn upsampling_kernel_equals_the_cpu_upsampling_bit_for_bit() {
         };
         let (yi, yw) = pack(taps(h, oh, ac, sc.map(|s| s.0)));
         let (xi, xw) = pack(taps(w, ow, ac, sc.map(|s| s.1)));
-        for grid in GRIDS {
+        let what = format!("upsampling case {ci}");
+        let out = on_each_grid(&what, |grid| {
             let mut out = vec![f32::NAN; planes * oh * ow];
             let op = out.as_mut_ptr();
             launch(kern, grid, out.len(), || unsafe {
@@ -807,15 +818,9 @@ fn upsampling_kernel_equals_the_cpu_upsampling_bit_for_bit() {
                     ow as i32,
                 )
             });
-            let diff = out
-                .iter()
-                .zip(&want)
-                .position(|(g, w)| g.to_bits() != w.to_bits());
-            assert_eq!(
-                diff, None,
-                "upsampling case {ci} ({grid:?} grid): first differing element"
-            );
-        }
+            out
+        });
+        assert_same_bits(&out, &want, &what);
     }
 }
 
@@ -856,7 +861,8 @@ fn splat_kernel_equals_the_cpu_splat_bit_for_bit() {
             points.iter().map(|&v| v as i32).collect(),
         );
         let cells_n = gx * gy;
-        for grid in GRIDS {
+        let what = format!("splat c={c}");
+        let out = on_each_grid(&what, |grid| {
             let mut out = vec![f32::NAN; samples * c * cells_n];
             let op = out.as_mut_ptr();
             launch(kern, grid, out.len(), || unsafe {
@@ -874,15 +880,9 @@ fn splat_kernel_equals_the_cpu_splat_bit_for_bit() {
                     cells_n as i32,
                 )
             });
-            let diff = out
-                .iter()
-                .zip(&want)
-                .position(|(g, w)| g.to_bits() != w.to_bits());
-            assert_eq!(
-                diff, None,
-                "splat c={c} ({grid:?} grid): first differing element"
-            );
-        }
+            out
+        });
+        assert_same_bits(&out, &want, &what);
     }
 }
 
