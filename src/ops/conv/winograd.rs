@@ -1729,6 +1729,17 @@ mod avx2 {
                         // SAFETY: row iy (0 <= iy < h) of channel c's plane.
                         let row = unsafe { plane.add(iy as usize * w) };
                         let x0 = (m * tb) as isize - off;
+                        // The same span of the next channel's plane, which this band
+                        // reads next: each plane's rows of a band are a short run that the
+                        // hardware prefetchers barely start on (the row loads were a quarter
+                        // of this function's samples). A prefetch never faults, so the row
+                        // ends need no care.
+                        if c + 1 < cin {
+                            let nx = row.wrapping_add(h * w).wrapping_offset(x0.max(0));
+                            for q in (0..SP).step_by(16) {
+                                _mm_prefetch::<_MM_HINT_T0>(nx.wrapping_add(q) as *const i8);
+                            }
+                        }
                         *di = if x0 >= 0 && x0 as usize + SP <= w {
                             // SAFETY: elements x0 .. x0 + SP lie inside the row.
                             C::cols(|o| unsafe { _mm256_loadu_ps(row.offset(x0 + o as isize)) })
