@@ -247,8 +247,12 @@ impl Panels {
         }
         let tail = np % PX;
         if tail != 0 {
+            // Inline stores, not `fill` (a libc memset call per plane: the Winograd bands reset
+            // 36-64 panels of up to 210 planes each, 1 % of STconv's samples).
             for c in 0..cin {
-                self.data[((blocks - 1) * cin + c) * PX + tail..][..PX - tail].fill(0.0);
+                super::zero_short(
+                    &mut self.data[((blocks - 1) * cin + c) * PX + tail..][..PX - tail],
+                );
             }
         }
         (self.cin, self.np) = (cin, np);
