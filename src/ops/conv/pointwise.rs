@@ -412,6 +412,14 @@ mod avx2 {
         for kk in 0..kc {
             let base = (k0 + kk) * xs + p0;
             let f = scale.map(|sc| sc[k0 + kk]);
+            // The next plane's strip, read next (a short run per plane, as the Winograd input
+            // transforms read theirs); a prefetch never faults.
+            if kk + 1 < kc {
+                let nx = x.as_ptr().wrapping_add(base + xs);
+                for q in (0..sw).step_by(16) {
+                    _mm_prefetch::<_MM_HINT_T0>(nx.wrapping_add(q) as *const i8);
+                }
+            }
             for sub in 0..subs {
                 let row = &mut panel[(sub * kc + kk) * PX..][..PX];
                 let at = base + sub * PX;
