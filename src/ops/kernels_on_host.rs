@@ -2,16 +2,19 @@
 //! for the CUDA built-ins) and called once per (block, thread) of its launch, with the launch
 //! shape the GPU path uses ([`launch_dims`]) and again with a small grid that makes every
 //! thread loop. The products go through a column-major reference of cuBLAS's
-//! `gemmStridedBatched`, fed the arguments the GPU path computes ([`ColMajorGemm`]), in the
-//! sequence `conv/cuda.rs` runs. Oracles: candle's stock CPU convs, and the engine's CPU ops
-//! where the GPU kernel promises their bits (warp, upsampling, splat, bf16 rounding).
+//! `gemmStridedBatched`, fed the arguments the GPU path computes ([`ColMajorGemm`]); a conv
+//! runs as the steps of the plan `conv/cuda.rs` executes ([`device_plan::plan`]). Oracles:
+//! candle's stock CPU convs, and the engine's CPU ops where the GPU kernel promises their bits
+//! (warp, upsampling, splat, bf16 rounding).
 //!
 //! No GPU has run these kernels yet; this checks their index arithmetic, launch coverage and
 //! the row-major-to-cuBLAS mapping here, so a GPU session spends its minutes on the GPU. It
 //! needs a C++ compiler (`CXX`, else `c++`); `POWERBEV_SKIP_HOST_KERNELS=1` skips it.
 
 use super::affine_warp::affine_warp;
+use super::conv::device_plan::{self, Buf, ConvPlan, Slice, Step};
 use super::conv::{apply_act, Act};
+use super::conv::{Geometry, Kind};
 use super::cuda_plan::{launch_dims, ColMajorGemm};
 use super::splat::{splat, SplatIndex};
 use super::upsample::{taps, upsample_bilinear};
@@ -354,6 +357,117 @@ fn candle_conv(
     to_vec(&y)
 }
 
+/// The operands of one conv run on the host.
+struct HostConv<'a> {
+    x: &'a [f32],
+    w: &'a [f32],
+    scale: Option<&'a [f32]>,
+    bias: Option<&'a [f32]>,
+    res: Option<&'a [f32]>,
+    act: Act,
+}
+
+/// `plan`'s steps on the host, as `conv/cuda.rs` runs them on the GPU: the same buffers (sized
+/// as the plan says, NaN until written, so a read before a write shows), kernels and
+/// products. Every slice is taken by the plan's own ranges, so one past its buffer panics.
+fn run_plan(k: &Kernels, grid: Grid, plan: &ConvPlan, c: &HostConv) -> Vec<f32> {
+    let mut out = vec![f32::NAN; plan.out];
+    let mut cols = vec![f32::NAN; plan.cols];
+    let mut col = vec![f32::NAN; plan.col];
+    let mut scaled_w = vec![f32::NAN; plan.scaled_w];
+    for step in &plan.steps {
+        match step {
+            Step::ScaleWeights { n, cout, cin } => {
+                let (sc, wp) = (c.scale.expect("a scale"), scaled_w.as_mut_ptr());
+                assert!(scaled_w.len() >= n * cout * cin && sc.len() >= n * cin);
+                launch(k, grid, n * cout * cin, || unsafe {
+                    (k.scale_weights)(
+                        c.w.as_ptr(),
+                        sc.as_ptr(),
+                        wp,
+                        *n as i32,
+                        *cout as i32,
+                        *cin as i32,
+                    )
+                });
+            }
+            Step::Im2col { x, unfold: u } => {
+                assert_eq!(x.buf, Buf::X);
+                let xi = &c.x[x.range.clone()];
+                assert!(
+                    xi.len() >= u.c * u.h * u.w && col.len() >= u.c * u.kh * u.kw * u.oh * u.ow
+                );
+                let cp = col.as_mut_ptr();
+                launch(k, grid, u.c * u.kh * u.kw * u.oh * u.ow, || unsafe {
+                    (k.im2col)(
+                        xi.as_ptr(),
+                        cp,
+                        u.c as i32,
+                        u.h as i32,
+                        u.w as i32,
+                        u.kh as i32,
+                        u.kw as i32,
+                        u.stride as i32,
+                        u.pt as i32,
+                        u.pl as i32,
+                        u.oh as i32,
+                        u.ow as i32,
+                    )
+                });
+            }
+            Step::Product(p) => {
+                let pick = |s: &Slice| -> Vec<f32> {
+                    let whole: &[f32] = match s.buf {
+                        Buf::X => c.x,
+                        Buf::W => c.w,
+                        Buf::ScaledW => &scaled_w,
+                        Buf::Col => &col,
+                        other => panic!("a product reads {other:?}"),
+                    };
+                    whole[s.range.clone()].to_vec()
+                };
+                let (a, b) = (pick(&p.a), pick(&p.b));
+                let dst = match p.c.buf {
+                    Buf::Out => &mut out[p.c.range.clone()],
+                    Buf::Cols => &mut cols[p.c.range.clone()],
+                    other => panic!("a product writes {other:?}"),
+                };
+                gemm_rm(
+                    p.mnk, &a, p.a_km, p.stride_a, &b, p.stride_b, dst, p.stride_c, p.batch,
+                );
+            }
+            Step::Col2im { out: os, unfold: u } => {
+                assert_eq!(os.buf, Buf::Out);
+                let oi = &mut out[os.range.clone()];
+                assert!(
+                    oi.len() >= u.c * u.oh * u.ow && cols.len() >= u.c * u.kh * u.kw * u.h * u.w
+                );
+                let (cp, op) = (cols.as_ptr(), oi.as_mut_ptr());
+                launch(k, grid, u.c * u.oh * u.ow, || unsafe {
+                    (k.col2im)(
+                        cp,
+                        op,
+                        u.c as i32,
+                        u.h as i32,
+                        u.w as i32,
+                        u.kh as i32,
+                        u.kw as i32,
+                        u.stride as i32,
+                        u.pt as i32,
+                        u.pl as i32,
+                        u.oh as i32,
+                        u.ow as i32,
+                    )
+                });
+            }
+            Step::Epilogue { cout, pixels } => {
+                run_epilogue(k, grid, &mut out, (*cout, *pixels), c.bias, c.res, c.act)
+            }
+        }
+    }
+    out
+}
+
 struct ConvCase {
     n: usize,
     cin: usize,
@@ -365,78 +479,99 @@ struct ConvCase {
     act: Act,
     bias: bool,
     residual: bool,
+    /// A per-image input channel scale (1x1 only: the squeeze-excitation gate).
+    scaled: bool,
 }
 
 #[test]
-fn convs_by_im2col_and_the_cublas_mapping_match_candle() {
+fn conv_plans_on_the_host_kernels_match_candle() {
     let Some(kern) = kernels() else { return };
+    let case = |n, cin, hw, cout, k, stride, pad, act, bias, residual, scaled| ConvCase {
+        n,
+        cin,
+        hw,
+        cout,
+        k,
+        stride,
+        pad,
+        act,
+        bias,
+        residual,
+        scaled,
+    };
+    let leaky = Act::LeakyRelu(0.01);
     let cases = [
-        ConvCase {
-            n: 2,
-            cin: 3,
-            hw: (9, 11),
-            cout: 5,
-            k: 3,
-            stride: 1,
-            pad: [1; 4],
-            act: Act::LeakyRelu(0.01),
-            bias: true,
-            residual: true,
-        },
-        ConvCase {
-            n: 1,
-            cin: 4,
-            hw: (10, 7),
-            cout: 6,
-            k: 3,
-            stride: 2,
-            pad: [0, 1, 0, 1],
-            act: Act::Swish,
-            bias: true,
-            residual: false,
-        },
-        ConvCase {
-            n: 2,
-            cin: 5,
-            hw: (8, 8),
-            cout: 3,
-            k: 5,
-            stride: 2,
-            pad: [2, 2, 1, 2],
-            act: Act::Relu,
-            bias: false,
-            residual: true,
-        },
-        ConvCase {
-            n: 1,
-            cin: 2,
-            hw: (6, 5),
-            cout: 4,
-            k: 3,
-            stride: 1,
-            pad: [1; 4],
-            act: Act::None,
-            bias: false,
-            residual: false,
-        },
-        // 1x1: one batched product over the images.
-        ConvCase {
-            n: 3,
-            cin: 6,
-            hw: (5, 7),
-            cout: 4,
-            k: 1,
-            stride: 1,
-            pad: [0; 4],
-            act: Act::None,
-            bias: true,
-            residual: true,
-        },
+        case(2, 3, (9, 11), 5, 3, 1, [1; 4], leaky, true, true, false),
+        // TF-style "same" stride 2 (padding after only), as the encoder's stem.
+        case(
+            1,
+            4,
+            (10, 7),
+            6,
+            3,
+            2,
+            [0, 1, 0, 1],
+            Act::Swish,
+            true,
+            false,
+            false,
+        ),
+        case(
+            2,
+            5,
+            (8, 8),
+            3,
+            5,
+            2,
+            [2, 2, 1, 2],
+            Act::Relu,
+            false,
+            true,
+            false,
+        ),
+        case(
+            1,
+            2,
+            (6, 5),
+            4,
+            3,
+            1,
+            [1; 4],
+            Act::None,
+            false,
+            false,
+            false,
+        ),
+        // 1x1: one batched product over the images; with the squeeze scale folded in.
+        case(3, 6, (5, 7), 4, 1, 1, [0; 4], Act::None, true, true, false),
+        case(
+            3,
+            7,
+            (1, 11),
+            5,
+            1,
+            1,
+            [0; 4],
+            Act::Swish,
+            true,
+            false,
+            true,
+        ),
+        // A 1x1 with padding or stride is not "pointwise": it unfolds.
+        case(2, 3, (6, 6), 4, 1, 2, [0; 4], Act::None, true, false, false),
     ];
     for (ci, c) in cases.iter().enumerate() {
         let (h, w) = c.hw;
-        let oh = (h + c.pad[0] + c.pad[1] - c.k) / c.stride + 1;
-        let ow = (w + c.pad[2] + c.pad[3] - c.k) / c.stride + 1;
+        let g = Geometry::new(
+            "test",
+            (c.n, c.cin, h, w),
+            (c.cout, c.cin, c.k, c.k),
+            c.stride,
+            c.pad,
+            Kind::Forward,
+        )
+        .unwrap();
+        let (oh, ow) = (g.oh, g.ow);
         let p = oh * ow;
         let x = random(c.n * c.cin * h * w, 1 + ci as u64);
         let wt = random(c.cout * c.cin * c.k * c.k, 50 + ci as u64);
@@ -444,7 +579,12 @@ fn convs_by_im2col_and_the_cublas_mapping_match_candle() {
         let res = c
             .residual
             .then(|| random(c.n * c.cout * p, 130 + ci as u64));
-        let xt = Tensor::from_slice(&x, (c.n, c.cin, h, w), &Device::Cpu).unwrap();
+        let scale = c.scaled.then(|| random(c.n * c.cin, 170 + ci as u64));
+        let mut xt = Tensor::from_slice(&x, (c.n, c.cin, h, w), &Device::Cpu).unwrap();
+        if let Some(sc) = &scale {
+            let st = Tensor::from_slice(sc, (c.n, c.cin, 1, 1), &Device::Cpu).unwrap();
+            xt = xt.broadcast_mul(&st).unwrap();
+        }
         let wtt = Tensor::from_slice(&wt, (c.cout, c.cin, c.k, c.k), &Device::Cpu).unwrap();
         let rt = res
             .as_ref()
@@ -459,77 +599,42 @@ fn convs_by_im2col_and_the_cublas_mapping_match_candle() {
             rt.as_ref(),
             1,
         );
+        let epilogue = c.bias || c.residual || c.act != Act::None;
+        let plan = device_plan::plan(&g, Kind::Forward, c.scaled, epilogue);
+        let host = HostConv {
+            x: &x,
+            w: &wt,
+            scale: scale.as_deref(),
+            bias: bias.as_deref(),
+            res: res.as_deref(),
+            act: c.act,
+        };
         let what = format!("conv case {ci}");
-        let out = on_each_grid(&what, |grid| {
-            let mut out = vec![f32::NAN; c.n * c.cout * p];
-            if c.k == 1 {
-                gemm_rm(
-                    (c.cout, p, c.cin),
-                    &wt,
-                    false,
-                    0,
-                    &x,
-                    c.cin * p,
-                    &mut out,
-                    c.cout * p,
-                    c.n,
-                );
-            } else {
-                let kk = c.cin * c.k * c.k;
-                let mut col = vec![f32::NAN; kk * p];
-                for img in 0..c.n {
-                    let xi = x[img * c.cin * h * w..].as_ptr();
-                    let cp = col.as_mut_ptr();
-                    launch(kern, grid, kk * p, || unsafe {
-                        (kern.im2col)(
-                            xi,
-                            cp,
-                            c.cin as i32,
-                            h as i32,
-                            w as i32,
-                            c.k as i32,
-                            c.k as i32,
-                            c.stride as i32,
-                            c.pad[0] as i32,
-                            c.pad[2] as i32,
-                            oh as i32,
-                            ow as i32,
-                        )
-                    });
-                    let oi = &mut out[img * c.cout * p..(img + 1) * c.cout * p];
-                    gemm_rm((c.cout, p, kk), &wt, false, 0, &col, 0, oi, 0, 1);
-                }
-            }
-            run_epilogue(
-                kern,
-                grid,
-                &mut out,
-                (c.cout, p),
-                bias.as_deref(),
-                res.as_deref(),
-                c.act,
-            );
-            out
-        });
+        let out = on_each_grid(&what, |grid| run_plan(kern, grid, &plan, &host));
         assert_close(&out, &want, &what);
     }
 }
 
 #[test]
-fn transposed_convs_by_product_and_col2im_match_candle() {
+fn transposed_conv_plans_on_the_host_kernels_match_candle() {
     let Some(kern) = kernels() else { return };
     // (n, cin, h, w, cout, k, stride, padding, output_padding, act, bias, residual)
     let cases = [
         (2, 4, 5, 6, 3, 3, 2, 1, 1, Act::LeakyRelu(0.01), true, true), // the STconv's upsampling
         (1, 3, 4, 4, 2, 4, 2, 1, 0, Act::None, true, false),
         (1, 2, 3, 5, 2, 3, 1, 0, 0, Act::Relu, false, true),
+        (1, 2, 3, 3, 2, 3, 2, 0, 0, Act::None, false, false), // no epilogue
     ];
     for (ci, &(n, cin, h, w, cout, k, s, pad, opad, act, has_b, has_r)) in cases.iter().enumerate()
     {
-        let oh = (h - 1) * s + k + opad - 2 * pad;
-        let ow = (w - 1) * s + k + opad - 2 * pad;
-        let (p, hw, m) = (oh * ow, h * w, cout * k * k);
-        let x = random(n * cin * hw, 200 + ci as u64);
+        let kind = Kind::Transposed {
+            output_padding: opad,
+        };
+        let g =
+            Geometry::new("test", (n, cin, h, w), (cin, cout, k, k), s, [pad; 4], kind).unwrap();
+        let (oh, ow) = (g.oh, g.ow);
+        let p = oh * ow;
+        let x = random(n * cin * h * w, 200 + ci as u64);
         let wt = random(cin * cout * k * k, 240 + ci as u64); // (in, out, kh, kw)
         let bias = has_b.then(|| random(cout, 280 + ci as u64));
         let res = has_r.then(|| random(n * cout * p, 320 + ci as u64));
@@ -545,52 +650,17 @@ fn transposed_convs_by_product_and_col2im_match_candle() {
             y = (y + Tensor::from_slice(r, (n, cout, oh, ow), &Device::Cpu).unwrap()).unwrap();
         }
         let want = to_vec(&y);
+        let plan = device_plan::plan(&g, kind, false, has_b || has_r || act != Act::None);
+        let host = HostConv {
+            x: &x,
+            w: &wt,
+            scale: None,
+            bias: bias.as_deref(),
+            res: res.as_deref(),
+            act,
+        };
         let what = format!("transposed case {ci}");
-        let out = on_each_grid(&what, |grid| {
-            let mut out = vec![f32::NAN; n * cout * p];
-            let mut cols = vec![f32::NAN; m * hw];
-            for img in 0..n {
-                // cols (m x hw) = W^T (W stored cin x m) * x_img (cin x hw).
-                gemm_rm(
-                    (m, hw, cin),
-                    &wt,
-                    true,
-                    0,
-                    &x[img * cin * hw..(img + 1) * cin * hw],
-                    0,
-                    &mut cols,
-                    0,
-                    1,
-                );
-                let (cp, op) = (cols.as_ptr(), out[img * cout * p..].as_mut_ptr());
-                launch(kern, grid, cout * p, || unsafe {
-                    (kern.col2im)(
-                        cp,
-                        op,
-                        cout as i32,
-                        h as i32,
-                        w as i32,
-                        k as i32,
-                        k as i32,
-                        s as i32,
-                        pad as i32,
-                        pad as i32,
-                        oh as i32,
-                        ow as i32,
-                    )
-                });
-            }
-            run_epilogue(
-                kern,
-                grid,
-                &mut out,
-                (cout, p),
-                bias.as_deref(),
-                res.as_deref(),
-                act,
-            );
-            out
-        });
+        let out = on_each_grid(&what, |grid| run_plan(kern, grid, &plan, &host));
         assert_close(&out, &want, &what);
     }
 }
@@ -646,56 +716,6 @@ fn depthwise_kernel_matches_candle_grouped_conv() {
         });
         assert_close(&out, &want, &what);
     }
-}
-
-#[test]
-fn squeeze_scaled_pointwise_matches_the_definition() {
-    let Some(kern) = kernels() else { return };
-    let (n, cin, cout, p) = (3, 7, 5, 11);
-    let x = random(n * cin * p, 500);
-    let wt = random(cout * cin, 501);
-    let sc = random(n * cin, 502);
-    let mut want = vec![0f32; n * cout * p];
-    for b in 0..n {
-        for o in 0..cout {
-            for q in 0..p {
-                let s: f64 = (0..cin)
-                    .map(|k| {
-                        (wt[o * cin + k] * sc[b * cin + k]) as f64 * x[(b * cin + k) * p + q] as f64
-                    })
-                    .sum();
-                want[(b * cout + o) * p + q] = s as f32;
-            }
-        }
-    }
-    let out = on_each_grid("scaled 1x1", |grid| {
-        let mut ws = vec![f32::NAN; n * cout * cin];
-        let wp = ws.as_mut_ptr();
-        launch(kern, grid, n * cout * cin, || unsafe {
-            (kern.scale_weights)(
-                wt.as_ptr(),
-                sc.as_ptr(),
-                wp,
-                n as i32,
-                cout as i32,
-                cin as i32,
-            )
-        });
-        let mut out = vec![f32::NAN; n * cout * p];
-        gemm_rm(
-            (cout, p, cin),
-            &ws,
-            false,
-            cout * cin,
-            &x,
-            cin * p,
-            &mut out,
-            cout * p,
-            n,
-        );
-        out
-    });
-    assert_close(&out, &want, "scaled 1x1");
 }
 
 #[test]

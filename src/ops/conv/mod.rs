@@ -15,6 +15,7 @@ use std::sync::Arc;
 #[cfg(feature = "cuda")]
 mod cuda;
 pub mod depthwise;
+pub mod device_plan;
 mod direct;
 pub mod epilogue;
 pub mod expand_dw;
