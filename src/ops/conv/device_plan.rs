@@ -68,7 +68,7 @@ pub struct Unfold {
 
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Step {
-    /// `pb_scale_weights`: ScaledW[n][o][k] = W[o][k] * scale[n][k].
+    /// `pb_scale_weights`: `ScaledW[n][o][k] = W[o][k] * scale[n][k]`.
     ScaleWeights {
         n: usize,
         cout: usize,
