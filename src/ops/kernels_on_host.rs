@@ -128,6 +128,8 @@ fn compile() -> Result<Kernels, String> {
     if handle.is_null() {
         return Err(format!("dlopen {}", so.display()));
     }
+    // Mapped now: the file is not needed any more (no directory left per test run).
+    let _ = std::fs::remove_dir_all(&dir);
     let sym = |name: &str| -> Result<*mut c_void, String> {
         let c = CString::new(name).map_err(|e| e.to_string())?;
         // SAFETY: a valid handle and a NUL-terminated name.
