@@ -123,6 +123,18 @@ pub fn plan(g: &Geometry, kind: Kind, scaled: bool, epilogue: bool) -> ConvPlan 
     let (p, hw) = (oh * ow, h * w);
     let mut steps = Vec::new();
     let (mut col, mut cols, mut scaled_w) = (0, 0, 0);
+    let unfold = |c| Unfold {
+        c,
+        h,
+        w,
+        kh,
+        kw,
+        stride,
+        pt,
+        pl,
+        oh,
+        ow,
+    };
     match kind {
         Kind::Transposed { .. } => {
             let m = cout * kh * kw;
@@ -142,18 +154,7 @@ pub fn plan(g: &Geometry, kind: Kind, scaled: bool, epilogue: bool) -> ConvPlan 
                 }));
                 steps.push(Step::Col2im {
                     out: slice(Buf::Out, img * cout * p..(img + 1) * cout * p),
-                    unfold: Unfold {
-                        c: cout,
-                        h,
-                        w,
-                        kh,
-                        kw,
-                        stride,
-                        pt,
-                        pl,
-                        oh,
-                        ow,
-                    },
+                    unfold: unfold(cout),
                 });
             }
         }
@@ -184,18 +185,7 @@ pub fn plan(g: &Geometry, kind: Kind, scaled: bool, epilogue: bool) -> ConvPlan 
             for img in 0..n {
                 steps.push(Step::Im2col {
                     x: slice(Buf::X, img * cin * hw..(img + 1) * cin * hw),
-                    unfold: Unfold {
-                        c: cin,
-                        h,
-                        w,
-                        kh,
-                        kw,
-                        stride,
-                        pt,
-                        pl,
-                        oh,
-                        ow,
-                    },
+                    unfold: unfold(cin),
                 });
                 steps.push(Step::Product(Product {
                     mnk: (cout, p, k),
