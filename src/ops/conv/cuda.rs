@@ -77,9 +77,19 @@ impl ConvOp {
         // SAFETY (the allocations): every element of each buffer is written by the step that
         // makes it before any step reads it (the plan's order).
         let mut out = unsafe { dev.alloc::<f32>(plan.out.max(1))? };
-        let mut cols = unsafe { dev.alloc::<f32>(plan.cols.max(1))? };
-        let col = unsafe { dev.alloc::<f32>(plan.col.max(1))? };
-        let scaled_w = unsafe { dev.alloc::<f32>(plan.scaled_w.max(1))? };
+        // The scratch buffers only where the plan uses them (a conv runs one of the three).
+        let scratch = |len: usize| {
+            (len > 0)
+                .then(|| unsafe { dev.alloc::<f32>(len) })
+                .transpose()
+        };
+        let (mut cols, col, scaled_w) = (
+            scratch(plan.cols)?,
+            scratch(plan.col)?,
+            scratch(plan.scaled_w)?,
+        );
+        let missing =
+            |b: Buf| candle_core::Error::Msg(format!("{name}: the plan has no {b:?} buffer"));
         // `--precision bf16`: the products' operands rounded to bf16 (the weights and the input
         // once per call, an unfolded input per image, the scaled weights once made), f32
         // accumulation and output; the epilogue stays f32.
@@ -103,11 +113,13 @@ impl ConvOp {
                                 candle_core::bail!("{name}: no input scale to fold in");
                             };
                             let total = n * cout * cin;
+                            let scaled_w =
+                                scaled_w.as_ref().ok_or_else(|| missing(Buf::ScaledW))?;
                             launch!(
                                 dev,
                                 "pb_scale_weights",
                                 total,
-                                [&w, sc, &scaled_w],
+                                [&w, sc, scaled_w],
                                 [*n as i32, *cout as i32, *cin as i32]
                             );
                             scaled_wb = half(&scaled_w.slice(0..total))?;
@@ -115,11 +127,12 @@ impl ConvOp {
                         Step::Im2col { x: xs, unfold: u } => {
                             let xi = x.slice(xs.range.clone());
                             let total = u.c * u.kh * u.kw * u.oh * u.ow;
+                            let col = col.as_ref().ok_or_else(|| missing(Buf::Col))?;
                             launch!(
                                 dev,
                                 "pb_im2col",
                                 total,
-                                [&xi, &col],
+                                [&xi, col],
                                 [
                                     u.c as i32,
                                     u.h as i32,
@@ -141,17 +154,19 @@ impl ConvOp {
                                 xb: xb.as_ref(),
                                 w: w.slice(0..w.len()),
                                 wb: wb.as_ref(),
-                                scaled_w: (plan.scaled_w > 0).then(|| {
-                                    (scaled_w.slice(0..plan.scaled_w), scaled_wb.as_ref())
-                                }),
-                                col: (plan.col > 0)
-                                    .then(|| (col.slice(0..plan.col), colb.as_ref())),
+                                scaled_w: scaled_w
+                                    .as_ref()
+                                    .map(|v| (v.slice(0..plan.scaled_w), scaled_wb.as_ref())),
+                                col: col.as_ref().map(|v| (v.slice(0..plan.col), colb.as_ref())),
                             };
                             let (a, b) = (ops.pick(&p.a)?, ops.pick(&p.b)?);
                             let r = p.c.range.clone();
                             let mut c = match p.c.buf {
                                 Buf::Out => out.slice_mut(r),
-                                Buf::Cols => cols.slice_mut(r),
+                                Buf::Cols => cols
+                                    .as_mut()
+                                    .ok_or_else(|| missing(Buf::Cols))?
+                                    .slice_mut(r),
                                 buf => candle_core::bail!("{name}: a product into {buf:?}"),
                             };
                             gemm_rm(
@@ -161,11 +176,12 @@ impl ConvOp {
                         }
                         Step::Col2im { out: os, unfold: u } => {
                             let mut oi = out.slice_mut(os.range.clone());
+                            let cols = cols.as_ref().ok_or_else(|| missing(Buf::Cols))?;
                             launch!(
                                 dev,
                                 "pb_col2im",
                                 os.range.len(),
-                                [&cols, &mut oi],
+                                [cols, &mut oi],
                                 [
                                     u.c as i32,
                                     u.h as i32,
