@@ -94,8 +94,9 @@ const char *powerbev_last_error(void);
 int powerbev_engine_open(const char *weights_path, const char *device, uint32_t threads, PowerbevEngine **out);
 
 /**
- * `powerbev_engine_open` with the products' precision: NULL or "f32" (exact to upstream), or
- * "bf16" (bf16 operands, f32 accumulation, on AMX tiles where the CPU has them; f32 elsewhere).
+ * `powerbev_engine_open` with the products' precision: NULL or "f32" (exact to upstream),
+ * "bf16" (bf16 operands, f32 accumulation, on AMX tiles where the CPU has them and on CUDA;
+ * f32 on other CPUs) or "f16" (IEEE half operands, f32 accumulation, on CUDA; f32 on a CPU).
  */
 int powerbev_engine_open_with(const char *weights_path, const char *device, uint32_t threads, const char *precision, PowerbevEngine **out);
 

@@ -73,15 +73,21 @@ for p in post_long post_many; do
   [ -f "$PARITY/$p.case.safetensors" ] && \
     run "parity_$p" "$BIN" --device "$DEV" parity --case "$PARITY/$p.case.safetensors" --json
 done
-# bf16 products (cuBLAS GemmEx on the tensor cores, f32 accumulation): parity judged on the
-# outputs (the bf16 bound), the error of every tensor reported.
-[ -f "$PARITY/small_b0.case.safetensors" ] && \
-  run parity_small_b0_bf16 "$BIN" --device "$DEV" --precision bf16 parity --case "$PARITY/small_b0.case.safetensors" --json
-[ -f "$ROOT/fixtures/golden_odd.case.safetensors" ] && \
-  run parity_golden_odd_bf16 "$BIN" --device "$DEV" --precision bf16 parity --case "$ROOT/fixtures/golden_odd.case.safetensors" --json
+# bf16 and f16 products (cuBLAS GemmEx on the tensor cores, f32 accumulation): parity judged on
+# the outputs (the bf16 / f16 bounds), the error of every tensor reported. Expected, from the
+# same rounding emulated on the CPU (docs/performance.md, 2026-12-22): seg / flow rel_l2 bf16
+# small_b0 0.013 / 0.026, golden_odd 0.034 / 0.063 (over the 0.05 bound: this random-weight case
+# amplifies rounding, not a GPU fault); f16 0.0013 / 0.0037 and 0.0061 / 0.0063.
+for p in bf16 f16; do
+  [ -f "$PARITY/small_b0.case.safetensors" ] && \
+    run "parity_small_b0_$p" "$BIN" --device "$DEV" --precision $p parity --case "$PARITY/small_b0.case.safetensors" --json
+  [ -f "$ROOT/fixtures/golden_odd.case.safetensors" ] && \
+    run "parity_golden_odd_$p" "$BIN" --device "$DEV" --precision $p parity --case "$ROOT/fixtures/golden_odd.case.safetensors" --json
+done
 [ -z "${SKIP_BENCH:-}" ] && run bench_long_cuda "$BIN" --device "$DEV" bench --random-weights --preset long --runs "${RUNS:-10}" --warmup 2 --json
 [ -z "${SKIP_BENCH:-}" ] && run bench_short_cuda "$BIN" --device "$DEV" bench --random-weights --preset short --runs "${RUNS:-10}" --warmup 2 --json
 [ -z "${SKIP_BENCH:-}" ] && run bench_long_cuda_bf16 "$BIN" --device "$DEV" --precision bf16 bench --random-weights --preset long --runs "${RUNS:-10}" --warmup 2 --json
+[ -z "${SKIP_BENCH:-}" ] && run bench_long_cuda_f16 "$BIN" --device "$DEV" --precision f16 bench --random-weights --preset long --runs "${RUNS:-10}" --warmup 2 --json
 [ -n "${CPU_BENCH:-}" ] && \
   run bench_long_cpu "$BIN" --device cpu bench --random-weights --preset long --runs 3 --json
 
@@ -121,7 +127,7 @@ for n in sorted(os.listdir(d)):
         worst = max(vals) if vals else (float("nan"), "")
         print(f"{n[7:-5]:<18} {str(r.get('pass')):<5} {worst[0]:.2e} {worst[1]}")
 print("\nbench                 forward median  streaming/frame  post   peak RSS")
-for n in ("bench_long_cuda", "bench_short_cuda", "bench_long_cuda_bf16", "bench_long_cpu"):
+for n in ("bench_long_cuda", "bench_short_cuda", "bench_long_cuda_bf16", "bench_long_cuda_f16", "bench_long_cpu"):
     r = load(n)
     if r:
         print(f"{n:<21} {r['forward_ms']['median']:9.1f} ms   {r['streaming_frame_ms']:9.1f} ms  "

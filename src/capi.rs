@@ -161,8 +161,9 @@ pub unsafe extern "C" fn powerbev_engine_open(
     unsafe { powerbev_engine_open_with(weights_path, device, threads, std::ptr::null(), out) }
 }
 
-/// `powerbev_engine_open` with the products' precision: NULL or "f32" (exact to upstream), or
-/// "bf16" (bf16 operands, f32 accumulation, on AMX tiles where the CPU has them; f32 elsewhere).
+/// `powerbev_engine_open` with the products' precision: NULL or "f32" (exact to upstream),
+/// "bf16" (bf16 operands, f32 accumulation, on AMX tiles where the CPU has them and on CUDA;
+/// f32 on other CPUs) or "f16" (IEEE half operands, f32 accumulation, on CUDA; f32 on a CPU).
 #[no_mangle]
 pub unsafe extern "C" fn powerbev_engine_open_with(
     weights_path: *const c_char,

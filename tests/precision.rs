@@ -1,6 +1,6 @@
 //! `--precision bf16`: bf16 products (AMX) within the stated bound of upstream's f32 on the
 //! shared cases, the per-worker mode, and the run-time fallback (AMX off: the f32 path, bit
-//! for bit).
+//! for bit); `--precision f16` on a CPU: the f32 path.
 
 mod common;
 use candle_core::Device;
@@ -53,7 +53,26 @@ fn the_precision_is_the_workers_mode_not_the_callers() {
     let f32_engine = engine("small_b0", Precision::F32);
     assert_eq!(f32_engine.run(runtime::precision), Precision::F32);
     assert_eq!("bf16".parse::<Precision>(), Ok(Precision::Bf16));
+    assert_eq!("f16".parse::<Precision>(), Ok(Precision::F16));
+    assert_eq!("fp16".parse::<Precision>(), Ok(Precision::F16));
     assert!("f8".parse::<Precision>().unwrap_err().contains("f8"));
+}
+
+/// f16 products are the GPU's (cuBLAS GemmEx): on a CPU `--precision f16` computes in f32,
+/// says so, and gives f32's numbers exactly.
+#[test]
+fn on_a_cpu_f16_is_the_f32_path_exactly() {
+    assert_eq!(Precision::F16.effective(), Precision::F32);
+    assert_eq!(
+        engine("small_b0", Precision::F16).precision(),
+        Precision::F32
+    );
+    let f32_run = parity_json("f32", (false, false));
+    let f16 = parity_json("f16", (false, false));
+    assert_eq!(f16["precision"], "f32");
+    assert_eq!(f16["pass"], true);
+    assert_eq!(f16["tensors"], f32_run["tensors"]);
+    assert_eq!(f16["instance_end_to_end"], f32_run["instance_end_to_end"]);
 }
 
 /// `parity --json` on small_b0, AMX turned off or not, the AVX512-BF16 tier asked for or not.

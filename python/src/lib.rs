@@ -139,7 +139,8 @@ impl Engine {
     /// weights: a .safetensors or Lightning .ckpt path; device: "cpu", "cuda", "cuda:N";
     /// threads: worker threads (0 = all cores); config: overrides the weights' own config, as a
     /// path to a JSON file, "long"/"short", or a dict with the upstream keys; precision: "f32"
-    /// (exact to upstream) or "bf16" (bf16 products on AMX where the CPU has it, else f32).
+    /// (exact to upstream), "bf16" (bf16 products on AMX where the CPU has it and on CUDA, else
+    /// f32) or "f16" (half products on CUDA, f32 on a CPU).
     #[new]
     #[pyo3(signature = (weights, device = "cpu", threads = 0, config = None, precision = "f32"))]
     fn new(

@@ -181,3 +181,11 @@ def test_bf16_precision_option(engine, case):
         assert not np.array_equal(out["segmentation"], out32["segmentation"])
     with pytest.raises(ValueError, match="precision"):
         powerbev.Engine(WEIGHTS, precision="f8")
+
+
+def test_f16_precision_on_a_cpu_is_f32(engine, case):
+    """precision="f16" (the GPU's half products): on a CPU the f32 path, its numbers exactly."""
+    out32 = engine.predict(*inputs(case))
+    out = powerbev.Engine(WEIGHTS, threads=2, precision="f16").predict(*inputs(case))
+    for k in ("segmentation", "instance_flow"):
+        assert np.array_equal(out[k], out32[k]), k

@@ -210,20 +210,26 @@ pub fn run(dev: &Device) -> Result<Vec<OpCheck>> {
     out.push(check_splat(dev)?);
     out.push(check_warp(dev)?);
     if !dev.is_cpu() {
-        out.extend(check_bf16(dev)?);
+        out.extend(check_half(dev, crate::runtime::Precision::Bf16)?);
+        out.extend(check_half(dev, crate::runtime::Precision::F16)?);
     }
     Ok(out)
 }
 
-/// The products with `--precision bf16` on a GPU (cuBLAS GemmEx, f32 accumulation) against
-/// candle's CPU convs fed the same bf16-rounded input and weights: only the summation order
+/// The products with `--precision bf16` or `f16` on a GPU (cuBLAS GemmEx, f32 accumulation)
+/// against candle's CPU convs fed the same rounded input and weights: only the summation order
 /// differs, so the f32 bound holds. The im2col, 1x1 and transposed products, 32 channels and
 /// more (where the CPU's AMX path takes bf16 too). GPU only: on a CPU the bf16 kernels have
-/// their own tests (`ops::conv::tests`), and without AMX `Bf16` computes in f32.
-fn check_bf16(dev: &Device) -> Result<Vec<OpCheck>> {
+/// their own tests (`ops::conv::tests`), and without AMX `Bf16` (and `F16` always) computes
+/// in f32.
+fn check_half(dev: &Device, precision: crate::runtime::Precision) -> Result<Vec<OpCheck>> {
+    let rounded = |v: f32| match precision {
+        crate::runtime::Precision::F16 => half::f16::from_f32(v).to_f32(),
+        _ => crate::ops::amx::round_bf16(v),
+    };
     let round = |t: &Tensor| -> Result<Tensor> {
         let v: Vec<f32> = t.flatten_all()?.to_vec1()?;
-        let r: Vec<f32> = v.into_iter().map(crate::ops::amx::round_bf16).collect();
+        let r: Vec<f32> = v.into_iter().map(rounded).collect();
         Ok(Tensor::from_vec(r, t.dims(), &Device::Cpu)?)
     };
     let spec = |stride, pad, transpose, act| ConvSpec {
@@ -235,25 +241,25 @@ fn check_bf16(dev: &Device) -> Result<Vec<OpCheck>> {
     };
     let cases: Vec<(&str, [usize; 4], [usize; 4], ConvSpec)> = vec![
         (
-            "bf16 conv3x3 s1 relu",
+            "conv3x3 s1 relu",
             [24, 40, 3, 3],
             [2, 40, 12, 14],
             spec(1, [1; 4], false, Act::Relu),
         ),
         (
-            "bf16 conv3x3 s2 asym-pad swish",
+            "conv3x3 s2 asym-pad swish",
             [16, 32, 3, 3],
             [2, 32, 15, 20],
             spec(2, [0, 1, 0, 1], false, Act::Swish),
         ),
         (
-            "bf16 conv1x1",
+            "conv1x1",
             [20, 48, 1, 1],
             [2, 48, 9, 11],
             spec(1, [0; 4], false, Act::None),
         ),
         (
-            "bf16 transposed3x3 s2 leaky",
+            "transposed3x3 s2 leaky",
             [32, 12, 3, 3],
             [2, 32, 7, 9],
             spec(2, [1; 4], true, Act::LeakyRelu(0.1)),
@@ -261,7 +267,7 @@ fn check_bf16(dev: &Device) -> Result<Vec<OpCheck>> {
     ];
     let options = crate::runtime::EngineOptions::default()
         .threads(1)
-        .precision(crate::runtime::Precision::Bf16);
+        .precision(precision);
     let runtime = crate::runtime::Runtime::new(&options)?;
     let mut out = Vec::new();
     for (i, (name, wdims, xdims, spec)) in cases.into_iter().enumerate() {
@@ -275,9 +281,13 @@ fn check_bf16(dev: &Device) -> Result<Vec<OpCheck>> {
         let want = rounded.forward_reference(&round(&x)?)?;
         let c = conv_pair(&Conv::new(w, Some(b), spec), dev)?;
         let xd = x.to_device(dev)?;
-        // The conv builds its op on the runtime's worker, in the worker's (bf16) precision.
+        // The conv builds its op on the runtime's worker, in the worker's precision.
         let got = runtime.install(|| c.forward(&xd))?;
-        out.push(compare(name, &got, &want)?);
+        out.push(compare(
+            &format!("{} {name}", precision.name()),
+            &got,
+            &want,
+        )?);
     }
     Ok(out)
 }

@@ -20,6 +20,12 @@ pub const TENSOR_TOL: f64 = 1e-4;
 /// mantissa (rounding error 2^-9 per operand) and a random-weight network amplifies it layer
 /// by layer: the shared cases measure 0.009-0.04 (torch's bf16 autocast: 0.04-0.10).
 pub const BF16_OUTPUT_TOL: f64 = 0.05;
+/// With f16 products (`--precision f16`, the GPU's): the same outputs' bound. f16 keeps 11
+/// bits (rounding error 2^-12 per operand; each operand scaled into f16's range by a power of
+/// two): every non-depthwise conv's operands so rounded, on the CPU by a one-off patch (not
+/// in the engine), the shared cases measured 1.3e-3-6.3e-3 against bf16's 1.3e-2-6.3e-2
+/// rounded the same way (docs/performance.md, 2026-12-22).
+pub const F16_OUTPUT_TOL: f64 = 0.02;
 
 pub use super::Stat;
 
@@ -116,7 +122,8 @@ pub struct NetworkReport {
     pub stages_ms: crate::model::powerbev::StageTimes,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub upstream_forward_ms: Option<f64>,
-    /// The products' precision as run; bf16 is judged on the outputs (`BF16_OUTPUT_TOL`).
+    /// The products' precision as run; bf16 and f16 are judged on the outputs
+    /// (`BF16_OUTPUT_TOL`, `F16_OUTPUT_TOL`).
     pub precision: String,
     pub pass: bool,
 }
@@ -243,17 +250,21 @@ pub fn network_case(engine: &Engine, f: &TensorFile) -> Result<NetworkReport> {
     let mut tensors = BTreeMap::new();
     let mut pass = true;
     let precision = engine.precision();
-    let bf16 = precision == crate::runtime::Precision::Bf16;
+    let reduced = match precision {
+        crate::runtime::Precision::F32 => None,
+        crate::runtime::Precision::Bf16 => Some(BF16_OUTPUT_TOL),
+        crate::runtime::Precision::F16 => Some(F16_OUTPUT_TOL),
+    };
     for (name, t) in &ours {
         if !f.has(name) {
             continue;
         }
         let st = compare(t, &f.f32(name)?)?;
-        let tol = match (*name, bf16) {
+        let tol = match (*name, reduced) {
             ("geometry", _) => Some(GEOMETRY_TOL),
-            ("segmentation" | "instance_flow", true) => Some(BF16_OUTPUT_TOL),
-            (_, true) => None,
-            (_, false) => Some(TENSOR_TOL),
+            ("segmentation" | "instance_flow", Some(tol)) => Some(tol),
+            (_, Some(_)) => None,
+            (_, None) => Some(TENSOR_TOL),
         };
         pass &= tol.is_none_or(|tol| st.rel_l2 <= tol);
         tensors.insert(name.to_string(), st);

@@ -111,7 +111,7 @@ pub struct Identity {
     pub version: String,
     /// The split's name, or `scenes:<names>` for an explicit scene list.
     pub split: String,
-    /// The products' precision as run (`f32`, `bf16`): bf16 numbers differ, so shards of
+    /// The products' precision as run (`f32`, `bf16`, `f16`): their numbers differ, so shards of
     /// different precisions do not merge. States written before it existed were f32.
     #[serde(default = "f32_name")]
     pub precision: String,

@@ -1,6 +1,6 @@
 //! The CUDA side of the custom ops: the PTX that build.rs compiles from `kernels.cu`, launch
 //! helpers, and a row-major view of cuBLAS's products: sgemm (plain FP32: no TF32), or GemmEx
-//! on bf16 operands with f32 accumulation and an f32 result (`--precision bf16`).
+//! on bf16 or f16 operands with f32 accumulation and an f32 result (`--precision bf16|f16`).
 
 use super::cuda_plan::ColMajorGemm;
 use candle_core::cuda_backend::cudarc::cublas::{sys, Gemm, GemmConfig, StridedBatchedConfig};
@@ -152,37 +152,77 @@ fn op(transpose: bool) -> sys::cublasOperation_t {
     }
 }
 
-/// An operand of [`gemm_rm`]: f32 as stored, or a bf16 copy ([`to_bf16`]).
+pub use super::cuda_plan::Half;
+
+/// cuBLAS's name for a 16-bit operand format.
+fn cuda_type(half: Half) -> sys::cudaDataType_t {
+    match half {
+        Half::Bf16 => sys::cudaDataType_t::CUDA_R_16BF,
+        Half::F16 => sys::cudaDataType_t::CUDA_R_16F,
+    }
+}
+
+/// An operand of [`gemm_rm`]: f32 as stored, or a 16-bit copy ([`to_half`]).
 pub enum Operand<'a> {
     F32(CudaView<'a, f32>),
-    Bf16(CudaView<'a, u16>),
+    Half(CudaView<'a, u16>, Half),
 }
 
 impl<'a> Operand<'a> {
-    /// Elements `r` of `f32`, or of its bf16 copy where there is one.
+    /// Elements `r` of `f32`, or of its 16-bit copy where there is one.
     pub fn of(
         f32: &'a CudaView<'a, f32>,
-        bf16: Option<&'a CudaSlice<u16>>,
+        half: Option<&'a (CudaSlice<u16>, Half)>,
         r: std::ops::Range<usize>,
     ) -> Operand<'a> {
-        match bf16 {
-            Some(b) => Operand::Bf16(b.slice(r)),
+        match half {
+            Some((b, h)) => Operand::Half(b.slice(r), *h),
             None => Operand::F32(f32.slice(r)),
         }
     }
 }
 
-/// x rounded to bf16 (nearest even) on the device, as u16 bits.
-pub fn to_bf16(dev: &CudaDevice, x: &CudaView<'_, f32>) -> candle_core::Result<CudaSlice<u16>> {
+/// x rounded to `half` (nearest even) on the device, as u16 bits. f16 takes the operand's
+/// range word ([`absmax`]): x is scaled by 2^-k into f16's range first (k = 0 where it is in
+/// range already), and the conv's epilogue scales the product back.
+pub fn to_half(
+    dev: &CudaDevice,
+    half: Half,
+    x: &CudaView<'_, f32>,
+    range: Option<&CudaView<'_, u32>>,
+) -> candle_core::Result<(CudaSlice<u16>, Half)> {
     let n = x.len();
     // SAFETY: every element is written by the kernel below.
     let y = unsafe { dev.alloc::<u16>(n.max(1))? };
-    launch!(dev, "pb_to_bf16", n, [x, &y], [n as i64]);
-    Ok(y)
+    match (half, range) {
+        (Half::Bf16, _) => launch!(dev, "pb_to_bf16", n, [x, &y], [n as i64]),
+        (Half::F16, Some(r)) => launch!(dev, "pb_to_f16", n, [x, &y, r], [n as i64]),
+        (Half::F16, None) => candle_core::bail!("f16 operands need their range word"),
+    }
+    Ok((y, half))
 }
 
-/// [`sgemm_rm`] on either operand kind: both f32 (sgemm), or both bf16 (GemmEx on the tensor
-/// cores, f32 accumulation, C in f32).
+/// m[0] = the largest |x| as float bits (NaN above infinity), for [`to_half`]'s f16 scaling.
+/// One atomic per thread of a grid capped at `cuda_plan::ABSMAX_THREADS`.
+pub fn absmax(
+    dev: &CudaDevice,
+    x: &CudaView<'_, f32>,
+    m: &mut candle_core::cuda_backend::cudarc::driver::CudaViewMut<'_, u32>,
+) -> candle_core::Result<()> {
+    let n = x.len();
+    dev.cuda_stream().memset_zeros(m).w()?;
+    launch!(
+        dev,
+        "pb_absmax",
+        n.min(super::cuda_plan::ABSMAX_THREADS),
+        [x, m],
+        [n as i64]
+    );
+    Ok(())
+}
+
+/// [`sgemm_rm`] on either operand kind: both f32 (sgemm), or both bf16 or both f16 (GemmEx on
+/// the tensor cores, f32 accumulation, C in f32).
 #[allow(clippy::too_many_arguments)]
 pub fn gemm_rm<C: DevicePtrMut<f32>>(
     dev: &CudaDevice,
@@ -196,7 +236,7 @@ pub fn gemm_rm<C: DevicePtrMut<f32>>(
     stride_c: usize,
     batch: usize,
 ) -> candle_core::Result<()> {
-    let (a, b) = match (a, b) {
+    let (a, b, ty) = match (a, b) {
         (Operand::F32(a), Operand::F32(b)) => {
             return sgemm_rm(
                 dev,
@@ -211,7 +251,7 @@ pub fn gemm_rm<C: DevicePtrMut<f32>>(
                 batch,
             )
         }
-        (Operand::Bf16(a), Operand::Bf16(b)) => (a, b),
+        (Operand::Half(a, ha), Operand::Half(b, hb)) if ha == hb => (a, b, cuda_type(*ha)),
         _ => candle_core::bail!("gemm: operands of two precisions"),
     };
     let g = ColMajorGemm::row_major((m, n, k), a_km, stride_a, stride_b, stride_c, batch);
@@ -221,7 +261,6 @@ pub fn gemm_rm<C: DevicePtrMut<f32>>(
     let (pb, _gb) = b.device_ptr(&stream);
     let (pc, _gc) = c.device_ptr_mut(&stream);
     let (alpha, beta) = (1.0f32, 0.0f32);
-    let bf = sys::cudaDataType_t::CUDA_R_16BF;
     // SAFETY: the callers size a, b and c for these dimensions and strides; the pointers stay
     // valid while the guards live (to the end of this function). cuBLAS's first operand is
     // our B (see `ColMajorGemm`).
@@ -235,11 +274,11 @@ pub fn gemm_rm<C: DevicePtrMut<f32>>(
             int(g.k)?,
             (&alpha) as *const f32 as *const _,
             pb as *const _,
-            bf,
+            ty,
             int(g.lda)?,
             g.stride_a as i64,
             pa as *const _,
-            bf,
+            ty,
             int(g.ldb)?,
             g.stride_b as i64,
             (&beta) as *const f32 as *const _,

@@ -8,6 +8,31 @@ pub const THREADS: usize = 256;
 /// The most blocks a launch asks for; the kernels' grid-stride loops cover the rest.
 pub const MAX_BLOCKS: usize = 1 << 20;
 
+/// The 16-bit formats of the GPU's reduced-precision products (`--precision bf16|f16`): the
+/// operands' copies the products read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Half {
+    /// `pb_to_bf16`: f32's range, 8 significant bits.
+    Bf16,
+    /// `pb_to_f16`: 11 significant bits; each operand scaled into f16's range by a power of
+    /// two from its largest magnitude (`pb_absmax`), the product scaled back in the epilogue.
+    F16,
+}
+
+impl Half {
+    /// The format `precision` rounds the products' operands to (None: f32 products).
+    pub fn of(precision: super::conv::Precision) -> Option<Half> {
+        match precision {
+            super::conv::Precision::F32 => None,
+            super::conv::Precision::Bf16 => Some(Half::Bf16),
+            super::conv::Precision::F16 => Some(Half::F16),
+        }
+    }
+}
+
+/// The most threads `pb_absmax` runs on (each ends with one atomic on the same word).
+pub const ABSMAX_THREADS: usize = 64 * THREADS;
+
 /// (blocks, threads per block) for a kernel over `total` elements: one thread per element up
 /// to the grid cap.
 pub fn launch_dims(total: usize) -> (u32, u32) {

@@ -23,6 +23,19 @@ __device__ __forceinline__ float activate(float v, int act, float slope) {
     }
 }
 
+// The f16 products' range (see pb_absmax): k for an operand whose largest |x| has the bits
+// `m`, so that |x| 2^-k lies in [2^14, 2^15): under 65504, and as far above f16's subnormals
+// (from 2^-14) as it can be. None for infinity or NaN (they stay); within [-126, 113] so that
+// both 2^k and 2^-k are normal floats.
+__device__ __forceinline__ int f16_shift(unsigned int m) {
+    if (m >= 0x7f800000u) return 0;
+    const int k = (int)(m >> 23) - 127 - 14;
+    return k < -126 ? -126 : k;
+}
+
+// 2^e as a float, for |e| <= 126 (an exact power of two).
+__device__ __forceinline__ float pow2(int e) { return __uint_as_float((uint32_t)(127 + e) << 23); }
+
 // col[(c*kh*kw + ky*kw + kx) * P + oy*ow + ox] for one image (P = oh*ow), zero outside.
 extern "C" __global__ void pb_im2col(const float* __restrict__ x, float* __restrict__ col,
                                      int cin, int h, int w, int kh, int kw, int stride, int pt,
@@ -46,13 +59,18 @@ extern "C" __global__ void pb_im2col(const float* __restrict__ x, float* __restr
 }
 
 // y = act(y + bias[c]) + residual, in place; y is (N, C, P). Absent operands are flagged (their
-// pointers are then any valid buffer).
-extern "C" __global__ void pb_epilogue(float* y, const float* bias, const float* res, int c, int64_t p,
+// pointers are then any valid buffer). With `has_range`, y is first multiplied back by the
+// f16 operands' scales (range: the input's and the weights' words of pb_absmax).
+extern "C" __global__ void pb_epilogue(float* y, const float* bias, const float* res,
+                                       const unsigned int* range, int c, int64_t p,
                                        int64_t total, int act, float slope, int has_bias,
-                                       int has_res) {
+                                       int has_res, int has_range) {
+    const float ux = has_range ? pow2(f16_shift(range[0])) : 1.0f;
+    const float uw = has_range ? pow2(f16_shift(range[1])) : 1.0f;
     for (int64_t i = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; i < total;
          i += (int64_t)gridDim.x * blockDim.x) {
         float v = y[i];
+        if (has_range) v = __fmul_rn(__fmul_rn(v, ux), uw);
         if (has_bias) v += bias[(i / p) % c];
         v = activate(v, act, slope);
         if (has_res) v += res[i];
@@ -244,5 +262,63 @@ extern "C" __global__ void pb_to_bf16(const float* __restrict__ x, uint16_t* __r
         y[i] = (b & 0x7fffffffu) > 0x7f800000u
                    ? (uint16_t)((b >> 16) | 0x40u)
                    : (uint16_t)((b + 0x7fffu + ((b >> 16) & 1u)) >> 16);
+    }
+}
+
+// The f16 products' range: f16 holds magnitudes from 2^-24 to 65504, and a deep network's
+// operands can lie outside (the random-weight cases: activations to 8e8 and head weights of
+// 4e-9 in one conv). Each operand is scaled by 2^-k (exact) so that its largest magnitude lies
+// in [2^14, 2^15) (f16_shift), and the epilogue multiplies the product back by 2^(k_x + k_w).
+
+// The largest |x| as float bits (non-negative floats order as their bits; NaN above
+// infinity), one atomicMax per thread into *m, which the caller zeroes first.
+extern "C" __global__ void pb_absmax(const float* __restrict__ x, unsigned int* m, int64_t n) {
+    unsigned int v = 0u;
+    for (int64_t i = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; i < n;
+         i += (int64_t)gridDim.x * blockDim.x) {
+        const unsigned int a = __float_as_uint(x[i]) & 0x7fffffffu;
+        v = a > v ? a : v;
+    }
+    atomicMax(m, v);
+}
+
+// x rounded to IEEE half (nearest, ties to even; overflow to infinity, half subnormals kept;
+// NaN stays a quiet NaN), as the bits. Integer operations only, so the host test checks the
+// same code bit for bit.
+__device__ __forceinline__ uint16_t f16_bits(float x) {
+    const uint32_t b = __float_as_uint(x);
+    const uint32_t sign = (b >> 16) & 0x8000u, a = b & 0x7fffffffu;
+    uint32_t h;
+    if (a > 0x7f800000u) {
+        h = 0x7e00u | ((a >> 13) & 0x3ffu);  // NaN: quiet, the payload's top bits
+    } else if (a >= 0x477ff000u) {
+        h = 0x7c00u;  // from halfway above 65504 (ties to the even infinity): infinity
+    } else if (a >= 0x38800000u) {
+        // Normal: rebias the exponent (127 -> 15), round 13 mantissa bits away; a carry into
+        // the exponent is the right result.
+        const uint32_t r = a - 0x38000000u;
+        h = (r + 0xfffu + ((r >> 13) & 1u)) >> 13;
+    } else {
+        // Under 2^-14: a half subnormal, m * 2^-24 with the f32's significand shifted by
+        // 126 - e (e its biased exponent); under 2^-25 it rounds to zero.
+        const uint32_t e = a >> 23;
+        if (e < 102u) {
+            h = 0u;
+        } else {
+            const uint32_t m = (a & 0x7fffffu) | 0x800000u, s = 126u - e;
+            h = (m + (1u << (s - 1u)) - 1u + ((m >> s) & 1u)) >> s;
+        }
+    }
+    return (uint16_t)(sign | h);
+}
+
+// y = x 2^-k rounded to IEEE half, k from the operand's range word (pb_absmax): the operands
+// of the f16 products (cuBLAS GemmEx on the tensor cores, f32 accumulation).
+extern "C" __global__ void pb_to_f16(const float* __restrict__ x, uint16_t* __restrict__ y,
+                                     const unsigned int* __restrict__ range, int64_t n) {
+    const float s = pow2(-f16_shift(*range));
+    for (int64_t i = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; i < n;
+         i += (int64_t)gridDim.x * blockDim.x) {
+        y[i] = f16_bits(__fmul_rn(x[i], s));
     }
 }

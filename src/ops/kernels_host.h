@@ -34,3 +34,14 @@ static inline uint32_t __float_as_uint(float f) {
     memcpy(&u, &f, sizeof u);
     return u;
 }
+static inline float __uint_as_float(uint32_t u) {
+    float f;
+    memcpy(&f, &u, sizeof f);
+    return f;
+}
+// The test runs one thread at a time, so the read-modify-write needs no atomicity here.
+static inline unsigned atomicMax(unsigned* a, unsigned v) {
+    const unsigned old = *a;
+    if (v > old) *a = v;
+    return old;
+}

@@ -15,7 +15,7 @@ use super::affine_warp::affine_warp;
 use super::conv::device_plan::{self, Buf, ConvPlan, Slice, Step};
 use super::conv::{apply_act, Act};
 use super::conv::{Geometry, Kind};
-use super::cuda_plan::{launch_dims, ColMajorGemm};
+use super::cuda_plan::{launch_dims, ColMajorGemm, Half, ABSMAX_THREADS};
 use super::splat::{splat, SplatIndex};
 use super::upsample::{taps, upsample_bilinear};
 use candle_core::{Device, Tensor};
@@ -25,8 +25,20 @@ use std::sync::{Arc, OnceLock};
 type SetThread = unsafe extern "C" fn(u32, u32, u32, u32);
 type Im2col =
     unsafe extern "C" fn(*const f32, *mut f32, i32, i32, i32, i32, i32, i32, i32, i32, i32, i32);
-type Epilogue =
-    unsafe extern "C" fn(*mut f32, *const f32, *const f32, i32, i64, i64, i32, f32, i32, i32);
+type Epilogue = unsafe extern "C" fn(
+    *mut f32,
+    *const f32,
+    *const f32,
+    *const u32,
+    i32,
+    i64,
+    i64,
+    i32,
+    f32,
+    i32,
+    i32,
+    i32,
+);
 type ScaleWeights = unsafe extern "C" fn(*const f32, *const f32, *mut f32, i32, i32, i32);
 type Col2im =
     unsafe extern "C" fn(*const f32, *mut f32, i32, i32, i32, i32, i32, i32, i32, i32, i32, i32);
@@ -78,6 +90,8 @@ type Upsample = unsafe extern "C" fn(
     i32,
 );
 type ToBf16 = unsafe extern "C" fn(*const f32, *mut u16, i64);
+type ToF16 = unsafe extern "C" fn(*const f32, *mut u16, *const u32, i64);
+type AbsMax = unsafe extern "C" fn(*const f32, *mut u32, i64);
 
 /// The host build of `kernels.cu`, loaded once per test process.
 struct Kernels {
@@ -91,6 +105,8 @@ struct Kernels {
     warp: Warp,
     upsample: Upsample,
     to_bf16: ToBf16,
+    to_f16: ToF16,
+    absmax: AbsMax,
 }
 
 fn compile() -> Result<Kernels, String> {
@@ -156,6 +172,8 @@ fn compile() -> Result<Kernels, String> {
             warp: std::mem::transmute::<*mut c_void, Warp>(sym("pb_affine_warp")?),
             upsample: std::mem::transmute::<*mut c_void, Upsample>(sym("pb_upsample_bilinear")?),
             to_bf16: std::mem::transmute::<*mut c_void, ToBf16>(sym("pb_to_bf16")?),
+            to_f16: std::mem::transmute::<*mut c_void, ToF16>(sym("pb_to_f16")?),
+            absmax: std::mem::transmute::<*mut c_void, AbsMax>(sym("pb_absmax")?),
         })
     }
 }
@@ -293,7 +311,9 @@ fn assert_same_bits(got: &[f32], want: &[f32], what: &str) {
     assert_eq!(diff, None, "{what}: first differing element");
 }
 
-/// The epilogue kernel over `y` (N, C, P) as `conv/cuda.rs` launches it.
+/// The epilogue kernel over `y` (N, C, P) as `conv/cuda.rs` launches it; `range`: the f16
+/// operands' range words.
+#[allow(clippy::too_many_arguments)]
 fn run_epilogue(
     k: &Kernels,
     grid: Grid,
@@ -301,10 +321,11 @@ fn run_epilogue(
     (c, p): (usize, usize),
     bias: Option<&[f32]>,
     res: Option<&[f32]>,
+    range: Option<&[u32; 2]>,
     act: Act,
 ) {
     let (code, slope) = super::conv::act_code(act);
-    if bias.is_none() && res.is_none() && code == 0 {
+    if bias.is_none() && res.is_none() && range.is_none() && code == 0 {
         return; // conv/cuda.rs skips the launch
     }
     let total = y.len();
@@ -313,12 +334,14 @@ fn run_epilogue(
         bias.map_or(fallback, |b| b.as_ptr()),
         res.map_or(fallback, |r| r.as_ptr()),
     );
+    let words = range.map_or(fallback as *const u32, |w| w.as_ptr());
     let yp = y.as_mut_ptr();
     launch(k, grid, total, || unsafe {
         (k.epilogue)(
             yp,
             b,
             r,
+            words,
             c as i32,
             p as i64,
             total as i64,
@@ -326,6 +349,7 @@ fn run_epilogue(
             slope,
             bias.is_some() as i32,
             res.is_some() as i32,
+            range.is_some() as i32,
         )
     });
 }
@@ -377,8 +401,45 @@ fn run_plan(k: &Kernels, grid: Grid, plan: &ConvPlan, c: &HostConv) -> Vec<f32> 
     let mut cols = vec![f32::NAN; plan.cols];
     let mut col = vec![f32::NAN; plan.col];
     let mut scaled_w = vec![f32::NAN; plan.scaled_w];
+    // The range words (garbage until written) and the 16-bit copies, decoded to the values
+    // the tensor cores multiply.
+    let mut range = vec![0xdead_beefu32; plan.range_words];
+    let mut copies: Vec<(Buf, Vec<f32>)> = Vec::new();
     for step in &plan.steps {
+        let source = |s: &Slice| -> Vec<f32> {
+            let whole: &[f32] = match s.buf {
+                Buf::X => c.x,
+                Buf::W => c.w,
+                Buf::ScaledW => &scaled_w,
+                Buf::Col => &col,
+                other => panic!("a copy of {other:?}"),
+            };
+            whole[s.range.clone()].to_vec()
+        };
         match step {
+            Step::Range { src, word } => range[*word] = absmax(k, grid, &source(src)),
+            Step::Round { src, word } => {
+                let v = source(src);
+                let decoded: Vec<f32> = match plan.half.expect("a 16-bit plan") {
+                    Half::F16 => to_f16(k, grid, &v, range[*word])
+                        .iter()
+                        .map(|&b| half::f16::from_bits(b).to_f32())
+                        .collect(),
+                    Half::Bf16 => {
+                        let mut y = vec![0u16; v.len()];
+                        let yp = y.as_mut_ptr();
+                        launch(k, grid, v.len(), || unsafe {
+                            (k.to_bf16)(v.as_ptr(), yp, v.len() as i64)
+                        });
+                        y.iter()
+                            .map(|&b| f32::from_bits((b as u32) << 16))
+                            .collect()
+                    }
+                };
+                assert_eq!(src.range.start, 0, "a copy of a whole buffer");
+                copies.retain(|(b, _)| *b != src.buf);
+                copies.push((src.buf, decoded));
+            }
             Step::ScaleWeights { n, cout, cin } => {
                 let (sc, wp) = (c.scale.expect("a scale"), scaled_w.as_mut_ptr());
                 assert!(scaled_w.len() >= n * cout * cin && sc.len() >= n * cin);
@@ -418,15 +479,16 @@ fn run_plan(k: &Kernels, grid: Grid, plan: &ConvPlan, c: &HostConv) -> Vec<f32> 
                 });
             }
             Step::Product(p) => {
+                // A 16-bit plan's products read the copies, which must be there.
                 let pick = |s: &Slice| -> Vec<f32> {
-                    let whole: &[f32] = match s.buf {
-                        Buf::X => c.x,
-                        Buf::W => c.w,
-                        Buf::ScaledW => &scaled_w,
-                        Buf::Col => &col,
-                        other => panic!("a product reads {other:?}"),
-                    };
-                    whole[s.range.clone()].to_vec()
+                    if plan.half.is_none() {
+                        return source(s);
+                    }
+                    let (_, v) = copies
+                        .iter()
+                        .find(|(b, _)| *b == s.buf)
+                        .unwrap_or_else(|| panic!("no 16-bit copy of {:?}", s.buf));
+                    v[s.range.clone()].to_vec()
                 };
                 let (a, b) = (pick(&p.a), pick(&p.b));
                 let dst = match p.c.buf {
@@ -462,13 +524,52 @@ fn run_plan(k: &Kernels, grid: Grid, plan: &ConvPlan, c: &HostConv) -> Vec<f32> 
                     )
                 });
             }
-            Step::Epilogue { cout, pixels } => {
-                run_epilogue(k, grid, &mut out, (*cout, *pixels), c.bias, c.res, c.act)
+            Step::Epilogue {
+                cout,
+                pixels,
+                unscale,
+            } => {
+                let words = unscale.then(|| [range[0], range[1]]);
+                run_epilogue(
+                    k,
+                    grid,
+                    &mut out,
+                    (*cout, *pixels),
+                    c.bias,
+                    c.res,
+                    words.as_ref(),
+                    c.act,
+                )
             }
         }
     }
     out
 }
+
+/// `v` as a 16-bit plan's products see it, by the half crate: bf16-rounded, or f16-rounded
+/// after the power of two that puts its largest magnitude in [2^14, 2^15) (then scaled back).
+fn as_rounded(v: &[f32], fmt: Option<Half>) -> Vec<f32> {
+    match fmt {
+        None => v.to_vec(),
+        Some(Half::Bf16) => v
+            .iter()
+            .map(|&x| half::bf16::from_f32(x).to_f32())
+            .collect(),
+        Some(Half::F16) => {
+            let top = v.iter().fold(0f64, |a, b| a.max(b.abs() as f64));
+            let e = (-126..=113)
+                .find(|e| (16384.0..32768.0).contains(&(top / 2f64.powi(*e))))
+                .unwrap_or(-126);
+            let f = 2f64.powi(e);
+            v.iter()
+                .map(|&x| (half::f16::from_f32((x as f64 / f) as f32).to_f32() as f64 * f) as f32)
+                .collect()
+        }
+    }
+}
+
+/// The formats each plan test runs in.
+const FORMATS: [Option<Half>; 3] = [None, Some(Half::Bf16), Some(Half::F16)];
 
 struct ConvCase {
     n: usize,
@@ -575,34 +676,21 @@ fn conv_plans_on_the_host_kernels_match_candle() {
         .unwrap();
         let (oh, ow) = (g.oh, g.ow);
         let p = oh * ow;
-        let x = random(c.n * c.cin * h * w, 1 + ci as u64);
-        let wt = random(c.cout * c.cin * c.k * c.k, 50 + ci as u64);
+        // Input and weights of different magnitudes: f16's two range words differ.
+        let x: Vec<f32> = random(c.n * c.cin * h * w, 1 + ci as u64)
+            .iter()
+            .map(|v| v * 300.0)
+            .collect();
+        let wt: Vec<f32> = random(c.cout * c.cin * c.k * c.k, 50 + ci as u64)
+            .iter()
+            .map(|v| v / 200.0)
+            .collect();
         let bias = c.bias.then(|| random(c.cout, 90 + ci as u64));
         let res = c
             .residual
             .then(|| random(c.n * c.cout * p, 130 + ci as u64));
         let scale = c.scaled.then(|| random(c.n * c.cin, 170 + ci as u64));
-        let mut xt = Tensor::from_slice(&x, (c.n, c.cin, h, w), &Device::Cpu).unwrap();
-        if let Some(sc) = &scale {
-            let st = Tensor::from_slice(sc, (c.n, c.cin, 1, 1), &Device::Cpu).unwrap();
-            xt = xt.broadcast_mul(&st).unwrap();
-        }
-        let wtt = Tensor::from_slice(&wt, (c.cout, c.cin, c.k, c.k), &Device::Cpu).unwrap();
-        let rt = res
-            .as_ref()
-            .map(|r| Tensor::from_slice(r, (c.n, c.cout, oh, ow), &Device::Cpu).unwrap());
-        let want = candle_conv(
-            &xt,
-            &wtt,
-            c.stride,
-            c.pad,
-            bias.as_deref(),
-            c.act,
-            rt.as_ref(),
-            1,
-        );
         let epilogue = c.bias || c.residual || c.act != Act::None;
-        let plan = device_plan::plan(&g, Kind::Forward, c.scaled, epilogue);
         let host = HostConv {
             x: &x,
             w: &wt,
@@ -611,9 +699,62 @@ fn conv_plans_on_the_host_kernels_match_candle() {
             res: res.as_deref(),
             act: c.act,
         };
-        let what = format!("conv case {ci}");
-        let out = on_each_grid(&what, |grid| run_plan(kern, grid, &plan, &host));
-        assert_close(&out, &want, &what);
+        let tensor = |v: &[f32], dims: (usize, usize, usize, usize)| {
+            Tensor::from_slice(v, dims, &Device::Cpu).unwrap()
+        };
+        for fmt in FORMATS {
+            // The oracle: candle's conv of the operands as rounded; with a squeeze scale, per
+            // image on the weights scaled as pb_scale_weights makes them (W[o][k] s[n][k]).
+            let xr = as_rounded(&x, fmt);
+            let want = match &scale {
+                None => candle_conv(
+                    &tensor(&xr, (c.n, c.cin, h, w)),
+                    &tensor(&as_rounded(&wt, fmt), (c.cout, c.cin, c.k, c.k)),
+                    c.stride,
+                    c.pad,
+                    bias.as_deref(),
+                    c.act,
+                    res.as_ref()
+                        .map(|r| tensor(r, (c.n, c.cout, oh, ow)))
+                        .as_ref(),
+                    1,
+                ),
+                Some(sc) => {
+                    let (cin, cout) = (c.cin, c.cout);
+                    let ws: Vec<f32> = (0..c.n * cout * cin)
+                        .map(|i| {
+                            wt[(i / cin) % cout * cin + i % cin]
+                                * sc[i / (cin * cout) * cin + i % cin]
+                        })
+                        .collect();
+                    let wsr = as_rounded(&ws, fmt);
+                    let (xs, os) = (cin * h * w, cout * p);
+                    (0..c.n)
+                        .flat_map(|i| {
+                            candle_conv(
+                                &tensor(&xr[i * xs..(i + 1) * xs], (1, cin, h, w)),
+                                &tensor(
+                                    &wsr[i * cout * cin..(i + 1) * cout * cin],
+                                    (cout, cin, 1, 1),
+                                ),
+                                c.stride,
+                                c.pad,
+                                bias.as_deref(),
+                                c.act,
+                                res.as_ref()
+                                    .map(|r| tensor(&r[i * os..(i + 1) * os], (1, cout, oh, ow)))
+                                    .as_ref(),
+                                1,
+                            )
+                        })
+                        .collect()
+                }
+            };
+            let plan = device_plan::plan(&g, Kind::Forward, c.scaled, epilogue, fmt);
+            let what = format!("conv case {ci} {fmt:?}");
+            let out = on_each_grid(&what, |grid| run_plan(kern, grid, &plan, &host));
+            assert_close(&out, &want, &what);
+        }
     }
 }
 
@@ -636,23 +777,17 @@ fn transposed_conv_plans_on_the_host_kernels_match_candle() {
             Geometry::new("test", (n, cin, h, w), (cin, cout, k, k), s, [pad; 4], kind).unwrap();
         let (oh, ow) = (g.oh, g.ow);
         let p = oh * ow;
-        let x = random(n * cin * h * w, 200 + ci as u64);
-        let wt = random(cin * cout * k * k, 240 + ci as u64); // (in, out, kh, kw)
+        let x: Vec<f32> = random(n * cin * h * w, 200 + ci as u64)
+            .iter()
+            .map(|v| v * 300.0)
+            .collect();
+        // (in, out, kh, kw)
+        let wt: Vec<f32> = random(cin * cout * k * k, 240 + ci as u64)
+            .iter()
+            .map(|v| v / 200.0)
+            .collect();
         let bias = has_b.then(|| random(cout, 280 + ci as u64));
         let res = has_r.then(|| random(n * cout * p, 320 + ci as u64));
-        let xt = Tensor::from_slice(&x, (n, cin, h, w), &Device::Cpu).unwrap();
-        let wtt = Tensor::from_slice(&wt, (cin, cout, k, k), &Device::Cpu).unwrap();
-        let mut y = xt.conv_transpose2d(&wtt, pad, opad, s, 1).unwrap();
-        if let Some(b) = &bias {
-            let bt = Tensor::from_slice(b, (1, cout, 1, 1), &Device::Cpu).unwrap();
-            y = y.broadcast_add(&bt).unwrap();
-        }
-        y = apply_act(&y, act).unwrap();
-        if let Some(r) = &res {
-            y = (y + Tensor::from_slice(r, (n, cout, oh, ow), &Device::Cpu).unwrap()).unwrap();
-        }
-        let want = to_vec(&y);
-        let plan = device_plan::plan(&g, kind, false, has_b || has_r || act != Act::None);
         let host = HostConv {
             x: &x,
             w: &wt,
@@ -661,9 +796,27 @@ fn transposed_conv_plans_on_the_host_kernels_match_candle() {
             res: res.as_deref(),
             act,
         };
-        let what = format!("transposed case {ci}");
-        let out = on_each_grid(&what, |grid| run_plan(kern, grid, &plan, &host));
-        assert_close(&out, &want, &what);
+        for fmt in FORMATS {
+            let (xr, wr) = (as_rounded(&x, fmt), as_rounded(&wt, fmt));
+            let xt = Tensor::from_slice(&xr, (n, cin, h, w), &Device::Cpu).unwrap();
+            let wtt = Tensor::from_slice(&wr, (cin, cout, k, k), &Device::Cpu).unwrap();
+            let mut y = xt.conv_transpose2d(&wtt, pad, opad, s, 1).unwrap();
+            if let Some(b) = &bias {
+                let bt = Tensor::from_slice(b, (1, cout, 1, 1), &Device::Cpu).unwrap();
+                y = y.broadcast_add(&bt).unwrap();
+            }
+            y = apply_act(&y, act).unwrap();
+            if let Some(r) = &res {
+                let rt = Tensor::from_slice(r, (n, cout, oh, ow), &Device::Cpu).unwrap();
+                y = (y + rt).unwrap();
+            }
+            let want = to_vec(&y);
+            let epilogue = has_b || has_r || act != Act::None;
+            let plan = device_plan::plan(&g, kind, false, epilogue, fmt);
+            let what = format!("transposed case {ci} {fmt:?}");
+            let out = on_each_grid(&what, |grid| run_plan(kern, grid, &plan, &host));
+            assert_close(&out, &want, &what);
+        }
     }
 }
 
@@ -952,6 +1105,217 @@ fn bf16_rounding_kernel_rounds_to_nearest_even() {
     }
 }
 
+/// A range word for which `pb_to_f16` does not scale (2^14: k = 0).
+const UNSCALED: u32 = 0x4680_0000;
+
+/// `pb_to_f16` of `x` with the range word `word`, under `grid`.
+fn to_f16(k: &Kernels, grid: Grid, x: &[f32], word: u32) -> Vec<u16> {
+    let mut y = vec![0u16; x.len()];
+    let yp = y.as_mut_ptr();
+    launch(k, grid, x.len(), || unsafe {
+        (k.to_f16)(x.as_ptr(), yp, &word, x.len() as i64)
+    });
+    y
+}
+
+/// `pb_absmax` of `x` as `ops::cuda::absmax` launches it (its word zeroed first).
+fn absmax(k: &Kernels, grid: Grid, x: &[f32]) -> u32 {
+    let mut m = 0u32;
+    let mp = &mut m as *mut u32;
+    launch(k, grid, x.len().min(ABSMAX_THREADS), || unsafe {
+        (k.absmax)(x.as_ptr(), mp, x.len() as i64)
+    });
+    m
+}
+
+#[test]
+fn f16_rounding_kernel_rounds_to_nearest_even() {
+    let Some(kern) = kernels() else { return };
+    // By hand (a range word of 2^14: no scaling): ties to even, overflow from halfway above 65504,
+    // the subnormals down to 2^-24, NaN quiet.
+    let by_hand: [(u32, u16); 16] = [
+        (0x3f80_0000, 0x3c00), // 1.0
+        (0x3f80_1000, 0x3c00), // 1 + 2^-11: a tie, even below: down
+        (0x3f80_3000, 0x3c02), // 1 + 3 2^-11: a tie, odd below: up
+        (0x3f80_1001, 0x3c01), // above the tie: up
+        (0xc000_0000, 0xc000), // -2.0
+        (0x477f_e000, 0x7bff), // 65504, the largest half
+        (0x477f_efff, 0x7bff), // just under halfway to 65536
+        (0x477f_f000, 0x7c00), // halfway: ties to the even infinity
+        (0x3880_0000, 0x0400), // 2^-14, the smallest normal
+        (0x387f_ffff, 0x0400), // just under it rounds up into the normals
+        (0x3380_0000, 0x0001), // 2^-24, the smallest subnormal
+        (0x3300_0000, 0x0000), // 2^-25: a tie, to the even zero
+        (0x3300_0001, 0x0001), // above it
+        (0x33c0_0000, 0x0002), // 1.5 2^-24: a tie, to the even 2
+        (0xff80_0000, 0xfc00), // -inf
+        (0x0000_0001, 0x0000), // an f32 subnormal
+    ];
+    let mut bits: Vec<u32> = by_hand.iter().map(|&(b, _)| b).collect();
+    bits.push(0x7f80_0001); // a signalling NaN
+    let mut s = 91u64;
+    for _ in 0..20000 {
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        bits.push((s >> 32) as u32);
+    }
+    let x: Vec<f32> = bits.iter().map(|&b| f32::from_bits(b)).collect();
+    for grid in GRIDS {
+        let y = to_f16(kern, grid, &x, UNSCALED);
+        for (i, &(_, want)) in by_hand.iter().enumerate() {
+            assert_eq!(y[i], want, "{:#010x} ({grid:?} grid)", bits[i]);
+        }
+        for (i, (&v, &got)) in x.iter().zip(&y).enumerate() {
+            let want = half::f16::from_f32(v).to_bits();
+            let nan = v.is_nan() && half::f16::from_bits(got).is_nan();
+            assert!(
+                got == want || nan,
+                "element {i} ({:#010x}): {got:#06x} vs {want:#06x}",
+                bits[i]
+            );
+        }
+    }
+}
+
+#[test]
+fn absmax_kernel_gives_the_largest_magnitude() {
+    let Some(kern) = kernels() else { return };
+    // Lengths under, at and over the launch's thread count (grid-stride steps).
+    for n in [1, 37, ABSMAX_THREADS, 3 * ABSMAX_THREADS + 5] {
+        let mut x = random(n, 7 + n as u64);
+        let at = (n * 5) / 7;
+        x[at] = -1.5e6; // the largest magnitude, negative
+        for grid in GRIDS {
+            assert_eq!(
+                absmax(kern, grid, &x),
+                1.5e6f32.to_bits(),
+                "n {n} ({grid:?} grid)"
+            );
+        }
+        x[n / 2] = f32::NAN; // NaN ranks above everything
+        assert!(
+            absmax(kern, Grid::Engine, &x) > 0x7f80_0000,
+            "n {n} with a NaN"
+        );
+    }
+    assert_eq!(absmax(kern, Grid::Engine, &[0.0, -0.0]), 0);
+}
+
+#[test]
+fn f16_products_scale_their_operands_into_range() {
+    let Some(kern) = kernels() else { return };
+    // 1x1 products with operands outside f16's range, as the random-weight cases have: an
+    // input to 1.2e5 with weights to 7e4 (plain rounding overflows), an input to 8e8 with
+    // weights of 4e-9 (the weights round to zero).
+    let (m, n, k) = (6, 50, 40);
+    let bias = random(m, 303);
+    let decode = |h: &[u16]| -> Vec<f32> {
+        h.iter()
+            .map(|&b| half::f16::from_bits(b).to_f32())
+            .collect()
+    };
+    let product = |xh: &[f32], wh: &[f32], range: Option<&[u32; 2]>| {
+        let mut c = vec![0f32; m * n];
+        gemm_rm((m, n, k), wh, false, 0, xh, 0, &mut c, 0, 1);
+        run_epilogue(
+            kern,
+            Grid::Engine,
+            &mut c,
+            (m, n),
+            Some(&bias),
+            None,
+            range,
+            Act::None,
+        );
+        c
+    };
+    for (xs, ws) in [(1.2e5f32, 7.0e4f32), (8.0e8, 4.0e-9)] {
+        let x: Vec<f32> = random(k * n, 301).iter().map(|v| v * xs).collect();
+        let w: Vec<f32> = random(m * k, 302).iter().map(|v| v * ws).collect();
+        let want: Vec<f32> = (0..m * n)
+            .map(|i| {
+                let (o, j) = (i / n, i % n);
+                let s: f64 = (0..k)
+                    .map(|l| w[o * k + l] as f64 * x[l * n + j] as f64)
+                    .sum();
+                (s + bias[o] as f64) as f32
+            })
+            .collect();
+        for grid in GRIDS {
+            let words = [absmax(kern, grid, &x), absmax(kern, grid, &w)];
+            let (xh, wh) = (
+                to_f16(kern, grid, &x, words[0]),
+                to_f16(kern, grid, &w, words[1]),
+            );
+            // Each scaled exactly by 2^-e, e the power of two that puts its largest magnitude
+            // in [2^14, 2^15).
+            for (v, h) in [(&x, &xh), (&w, &wh)] {
+                let top = v.iter().fold(0f64, |a, b| a.max(b.abs() as f64));
+                let e = (-140..140)
+                    .find(|e| (16384.0..32768.0).contains(&(top / 2f64.powi(*e))))
+                    .unwrap();
+                for (a, b) in v.iter().zip(h.iter()) {
+                    let scaled = (*a as f64 / 2f64.powi(e)) as f32;
+                    assert_eq!(*b, half::f16::from_f32(scaled).to_bits(), "{xs} {ws}");
+                }
+            }
+            let got = product(&decode(&xh), &decode(&wh), Some(&words));
+            let st = crate::diag::stat(&got, &want);
+            assert!(
+                st.rel_l2 < 2e-3,
+                "scaled f16 product ({xs}, {ws}) rel_l2 {} ({grid:?} grid)",
+                st.rel_l2
+            );
+        }
+        // Without the scaling (words of 2^14: k = 0) the product overflows or is lost.
+        let plain = product(
+            &decode(&to_f16(kern, Grid::Engine, &x, UNSCALED)),
+            &decode(&to_f16(kern, Grid::Engine, &w, UNSCALED)),
+            None,
+        );
+        let st = crate::diag::stat(&plain, &want);
+        assert!(
+            plain.iter().any(|v| !v.is_finite()) || st.rel_l2 > 0.5,
+            "plain f16 ({xs}, {ws}): rel_l2 {}",
+            st.rel_l2
+        );
+    }
+    // The epilogue's factors: 1 for words in [2^14, 2^15), else 2^(k_x + k_w).
+    let c0 = random(m * n, 304);
+    let unscaled = |words: [u32; 2]| {
+        let mut c = c0.clone();
+        run_epilogue(
+            kern,
+            Grid::Engine,
+            &mut c,
+            (m, n),
+            None,
+            None,
+            Some(&words),
+            Act::None,
+        );
+        c
+    };
+    let times = |f: f32| c0.iter().map(|v| v * f).collect::<Vec<_>>();
+    assert_same_bits(
+        &unscaled([0x4680_0000, 0x46ff_ffff]),
+        &c0,
+        "2^14, under 2^15",
+    );
+    // 2^15 (k 1) and 2^24 (k 10); 2^-20 (k -34) and 2^15.
+    assert_same_bits(
+        &unscaled([0x4700_0000, 0x4b80_0000]),
+        &times(2048.0),
+        "2^11",
+    );
+    assert_same_bits(
+        &unscaled([0x3580_0000, 0x4700_0000]),
+        &times(2f32.powi(-33)),
+        "2^-33",
+    );
+}
+
 #[test]
 fn epilogue_kernel_applies_bias_activation_then_residual() {
     let Some(kern) = kernels() else { return };
@@ -988,6 +1352,7 @@ fn epilogue_kernel_applies_bias_activation_then_residual() {
                     (c, p),
                     hb.then_some(&bias[..]),
                     hr.then_some(&res[..]),
+                    None,
                     act,
                 );
                 assert_close(

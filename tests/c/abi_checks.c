@@ -59,6 +59,10 @@ int main(int argc, char **argv) {
     PowerbevEngine *b = NULL;
     expect(powerbev_engine_open_with(argv[1], NULL, 1, "bf16", &b), 0, NULL, "open bf16");
     powerbev_engine_free(b);
+    b = NULL;
+    expect(powerbev_engine_open_with(argv[1], NULL, 1, "f16", &b), 0, NULL, "open f16");
+    expect(b != NULL, 1, NULL, "an f16 engine");
+    powerbev_engine_free(b);
   }
   expect(powerbev_engine_open(argv[1], "cpu", 2, &e), 0, NULL, "open");
   if (!e) return 1;

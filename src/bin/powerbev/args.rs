@@ -17,8 +17,9 @@ pub struct Cli {
     /// for measuring what flushing buys; much slower with peaky depth heads.
     #[arg(long, global = true)]
     pub keep_subnormals: bool,
-    /// Precision of the matrix products: f32 (exact to upstream), or bf16 (operands rounded to
-    /// bfloat16, f32 accumulation, on AMX tiles where the CPU has them; f32 elsewhere).
+    /// Precision of the matrix products: f32 (exact to upstream), bf16 (operands rounded to
+    /// bfloat16, f32 accumulation, on AMX tiles where the CPU has them and on CUDA; f32 on other
+    /// CPUs), or f16 (IEEE half operands, f32 accumulation: on CUDA; f32 on a CPU).
     #[arg(long, global = true, default_value = "f32")]
     pub precision: powerbev::runtime::Precision,
     /// Where the network runs: cpu, cuda or cuda:N (CUDA needs a `--features cuda` build).

@@ -3,18 +3,21 @@
 //! epilogue) run on the GPU. The plan itself is tested on the host (`ops::kernels_on_host`).
 
 use super::device_plan::{self, Buf, Slice, Step};
-use super::{act_code, ConvOp, Geometry, Kind, NAME};
+use super::{act_code, ConvOp, Geometry, NAME};
 use candle_core::cuda_backend::cudarc::driver::{CudaSlice, CudaView};
 use candle_core::{Layout, Shape};
 
-/// The f32 buffers a product reads, with their bf16 copies under `--precision bf16`.
+/// A buffer's 16-bit copy (`--precision bf16` or `f16`).
+type HalfCopy = (CudaSlice<u16>, crate::ops::cuda::Half);
+
+/// The f32 buffers a product reads, with their 16-bit copies under `--precision bf16|f16`.
 struct Operands<'a> {
     x: CudaView<'a, f32>,
-    xb: Option<&'a CudaSlice<u16>>,
+    xb: Option<&'a HalfCopy>,
     w: CudaView<'a, f32>,
-    wb: Option<&'a CudaSlice<u16>>,
-    scaled_w: Option<(CudaView<'a, f32>, Option<&'a CudaSlice<u16>>)>,
-    col: Option<(CudaView<'a, f32>, Option<&'a CudaSlice<u16>>)>,
+    wb: Option<&'a HalfCopy>,
+    scaled_w: Option<(CudaView<'a, f32>, Option<&'a HalfCopy>)>,
+    col: Option<(CudaView<'a, f32>, Option<&'a HalfCopy>)>,
 }
 
 impl<'a> Operands<'a> {
@@ -42,7 +45,7 @@ impl ConvOp {
         lw: &Layout,
         residual: Option<(&candle_core::CudaStorage, &Layout)>,
     ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
-        use crate::ops::cuda::{gemm_rm, launch, to_bf16, view, with_held};
+        use crate::ops::cuda::{absmax, gemm_rm, launch, to_half, view, with_held, Half};
         use candle_core::backend::BackendStorage;
         let name = NAME;
         let dev = sx.device().clone();
@@ -73,7 +76,16 @@ impl ConvOp {
         let (act, slope) = act_code(self.act);
         let (has_bias, has_res) = (self.bias.is_some(), residual.is_some());
         let scaled = self.in_scale.is_some();
-        let plan = device_plan::plan(&g, self.kind, scaled, has_bias || has_res || act != 0);
+        // `--precision bf16|f16`: the plan rounds the products' operands to 16 bits (the
+        // weights and the input once per call, an unfolded input per image, the scaled
+        // weights once made); f32 accumulation and output, the epilogue f32.
+        let plan = device_plan::plan(
+            &g,
+            self.kind,
+            scaled,
+            has_bias || has_res || act != 0,
+            Half::of(self.precision),
+        );
         // SAFETY (the allocations): every element of each buffer is written by the step that
         // makes it before any step reads it (the plan's order).
         let mut out = unsafe { dev.alloc::<f32>(plan.out.max(1))? };
@@ -88,18 +100,28 @@ impl ConvOp {
             scratch(plan.col)?,
             scratch(plan.scaled_w)?,
         );
+        // f16's range words (zeroed by each `absmax`).
+        let mut range = match plan.range_words {
+            0 => None,
+            words => Some(dev.alloc_zeros::<u32>(words)?),
+        };
         let missing =
             |b: Buf| candle_core::Error::Msg(format!("{name}: the plan has no {b:?} buffer"));
-        // `--precision bf16`: the products' operands rounded to bf16 (the weights and the input
-        // once per call, an unfolded input per image, the scaled weights once made), f32
-        // accumulation and output; the epilogue stays f32.
-        let bf16 = self.precision == super::Precision::Bf16;
-        let half = |v: &CudaView<'_, f32>| bf16.then(|| to_bf16(&dev, v)).transpose();
-        // The input itself is an operand of the 1x1 and transposed products only.
-        let direct_input = g.is_pointwise() || matches!(self.kind, Kind::Transposed { .. });
-        let wb = if scaled { None } else { half(&w)? };
-        let xb = if direct_input { half(&x)? } else { None };
-        let (mut colb, mut scaled_wb) = (None, None);
+        // The f32 values of a step's source.
+        let source = |s: &Slice| -> candle_core::Result<CudaView<'_, f32>> {
+            let r = s.range.clone();
+            Ok(match s.buf {
+                Buf::X => x.slice(r),
+                Buf::W => w.slice(r),
+                Buf::ScaledW => scaled_w
+                    .as_ref()
+                    .ok_or_else(|| missing(Buf::ScaledW))?
+                    .slice(r),
+                Buf::Col => col.as_ref().ok_or_else(|| missing(Buf::Col))?.slice(r),
+                buf => candle_core::bail!("{name}: no 16-bit copy of {buf:?}"),
+            })
+        };
+        let (mut xb, mut wb, mut colb, mut scaled_wb) = (None, None, None, None);
         let res = match residual {
             Some((sr, lr)) => Some(view(name, sr, lr)?),
             None => None,
@@ -108,6 +130,25 @@ impl ConvOp {
             with_held(name, self.bias.as_ref(), |bias| {
                 for step in &plan.steps {
                     match step {
+                        Step::Range { src, word } => {
+                            let r = range.as_mut().ok_or_else(|| {
+                                candle_core::Error::Msg(format!("{name}: no range words"))
+                            })?;
+                            absmax(&dev, &source(src)?, &mut r.slice_mut(*word..*word + 1))?;
+                        }
+                        Step::Round { src, word } => {
+                            let Some(h) = plan.half else {
+                                candle_core::bail!("{name}: rounding in an f32 plan");
+                            };
+                            let r = range.as_ref().map(|r| r.slice(*word..*word + 1));
+                            let copy = Some(to_half(&dev, h, &source(src)?, r.as_ref())?);
+                            match src.buf {
+                                Buf::X => xb = copy,
+                                Buf::W => wb = copy,
+                                Buf::ScaledW => scaled_wb = copy,
+                                _ => colb = copy,
+                            }
+                        }
                         Step::ScaleWeights { n, cout, cin } => {
                             let Some(sc) = &scale else {
                                 candle_core::bail!("{name}: no input scale to fold in");
@@ -122,7 +163,6 @@ impl ConvOp {
                                 [&w, sc, scaled_w],
                                 [*n as i32, *cout as i32, *cin as i32]
                             );
-                            scaled_wb = half(&scaled_w.slice(0..total))?;
                         }
                         Step::Im2col { x: xs, unfold: u } => {
                             let xi = x.slice(xs.range.clone());
@@ -146,7 +186,6 @@ impl ConvOp {
                                     u.ow as i32
                                 ]
                             );
-                            colb = half(&col.slice(0..plan.col))?;
                         }
                         Step::Product(p) => {
                             let ops = Operands {
@@ -196,16 +235,28 @@ impl ConvOp {
                                 ]
                             );
                         }
-                        Step::Epilogue { cout, pixels } => {
+                        Step::Epilogue {
+                            cout,
+                            pixels,
+                            unscale,
+                        } => {
                             let total = plan.out;
                             let fallback = out.slice(0..1);
                             let b = bias.as_ref().unwrap_or(&fallback);
                             let r = res.as_ref().unwrap_or(&fallback);
+                            // No range: any valid pointer (the kernel does not read it).
+                            let words = match range.as_ref() {
+                                Some(w) if *unscale => w.slice(0..2),
+                                // SAFETY: never read (has_range is 0); a valid device address.
+                                _ => unsafe { out.transmute::<u32>(1) }.ok_or_else(|| {
+                                    candle_core::Error::Msg(format!("{name}: empty output"))
+                                })?,
+                            };
                             launch!(
                                 dev,
                                 "pb_epilogue",
                                 total,
-                                [&out, b, r],
+                                [&out, b, r, &words],
                                 [
                                     *cout as i32,
                                     *pixels as i64,
@@ -213,7 +264,8 @@ impl ConvOp {
                                     act,
                                     slope,
                                     has_bias as i32,
-                                    has_res as i32
+                                    has_res as i32,
+                                    *unscale as i32
                                 ]
                             );
                         }

@@ -1,11 +1,13 @@
 //! A conv on a device as a list of steps over named buffers: im2col, the products (row-major,
 //! as `ops::cuda::gemm_rm` takes them), the gather col2im of transposed convs, the squeeze
-//! scale folded into per-image weights, one epilogue. `conv/cuda.rs` runs the steps on the GPU;
+//! scale folded into per-image weights, the 16-bit copies of the products' operands
+//! (`--precision bf16|f16`, with f16's range words), one epilogue. `conv/cuda.rs` runs the steps on the GPU;
 //! the host tests (`ops::kernels_on_host`) run the same steps with `kernels.cu` compiled for the
 //! CPU and a reference cuBLAS, so every offset, stride and operand choice here is checked
 //! without a GPU.
 
 use super::{Geometry, Kind};
+use crate::ops::cuda_plan::Half;
 use std::ops::Range;
 
 /// The buffers a conv's steps read and write.
@@ -79,16 +81,29 @@ pub enum Step {
         x: Slice,
         unfold: Unfold,
     },
+    /// `pb_absmax` of `src` into range word `word` (f16: 0 the input's, 1 the weights').
+    Range {
+        src: Slice,
+        word: usize,
+    },
+    /// `src` rounded to the plan's 16-bit format (f16: scaled by range word `word`) into the
+    /// copy of its buffer, which the products then read instead of the f32 values.
+    Round {
+        src: Slice,
+        word: usize,
+    },
     Product(Product),
     /// `pb_col2im` from Cols into `out` (one image).
     Col2im {
         out: Slice,
         unfold: Unfold,
     },
-    /// `pb_epilogue` over Out: bias, activation, residual (whichever the op has).
+    /// `pb_epilogue` over Out: f16's range factors (`unscale`), bias, activation, residual
+    /// (whichever the op has).
     Epilogue {
         cout: usize,
         pixels: usize,
+        unscale: bool,
     },
 }
 
@@ -100,12 +115,22 @@ pub struct ConvPlan {
     pub col: usize,
     pub cols: usize,
     pub scaled_w: usize,
+    /// The products' operand format (None: f32).
+    pub half: Option<Half>,
+    /// Range words (`Step::Range`): 2 for f16, else 0.
+    pub range_words: usize,
 }
 
 /// The plan for a conv of geometry `g`: `scaled` when the input carries a per-image channel
 /// scale (1x1 only; the caller checks), `epilogue` when there is a bias, an activation or a
-/// residual to apply.
-pub fn plan(g: &Geometry, kind: Kind, scaled: bool, epilogue: bool) -> ConvPlan {
+/// residual to apply, `half` the products' 16-bit operand format (None: f32).
+pub fn plan(
+    g: &Geometry,
+    kind: Kind,
+    scaled: bool,
+    epilogue: bool,
+    half: Option<Half>,
+) -> ConvPlan {
     let Geometry {
         n,
         cin,
@@ -123,6 +148,33 @@ pub fn plan(g: &Geometry, kind: Kind, scaled: bool, epilogue: bool) -> ConvPlan 
     let (p, hw) = (oh * ow, h * w);
     let mut steps = Vec::new();
     let (mut col, mut cols, mut scaled_w) = (0, 0, 0);
+    // f16: the input's range (word 0, which its unfolded copies share) and the weights'
+    // (word 1; the scaled weights' once made).
+    let f16 = half == Some(Half::F16);
+    let (x_all, w_all) = (
+        slice(Buf::X, 0..n * cin * hw),
+        slice(Buf::W, 0..cout * cin * kh * kw),
+    );
+    if f16 {
+        steps.push(Step::Range {
+            src: x_all.clone(),
+            word: 0,
+        });
+        if !scaled {
+            steps.push(Step::Range {
+                src: w_all.clone(),
+                word: 1,
+            });
+        }
+    }
+    let round = |steps: &mut Vec<Step>, src: &Slice, word| {
+        if half.is_some() {
+            steps.push(Step::Round {
+                src: src.clone(),
+                word,
+            });
+        }
+    };
     let unfold = |c| Unfold {
         c,
         h,
@@ -139,6 +191,8 @@ pub fn plan(g: &Geometry, kind: Kind, scaled: bool, epilogue: bool) -> ConvPlan 
         Kind::Transposed { .. } => {
             let m = cout * kh * kw;
             cols = m * hw;
+            round(&mut steps, &x_all, 0);
+            round(&mut steps, &w_all, 1);
             for img in 0..n {
                 // Cols (m x hw) = W^T (W stored cin x m) x_img (cin x hw).
                 steps.push(Step::Product(Product {
@@ -160,11 +214,21 @@ pub fn plan(g: &Geometry, kind: Kind, scaled: bool, epilogue: bool) -> ConvPlan 
         }
         Kind::Forward if g.is_pointwise() => {
             // One batched product over the images: Out_i (cout x p) = W (or W * s_i) x_i.
+            round(&mut steps, &x_all, 0);
             let (a, stride_a) = if scaled {
                 scaled_w = n * cout * cin;
                 steps.push(Step::ScaleWeights { n, cout, cin });
-                (slice(Buf::ScaledW, 0..scaled_w), cout * cin)
+                let sw = slice(Buf::ScaledW, 0..scaled_w);
+                if f16 {
+                    steps.push(Step::Range {
+                        src: sw.clone(),
+                        word: 1,
+                    });
+                }
+                round(&mut steps, &sw, 1);
+                (sw, cout * cin)
             } else {
+                round(&mut steps, &w_all, 1);
                 (slice(Buf::W, 0..cout * cin), 0)
             };
             steps.push(Step::Product(Product {
@@ -182,11 +246,14 @@ pub fn plan(g: &Geometry, kind: Kind, scaled: bool, epilogue: bool) -> ConvPlan 
         Kind::Forward => {
             let k = cin * kh * kw;
             col = k * p;
+            round(&mut steps, &w_all, 1);
             for img in 0..n {
                 steps.push(Step::Im2col {
                     x: slice(Buf::X, img * cin * hw..(img + 1) * cin * hw),
                     unfold: unfold(cin),
                 });
+                // The unfolded input holds the input's values (and zeros): its range word.
+                round(&mut steps, &slice(Buf::Col, 0..col), 0);
                 steps.push(Step::Product(Product {
                     mnk: (cout, p, k),
                     a: slice(Buf::W, 0..cout * k),
@@ -201,8 +268,12 @@ pub fn plan(g: &Geometry, kind: Kind, scaled: bool, epilogue: bool) -> ConvPlan 
             }
         }
     }
-    if epilogue {
-        steps.push(Step::Epilogue { cout, pixels: p });
+    if epilogue || f16 {
+        steps.push(Step::Epilogue {
+            cout,
+            pixels: p,
+            unscale: f16,
+        });
     }
     ConvPlan {
         steps,
@@ -210,5 +281,7 @@ pub fn plan(g: &Geometry, kind: Kind, scaled: bool, epilogue: bool) -> ConvPlan 
         col,
         cols,
         scaled_w,
+        half,
+        range_words: if f16 { 2 } else { 0 },
     }
 }

@@ -81,6 +81,10 @@ pub enum Precision {
     /// Operands rounded to bf16, products accumulated in f32 on AMX tiles where the CPU has
     /// AMX-BF16 (and the OS grants it), else with AVX512-BF16 `vdpbf16ps`; f32 elsewhere.
     Bf16,
+    /// Operands rounded to IEEE half (11 significant bits against bf16's 8, range to 65504),
+    /// products accumulated in f32: on CUDA (cuBLAS GemmEx on the tensor cores, at bf16's
+    /// rate); the CPU has no f16 product path and computes in f32.
+    F16,
 }
 
 impl Precision {
@@ -88,11 +92,18 @@ impl Precision {
         match self {
             Precision::F32 => "f32",
             Precision::Bf16 => "bf16",
+            Precision::F16 => "f16",
         }
     }
 
+    /// Whether the products' operands are rounded (bf16 or f16): the outputs are then judged
+    /// against a reduced-precision bound, not f32 parity.
+    pub fn is_reduced(self) -> bool {
+        self != Precision::F32
+    }
+
     /// The precision the CPU products will actually run in: bf16 where AMX or AVX512-BF16 is
-    /// usable.
+    /// usable, f32 otherwise (f16 included).
     pub fn effective(self) -> Precision {
         match self {
             Precision::Bf16 if crate::ops::amx::kernel().is_some() => Precision::Bf16,
@@ -107,7 +118,8 @@ impl std::str::FromStr for Precision {
         match s {
             "f32" | "fp32" => Ok(Precision::F32),
             "bf16" => Ok(Precision::Bf16),
-            _ => Err(format!("unknown precision {s:?} (f32 or bf16)")),
+            "f16" | "fp16" => Ok(Precision::F16),
+            _ => Err(format!("unknown precision {s:?} (f32, bf16 or f16)")),
         }
     }
 }
