@@ -1061,6 +1061,51 @@ fn splat_kernel_equals_the_cpu_splat_bit_for_bit() {
     }
 }
 
+/// `pb_to_bf16` of `x` under `grid`.
+fn to_bf16(k: &Kernels, grid: Grid, x: &[f32]) -> Vec<u16> {
+    let mut y = vec![0u16; x.len()];
+    let yp = y.as_mut_ptr();
+    launch(k, grid, x.len(), || unsafe {
+        (k.to_bf16)(x.as_ptr(), yp, x.len() as i64)
+    });
+    y
+}
+
+/// A rounding kernel (`round`, under each grid) against hand-worked `(f32 bits, result)` pairs
+/// and, on 20000 random bit patterns, against `reference` (the result's bits, and whether
+/// those are a NaN: any NaN matches a NaN).
+fn check_rounding(
+    by_hand: &[(u32, u16)],
+    seed: u64,
+    round: impl Fn(Grid, &[f32]) -> Vec<u16>,
+    reference: impl Fn(f32) -> u16,
+    is_nan: impl Fn(u16) -> bool,
+) {
+    let mut bits: Vec<u32> = by_hand.iter().map(|&(b, _)| b).collect();
+    let mut s = seed;
+    for _ in 0..20000 {
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        bits.push((s >> 32) as u32);
+    }
+    let x: Vec<f32> = bits.iter().map(|&b| f32::from_bits(b)).collect();
+    for grid in GRIDS {
+        let y = round(grid, &x);
+        for (i, &(_, want)) in by_hand.iter().enumerate() {
+            assert_eq!(y[i], want, "{:#010x} ({grid:?} grid)", bits[i]);
+        }
+        for (i, (&v, &got)) in x.iter().zip(&y).enumerate() {
+            let want = reference(v);
+            assert!(
+                got == want || (v.is_nan() && is_nan(got)),
+                "element {i} ({:#010x}): {got:#06x} vs {want:#06x}",
+                bits[i]
+            );
+        }
+    }
+}
+
 #[test]
 fn bf16_rounding_kernel_rounds_to_nearest_even() {
     let Some(kern) = kernels() else { return };
@@ -1075,34 +1120,13 @@ fn bf16_rounding_kernel_rounds_to_nearest_even() {
         (0x7f80_0001, 0x7fc0), // a signalling NaN made quiet
         (0xff80_0000, 0xff80), // -inf
     ];
-    let mut bits: Vec<u32> = by_hand.iter().map(|&(b, _)| b).collect();
-    let mut s = 77u64;
-    for _ in 0..20000 {
-        s = s
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        bits.push((s >> 32) as u32);
-    }
-    let x: Vec<f32> = bits.iter().map(|&b| f32::from_bits(b)).collect();
-    for grid in GRIDS {
-        let mut y = vec![0u16; x.len()];
-        let yp = y.as_mut_ptr();
-        launch(kern, grid, x.len(), || unsafe {
-            (kern.to_bf16)(x.as_ptr(), yp, x.len() as i64)
-        });
-        for (i, &(_, want)) in by_hand.iter().enumerate() {
-            assert_eq!(y[i], want, "{:#010x} ({grid:?} grid)", bits[i]);
-        }
-        for (i, (&v, &got)) in x.iter().zip(&y).enumerate() {
-            let want = half::bf16::from_f32(v).to_bits();
-            let nan = v.is_nan() && half::bf16::from_bits(got).is_nan();
-            assert!(
-                got == want || nan,
-                "element {i} ({:#010x}): {got:#06x} vs {want:#06x}",
-                bits[i]
-            );
-        }
-    }
+    check_rounding(
+        &by_hand,
+        77,
+        |grid, x| to_bf16(kern, grid, x),
+        |v| half::bf16::from_f32(v).to_bits(),
+        |b| half::bf16::from_bits(b).is_nan(),
+    );
 }
 
 /// A range word for which `pb_to_f16` does not scale (2^14: k = 0).
@@ -1133,7 +1157,7 @@ fn f16_rounding_kernel_rounds_to_nearest_even() {
     let Some(kern) = kernels() else { return };
     // By hand (a range word of 2^14: no scaling): ties to even, overflow from halfway above 65504,
     // the subnormals down to 2^-24, NaN quiet.
-    let by_hand: [(u32, u16); 16] = [
+    let by_hand: [(u32, u16); 17] = [
         (0x3f80_0000, 0x3c00), // 1.0
         (0x3f80_1000, 0x3c00), // 1 + 2^-11: a tie, even below: down
         (0x3f80_3000, 0x3c02), // 1 + 3 2^-11: a tie, odd below: up
@@ -1150,32 +1174,15 @@ fn f16_rounding_kernel_rounds_to_nearest_even() {
         (0x33c0_0000, 0x0002), // 1.5 2^-24: a tie, to the even 2
         (0xff80_0000, 0xfc00), // -inf
         (0x0000_0001, 0x0000), // an f32 subnormal
+        (0x7f80_0001, 0x7e00), // a signalling NaN made quiet
     ];
-    let mut bits: Vec<u32> = by_hand.iter().map(|&(b, _)| b).collect();
-    bits.push(0x7f80_0001); // a signalling NaN
-    let mut s = 91u64;
-    for _ in 0..20000 {
-        s = s
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        bits.push((s >> 32) as u32);
-    }
-    let x: Vec<f32> = bits.iter().map(|&b| f32::from_bits(b)).collect();
-    for grid in GRIDS {
-        let y = to_f16(kern, grid, &x, UNSCALED);
-        for (i, &(_, want)) in by_hand.iter().enumerate() {
-            assert_eq!(y[i], want, "{:#010x} ({grid:?} grid)", bits[i]);
-        }
-        for (i, (&v, &got)) in x.iter().zip(&y).enumerate() {
-            let want = half::f16::from_f32(v).to_bits();
-            let nan = v.is_nan() && half::f16::from_bits(got).is_nan();
-            assert!(
-                got == want || nan,
-                "element {i} ({:#010x}): {got:#06x} vs {want:#06x}",
-                bits[i]
-            );
-        }
-    }
+    check_rounding(
+        &by_hand,
+        91,
+        |grid, x| to_f16(kern, grid, x, UNSCALED),
+        |v| half::f16::from_f32(v).to_bits(),
+        |b| half::f16::from_bits(b).is_nan(),
+    );
 }
 
 #[test]
