@@ -223,13 +223,13 @@ pub fn run(dev: &Device) -> Result<Vec<OpCheck>> {
 /// their own tests (`ops::conv::tests`), and without AMX `Bf16` (and `F16` always) computes
 /// in f32.
 fn check_half(dev: &Device, precision: crate::runtime::Precision) -> Result<Vec<OpCheck>> {
-    let rounded = |v: f32| match precision {
-        crate::runtime::Precision::F16 => half::f16::from_f32(v).to_f32(),
-        _ => crate::ops::amx::round_bf16(v),
+    let Some(format) = crate::ops::cuda_plan::Half::of(precision) else {
+        return Ok(Vec::new());
     };
+    // Each operand as the GPU rounds it (f16: scaled into range first).
     let round = |t: &Tensor| -> Result<Tensor> {
         let v: Vec<f32> = t.flatten_all()?.to_vec1()?;
-        let r: Vec<f32> = v.into_iter().map(rounded).collect();
+        let r = format.reference_rounding(&v);
         Ok(Tensor::from_vec(r, t.dims(), &Device::Cpu)?)
     };
     let spec = |stride, pad, transpose, act| ConvSpec {

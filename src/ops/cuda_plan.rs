@@ -28,6 +28,30 @@ impl Half {
             super::conv::Precision::F16 => Some(Half::F16),
         }
     }
+
+    /// The values of one operand `v` as the GPU's products multiply them (the reference for
+    /// the checks, by the `half` crate, not the kernels): bf16-rounded, or f16-rounded after
+    /// the power of two that puts the largest magnitude in [2^14, 2^15), then scaled back.
+    pub fn reference_rounding(self, v: &[f32]) -> Vec<f32> {
+        match self {
+            Half::Bf16 => v
+                .iter()
+                .map(|&x| half::bf16::from_f32(x).to_f32())
+                .collect(),
+            Half::F16 => {
+                let top = v.iter().fold(0f64, |a, b| a.max(b.abs() as f64));
+                let e = (-126..=113)
+                    .find(|e| (16384.0..32768.0).contains(&(top / 2f64.powi(*e))))
+                    .unwrap_or(-126);
+                let f = 2f64.powi(e);
+                v.iter()
+                    .map(|&x| {
+                        (half::f16::from_f32((x as f64 / f) as f32).to_f32() as f64 * f) as f32
+                    })
+                    .collect()
+            }
+        }
+    }
 }
 
 /// The most threads `pb_absmax` runs on (each ends with one atomic on the same word).

@@ -546,26 +546,9 @@ fn run_plan(k: &Kernels, grid: Grid, plan: &ConvPlan, c: &HostConv) -> Vec<f32> 
     out
 }
 
-/// `v` as a 16-bit plan's products see it, by the half crate: bf16-rounded, or f16-rounded
-/// after the power of two that puts its largest magnitude in [2^14, 2^15) (then scaled back).
+/// `v` as a 16-bit plan's products see it (f32: as it is).
 fn as_rounded(v: &[f32], fmt: Option<Half>) -> Vec<f32> {
-    match fmt {
-        None => v.to_vec(),
-        Some(Half::Bf16) => v
-            .iter()
-            .map(|&x| half::bf16::from_f32(x).to_f32())
-            .collect(),
-        Some(Half::F16) => {
-            let top = v.iter().fold(0f64, |a, b| a.max(b.abs() as f64));
-            let e = (-126..=113)
-                .find(|e| (16384.0..32768.0).contains(&(top / 2f64.powi(*e))))
-                .unwrap_or(-126);
-            let f = 2f64.powi(e);
-            v.iter()
-                .map(|&x| (half::f16::from_f32((x as f64 / f) as f32).to_f32() as f64 * f) as f32)
-                .collect()
-        }
-    }
+    fmt.map_or_else(|| v.to_vec(), |h| h.reference_rounding(v))
 }
 
 /// The formats each plan test runs in.
