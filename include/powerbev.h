@@ -122,6 +122,13 @@ uint32_t powerbev_engine_n_cameras(const PowerbevEngine *e);
 const char *powerbev_engine_camera_name(const PowerbevEngine *e, uint32_t i);
 
 /**
+ * The precision the engine's products run in ("f32", "bf16" or "f16"): the one asked for where
+ * it takes effect here, else "f32" (bf16 on a CPU without AMX or AVX512-BF16, f16 on any
+ * CPU). A static string; NULL for a NULL engine.
+ */
+const char *powerbev_engine_precision(const PowerbevEngine *e);
+
+/**
  * The output grid: frames (t-1, t=0, then the future), x and y cells. Zeros for a NULL engine;
  * NULL outputs are skipped.
  */

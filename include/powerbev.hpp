@@ -139,7 +139,8 @@ class Stream {
 class Engine {
  public:
   /// weights: .safetensors or .ckpt; device: "cpu", "cuda", "cuda:N"; threads 0 = all cores.
-  /// precision: "f32" (exact to upstream) or "bf16" (AMX where the CPU has it).
+  /// precision: "f32" (exact to upstream), "bf16" (AMX where the CPU has it, CUDA) or "f16"
+  /// (CUDA); precision() says which ran.
   explicit Engine(const std::string &weights, const std::string &device = "cpu",
                   uint32_t threads = 0, const std::string &precision = "f32") {
     check(powerbev_engine_open_with(weights.c_str(), device.c_str(), threads,
@@ -167,6 +168,8 @@ class Engine {
     if (!n) throw Error(2, "camera index out of range");
     return n;
   }
+  /// "f32", "bf16" or "f16": the products' precision as they run here.
+  std::string precision() const { return powerbev_engine_precision(e_); }
   Grid grid() const noexcept {
     Grid g;
     powerbev_engine_grid(e_, &g.frames, &g.x, &g.y);

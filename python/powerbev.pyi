@@ -57,6 +57,10 @@ class Engine:
     def cameras(self) -> list[str]:
         """Camera names in input order."""
     @property
+    def precision(self) -> str:
+        """The products' precision as they run here: "f32", "bf16" or "f16" ("f32" where the one
+        asked for has no kernels: bf16 on a CPU without AMX or AVX512-BF16, f16 on any CPU)."""
+    @property
     def grid(self) -> Tuple[int, int, int]:
         """(frames, x, y) of the outputs."""
     def predict(

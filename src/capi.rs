@@ -249,6 +249,21 @@ pub unsafe extern "C" fn powerbev_engine_camera_name(
     }
 }
 
+/// The precision the engine's products run in ("f32", "bf16" or "f16"): the one asked for where
+/// it takes effect here, else "f32" (bf16 on a CPU without AMX or AVX512-BF16, f16 on any
+/// CPU). A static string; NULL for a NULL engine.
+#[no_mangle]
+pub unsafe extern "C" fn powerbev_engine_precision(e: *const PowerbevEngine) -> *const c_char {
+    match unsafe { reference(e, "e") } {
+        Ok(e) => match e.engine.precision() {
+            crate::runtime::Precision::F32 => c"f32".as_ptr(),
+            crate::runtime::Precision::Bf16 => c"bf16".as_ptr(),
+            crate::runtime::Precision::F16 => c"f16".as_ptr(),
+        },
+        Err(_) => std::ptr::null(),
+    }
+}
+
 /// The output grid: frames (t-1, t=0, then the future), x and y cells. Zeros for a NULL engine;
 /// NULL outputs are skipped.
 #[no_mangle]

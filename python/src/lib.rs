@@ -199,6 +199,13 @@ impl Engine {
         self.inner.config().image.names.clone()
     }
 
+    /// The precision the products run in: "f32", "bf16" or "f16" where the one asked for takes
+    /// effect here, else "f32" (bf16 on a CPU without AMX or AVX512-BF16, f16 on any CPU).
+    #[getter]
+    fn precision(&self) -> &'static str {
+        self.inner.precision().name()
+    }
+
     /// (frames, x, y) of the outputs: frame 0 = t-1, 1 = t=0, then the future.
     #[getter]
     fn grid(&self) -> (usize, usize, usize) {

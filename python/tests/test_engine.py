@@ -178,7 +178,10 @@ def test_bf16_precision_option(engine, case):
         assert rel_l2(out[k], case[k]) <= 0.05  # parity::BF16_OUTPUT_TOL
     amx = "amx_bf16" in pathlib.Path("/proc/cpuinfo").read_text()
     if amx and not os.environ.get("POWERBEV_DISABLE_AMX"):
+        assert bf.precision == "bf16"
         assert not np.array_equal(out["segmentation"], out32["segmentation"])
+    elif "avx512_bf16" not in pathlib.Path("/proc/cpuinfo").read_text():
+        assert bf.precision == "f32"  # no bf16 products on this CPU
     with pytest.raises(ValueError, match="precision"):
         powerbev.Engine(WEIGHTS, precision="f8")
 
@@ -186,6 +189,8 @@ def test_bf16_precision_option(engine, case):
 def test_f16_precision_on_a_cpu_is_f32(engine, case):
     """precision="f16" (the GPU's half products): on a CPU the f32 path, its numbers exactly."""
     out32 = engine.predict(*inputs(case))
-    out = powerbev.Engine(WEIGHTS, threads=2, precision="f16").predict(*inputs(case))
+    f16 = powerbev.Engine(WEIGHTS, threads=2, precision="f16")
+    assert f16.precision == "f32" and engine.precision == "f32"
+    out = f16.predict(*inputs(case))
     for k in ("segmentation", "instance_flow"):
         assert np.array_equal(out[k], out32[k]), k

@@ -4,6 +4,7 @@
  * Usage: abi_checks WEIGHTS RAW_DIR */
 #include <math.h>
 #include <pthread.h>
+#include <string.h>
 #include "raw_frames.h"
 
 static int failures = 0;
@@ -62,7 +63,10 @@ int main(int argc, char **argv) {
     b = NULL;
     expect(powerbev_engine_open_with(argv[1], NULL, 1, "f16", &b), 0, NULL, "open f16");
     expect(b != NULL, 1, NULL, "an f16 engine");
+    /* A CPU has no f16 products: the engine says it computes in f32. */
+    expect(b && strcmp(powerbev_engine_precision(b), "f32") == 0, 1, NULL, "f16 runs f32 here");
     powerbev_engine_free(b);
+    expect(powerbev_engine_precision(NULL) == NULL, 1, NULL, "no precision for NULL");
   }
   expect(powerbev_engine_open(argv[1], "cpu", 2, &e), 0, NULL, "open");
   if (!e) return 1;
