@@ -183,8 +183,8 @@ impl<'a> Operand<'a> {
 }
 
 /// x rounded to `half` (nearest even) on the device, as u16 bits. f16 takes the operand's
-/// range word ([`absmax`]): x is scaled by 2^-k into f16's range first (k = 0 where it is in
-/// range already), and the conv's epilogue scales the product back.
+/// range word ([`absmax`]): x is first scaled by the power of two 2^-k that puts its largest
+/// magnitude in [2^14, 2^15) (exact), and the conv's epilogue scales the product back.
 pub fn to_half(
     dev: &CudaDevice,
     half: Half,

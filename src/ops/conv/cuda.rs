@@ -247,7 +247,7 @@ impl ConvOp {
                             // No range: any valid pointer (the kernel does not read it).
                             let words = match range.as_ref() {
                                 Some(w) if *unscale => w.slice(0..2),
-                                // SAFETY: never read (has_range is 0); a valid device address.
+                                // SAFETY: never read (`unscale` is false); a valid device address.
                                 _ => unsafe { out.transmute::<u32>(1) }.ok_or_else(|| {
                                     candle_core::Error::Msg(format!("{name}: empty output"))
                                 })?,

@@ -1,10 +1,10 @@
 //! A conv on a device as a list of steps over named buffers: im2col, the products (row-major,
 //! as `ops::cuda::gemm_rm` takes them), the gather col2im of transposed convs, the squeeze
 //! scale folded into per-image weights, the 16-bit copies of the products' operands
-//! (`--precision bf16|f16`, with f16's range words), one epilogue. `conv/cuda.rs` runs the steps on the GPU;
-//! the host tests (`ops::kernels_on_host`) run the same steps with `kernels.cu` compiled for the
-//! CPU and a reference cuBLAS, so every offset, stride and operand choice here is checked
-//! without a GPU.
+//! (`--precision bf16|f16`, with f16's range words), one epilogue. `conv/cuda.rs` runs the
+//! steps on the GPU; the host tests (`ops::kernels_on_host`) run the same steps with
+//! `kernels.cu` compiled for the CPU and a reference cuBLAS, so every offset, stride and
+//! operand choice here is checked without a GPU.
 
 use super::{Geometry, Kind};
 use crate::ops::cuda_plan::Half;
