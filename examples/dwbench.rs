@@ -5,6 +5,8 @@ use powerbev::bench::median_ms as med;
 use powerbev::ops::conv::depthwise::{depthwise_conv2d_with, DwKernel};
 
 fn main() {
+    // As the engine runs: freed blocks kept, not returned and faulted in again each run.
+    powerbev::keep_freed_memory();
     let d = Device::Cpu;
     // (images, channels, h, w, k, stride, pad): EfficientNet-B4's depthwise convs on 3 images.
     for &(n, c, h, w, k, s, pad) in &[

@@ -750,38 +750,55 @@ macro_rules! block_sums {
         let (sc, taps): (&[f32], &[f32; 25]) = ($sc, $taps);
         let (oy, xb, rw, half) = ($oy, $xb, $rw, $half);
         let mut acc = [[$zero; _]; _];
-        let rows_out = acc.len();
+        // The rows the unrolled list below covers (a constant: folded away).
+        assert!((acc.len() - 1) * $s + $k <= 11, "depthwise: register block too tall");
         // Padded row by padded row (oy S + t), each vector loaded once and added into every
         // output row it reaches (ky = t - r S): per output still row-major over the kernel.
-        for t in 0..(rows_out - 1) * $s + $k {
+        // t unrolled by hand (at most 3 S + K rows): with t a constant, which rows each tap
+        // reaches is known at compile time; as a loop (which LLVM kept), every tap of every
+        // row paid a compare and branch beside its two multiply-adds.
+        block_sums!(
+            @rows [0 1 2 3 4 5 6 7 8 9 10],
+            ($set1, $load, $fma), $lanes, ($k, $s), (acc, sc, taps, oy, xb, rw, half)
+        );
+        acc
+    }};
+    (
+        @rows [$($t:literal)*],
+        ($set1:ident, $load:ident, $fma:ident),
+        $lanes:expr,
+        ($k:ident, $s:ident),
+        ($acc:ident, $sc:ident, $taps:ident, $oy:ident, $xb:ident, $rw:ident, $half:ident)
+    ) => {$({
+        let t: usize = $t;
+        if t < ($acc.len() - 1) * $s + $k {
             for kx in 0..$k {
                 let off = if $s == 1 {
-                    xb + kx
+                    $xb + kx
                 } else {
-                    (kx % 2) * half + xb + kx / 2
+                    (kx % 2) * $half + $xb + kx / 2
                 };
-                let row = (oy * $s + t) * rw + off;
+                let row = ($oy * $s + t) * $rw + off;
                 // A row of C vectors (acc[0]'s type).
-                let mut v = acc[0];
+                let mut v = $acc[0];
                 for (c, v) in v.iter_mut().enumerate() {
                     let i = row + c * $lanes;
-                    debug_assert!(i + $lanes <= sc.len());
+                    debug_assert!(i + $lanes <= $sc.len());
                     // SAFETY: in the padded plane (the caller's promise).
-                    *v = unsafe { $load(sc.as_ptr().add(i)) };
+                    *v = unsafe { $load($sc.as_ptr().add(i)) };
                 }
-                for (r, acc) in acc.iter_mut().enumerate() {
+                for (r, acc) in $acc.iter_mut().enumerate() {
                     let Some(ky) = t.checked_sub(r * $s).filter(|&ky| ky < $k) else {
                         continue;
                     };
-                    let wv = $set1(taps[ky * $k + kx]);
+                    let wv = $set1($taps[ky * $k + kx]);
                     for (a, &v) in acc.iter_mut().zip(&v) {
                         *a = $fma(wv, v, *a);
                     }
                 }
             }
         }
-        acc
-    }};
+    })*};
 }
 
 /// Output rows oy .. oy + R, columns xb .. xb + 16 C (masked to ow) of `plane_blocked_avx512`.
