@@ -493,7 +493,14 @@ mod avx2 {
                             } else {
                                 load_block(out, ds, rows, width)
                             };
-                            acc = dot(pan.add(sub * bs), wp, kc, acc);
+                            // A clipped block's products over the vectors it has: F(4x4)'s
+                            // 15 tiles a row, or 420-pixel maps, end in part blocks.
+                            let x = pan.add(sub * bs);
+                            acc = match width {
+                                0..=8 => dot1(x, wp, kc, acc),
+                                9..=16 => dot2(x, wp, kc, acc),
+                                _ => dot(x, wp, kc, acc),
+                            };
                             if last {
                                 let rrow = co0 - cos.start;
                                 let res =
@@ -552,6 +559,71 @@ mod avx2 {
             [a20, a21, a22],
             [a30, a31, a32],
         ]
+    }
+
+    /// `dot` over the block's first two vectors (16 pixels); the third is left as it is.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn dot2(
+        x: *const f32,
+        w: *const f32,
+        kc: usize,
+        mut acc: [[__m256; 3]; CO],
+    ) -> [[__m256; 3]; CO] {
+        let [[mut a00, mut a01, _], [mut a10, mut a11, _], [mut a20, mut a21, _], [mut a30, mut a31, _]] =
+            acc;
+        let (mut x, mut w) = (x, w);
+        for _ in 0..kc {
+            let (x0, x1) = (_mm256_loadu_ps(x), _mm256_loadu_ps(x.add(8)));
+            let b = _mm256_broadcast_ss(&*w);
+            a00 = _mm256_fmadd_ps(x0, b, a00);
+            a01 = _mm256_fmadd_ps(x1, b, a01);
+            let b = _mm256_broadcast_ss(&*w.add(1));
+            a10 = _mm256_fmadd_ps(x0, b, a10);
+            a11 = _mm256_fmadd_ps(x1, b, a11);
+            let b = _mm256_broadcast_ss(&*w.add(2));
+            a20 = _mm256_fmadd_ps(x0, b, a20);
+            a21 = _mm256_fmadd_ps(x1, b, a21);
+            let b = _mm256_broadcast_ss(&*w.add(3));
+            a30 = _mm256_fmadd_ps(x0, b, a30);
+            a31 = _mm256_fmadd_ps(x1, b, a31);
+            x = x.add(PX);
+            w = w.add(CO);
+        }
+        for (a, [v0, v1]) in acc
+            .iter_mut()
+            .zip([[a00, a01], [a10, a11], [a20, a21], [a30, a31]])
+        {
+            a[0] = v0;
+            a[1] = v1;
+        }
+        acc
+    }
+
+    /// `dot` over the block's first vector (8 pixels); the others are left as they are.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn dot1(
+        x: *const f32,
+        w: *const f32,
+        kc: usize,
+        mut acc: [[__m256; 3]; CO],
+    ) -> [[__m256; 3]; CO] {
+        let [[mut a0, ..], [mut a1, ..], [mut a2, ..], [mut a3, ..]] = acc;
+        let (mut x, mut w) = (x, w);
+        for _ in 0..kc {
+            let x0 = _mm256_loadu_ps(x);
+            a0 = _mm256_fmadd_ps(x0, _mm256_broadcast_ss(&*w), a0);
+            a1 = _mm256_fmadd_ps(x0, _mm256_broadcast_ss(&*w.add(1)), a1);
+            a2 = _mm256_fmadd_ps(x0, _mm256_broadcast_ss(&*w.add(2)), a2);
+            a3 = _mm256_fmadd_ps(x0, _mm256_broadcast_ss(&*w.add(3)), a3);
+            x = x.add(PX);
+            w = w.add(CO);
+        }
+        for (a, v) in acc.iter_mut().zip([a0, a1, a2, a3]) {
+            a[0] = v;
+        }
+        acc
     }
 
     /// The epilogue on a block's sums: bias, activation, residual (rows x width valid).
@@ -747,6 +819,11 @@ mod tests {
             (32, 192, 100, 120, 100),
             (13, 300, 61, 64, 70),
             (3, 513, 30, 30, 31),
+            // Last blocks of 8, 9, 16 and 17 pixels (the one-, two- and three-vector products).
+            (9, 5, 8, 8, 8),
+            (4, 17, 33, 33, 35),
+            (6, 40, 40, 41, 40),
+            (5, 64, 41, 41, 44),
         ] {
             let w: Vec<f32> = (0..cout * cin).map(|i| val(i, 1)).collect();
             let x: Vec<f32> = (0..cin * xs).map(|i| val(i, 2)).collect();
