@@ -131,6 +131,18 @@ impl Engine {
         }
     }
 
+    /// Which bf16 product kernel runs on a CPU with bf16 in effect: `"amx"`, `"avx512bf16"`
+    /// or `"portable"` (the slow plain-Rust one, opt-in: `ops::amx::PORTABLE_ENV`); None at
+    /// f32 and on CUDA.
+    pub fn bf16_kernel(&self) -> Option<&'static str> {
+        match (&self.device, self.precision()) {
+            (Device::Cpu, crate::runtime::Precision::Bf16) => {
+                crate::ops::amx::kernel().map(|k| k.name())
+            }
+            _ => None,
+        }
+    }
+
     pub fn runtime(&self) -> &Arc<Runtime> {
         &self.runtime
     }

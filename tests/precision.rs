@@ -67,17 +67,18 @@ fn on_a_cpu_f16_is_the_f32_path_exactly() {
         engine("small_b0", Precision::F16).precision(),
         Precision::F32
     );
-    let f32_run = parity_json("f32", (false, false));
-    let f16 = parity_json("f16", (false, false));
+    let f32_run = parity_json("f32", (false, false, false));
+    let f16 = parity_json("f16", (false, false, false));
     assert_eq!(f16["precision"], "f32");
     assert_eq!(f16["pass"], true);
     assert_eq!(f16["tensors"], f32_run["tensors"]);
     assert_eq!(f16["instance_end_to_end"], f32_run["instance_end_to_end"]);
 }
 
-/// `parity --json` on small_b0, AMX turned off or not, the AVX512-BF16 tier asked for or not.
-fn parity_json(precision: &str, (no_amx, dp): (bool, bool)) -> serde_json::Value {
-    use powerbev::ops::amx::{DISABLE_ENV, ENABLE_DP_ENV};
+/// `parity --json` on small_b0, AMX turned off or not, the AVX512-BF16 tier and the portable
+/// kernel asked for or not.
+fn parity_json(precision: &str, (no_amx, dp, portable): (bool, bool, bool)) -> serde_json::Value {
+    use powerbev::ops::amx::{DISABLE_ENV, ENABLE_DP_ENV, PORTABLE_ENV};
     let mut cmd = bin();
     cmd.args([
         "parity",
@@ -89,7 +90,11 @@ fn parity_json(precision: &str, (no_amx, dp): (bool, bool)) -> serde_json::Value
     ])
     .arg("--case")
     .arg(case("small_b0.case.safetensors"));
-    for (var, set) in [(DISABLE_ENV, no_amx), (ENABLE_DP_ENV, dp)] {
+    for (var, set) in [
+        (DISABLE_ENV, no_amx),
+        (ENABLE_DP_ENV, dp),
+        (PORTABLE_ENV, portable),
+    ] {
         if set {
             cmd.env(var, "1");
         } else {
@@ -106,8 +111,8 @@ fn parity_json(precision: &str, (no_amx, dp): (bool, bool)) -> serde_json::Value
 /// bound, neither f32's nor the tiles' bits.
 #[test]
 fn without_bf16_kernels_bf16_falls_back_to_the_f32_path_exactly() {
-    let f32_run = parity_json("f32", (false, false));
-    let fallback = parity_json("bf16", (true, false));
+    let f32_run = parity_json("f32", (false, false, false));
+    let fallback = parity_json("bf16", (true, false, false));
     assert_eq!(fallback["precision"], "f32");
     assert_eq!(fallback["pass"], true);
     assert_eq!(fallback["tensors"], f32_run["tensors"]);
@@ -115,15 +120,17 @@ fn without_bf16_kernels_bf16_falls_back_to_the_f32_path_exactly() {
         fallback["instance_end_to_end"],
         f32_run["instance_end_to_end"]
     );
-    let best = parity_json("bf16", (false, false));
+    let best = parity_json("bf16", (false, false, false));
     if Precision::Bf16.effective() == Precision::Bf16 {
         assert_eq!(best["precision"], "bf16");
+        assert_eq!(best["bf16_kernel"], "amx", "{best}");
         assert_ne!(best["tensors"], f32_run["tensors"]);
     }
     let cpu = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
     if cpu.contains("avx512_bf16") {
-        let dp = parity_json("bf16", (true, true));
+        let dp = parity_json("bf16", (true, true, false));
         assert_eq!(dp["precision"], "bf16", "{dp}");
+        assert_eq!(dp["bf16_kernel"], "avx512bf16", "{dp}");
         assert_eq!(dp["pass"], true, "{dp}");
         for t in ["segmentation", "instance_flow"] {
             let rel = dp["tensors"][t]["rel_l2"].as_f64().unwrap();
@@ -135,6 +142,24 @@ fn without_bf16_kernels_bf16_falls_back_to_the_f32_path_exactly() {
             assert_ne!(dp["tensors"], best["tensors"]);
         }
     }
+}
+
+/// The portable bf16 kernel (AMX and the AVX512-BF16 tier off): the bf16 path on any CPU,
+/// its outputs within the bound of upstream's f32 and really rounded; the association fed
+/// upstream's outputs unchanged.
+#[test]
+fn the_portable_kernel_runs_the_bf16_path_on_any_cpu() {
+    let f32_run = parity_json("f32", (false, false, false));
+    let p = parity_json("bf16", (true, false, true));
+    assert_eq!(p["precision"], "bf16", "{p}");
+    assert_eq!(p["bf16_kernel"], "portable", "{p}");
+    assert!(f32_run.get("bf16_kernel").is_none(), "{f32_run}");
+    assert_eq!(p["pass"], true, "{p}");
+    for t in ["segmentation", "instance_flow"] {
+        let rel = p["tensors"][t]["rel_l2"].as_f64().unwrap();
+        assert!(rel > 1e-3 && rel <= BF16_OUTPUT_TOL, "{t}: {rel}");
+    }
+    assert_ne!(p["tensors"], f32_run["tensors"]);
 }
 
 #[test]

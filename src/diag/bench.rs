@@ -131,6 +131,9 @@ pub struct Report {
     pub flush_denormals: bool,
     /// The products' precision as run (bf16 asked for on a CPU without AMX reads f32).
     pub precision: String,
+    /// The bf16 kernel that ran (`Engine::bf16_kernel`), absent at f32.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bf16_kernel: Option<String>,
     pub runs: usize,
 }
 
@@ -295,6 +298,7 @@ fn run_here(engine: &Engine, inputs: &Inputs, runs: usize, warmup: usize) -> Res
         threads: engine.runtime().threads(),
         flush_denormals: engine.runtime().options().flush_denormals,
         precision: engine.precision().name().into(),
+        bf16_kernel: engine.bf16_kernel().map(String::from),
         runs: runs.max(1),
     })
 }

@@ -125,6 +125,9 @@ pub struct NetworkReport {
     /// The products' precision as run; bf16 and f16 are judged on the outputs
     /// (`BF16_OUTPUT_TOL`, `F16_OUTPUT_TOL`).
     pub precision: String,
+    /// The bf16 kernel that ran (`Engine::bf16_kernel`), absent at f32.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bf16_kernel: Option<String>,
     pub pass: bool,
 }
 
@@ -294,6 +297,7 @@ pub fn network_case(engine: &Engine, f: &TensorFile) -> Result<NetworkReport> {
         .map(|up| up * 1e3);
     Ok(NetworkReport {
         precision: precision.name().into(),
+        bf16_kernel: engine.bf16_kernel().map(String::from),
         tensors,
         instance,
         instance_end_to_end,

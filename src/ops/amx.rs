@@ -83,12 +83,22 @@ pub fn available() -> bool {
 /// does twice as many (Cooper Lake, Zen 4), where it has not been measured.
 pub const ENABLE_DP_ENV: &str = "POWERBEV_AVX512BF16";
 
+/// Set (to anything but 0) to run the bf16 products on the portable kernel where neither AMX
+/// nor the AVX512-BF16 tier runs: plain Rust on the same packed operands, each pair of bf16
+/// products added to an f32 sum as `vdpbf16ps` does. Slower than the f32 path (it is not a
+/// speed-up), it runs the whole bf16 path (packings, tile layouts, tails, the bf16
+/// activations' rounding) on any CPU, so that its tests and accuracy figures do not need an
+/// AMX machine.
+pub const PORTABLE_ENV: &str = "POWERBEV_BF16_PORTABLE";
+
 /// How the bf16 products run: AMX tiles, or (opt-in, [`ENABLE_DP_ENV`]) `vdpbf16ps` on AVX-512
-/// registers for CPUs with AVX512-BF16 but no AMX. Same packed operands either way.
+/// registers for CPUs with AVX512-BF16 but no AMX, or (opt-in, [`PORTABLE_ENV`]) the portable
+/// kernel. Same packed operands in every case.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Kernel {
     Amx,
     Avx512Bf16,
+    Portable,
 }
 
 impl Kernel {
@@ -96,6 +106,7 @@ impl Kernel {
         match self {
             Kernel::Amx => "amx",
             Kernel::Avx512Bf16 => "avx512bf16",
+            Kernel::Portable => "portable",
         }
     }
 }
@@ -105,7 +116,8 @@ fn env_set(name: &str) -> bool {
 }
 
 /// The bf16 product this process runs (checked once): AMX, else AVX512-BF16 when asked for
-/// by [`ENABLE_DP_ENV`], else None (f32).
+/// by [`ENABLE_DP_ENV`], else the portable kernel when asked for by [`PORTABLE_ENV`], else
+/// None (f32).
 pub fn kernel() -> Option<Kernel> {
     static K: std::sync::OnceLock<Option<Kernel>> = std::sync::OnceLock::new();
     *K.get_or_init(|| {
@@ -113,6 +125,8 @@ pub fn kernel() -> Option<Kernel> {
             Some(Kernel::Amx)
         } else if vector_packing() && env_set(ENABLE_DP_ENV) {
             Some(Kernel::Avx512Bf16)
+        } else if env_set(PORTABLE_ENV) {
+            Some(Kernel::Portable)
         } else {
             None
         }
@@ -588,15 +602,17 @@ unsafe fn copy_tiles(
     }
 }
 
-/// One output block on AVX512-BF16: each of its `rows` x `cols` tiles computed into acc slot
-/// 2 r + c by `dp_tile` (A block step i at a[r] + i * BLOCK; B tile c at step i at
-/// `b[c] + offs[i]`, rows `b_stride` bytes apart), then copied to the destination.
+/// One output block on AVX512-BF16 or the portable kernel (`kern`): each of its `rows` x
+/// `cols` tiles computed into acc slot 2 r + c by `dp_tile` or `portable_tile` (A block step i
+/// at a[r] + i * BLOCK; B tile c at step i at `b[c] + offs[i]`, rows `b_stride` bytes apart),
+/// then copied to the destination.
 ///
 /// # Safety
-/// AVX512-BF16 available; pointers as `sweep_in_place` reads them; the
+/// `kern` available (AVX512-BF16 for its tier); pointers as `sweep_in_place` reads them; the
 /// destination as `gemm_raw`'s.
 #[allow(clippy::too_many_arguments)]
 unsafe fn dp_block(
+    kern: Kernel,
     acc: &mut [f32; 4 * TM * TN],
     (mb, rows, a): (usize, usize, [*const u16; 2]),
     (j0, cols, b): (usize, usize, [*const u8; 2]),
@@ -609,8 +625,15 @@ unsafe fn dp_block(
         for (c, &bc) in b.iter().enumerate().take(cols) {
             let t = 2 * r + c;
             let out = &mut acc[t * TM * TN..][..TM * TN];
-            // SAFETY: the caller's promise on the operands; `out` holds 256 floats.
-            unsafe { dp_tile(ar, bc, offs, b_stride, out.as_mut_ptr()) };
+            // SAFETY: the caller's promise on the operands (and on AVX512-BF16 for its
+            // tier); `out` holds 256 floats.
+            unsafe {
+                if kern == Kernel::Portable {
+                    portable_tile(ar, bc, offs, b_stride, out.as_mut_ptr())
+                } else {
+                    dp_tile(ar, bc, offs, b_stride, out.as_mut_ptr())
+                }
+            };
             let (j, w) = (j0 + c * TN, TN.min(n - j0 - c * TN));
             tiles[t] = Some(((mb + r) * TM, j, w));
         }
@@ -653,6 +676,87 @@ unsafe fn dp_tile(a: *const u16, b: *const u8, offs: &[usize], b_stride: usize, 
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn dp_tile(_: *const u16, _: *const u8, _: &[usize], _: usize, _: *mut f32) {
     unreachable!("AVX512-BF16 is x86-64 only")
+}
+
+/// `dp_tile`'s product in plain Rust (the portable kernel, [`PORTABLE_ENV`]): per pair row
+/// p and output (r, j), the odd product then the even one added to the f32 sum, the order of
+/// Intel's `vdpbf16ps` pseudo-code. Each product of two bf16 is exact in f32 (8 x 8
+/// significant bits), so only the additions round, once each, to nearest even.
+///
+/// # Safety
+/// As `dp_tile`'s, without the CPU features.
+unsafe fn portable_tile(
+    a: *const u16,
+    b: *const u8,
+    offs: &[usize],
+    b_stride: usize,
+    out: *mut f32,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 checked; the operands are the caller's promise.
+        return unsafe { portable_tile_avx2(a, b, offs, b_stride, out) };
+    }
+    // SAFETY: the caller's promise.
+    unsafe { portable_tile_body(a, b, offs, b_stride, out) }
+}
+
+/// `portable_tile_body` compiled for AVX2 (wider vectors, the same operations and bits: no
+/// FMA contraction).
+///
+/// # Safety
+/// AVX2; as `portable_tile`'s.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn portable_tile_avx2(
+    a: *const u16,
+    b: *const u8,
+    offs: &[usize],
+    b_stride: usize,
+    out: *mut f32,
+) {
+    // SAFETY: the caller's promise.
+    unsafe { portable_tile_body(a, b, offs, b_stride, out) }
+}
+
+/// # Safety
+/// As `portable_tile`'s.
+#[inline(always)]
+unsafe fn portable_tile_body(
+    a: *const u16,
+    b: *const u8,
+    offs: &[usize],
+    b_stride: usize,
+    out: *mut f32,
+) {
+    let mut acc = [[0f32; TN]; TM];
+    for (i, &o) in offs.iter().enumerate() {
+        // SAFETY: step i's A block and B rows are in bounds (the caller's promise).
+        let (pa, pb) = unsafe { (a.add(i * BLOCK), b.add(o)) };
+        for p in 0..TK / 2 {
+            // SAFETY: pair row p of the B tile: 16 columns of two bf16 (64 bytes).
+            let row = unsafe { (pb.add(p * b_stride) as *const [u16; 2 * TN]).read_unaligned() };
+            let b0: [f32; TN] = std::array::from_fn(|j| from_bf16(row[2 * j]));
+            let b1: [f32; TN] = std::array::from_fn(|j| from_bf16(row[2 * j + 1]));
+            for (r, acc_r) in acc.iter_mut().enumerate() {
+                // SAFETY: row r's pair p of the A block.
+                let (a0, a1) = unsafe {
+                    (
+                        from_bf16(*pa.add(r * TK + 2 * p)),
+                        from_bf16(*pa.add(r * TK + 2 * p + 1)),
+                    )
+                };
+                for j in 0..TN {
+                    acc_r[j] += a1 * b1[j];
+                    acc_r[j] += a0 * b0[j];
+                }
+            }
+        }
+    }
+    for (r, acc_r) in acc.iter().enumerate() {
+        // SAFETY: `out` holds 256 floats (the caller's promise).
+        unsafe { std::ptr::copy_nonoverlapping(acc_r.as_ptr(), out.add(r * TN), TN) };
+    }
 }
 
 /// `tail(i, 0, row)` over destination rows i0 .. i1 (n columns each), once their products
@@ -1107,7 +1211,8 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
                             store_block(&mut acc, (mb, rows), (nb * TN, cols), (m, ow), place);
                         }
                     }
-                    Kernel::Avx512Bf16 => dp_block(
+                    Kernel::Avx512Bf16 | Kernel::Portable => dp_block(
+                        kern,
                         &mut acc,
                         (mb, rows, [pa(0), pa(1)]),
                         (nb * TN, cols, [base.add(px0), base.add(px1)]),
@@ -1368,7 +1473,8 @@ unsafe fn gemm_rows_with<T: Fn(usize, usize, &mut [f32])>(
                             store_block(&mut acc, (mb, rows), (nb * TN, cols), (m, n), place);
                         }
                     }
-                    Kernel::Avx512Bf16 => dp_block(
+                    Kernel::Avx512Bf16 | Kernel::Portable => dp_block(
+                        kern,
                         &mut acc,
                         (mb, rows, [pa(0), pa(1)]),
                         (nb * TN, cols, [base.add(px(0)), base.add(px(1))]),
@@ -1405,6 +1511,16 @@ pub fn gemm(a: &PackedA, b: PackedB<'_>, c: &mut [f32], ldc: usize) -> Option<()
     }
     // SAFETY: the check above keeps the writes inside the exclusively borrowed slice.
     unsafe { gemm_raw(a, b, (c.as_mut_ptr(), ldc), &|_, _, _| {}, None) }.then_some(())
+}
+
+/// `gemm` on the portable kernel whatever the CPU's best (runs on any CPU).
+pub fn gemm_portable(a: &PackedA, b: PackedB<'_>, c: &mut [f32], ldc: usize) -> Option<()> {
+    let (m, n) = (a.m, b.n);
+    if m > 0 && n > 0 && c.len() < (m - 1) * ldc + n {
+        return None;
+    }
+    // SAFETY: the portable kernel runs anywhere; the bounds check keeps the writes inside `c`.
+    unsafe { gemm_with(Kernel::Portable, a, b, (c.as_mut_ptr(), ldc), &|_, _, _| {}) }.then_some(())
 }
 
 /// `gemm` on the AVX512-BF16 kernel whatever the CPU's best (None without AVX512-BF16).
@@ -1610,21 +1726,22 @@ mod tests {
     /// Against an f64 product of the same bf16-rounded operands: only the summation order
     /// and f32 accumulation differ. Shapes cover tails of every tile dimension.
     #[test]
-    fn amx_gemm_matches_f32_on_bf16_rounded_operands() {
+    fn bf16_gemms_match_f32_on_bf16_rounded_operands() {
+        type Gemm = fn(&PackedA, PackedB<'_>, &mut [f32], usize) -> Option<()>;
+        // The process's best kernel (AMX here when present), the portable one and the
+        // AVX512-BF16 one.
+        let mut kernels: Vec<(&str, Gemm)> = vec![("portable", gemm_portable)];
         if kernel().is_none() {
-            // No bf16 kernel here: the bf16 path must then fall back, which this asserts.
+            // No bf16 kernel chosen here: `gemm` must then refuse (the bf16 path falls back).
             let mut buf = Vec::new();
             let (pa, pb) = (
                 pack_a(&[1.0], 1, 1, 1),
                 pack_b(&[1.0], (1, 1, 1), None, &mut buf),
             );
             assert!(gemm(&pa, pb, &mut [0.0], 1).is_none());
-            eprintln!("no bf16 kernel available: only the fallback was checked");
-            return;
+        } else {
+            kernels.push(("best", gemm));
         }
-        type Gemm = fn(&PackedA, PackedB<'_>, &mut [f32], usize) -> Option<()>;
-        // The process's best kernel (AMX here when present) and the AVX512-BF16 one.
-        let mut kernels: Vec<(&str, Gemm)> = vec![("best", gemm)];
         if vector_packing() {
             kernels.push(("avx512bf16", gemm_avx512bf16));
         }

@@ -861,3 +861,43 @@ fn upsampling_by_winograd_matches_candle() {
         );
     }
 }
+
+/// The bf16 tests above once more on the portable kernel, in a child process of this test
+/// binary (the kernel is chosen once per process): the bf16 conv paths (their packings, tile
+/// layouts, tails and algorithm choices) then run on every CPU, not only where AMX is.
+#[test]
+fn bf16_paths_on_the_portable_kernel() {
+    use crate::ops::amx::{self, Kernel, DISABLE_ENV, ENABLE_DP_ENV, PORTABLE_ENV};
+    const ME: &str = "ops::conv::tests::bf16_paths_on_the_portable_kernel";
+    if std::env::var_os(PORTABLE_ENV).is_some() {
+        // In the child: the products really are the portable kernel's.
+        assert_eq!(amx::kernel(), Some(Kernel::Portable));
+        assert_eq!(Precision::Bf16.effective(), Precision::Bf16);
+        return;
+    }
+    let tests = [
+        ME,
+        "ops::conv::tests::bf16_matches_f32_on_rounded_operands",
+        "ops::conv::tests::transposed_bf16_matches_f32_on_rounded_operands",
+        "ops::conv::tests::results_do_not_depend_on_the_thread_count",
+        "ops::conv::tests::expand_depthwise_matches_the_composition",
+    ];
+    let out = std::process::Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", "--test-threads", "2"])
+        .args(tests)
+        .env(DISABLE_ENV, "1")
+        .env(PORTABLE_ENV, "1")
+        .env_remove(ENABLE_DP_ENV)
+        .output()
+        .unwrap();
+    let (so, se) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(out.status.success(), "{so}\n{se}");
+    // Every one ran (a renamed test would otherwise drop out silently).
+    assert!(
+        so.contains(&format!("{} passed", tests.len())),
+        "{so}\n{se}"
+    );
+}
