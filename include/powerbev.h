@@ -129,6 +129,13 @@ const char *powerbev_engine_camera_name(const PowerbevEngine *e, uint32_t i);
 const char *powerbev_engine_precision(const PowerbevEngine *e);
 
 /**
+ * The bf16 product kernel the engine runs on a CPU where bf16 is in effect: "amx",
+ * "avx512bf16" or "portable" (the slow plain-Rust kernel, `POWERBEV_BF16_PORTABLE=1`). A static
+ * string; NULL at f32, on CUDA, or for a NULL engine.
+ */
+const char *powerbev_engine_bf16_kernel(const PowerbevEngine *e);
+
+/**
  * The output grid: frames (t-1, t=0, then the future), x and y cells. Zeros for a NULL engine;
  * NULL outputs are skipped.
  */

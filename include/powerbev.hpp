@@ -170,6 +170,12 @@ class Engine {
   }
   /// "f32", "bf16" or "f16": the products' precision as they run here.
   std::string precision() const { return powerbev_engine_precision(e_); }
+  /// The bf16 kernel on a CPU with bf16 in effect ("amx", "avx512bf16", "portable"); empty at
+  /// f32 and on CUDA.
+  std::string bf16_kernel() const {
+    const char *k = powerbev_engine_bf16_kernel(e_);
+    return k ? k : "";
+  }
   Grid grid() const noexcept {
     Grid g;
     powerbev_engine_grid(e_, &g.frames, &g.x, &g.y);

@@ -61,6 +61,10 @@ class Engine:
         """The products' precision as they run here: "f32", "bf16" or "f16" ("f32" where the one
         asked for has no kernels: bf16 on a CPU without AMX or AVX512-BF16, f16 on any CPU)."""
     @property
+    def bf16_kernel(self) -> Optional[str]:
+        """The bf16 product kernel where bf16 is in effect on a CPU: "amx", "avx512bf16" or
+        "portable" (POWERBEV_BF16_PORTABLE=1); None at f32 and on CUDA."""
+    @property
     def grid(self) -> Tuple[int, int, int]:
         """(frames, x, y) of the outputs."""
     def predict(

@@ -264,6 +264,22 @@ pub unsafe extern "C" fn powerbev_engine_precision(e: *const PowerbevEngine) -> 
     }
 }
 
+/// The bf16 product kernel the engine runs on a CPU where bf16 is in effect: "amx",
+/// "avx512bf16" or "portable" (the slow plain-Rust kernel, `POWERBEV_BF16_PORTABLE=1`). A static
+/// string; NULL at f32, on CUDA, or for a NULL engine.
+#[no_mangle]
+pub unsafe extern "C" fn powerbev_engine_bf16_kernel(e: *const PowerbevEngine) -> *const c_char {
+    match unsafe { reference(e, "e") } {
+        Ok(e) => match e.engine.bf16_kernel() {
+            Some("amx") => c"amx".as_ptr(),
+            Some("avx512bf16") => c"avx512bf16".as_ptr(),
+            Some("portable") => c"portable".as_ptr(),
+            _ => std::ptr::null(),
+        },
+        Err(_) => std::ptr::null(),
+    }
+}
+
 /// The output grid: frames (t-1, t=0, then the future), x and y cells. Zeros for a NULL engine;
 /// NULL outputs are skipped.
 #[no_mangle]

@@ -270,6 +270,14 @@ fn every_bad_argument_and_two_threads_from_c() {
     ] {
         assert!(out.contains(case), "missing: {case}\n{out}");
     }
+    // With the portable bf16 kernel asked for (AMX off): bf16 runs on any CPU, and says so.
+    let out = run(Command::new(&exe)
+        .arg(&fx.weights)
+        .arg(&fx.raw)
+        .env("POWERBEV_DISABLE_AMX", "1")
+        .env("POWERBEV_BF16_PORTABLE", "1"));
+    assert!(out.contains("0 failures"), "{out}");
+    assert!(out.contains("ok the portable bf16 kernel"), "{out}");
 }
 
 #[test]

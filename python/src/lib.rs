@@ -206,6 +206,13 @@ impl Engine {
         self.inner.precision().name()
     }
 
+    /// The bf16 product kernel on a CPU where bf16 is in effect: "amx", "avx512bf16" or
+    /// "portable" (the slow plain-Rust one, POWERBEV_BF16_PORTABLE=1); None at f32 and on CUDA.
+    #[getter]
+    fn bf16_kernel(&self) -> Option<&'static str> {
+        self.inner.bf16_kernel()
+    }
+
     /// (frames, x, y) of the outputs: frame 0 = t-1, 1 = t=0, then the future.
     #[getter]
     fn grid(&self) -> (usize, usize, usize) {

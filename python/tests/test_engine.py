@@ -1,6 +1,8 @@
 """The Python module against the shared upstream cases and its own contract (run by .ci/run)."""
 import os
 import pathlib
+import subprocess
+import sys
 import threading
 import time
 
@@ -182,8 +184,24 @@ def test_bf16_precision_option(engine, case):
         assert not np.array_equal(out["segmentation"], out32["segmentation"])
     elif "avx512_bf16" not in pathlib.Path("/proc/cpuinfo").read_text():
         assert bf.precision == "f32"  # no bf16 products on this CPU
+    assert (bf.bf16_kernel is not None) == (bf.precision == "bf16")
+    assert engine.bf16_kernel is None
     with pytest.raises(ValueError, match="precision"):
         powerbev.Engine(WEIGHTS, precision="f8")
+
+
+def test_the_portable_bf16_kernel_runs_anywhere():
+    """POWERBEV_BF16_PORTABLE=1 with AMX off (the kernel is chosen once per process, so in a
+    child): bf16 in effect on any CPU, and the kernel named."""
+    code = (
+        "import sys, powerbev\n"
+        "e = powerbev.Engine(sys.argv[1], threads=2, precision='bf16')\n"
+        "print(e.precision, e.bf16_kernel)\n"
+    )
+    env = dict(os.environ, POWERBEV_DISABLE_AMX="1", POWERBEV_BF16_PORTABLE="1")
+    out = subprocess.run([sys.executable, "-c", code, str(WEIGHTS)], env=env,
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["bf16", "portable"], out
 
 
 def test_f16_precision_on_a_cpu_is_f32(engine, case):

@@ -59,6 +59,13 @@ int main(int argc, char **argv) {
   {
     PowerbevEngine *b = NULL;
     expect(powerbev_engine_open_with(argv[1], NULL, 1, "bf16", &b), 0, NULL, "open bf16");
+    /* A bf16 kernel is named exactly when bf16 is in effect. */
+    expect(b && (strcmp(powerbev_engine_precision(b), "bf16") == 0) ==
+                    (powerbev_engine_bf16_kernel(b) != NULL),
+           1, NULL, "bf16 kernel named when bf16 runs");
+    if (getenv("POWERBEV_BF16_PORTABLE"))
+      expect(b && strcmp(powerbev_engine_bf16_kernel(b), "portable") == 0, 1, NULL,
+             "the portable bf16 kernel");
     powerbev_engine_free(b);
     b = NULL;
     expect(powerbev_engine_open_with(argv[1], NULL, 1, "f16", &b), 0, NULL, "open f16");
@@ -67,6 +74,7 @@ int main(int argc, char **argv) {
     expect(b && strcmp(powerbev_engine_precision(b), "f32") == 0, 1, NULL, "f16 runs f32 here");
     powerbev_engine_free(b);
     expect(powerbev_engine_precision(NULL) == NULL, 1, NULL, "no precision for NULL");
+    expect(powerbev_engine_bf16_kernel(NULL) == NULL, 1, NULL, "no bf16 kernel for NULL");
   }
   expect(powerbev_engine_open(argv[1], "cpu", 2, &e), 0, NULL, "open");
   if (!e) return 1;
