@@ -102,8 +102,9 @@ impl Precision {
         self != Precision::F32
     }
 
-    /// The precision the CPU products will actually run in: bf16 where AMX or AVX512-BF16 is
-    /// usable, f32 otherwise (f16 included).
+    /// The precision the CPU products will actually run in: bf16 where a bf16 kernel runs
+    /// (`amx::kernel()`: AMX, or the opt-in AVX512-BF16 or portable ones), f32 otherwise (f16
+    /// included).
     pub fn effective(self) -> Precision {
         match self {
             Precision::Bf16 if crate::ops::amx::kernel().is_some() => Precision::Bf16,
