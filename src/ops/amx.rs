@@ -441,15 +441,27 @@ pub struct TileEpilogue<'a> {
 }
 
 impl TileEpilogue<'_> {
-    /// Whether `epilogue_block` computes `act` here (piecewise linear, AVX-512F).
+    /// Whether this process's bf16 kernel (`kernel()`) applies `act` as the sums leave the
+    /// tiles ([`TileEpilogue::supports_on`]).
     pub fn supports(act: crate::ops::conv::Act) -> bool {
-        #[cfg(target_arch = "x86_64")]
-        return act != crate::ops::conv::Act::Swish
-            && std::arch::is_x86_feature_detected!("avx512f");
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            let _ = act;
-            false
+        kernel().is_some_and(|k| Self::supports_on(k, act))
+    }
+
+    /// Whether kernel `kern` applies `act` as the sums leave the tiles: piecewise-linear
+    /// activations, on AMX with AVX-512F (`epilogue_block`) and on the portable kernel
+    /// (`epilogue_block_portable`, so the fused stores are tested on any CPU); the AVX512-BF16
+    /// tier stores its sums and runs the separate pass.
+    pub fn supports_on(kern: Kernel, act: crate::ops::conv::Act) -> bool {
+        if act == crate::ops::conv::Act::Swish {
+            return false;
+        }
+        match kern {
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Amx => std::arch::is_x86_feature_detected!("avx512f"),
+            #[cfg(not(target_arch = "x86_64"))]
+            Kernel::Amx => false,
+            Kernel::Portable => true,
+            Kernel::Avx512Bf16 => false,
         }
     }
 }
@@ -531,6 +543,48 @@ unsafe fn epilogue_block(
     unreachable!("AVX-512 is x86-64 only")
 }
 
+/// `epilogue_block` for the portable kernel: each tile row's sums copied to the destination,
+/// then the separate pass's own epilogue (`Epilogue::apply`) run on them, so the same bits as
+/// storing the block and running the pass after.
+///
+/// # Safety
+/// As `epilogue_block`'s, without the CPU features.
+unsafe fn epilogue_block_portable(
+    acc: &[f32; 4 * TM * TN],
+    (mb, rows): (usize, usize),
+    (j0, cols): (usize, usize),
+    (m, n): (usize, usize),
+    (dst, ldc): (*mut f32, usize),
+    e: &TileEpilogue<'_>,
+) {
+    let epi = crate::ops::conv::epilogue::Epilogue {
+        bias: e.bias,
+        act: e.act,
+    };
+    for r in 0..rows {
+        let i0 = (mb + r) * TM;
+        for ri in 0..TM.min(m - i0) {
+            let i = i0 + ri;
+            for c in 0..cols {
+                let j = j0 + c * TN;
+                let w = TN.min(n - j);
+                let src = &acc[(2 * r + c) * TM * TN + ri * TN..][..w];
+                // SAFETY: (i, j .. j + w) is inside the destination (and the residual, laid
+                // out alike): the caller's promise.
+                let (d, res) = unsafe {
+                    (
+                        std::slice::from_raw_parts_mut(dst.add(i * ldc + j), w),
+                        e.residual
+                            .map(|p| std::slice::from_raw_parts(p.add(i * ldc + j), w)),
+                    )
+                };
+                d.copy_from_slice(src);
+                epi.apply(d, i, res);
+            }
+        }
+    }
+}
+
 /// One output block: (tile row mb, tile rows) and (first column, tile columns).
 type BlockAt = ((usize, usize), (usize, usize));
 
@@ -539,15 +593,18 @@ type BlockAt = ((usize, usize), (usize, usize));
 /// the tile products (the tiles themselves cannot be stored before their sweep ends).
 struct FusedStores<'e> {
     e: &'e TileEpilogue<'e>,
+    /// Whose epilogue runs: AMX's vector one, or the portable kernel's.
+    portable: bool,
     scratch: [[f32; 4 * TM * TN]; 2],
     pending: Option<(usize, BlockAt)>,
     slot: usize,
 }
 
 impl<'e> FusedStores<'e> {
-    fn new(e: &'e TileEpilogue<'e>) -> Self {
+    fn new(e: &'e TileEpilogue<'e>, kern: Kernel) -> Self {
         FusedStores {
             e,
+            portable: kern == Kernel::Portable,
             scratch: [[0.0; 4 * TM * TN]; 2],
             pending: None,
             slot: 0,
@@ -562,10 +619,24 @@ impl<'e> FusedStores<'e> {
     /// residual, laid out alike); AVX-512F (`TileEpilogue::supports`).
     unsafe fn after_sweep(&mut self, blk: BlockAt, mn: (usize, usize), place: (*mut f32, usize)) {
         // SAFETY: the caller's promises.
-        unsafe {
-            self.finish(mn, place);
-            store_to_scratch(&mut self.scratch[self.slot]);
-        }
+        unsafe { self.after_block(blk, mn, place, |s| store_to_scratch(s)) }
+    }
+
+    /// `after_sweep` with the block's sums put into the scratch block by `fill` (the tile
+    /// stores, or the portable kernel's products).
+    ///
+    /// # Safety
+    /// As `after_sweep`'s, `fill`'s own promises included.
+    unsafe fn after_block(
+        &mut self,
+        blk: BlockAt,
+        mn: (usize, usize),
+        place: (*mut f32, usize),
+        fill: impl FnOnce(&mut [f32; 4 * TM * TN]),
+    ) {
+        // SAFETY: the caller's promises.
+        unsafe { self.finish(mn, place) };
+        fill(&mut self.scratch[self.slot]);
         self.pending = Some((self.slot, blk));
         self.slot ^= 1;
     }
@@ -576,8 +647,15 @@ impl<'e> FusedStores<'e> {
     /// As `after_sweep`'s.
     unsafe fn finish(&mut self, mn: (usize, usize), place: (*mut f32, usize)) {
         if let Some((slot, (rows, cols))) = self.pending.take() {
+            let sums = &self.scratch[slot];
             // SAFETY: the caller's promises; the slot holds that block's sums.
-            unsafe { epilogue_block(&self.scratch[slot], rows, cols, mn, place, self.e) };
+            unsafe {
+                if self.portable {
+                    epilogue_block_portable(sums, rows, cols, mn, place, self.e)
+                } else {
+                    epilogue_block(sums, rows, cols, mn, place, self.e)
+                }
+            };
         }
     }
 }
@@ -620,7 +698,31 @@ unsafe fn dp_block(
     (m, n): (usize, usize),
     (dst, ldc): (*mut f32, usize),
 ) {
+    // SAFETY: the caller's promises.
+    unsafe { dp_tiles(kern, acc, (rows, a), (cols, b), (offs, b_stride)) };
     let mut tiles = [None; 4];
+    for r in 0..rows {
+        for c in 0..cols {
+            let (j, w) = (j0 + c * TN, TN.min(n - j0 - c * TN));
+            tiles[2 * r + c] = Some(((mb + r) * TM, j, w));
+        }
+    }
+    // SAFETY: the block's destination, the caller's promise.
+    unsafe { copy_tiles(acc, &tiles, (m, dst, ldc)) };
+}
+
+/// The `rows` x `cols` tiles of one output block into acc slots 2 r + c (`dp_block`'s
+/// products, without the stores).
+///
+/// # Safety
+/// As `dp_block`'s operands.
+unsafe fn dp_tiles(
+    kern: Kernel,
+    acc: &mut [f32; 4 * TM * TN],
+    (rows, a): (usize, [*const u16; 2]),
+    (cols, b): (usize, [*const u8; 2]),
+    (offs, b_stride): (&[usize], usize),
+) {
     for (r, &ar) in a.iter().enumerate().take(rows) {
         for (c, &bc) in b.iter().enumerate().take(cols) {
             let t = 2 * r + c;
@@ -634,12 +736,8 @@ unsafe fn dp_block(
                     dp_tile(ar, bc, offs, b_stride, out.as_mut_ptr())
                 }
             };
-            let (j, w) = (j0 + c * TN, TN.min(n - j0 - c * TN));
-            tiles[t] = Some(((mb + r) * TM, j, w));
         }
     }
-    // SAFETY: the block's destination, the caller's promise.
-    unsafe { copy_tiles(acc, &tiles, (m, dst, ldc)) };
 }
 
 /// A 16 x 16 f32 tile = sum over the k steps of A block (16 rows x 16 bf16 pairs) times B tile
@@ -1158,7 +1256,7 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
     fused: Option<&TileEpilogue<'_>>,
     pre: &dyn Fn(usize, usize, &mut Prefetch),
 ) {
-    let fused = fused.filter(|e| kern == Kernel::Amx && TileEpilogue::supports(e.act));
+    let fused = fused.filter(|e| TileEpilogue::supports_on(kern, e.act));
     let m = a.m;
     let cbs = x.pairs / (TK / 2);
     let kbs = kh * kw * cbs;
@@ -1181,7 +1279,7 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
         })
         .collect();
     let mut acc = [0f32; 4 * TM * TN];
-    let mut stores = fused.map(FusedStores::new);
+    let mut stores = fused.map(|e| FusedStores::new(e, kern));
     if kern == Kernel::Amx {
         load_config();
     }
@@ -1211,15 +1309,19 @@ pub unsafe fn conv_row<T: Fn(usize, usize, &mut [f32])>(
                             store_block(&mut acc, (mb, rows), (nb * TN, cols), (m, ow), place);
                         }
                     }
-                    Kernel::Avx512Bf16 | Kernel::Portable => dp_block(
-                        kern,
-                        &mut acc,
-                        (mb, rows, [pa(0), pa(1)]),
-                        (nb * TN, cols, [base.add(px0), base.add(px1)]),
-                        (&offs, stride),
-                        (m, ow),
-                        place,
-                    ),
+                    Kernel::Avx512Bf16 | Kernel::Portable => {
+                        let (pas, pbs) = ([pa(0), pa(1)], [base.add(px0), base.add(px1)]);
+                        if let Some(st) = stores.as_mut() {
+                            let blk = ((mb, rows), (nb * TN, cols));
+                            st.after_block(blk, (m, ow), place, |s| {
+                                dp_tiles(kern, s, (rows, pas), (cols, pbs), (&offs, stride))
+                            });
+                        } else {
+                            let a = (mb, rows, pas);
+                            let b = (nb * TN, cols, pbs);
+                            dp_block(kern, &mut acc, a, b, (&offs, stride), (m, ow), place);
+                        }
+                    }
                 }
             }
         }
@@ -1392,7 +1494,7 @@ unsafe fn gemm_rows_with<T: Fn(usize, usize, &mut [f32])>(
     tail: &T,
     fused: Option<&TileEpilogue<'_>>,
 ) -> bool {
-    let fused = fused.filter(|e| kern == Kernel::Amx && TileEpilogue::supports(e.act));
+    let fused = fused.filter(|e| TileEpilogue::supports_on(kern, e.act));
     if a.k != b.k || !range.start.is_multiple_of(TM) || range.end > a.m {
         return false;
     }
@@ -1419,7 +1521,7 @@ unsafe fn gemm_rows_with<T: Fn(usize, usize, &mut [f32])>(
     // B's k blocks of one column block follow each other (1 KB), rows 64 bytes apart.
     let offs: Vec<usize> = (0..kbs).map(|i| i * BLOCK * 2).collect();
     let base = b.data.as_ptr() as *const u8;
-    let mut stores = fused.map(FusedStores::new);
+    let mut stores = fused.map(|e| FusedStores::new(e, kern));
     if kern == Kernel::Amx {
         load_config();
     }
@@ -1473,15 +1575,19 @@ unsafe fn gemm_rows_with<T: Fn(usize, usize, &mut [f32])>(
                             store_block(&mut acc, (mb, rows), (nb * TN, cols), (m, n), place);
                         }
                     }
-                    Kernel::Avx512Bf16 | Kernel::Portable => dp_block(
-                        kern,
-                        &mut acc,
-                        (mb, rows, [pa(0), pa(1)]),
-                        (nb * TN, cols, [base.add(px(0)), base.add(px(1))]),
-                        (&offs, 64),
-                        (m, n),
-                        place,
-                    ),
+                    Kernel::Avx512Bf16 | Kernel::Portable => {
+                        let (pas, pbs) = ([pa(0), pa(1)], [base.add(px(0)), base.add(px(1))]);
+                        if let Some(st) = stores.as_mut() {
+                            let blk = ((mb, rows), (nb * TN, cols));
+                            st.after_block(blk, (m, n), place, |s| {
+                                dp_tiles(kern, s, (rows, pas), (cols, pbs), (&offs, 64))
+                            });
+                        } else {
+                            let a = (mb, rows, pas);
+                            let b = (nb * TN, cols, pbs);
+                            dp_block(kern, &mut acc, a, b, (&offs, 64), (m, n), place);
+                        }
+                    }
                 }
             }
         }
@@ -1555,110 +1661,127 @@ mod tests {
     fn tile_epilogue_equals_the_separate_pass() {
         use crate::ops::conv::epilogue::Epilogue;
         use crate::ops::conv::Act;
-        if kernel() != Some(Kernel::Amx) || !TileEpilogue::supports(Act::Relu) {
-            return;
+        // The portable kernel on any CPU; AMX where it runs.
+        let mut kernels = vec![Kernel::Portable];
+        if kernel() == Some(Kernel::Amx) && TileEpilogue::supports_on(Kernel::Amx, Act::Relu) {
+            kernels.push(Kernel::Amx);
         }
-        for &(cin, cout, h, wd) in &[
-            (40usize, 40usize, 4usize, 37usize),
-            (64, 96, 3, 50),
-            (32, 7, 3, 16),
-        ] {
-            let (kh, kw, pad) = (3, 3, [1usize; 4]);
-            let x = rnd(cin * h * wd, 41);
-            let w = rnd(cout * cin * kh * kw, 42);
-            let bias = rnd(cout, 43);
-            let res = rnd(cout * h * wd, 44);
-            let pairs = cin.div_ceil(32) * 16;
-            let a = pack_a_taps(&w, (cout, cin, kh, kw), pairs * 2);
-            let planes = pair_planes(&x, (cin, h, wd), pad, (pairs, 1), Vec::new());
-            let p = h * wd;
-            for act in [Act::None, Act::Relu, Act::LeakyRelu(0.01)] {
-                for (b, r) in [
-                    (None, None),
-                    (Some(&bias[..]), None),
-                    (Some(&bias[..]), Some(&res)),
-                ] {
-                    let epi = Epilogue { bias: b, act };
-                    let (mut want, mut got) = (vec![f32::NAN; cout * p], vec![f32::NAN; cout * p]);
-                    for oy in 0..h {
-                        let base = oy * wd;
-                        let tail = |co: usize, x0: usize, seg: &mut [f32]| {
-                            let rr = r.map(|r| &r[base + co * p + x0..][..seg.len()]);
-                            epi.apply(seg, co, rr);
-                        };
-                        let fused = TileEpilogue {
-                            bias: b,
-                            act,
-                            residual: r.map(|r| r[base..].as_ptr()),
-                        };
-                        // SAFETY: AMX available; whole planes for this conv (every row
-                        // held); each output row's cout x wd elements inside the buffers.
-                        unsafe {
-                            let (dw, dg) =
-                                (want.as_mut_ptr().add(base), got.as_mut_ptr().add(base));
-                            let dims = (kh, kw, oy, wd);
-                            conv_row(
-                                Kernel::Amx,
-                                &a,
-                                &planes,
-                                dims,
-                                (dw, p),
-                                &tail,
-                                None,
-                                &|_, _, _| {},
-                            );
-                            conv_row(
-                                Kernel::Amx,
-                                &a,
-                                &planes,
-                                dims,
-                                (dg, p),
-                                &|_, _, _| {},
-                                Some(&fused),
-                                &|_, _, _| {},
-                            );
-                        }
-                    }
-                    let same = want
-                        .iter()
-                        .zip(&got)
-                        .all(|(x, y)| x.to_bits() == y.to_bits());
-                    assert!(
-                        same,
-                        "{:?} {act:?} bias {} residual {}",
-                        (cin, cout, h, wd),
-                        b.is_some(),
-                        r.is_some()
-                    );
-                    // The packed product (the 1x1 and unfolded convs) likewise, over all of
-                    // A's rows and over rows from the second tile row on.
-                    let mut buf = Vec::new();
-                    let pb = pack_b(&x, (cin, p, p), None, &mut buf);
-                    let wa = pack_a(&w[..cout * cin], cout, cin, cin);
-                    for rows in [0..cout, 16.min(cout)..cout] {
-                        let tail = |co: usize, j: usize, seg: &mut [f32]| {
-                            epi.apply(seg, co, r.map(|r| &r[co * p + j..][..seg.len()]));
-                        };
-                        let fused = TileEpilogue {
-                            bias: b,
-                            act,
-                            residual: r.map(|r| r.as_ptr()),
-                        };
-                        let (mut want, mut got) = (vec![0f32; cout * p], vec![0f32; cout * p]);
-                        // SAFETY: AMX available; cout x p destinations, the residual alike.
-                        unsafe {
-                            let none = &|_: usize, _: usize, _: &mut [f32]| {};
-                            let rs = rows.clone();
-                            gemm_rows_raw(&wa, rs, pb, (want.as_mut_ptr(), p), &tail, None);
-                            let rs = rows.clone();
-                            let f = Some(&fused);
-                            gemm_rows_raw(&wa, rs, pb, (got.as_mut_ptr(), p), none, f);
+        assert!(TileEpilogue::supports_on(
+            Kernel::Portable,
+            Act::LeakyRelu(0.1)
+        ));
+        assert!(!TileEpilogue::supports_on(Kernel::Portable, Act::Swish));
+        for kern in kernels {
+            for &(cin, cout, h, wd) in &[
+                (40usize, 40usize, 4usize, 37usize),
+                (64, 96, 3, 50),
+                (32, 7, 3, 16),
+            ] {
+                let (kh, kw, pad) = (3, 3, [1usize; 4]);
+                let x = rnd(cin * h * wd, 41);
+                let w = rnd(cout * cin * kh * kw, 42);
+                let bias = rnd(cout, 43);
+                let res = rnd(cout * h * wd, 44);
+                let pairs = cin.div_ceil(32) * 16;
+                let a = pack_a_taps(&w, (cout, cin, kh, kw), pairs * 2);
+                let planes = pair_planes(&x, (cin, h, wd), pad, (pairs, 1), Vec::new());
+                let p = h * wd;
+                for act in [Act::None, Act::Relu, Act::LeakyRelu(0.01)] {
+                    for (b, r) in [
+                        (None, None),
+                        (Some(&bias[..]), None),
+                        (Some(&bias[..]), Some(&res)),
+                    ] {
+                        let epi = Epilogue { bias: b, act };
+                        let (mut want, mut got) =
+                            (vec![f32::NAN; cout * p], vec![f32::NAN; cout * p]);
+                        for oy in 0..h {
+                            let base = oy * wd;
+                            let tail = |co: usize, x0: usize, seg: &mut [f32]| {
+                                let rr = r.map(|r| &r[base + co * p + x0..][..seg.len()]);
+                                epi.apply(seg, co, rr);
+                            };
+                            let fused = TileEpilogue {
+                                bias: b,
+                                act,
+                                residual: r.map(|r| r[base..].as_ptr()),
+                            };
+                            // SAFETY: the kernel runs here; whole planes for this conv (every
+                            // row held); each output row's cout x wd elements inside the buffers.
+                            unsafe {
+                                let (dw, dg) =
+                                    (want.as_mut_ptr().add(base), got.as_mut_ptr().add(base));
+                                let dims = (kh, kw, oy, wd);
+                                conv_row(
+                                    kern,
+                                    &a,
+                                    &planes,
+                                    dims,
+                                    (dw, p),
+                                    &tail,
+                                    None,
+                                    &|_, _, _| {},
+                                );
+                                conv_row(
+                                    kern,
+                                    &a,
+                                    &planes,
+                                    dims,
+                                    (dg, p),
+                                    &|_, _, _| {},
+                                    Some(&fused),
+                                    &|_, _, _| {},
+                                );
+                            }
                         }
                         let same = want
                             .iter()
                             .zip(&got)
                             .all(|(x, y)| x.to_bits() == y.to_bits());
-                        assert!(same, "gemm {:?} {act:?} rows {rows:?}", (cin, cout, p));
+                        assert!(
+                            same,
+                            "{kern:?} {:?} {act:?} bias {} residual {}",
+                            (cin, cout, h, wd),
+                            b.is_some(),
+                            r.is_some()
+                        );
+                        // The packed product (the 1x1 and unfolded convs) likewise, over all of
+                        // A's rows and over rows from the second tile row on.
+                        let mut buf = Vec::new();
+                        let pb = pack_b(&x, (cin, p, p), None, &mut buf);
+                        let wa = pack_a(&w[..cout * cin], cout, cin, cin);
+                        for rows in [0..cout, 16.min(cout)..cout] {
+                            let tail = |co: usize, j: usize, seg: &mut [f32]| {
+                                epi.apply(seg, co, r.map(|r| &r[co * p + j..][..seg.len()]));
+                            };
+                            let fused = TileEpilogue {
+                                bias: b,
+                                act,
+                                residual: r.map(|r| r.as_ptr()),
+                            };
+                            let (mut want, mut got) = (vec![0f32; cout * p], vec![0f32; cout * p]);
+                            // SAFETY: the kernel runs here; cout x p destinations, the residual
+                            // alike.
+                            unsafe {
+                                let none = &|_: usize, _: usize, _: &mut [f32]| {};
+                                let rs = rows.clone();
+                                let dw = (want.as_mut_ptr(), p);
+                                gemm_rows_with(kern, &wa, rs, pb, dw, &tail, None);
+                                let rs = rows.clone();
+                                let f = Some(&fused);
+                                let dg = (got.as_mut_ptr(), p);
+                                gemm_rows_with(kern, &wa, rs, pb, dg, none, f);
+                            }
+                            let same = want
+                                .iter()
+                                .zip(&got)
+                                .all(|(x, y)| x.to_bits() == y.to_bits());
+                            assert!(
+                                same,
+                                "{kern:?} gemm {:?} {act:?} rows {rows:?}",
+                                (cin, cout, p)
+                            );
+                        }
                     }
                 }
             }

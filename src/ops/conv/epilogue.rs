@@ -622,8 +622,9 @@ impl<'a> Epilogue<'a> {
         false
     }
 
-    /// This epilogue as the AMX products apply it when their sums leave the tiles (None where
-    /// they cannot: swish, no AVX-512), with the residual laid out as the destination.
+    /// This epilogue as the bf16 products apply it when their sums leave the tiles (None where
+    /// this process's kernel cannot: swish, AMX without AVX-512, the AVX512-BF16 tier,
+    /// `amx::TileEpilogue::supports`), with the residual laid out as the destination.
     pub(crate) fn tile_epilogue(
         &self,
         residual: Option<*const f32>,
