@@ -45,29 +45,67 @@ fn base_coords(n: usize) -> Vec<f32> {
 /// groups and the row's tail gather their taps (`gather_group`, the same bits too): 2 x 64
 /// planes of 200 x 200, 2 threads, medians of 30, two alternations: identity 8.7-8.9 -> 6.3
 /// ms (no group slides on the grid), a translation 8.4 -> 5.7-6.7, a small rotation 7.1-7.3 ->
-/// 5.0-5.4.
+/// 5.0-5.4. On AVX2 without AVX-512 the sliding groups take two 8-lane halves and the others
+/// the scalar loop (AVX2 gathers are no faster than scalar loads on AMD).
 pub(crate) fn warp_planes(
     src: &[f32],
     (c, h, w): (usize, usize, usize),
     t: &[f32; 6],
     dst: &mut [f32],
 ) {
-    warp_planes_with(src, (c, h, w), t, dst, vector_available())
+    warp_planes_with(src, (c, h, w), t, dst, Simd::detect())
 }
 
-/// `warp_planes`, with the vector groups (`vector`: the CPU has AVX-512F) or without (the
-/// scalar loop alone, the test oracle).
+/// The vector width the warp runs at.
+#[derive(Clone, Copy, PartialEq, Debug)]
+enum Simd {
+    /// The scalar loop alone (the test oracle, and CPUs without AVX2).
+    Scalar,
+    /// Sliding groups by AVX2 + FMA halves, the rest scalar.
+    Avx2,
+    /// Sliding groups and gathers on AVX-512F.
+    Avx512,
+}
+
+impl Simd {
+    fn detect() -> Simd {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return Simd::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2") {
+                return Simd::Avx2;
+            }
+        }
+        Simd::Scalar
+    }
+
+    /// Every width this CPU runs (for the tests).
+    #[cfg(test)]
+    fn available() -> Vec<Simd> {
+        match Simd::detect() {
+            Simd::Avx512 => vec![Simd::Avx2, Simd::Avx512],
+            Simd::Avx2 => vec![Simd::Avx2],
+            Simd::Scalar => vec![],
+        }
+    }
+}
+
+/// `warp_planes` at the vector width `simd` (`Simd::Scalar`: the scalar loop alone, the test
+/// oracle); the caller checked the CPU runs it.
 fn warp_planes_with(
     src: &[f32],
     (c, h, w): (usize, usize, usize),
     t: &[f32; 6],
     dst: &mut [f32],
-    vector: bool,
+    simd: Simd,
 ) {
     assert!(src.len() == c * h * w && dst.len() == c * h * w);
     let hw = h * w;
     let taps = taps(t, (h, w));
-    let groups = if vector && w >= LANES {
+    let vector = simd == Simd::Avx512;
+    let groups = if simd != Simd::Scalar && w >= LANES {
         sliding_groups(&taps, (h, w))
     } else {
         vec![None; h * (w / LANES)]
@@ -122,10 +160,15 @@ fn warp_planes_with(
             while x0 < w {
                 let g = x0 / LANES;
                 if let Some(&Some(o0)) = row_groups.get(g).filter(|_| x0 % LANES == 0) {
-                    // SAFETY: `vector` (AVX-512F) held for this group; its window lies inside
-                    // the plane (all four corners of its 16 pixels were in bounds).
+                    let out = &mut row[x0..x0 + LANES];
+                    // SAFETY: the CPU runs `simd` (not scalar: sliding groups exist); the
+                    // group's window lies inside the plane (all four corners of its 16 pixels
+                    // were in bounds).
                     unsafe {
-                        sliding_group(plane, o0, w, &row_weights[g], &mut row[x0..x0 + LANES])
+                        match simd {
+                            Simd::Avx512 => sliding_group(plane, o0, w, &row_weights[g], out),
+                            _ => sliding_group_avx2(plane, o0, w, &row_weights[g], out),
+                        }
                     };
                     x0 += LANES;
                     continue;
@@ -210,17 +253,6 @@ fn sliding_groups(taps: &[([usize; 4], [f32; 4])], (h, w): (usize, usize)) -> Ve
         .collect()
 }
 
-fn vector_available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
 /// 16 output pixels whose taps are plane[o0 + i + (0, 1, w, w + 1)] with weights
 /// `wts[k * 16 + i]`: the scalar loop's sum (from zero, a product then a sum per corner, in
 /// corner order), so the same bits.
@@ -245,7 +277,36 @@ unsafe fn sliding_group(plane: &[f32], o0: usize, w: usize, wts: &[f32; 64], out
 
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn sliding_group(_: &[f32], _: usize, _: usize, _: &[f32; 64], _: &mut [f32]) {
-    unreachable!("vector_available() is false off x86-64")
+    unreachable!("Simd::detect() is scalar off x86-64")
+}
+
+/// `sliding_group` by two 8-lane halves on AVX2: the same products and additions per pixel,
+/// so the same bits.
+///
+/// # Safety
+/// AVX2; o0 + w + 16 <= plane.len().
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn sliding_group_avx2(plane: &[f32], o0: usize, w: usize, wts: &[f32; 64], out: &mut [f32]) {
+    use std::arch::x86_64::*;
+    // The last element read, o0 + w + 16 (pixel 15's far corner), inside the plane.
+    assert!(o0 + w + LANES < plane.len() && out.len() == LANES);
+    for half in [0, 8] {
+        let mut v = _mm256_setzero_ps();
+        for (k, off) in [0, 1, w, w + 1].into_iter().enumerate() {
+            // SAFETY: elements o0 + off + half .. + 8 <= o0 + w + 17 (asserted above).
+            let p = unsafe { _mm256_loadu_ps(plane.as_ptr().add(o0 + off + half)) };
+            let wk = unsafe { _mm256_loadu_ps(wts.as_ptr().add(k * LANES + half)) };
+            v = _mm256_add_ps(v, _mm256_mul_ps(p, wk));
+        }
+        // SAFETY: 8 lanes of out from `half`.
+        unsafe { _mm256_storeu_ps(out.as_mut_ptr().add(half), v) };
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn sliding_group_avx2(_: &[f32], _: usize, _: usize, _: &[f32; 64], _: &mut [f32]) {
+    unreachable!("Simd::detect() is scalar off x86-64")
 }
 
 /// `out` (up to 16 pixels) = the scalar loop's sum for pixels whose taps do not slide (the
@@ -277,7 +338,7 @@ unsafe fn gather_group(plane: &[f32], idx: &[i32; 64], wts: &[f32; 64], out: &mu
 
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn gather_group(_: &[f32], _: &[i32; 64], _: &[f32; 64], _: &mut [f32]) {
-    unreachable!("vector_available() is false off x86-64")
+    unreachable!("Simd::detect() is scalar off x86-64")
 }
 
 impl CustomOp1 for AffineWarp {
@@ -361,9 +422,7 @@ mod tests {
         // Small rotations with translation (most 16-pixel groups slide; rows crossing source
         // rows and the plane's edges do not), an exact grid translation and the identity, a
         // large rotation (few or no sliding groups), rows not a multiple of 16 wide.
-        if !vector_available() {
-            return;
-        }
+        let widths = Simd::available();
         let (c, h, w) = (3usize, 37usize, 53usize);
         let src: Vec<f32> = (0..c * h * w)
             .map(|i| ((i * 37 % 101) as f32) / 50.0 - 1.0)
@@ -380,9 +439,7 @@ mod tests {
             ([p, -q, 0.05, q, p, 0.0], false),
         ] {
             let mut want = vec![0f32; c * h * w];
-            let mut got = vec![0f32; c * h * w];
-            warp_planes_with(&src, (c, h, w), &t, &mut want, false);
-            warp_planes_with(&src, (c, h, w), &t, &mut got, true);
+            warp_planes_with(&src, (c, h, w), &t, &mut want, Simd::Scalar);
             let sliding = sliding_groups(&taps(&t, (h, w)), (h, w));
             let n = sliding.iter().flatten().count();
             // The small generic rotations take the vector path for most groups.
@@ -392,7 +449,11 @@ mod tests {
                 sliding.len()
             );
             let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-            assert_eq!(bits(&got), bits(&want), "theta {t:?}");
+            for &simd in &widths {
+                let mut got = vec![0f32; c * h * w];
+                warp_planes_with(&src, (c, h, w), &t, &mut got, simd);
+                assert_eq!(bits(&got), bits(&want), "theta {t:?} on {simd:?}");
+            }
         }
     }
 
