@@ -308,6 +308,21 @@ fn bad_inputs_exit_2_naming_the_item() {
 #[test]
 fn bad_weights_and_configs_exit_2() {
     let d = tmpdir("badw");
+    // A missing file: its path and the OS's reason, once.
+    let missing = d.join("missing.safetensors");
+    let o = bin()
+        .args(["predict", "--rig"])
+        .arg(fixtures().join("rig.json"))
+        .arg("--weights")
+        .arg(&missing)
+        .arg("--out")
+        .arg(d.join("out"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("missing.safetensors"), "{err}");
+    assert_eq!(err.matches("No such file").count(), 1, "{err}");
     let junk = d.join("junk.safetensors");
     std::fs::write(&junk, b"\x10\x00\x00\x00\x00\x00\x00\x00{not json}").unwrap();
     expect_bad(
@@ -578,4 +593,232 @@ fn demo_predicts_the_fixture_scene_in_one_command() {
         stderr.contains("demo: 3 samples predicted; open "),
         "{stderr}"
     );
+}
+
+/// `predict` output folder's files, with `prediction.json`'s timings dropped.
+fn outputs_of(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut files: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .map(|p| {
+            let name = p.file_name().unwrap().to_string_lossy().to_string();
+            let mut bytes = std::fs::read(&p).unwrap();
+            if name == "prediction.json" {
+                let mut v: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
+                v.as_object_mut().unwrap().remove("timings_ms");
+                bytes = serde_json::to_vec(&v).unwrap();
+            }
+            (name, bytes)
+        })
+        .collect();
+    files.sort();
+    files
+}
+
+/// `predict --scene` streams the scene (each sample's images encoded once) and writes, file
+/// for file, what `predict --sample` writes for each of its samples (one forward per window).
+#[test]
+fn a_streamed_scene_writes_what_each_sample_alone_writes() {
+    let d = tmpdir("scene-stream");
+    let w = weights(&d);
+    let nusc = fixtures().join("nuscenes");
+    let run = |extra: &[&str], out: &Path| {
+        let o = bin()
+            .args([
+                "predict",
+                "--quiet",
+                "--save-inputs",
+                "--with-cameras",
+                "--weights",
+            ])
+            .arg(&w)
+            .arg("--nuscenes")
+            .arg(&nusc)
+            .args(extra)
+            .arg("--out")
+            .arg(out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    let scene = d.join("scene");
+    run(&["--scene", "scene-0001"], &scene);
+    let toks = tokens();
+    let mut folders: Vec<String> = std::fs::read_dir(&scene)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+        .collect();
+    folders.sort();
+    let mut want: Vec<String> = toks[2..].to_vec();
+    want.sort();
+    assert_eq!(
+        folders, want,
+        "one folder per sample with two previous ones"
+    );
+    for t in &toks[2..] {
+        let one = d.join("one").join(t);
+        run(&["--sample", t], &one);
+        let (a, b) = (outputs_of(&scene.join(t)), outputs_of(&one));
+        assert_eq!(a.len(), 9, "{a:?}");
+        for ((na, fa), (nb, fb)) in a.iter().zip(&b) {
+            assert_eq!(na, nb);
+            assert!(
+                fa == fb,
+                "sample {t}: {na} differs between --scene and --sample"
+            );
+        }
+    }
+}
+
+/// `predict --rig --every-frame`: a prediction at every frame from the third on, each what
+/// `predict --rig` gives on the rig cut at that frame.
+#[test]
+fn every_frame_of_a_rig_predicts_what_the_rig_cut_there_predicts() {
+    let d = tmpdir("rig-frames");
+    let w = weights(&d);
+    let fx = fixtures();
+    let mut rig: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fx.join("rig.json")).unwrap()).unwrap();
+    // Five frames: the nuScenes fixture's images 0..4 (absolute paths), the rig's three poses
+    // for 2..4 and two earlier ones on the same heading.
+    let frames = rig["frames"].as_array().unwrap().clone();
+    let mut all = Vec::new();
+    for k in 0..5usize {
+        let mut f = frames[k.saturating_sub(2).min(2)].clone();
+        for (cam, p) in f["images"].as_object_mut().unwrap() {
+            *p = serde_json::json!(fx
+                .join(format!("nuscenes/samples/{cam}/{cam}_{k}.jpg"))
+                .display()
+                .to_string());
+        }
+        if k < 2 {
+            let t = f["ego_pose"]["translation"].as_array_mut().unwrap();
+            t[0] = serde_json::json!(t[0].as_f64().unwrap() - 2.0 * (2 - k) as f64);
+            t[1] = serde_json::json!(t[1].as_f64().unwrap() - 0.7 * (2 - k) as f64);
+        }
+        all.push(f);
+    }
+    let mut write_rig = |name: &str, frames: &[serde_json::Value]| {
+        rig["frames"] = serde_json::json!(frames);
+        let p = d.join(name);
+        std::fs::write(&p, serde_json::to_vec(&rig).unwrap()).unwrap();
+        p
+    };
+    let run = |rig: &Path, extra: &[&str], out: &Path| -> serde_json::Value {
+        let o = bin()
+            .args(["predict", "--json", "--save-inputs", "--weights"])
+            .arg(&w)
+            .arg("--rig")
+            .arg(rig)
+            .args(extra)
+            .arg("--out")
+            .arg(out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_slice(&o.stdout).unwrap()
+    };
+    let full = write_rig("rig5.json", &all);
+    let every = d.join("every");
+    let summary = run(&full, &["--every-frame"], &every);
+    let frames_done: Vec<i64> = summary
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["meta"]["frame"].as_i64().unwrap())
+        .collect();
+    assert_eq!(frames_done, [2, 3, 4]);
+    for t in 2..5usize {
+        let cut = write_rig(&format!("rig-to-{t}.json"), &all[..=t]);
+        let one = d.join(format!("cut{t}"));
+        run(&cut, &[], &one);
+        let got = every.join(format!("frame{t}"));
+        for f in ["prediction.safetensors", "instances.png"] {
+            let (a, b) = (std::fs::read(got.join(f)), std::fs::read(one.join(f)));
+            assert!(a.unwrap() == b.unwrap(), "frame {t}: {f} differs");
+        }
+        // The inputs too, but for the present frame's motion to the next one, which only the
+        // full rig has (the network does not read it).
+        let (a, b) = (
+            TensorFile::read(&got.join("inputs.safetensors")).unwrap(),
+            TensorFile::read(&one.join("inputs.safetensors")).unwrap(),
+        );
+        for name in ["image", "intrinsics", "extrinsics"] {
+            let v = |f: &TensorFile| -> Vec<f32> {
+                f.f32(name)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1()
+                    .unwrap()
+            };
+            assert!(v(&a) == v(&b), "frame {t}: {name} differs");
+        }
+        let ego = |f: &TensorFile| -> Vec<Vec<f32>> {
+            f.f32("future_egomotion")
+                .unwrap()
+                .get(0)
+                .unwrap()
+                .to_vec2()
+                .unwrap()
+        };
+        let (ea, eb) = (ego(&a), ego(&b));
+        assert_eq!(ea[..2], eb[..2], "frame {t}: past ego motion differs");
+        assert_eq!(eb[2], [0.0; 6], "the cut rig's last frame has no next");
+        assert_eq!(
+            ea[2] == [0.0; 6],
+            t == 4,
+            "frame {t}: motion to the next frame"
+        );
+    }
+}
+
+/// A scene whose last sample has a broken image fails with exit 2 naming the file, and leaves
+/// none of the samples predicted before it.
+#[test]
+fn a_failing_scene_leaves_no_output() {
+    let d = tmpdir("scene-fail");
+    let w = weights(&d);
+    let ds = d.join("nusc");
+    copy_dir(&fixtures().join("nuscenes"), &ds);
+    std::fs::write(ds.join("samples/CAM_BACK/CAM_BACK_4.jpg"), b"not a jpeg").unwrap();
+    let ws = w.to_str().unwrap();
+    expect_bad(
+        &[
+            "predict",
+            "--quiet",
+            "--weights",
+            ws,
+            "--scene",
+            "scene-0001",
+            "--nuscenes",
+        ],
+        &[&ds],
+        "CAM_BACK_4.jpg",
+        "scene-fail-out",
+    );
+    // Into an existing folder with files of its own: those stay, nothing is added.
+    let out = d.join("existing");
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::write(out.join("mine.txt"), b"keep").unwrap();
+    let o = bin()
+        .args([
+            "predict",
+            "--weights",
+            ws,
+            "--scene",
+            "scene-0001",
+            "--nuscenes",
+        ])
+        .arg(&ds)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    let left: Vec<_> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(left, ["mine.txt"]);
 }

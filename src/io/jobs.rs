@@ -1,16 +1,18 @@
 //! `powerbev predict`'s work as library calls: where the inputs come from ([`Source`] ->
-//! [`jobs`]: one [`Job`] per sample, with its output folder and, on an annotated nuScenes
-//! sample, its ground truth), and each job's outputs written atomically (`write`).
+//! [`plan`]: independent [`Job`]s, one forward pass each, or a [`Sequence`] pushed frame by
+//! frame through the streaming path), and the outputs written atomically ([`run`]: every
+//! output folder staged, then all moved into place once the last one is written).
 
 use crate::config::Config;
-use crate::engine::{Inputs, Prediction, Timings};
+use crate::engine::{Engine, FrameInput, Inputs, Prediction, StreamState, Timings};
 use crate::error::{Error, Result};
 use crate::io::nuscenes::NuScenes;
-use crate::io::output::{self, Extras, Summary};
+use crate::io::output::{self, Extras, StagedRun, Staging, Summary};
 use crate::io::rig::Rig;
 use crate::io::tensors::TensorFile;
 use crate::labels::{self, Annotations, Labels};
 use candle_core::Tensor;
+use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 
 /// Where predict's inputs come from.
@@ -23,8 +25,11 @@ pub enum Source {
         sample: Option<String>,
         scene: Option<String>,
     },
-    /// A rig file (`io::rig`).
+    /// A rig file (`io::rig`): one prediction, at its last frame.
     Rig(PathBuf),
+    /// A rig file, a prediction at every frame from the receptive field's last on (`frame<t>/`
+    /// per frame t, counted from 0 = the oldest, when there are several).
+    RigFrames(PathBuf),
     /// A tensor file with the network inputs (a parity case or `--save-inputs` output).
     Tensors(PathBuf),
 }
@@ -38,7 +43,48 @@ pub struct Job {
     pub ground_truth: Option<Labels>,
 }
 
-/// The jobs of `source`, writing under `out` (per sample token when a scene has several).
+/// What `predict` runs for a source.
+pub enum Plan {
+    /// Independent forward passes: one sample, a rig's last frames, a tensor file.
+    Jobs(Vec<Job>),
+    /// A nuScenes scene or a rig's every frame, pushed frame by frame through the streaming
+    /// path (each frame's images encoded once; the same predictions as one forward pass per
+    /// window).
+    Sequence(Sequence),
+}
+
+impl Plan {
+    /// Predictions the plan writes (before `batch<i>/` splits).
+    pub fn outputs(&self) -> usize {
+        match self {
+            Plan::Jobs(j) => j.iter().map(|j| j.inputs.image.dim(0).unwrap_or(1)).sum(),
+            Plan::Sequence(s) => s.outputs(),
+        }
+    }
+}
+
+/// The plan for `source`, writing under `out` (per sample token, or per rig frame, when there
+/// are several outputs). Every input is read now for jobs, frame by frame for a sequence.
+pub fn plan(cfg: &Config, source: &Source, out: &Path) -> Result<Plan> {
+    match source {
+        Source::NuScenes {
+            root,
+            version,
+            sample: None,
+            scene: Some(scene),
+        } => Ok(Plan::Sequence(Sequence::scene(
+            cfg,
+            NuScenes::open(root, version)?,
+            scene,
+            out,
+        )?)),
+        Source::RigFrames(r) => Ok(Plan::Sequence(Sequence::rig(cfg, r, out)?)),
+        _ => Ok(Plan::Jobs(jobs(cfg, source, out)?)),
+    }
+}
+
+/// The jobs of `source` as independent forward passes, writing under `out` (per sample token
+/// when a scene has several; a rig's frames as one job at its last frame).
 pub fn jobs(cfg: &Config, source: &Source, out: &Path) -> Result<Vec<Job>> {
     match source {
         Source::NuScenes {
@@ -47,7 +93,7 @@ pub fn jobs(cfg: &Config, source: &Source, out: &Path) -> Result<Vec<Job>> {
             sample,
             scene,
         } => nuscenes_jobs(cfg, root, version, sample.as_deref(), scene.as_deref(), out),
-        Source::Rig(r) => {
+        Source::Rig(r) | Source::RigFrames(r) => {
             let (rig, dir) = Rig::read(r)?;
             Ok(vec![Job {
                 out: out.to_path_buf(),
@@ -91,23 +137,12 @@ fn nuscenes_jobs(
         ));
     }
     let many = tokens.len() > 1;
-    // Ground truth where the dataset has annotations (not the test split) and the sample's
-    // window has its future frames.
-    let anns = match root.join(version).join("sample_annotation.json").exists() {
-        true => Some(Annotations::load(&nusc)?).filter(|a| !a.is_empty()),
-        false => None,
-    };
-    let past = cfg.time_receptive_field - 1;
+    let anns = annotations(&nusc)?;
     tokens
         .into_iter()
         .map(|t| {
             let (inputs, _) = nusc.inputs(cfg, &t)?;
-            let ground_truth = match &anns {
-                Some(a) if nusc.window(&t, past, cfg.n_future_frames).is_ok() => {
-                    Some(labels::labels(&nusc, a, cfg, &Default::default(), &t)?)
-                }
-                _ => None,
-            };
+            let ground_truth = ground_truth(cfg, &nusc, anns.as_ref(), &t)?;
             Ok(Job {
                 out: if many {
                     out.join(&t)
@@ -120,6 +155,259 @@ fn nuscenes_jobs(
             })
         })
         .collect()
+}
+
+/// The dataset's annotations, where it has any (not the test split).
+fn annotations(nusc: &NuScenes) -> Result<Option<Annotations>> {
+    match nusc
+        .dataroot
+        .join(&nusc.version)
+        .join("sample_annotation.json")
+        .exists()
+    {
+        true => Ok(Some(Annotations::load(nusc)?).filter(|a| !a.is_empty())),
+        false => Ok(None),
+    }
+}
+
+/// A sample's labels, where the dataset has annotations and the sample's window has its
+/// future frames.
+fn ground_truth(
+    cfg: &Config,
+    nusc: &NuScenes,
+    anns: Option<&Annotations>,
+    sample: &str,
+) -> Result<Option<Labels>> {
+    let past = cfg.time_receptive_field - 1;
+    match anns {
+        Some(a) if nusc.window(sample, past, cfg.n_future_frames).is_ok() => Ok(Some(
+            labels::labels(nusc, a, cfg, &Default::default(), sample)?,
+        )),
+        _ => Ok(None),
+    }
+}
+
+/// A sequence of frames predicted through the streaming path: the frames in order, and
+/// where each prediction goes.
+pub struct Sequence {
+    frames: Frames,
+    /// Per frame: its output folder and `meta`, when the frame completes a window.
+    outputs: Vec<Option<(PathBuf, serde_json::Value)>>,
+}
+
+enum Frames {
+    /// A scene's samples, as indices into `nusc.samples`.
+    NuScenes {
+        nusc: Box<NuScenes>,
+        samples: Vec<usize>,
+        anns: Option<Annotations>,
+    },
+    Rig {
+        rig: Rig,
+        dir: PathBuf,
+    },
+}
+
+impl Sequence {
+    /// Every sample of the scene named `scene`, a prediction at each with S - 1 previous
+    /// samples (the samples `predict --sample` accepts).
+    fn scene(cfg: &Config, nusc: NuScenes, scene: &str, out: &Path) -> Result<Sequence> {
+        let token = nusc
+            .scenes
+            .iter()
+            .find(|sc| sc.name == scene)
+            .map(|sc| sc.token.clone())
+            .ok_or_else(|| Error::input(format!("scene {scene}"), "not found"))?;
+        let samples: Vec<usize> = (0..nusc.samples.len())
+            .filter(|&i| nusc.samples[i].scene_token == token)
+            .collect();
+        let s = cfg.time_receptive_field;
+        if samples.len() < s {
+            return Err(Error::input(
+                "scene",
+                "has no sample with enough previous frames",
+            ));
+        }
+        let many = samples.len() > s;
+        let outputs = samples
+            .iter()
+            .enumerate()
+            .map(|(k, &i)| {
+                (k + 1 >= s).then(|| {
+                    let t = &nusc.samples[i].token;
+                    let dir = if many { out.join(t) } else { out.to_path_buf() };
+                    (dir, serde_json::json!({"source": "nuscenes", "sample": t}))
+                })
+            })
+            .collect();
+        let anns = annotations(&nusc)?;
+        Ok(Sequence {
+            frames: Frames::NuScenes {
+                nusc: Box::new(nusc),
+                samples,
+                anns,
+            },
+            outputs,
+        })
+    }
+
+    /// Every frame of a rig file, a prediction at each from the S-th on.
+    fn rig(cfg: &Config, path: &Path, out: &Path) -> Result<Sequence> {
+        let (rig, dir) = Rig::read(path)?;
+        let s = cfg.time_receptive_field;
+        let n = rig.frames.len();
+        if n < s {
+            return Err(Error::input(
+                "rig frames",
+                format!("{n} frames, the model needs {s}"),
+            ));
+        }
+        let many = n > s;
+        let outputs = (0..n)
+            .map(|t| {
+                (t + 1 >= s).then(|| {
+                    let dir = if many {
+                        out.join(format!("frame{t}"))
+                    } else {
+                        out.to_path_buf()
+                    };
+                    (
+                        dir,
+                        serde_json::json!({"source": "rig", "file": path, "frame": t}),
+                    )
+                })
+            })
+            .collect();
+        Ok(Sequence {
+            frames: Frames::Rig { rig, dir },
+            outputs,
+        })
+    }
+
+    /// Frames in the sequence.
+    pub fn len(&self) -> usize {
+        self.outputs.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.outputs.is_empty()
+    }
+
+    /// Predictions the sequence writes.
+    pub fn outputs(&self) -> usize {
+        self.outputs.iter().flatten().count()
+    }
+
+    /// Frame `i`, read and preprocessed.
+    pub fn frame(&self, cfg: &Config, i: usize) -> Result<FrameInput> {
+        match &self.frames {
+            Frames::NuScenes { nusc, samples, .. } => {
+                nusc.frame_input(cfg, &nusc.samples[samples[i]].token)
+            }
+            Frames::Rig { rig, dir } => rig.frame_input(cfg, dir, i),
+        }
+    }
+
+    /// Frame `i`'s ego motion to the next frame: its `future_egomotion` in a window's inputs.
+    fn motion_to_next(&self, i: usize) -> Result<[f32; 6]> {
+        match &self.frames {
+            Frames::NuScenes { nusc, samples, .. } => nusc.egomotion_to_next(samples[i]),
+            Frames::Rig { rig, .. } => rig.egomotion_to_next(i),
+        }
+    }
+
+    /// The job of the window ending at frame `i` (None where no window ends there): its
+    /// inputs from the window's frames, exactly as one forward pass would read them.
+    fn job(&self, cfg: &Config, i: usize, window: &VecDeque<FrameInput>) -> Result<Option<Job>> {
+        let Some((out, meta)) = &self.outputs[i] else {
+            return Ok(None);
+        };
+        let ground_truth = match &self.frames {
+            Frames::NuScenes {
+                nusc,
+                samples,
+                anns,
+            } => ground_truth(cfg, nusc, anns.as_ref(), &nusc.samples[samples[i]].token)?,
+            Frames::Rig { .. } => None,
+        };
+        Ok(Some(Job {
+            out: out.clone(),
+            inputs: window_inputs(window, self.motion_to_next(i)?)?,
+            meta: meta.clone(),
+            ground_truth,
+        }))
+    }
+}
+
+/// A window's batch inputs (batch 1) from its streaming frames, oldest first; `present`: the
+/// last frame's `future_egomotion`.
+fn window_inputs(frames: &VecDeque<FrameInput>, present: [f32; 6]) -> Result<Inputs> {
+    let stack = |f: fn(&FrameInput) -> &Tensor| -> Result<Tensor> {
+        let ts: Vec<&Tensor> = frames.iter().map(f).collect();
+        Ok(Tensor::stack(&ts, 0)?.unsqueeze(0)?)
+    };
+    let mut ego: Vec<f32> = frames
+        .iter()
+        .skip(1)
+        .flat_map(|f| f.egomotion_from_previous.unwrap_or([0.0; 6]))
+        .collect();
+    ego.extend(present);
+    Ok(Inputs {
+        image: stack(|f| &f.image)?,
+        intrinsics: stack(|f| &f.intrinsics)?,
+        extrinsics: stack(|f| &f.extrinsics)?,
+        future_egomotion: Tensor::from_vec(ego, (1, frames.len(), 6), &candle_core::Device::Cpu)?,
+    })
+}
+
+/// Runs `plan` on `engine` and writes every prediction: each output folder is staged as it is
+/// predicted, and all are moved into place at the end, so a run that fails anywhere leaves
+/// nothing behind. `progress(done, total, written)` after each folder is staged.
+pub fn run(
+    engine: &Engine,
+    plan: &Plan,
+    opts: WriteOptions,
+    progress: &mut dyn FnMut(usize, usize, &Written),
+) -> Result<Vec<Written>> {
+    let cfg = engine.config();
+    let total = plan.outputs();
+    let mut staged = StagedRun::default();
+    let mut written = Vec::new();
+    let mut emit = |job: &Job, pred: &Prediction, written: &mut Vec<Written>| -> Result<()> {
+        for (st, w) in stage(cfg, job, pred, opts)? {
+            staged.push(st);
+            progress(written.len() + 1, total, &w);
+            written.push(w);
+        }
+        Ok(())
+    };
+    match plan {
+        Plan::Jobs(jobs) => {
+            for job in jobs {
+                emit(job, &engine.predict(&job.inputs)?, &mut written)?;
+            }
+        }
+        Plan::Sequence(seq) => {
+            let mut stream = StreamState::new();
+            let mut window = VecDeque::new();
+            for i in 0..seq.len() {
+                let frame = seq.frame(cfg, i)?;
+                let pred = engine.push_frame(&mut stream, &frame)?;
+                window.push_back(frame);
+                if window.len() > cfg.time_receptive_field {
+                    window.pop_front();
+                }
+                if let Some(job) = seq.job(cfg, i, &window)? {
+                    let pred = pred.ok_or_else(|| {
+                        Error::Internal(format!("no prediction at frame {i} of the sequence"))
+                    })?;
+                    emit(&job, &pred, &mut written)?;
+                }
+            }
+        }
+    }
+    staged.commit()?;
+    Ok(written)
 }
 
 /// What goes into each output folder besides the prediction.
@@ -152,6 +440,24 @@ pub fn write(
     pred: &Prediction,
     opts: WriteOptions,
 ) -> Result<Vec<Written>> {
+    let mut staged = StagedRun::default();
+    let mut written = Vec::new();
+    for (st, w) in stage(cfg, job, pred, opts)? {
+        staged.push(st);
+        written.push(w);
+    }
+    staged.commit()?;
+    Ok(written)
+}
+
+/// [`write`]'s folders staged, not yet in place; each [`Written`] names the files as they will
+/// be once committed.
+fn stage(
+    cfg: &Config,
+    job: &Job,
+    pred: &Prediction,
+    opts: WriteOptions,
+) -> Result<Vec<(Staging, Written)>> {
     let x = &job.inputs;
     let b = x.image.dim(0)?;
     let s_last = x.image.dim(1)?.saturating_sub(1);
@@ -182,16 +488,18 @@ pub fn write(
                 ground_truth: job.ground_truth.as_ref(),
                 inputs: &inputs,
             };
-            let (files, summary) =
-                output::write_prediction(cfg, pred, bi, &out, job.meta.clone(), extras)?;
-            Ok(Written {
+            let (st, summary) =
+                output::stage_prediction(cfg, pred, bi, &out, job.meta.clone(), extras)?;
+            let files = st.final_paths();
+            let w = Written {
                 out,
                 files,
                 instances: summary.instances.len(),
                 meta: job.meta.clone(),
                 timings_ms: pred.times.clone(),
                 summary,
-            })
+            };
+            Ok((st, w))
         })
         .collect()
 }

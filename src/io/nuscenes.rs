@@ -352,14 +352,7 @@ impl NuScenes {
             intr.extend(k);
             extr.extend(e);
             files.push(frame_files);
-            let lidar = self.lidar_pose(&self.samples[j].token)?;
-            let motion = match self.samples.get(j + 1) {
-                Some(next) if &next.scene_token == scene => {
-                    egomotion(lidar, self.lidar_pose(&next.token)?)?
-                }
-                _ => [0.0; 6],
-            };
-            ego.extend(motion);
+            ego.extend(self.egomotion_to_next(j)?);
         }
         let dev = Device::Cpu;
         let inputs = Inputs {
@@ -369,6 +362,21 @@ impl NuScenes {
             future_egomotion: Tensor::from_vec(ego, (1, s, 6), &dev)?,
         };
         Ok((inputs, files))
+    }
+
+    /// Ego motion from sample `j` (an index into `samples`) to the next sample of its scene
+    /// (zeros at the scene's last sample): upstream's `future_egomotion` of that frame.
+    pub fn egomotion_to_next(&self, j: usize) -> Result<[f32; 6]> {
+        let this = self
+            .samples
+            .get(j)
+            .ok_or_else(|| Error::Internal(format!("sample index {j} out of range")))?;
+        match self.samples.get(j + 1) {
+            Some(next) if next.scene_token == this.scene_token => {
+                egomotion(self.lidar_pose(&this.token)?, self.lidar_pose(&next.token)?)
+            }
+            _ => Ok([0.0; 6]),
+        }
     }
 
     /// One sample's six preprocessed images (channel-major), intrinsics and extrinsics (flat),

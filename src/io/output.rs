@@ -147,26 +147,41 @@ fn rect(img: &mut image::RgbImage, a: (f64, f64), b: (f64, f64), c: [u8; 3]) {
 }
 
 /// A folder filled atomically: files go to a hidden staging folder inside `out`, and are renamed
-/// into `out` by [`Staging::commit`]; dropped without commit, the staging folder is removed.
+/// into `out` by [`Staging::commit`]; dropped without commit, the staging folder is removed, and
+/// so are the folders `new` created for `out` (when nothing else has been put in them).
 pub struct Staging {
     out: PathBuf,
     dir: PathBuf,
     files: Vec<String>,
+    /// The folders `new` created, innermost first.
+    created: Vec<PathBuf>,
     done: bool,
 }
 
 impl Staging {
     pub fn new(out: &Path) -> Result<Self> {
+        let created: Vec<PathBuf> = out
+            .ancestors()
+            .take_while(|a| !a.as_os_str().is_empty() && !a.exists())
+            .map(Path::to_path_buf)
+            .collect();
         std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
         let dir = out.join(format!(".powerbev-partial-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
-        Ok(Staging {
+        let st = Staging {
             out: out.to_path_buf(),
             dir,
             files: Vec::new(),
+            created,
             done: false,
-        })
+        };
+        std::fs::create_dir_all(&st.dir).map_err(|e| Error::io(&st.dir, e))?;
+        Ok(st)
+    }
+
+    /// Where the files staged so far will be once committed.
+    pub fn final_paths(&self) -> Vec<PathBuf> {
+        self.files.iter().map(|f| self.out.join(f)).collect()
     }
 
     pub fn path(&mut self, name: &str) -> PathBuf {
@@ -191,6 +206,43 @@ impl Drop for Staging {
     fn drop(&mut self) {
         if !self.done {
             let _ = std::fs::remove_dir_all(&self.dir);
+            // `remove_dir` removes only empty folders: what others wrote there stays.
+            for d in &self.created {
+                if std::fs::remove_dir(d).is_err() {
+                    break;
+                }
+            }
+        }
+    }
+}
+
+/// Several folders filled atomically together (a scene's samples): each staged, and all
+/// committed by [`StagedRun::commit`] once every one is written; dropped without commit, every
+/// staging folder (and the folders they created) is removed, the last staged first.
+#[derive(Default)]
+pub struct StagedRun {
+    staged: Vec<Staging>,
+}
+
+impl StagedRun {
+    pub fn push(&mut self, s: Staging) {
+        self.staged.push(s);
+    }
+
+    /// Moves every staged folder's files into place, in the order they were staged; the
+    /// files of each, per folder.
+    pub fn commit(mut self) -> Result<Vec<Vec<PathBuf>>> {
+        std::mem::take(&mut self.staged)
+            .into_iter()
+            .map(Staging::commit)
+            .collect()
+    }
+}
+
+impl Drop for StagedRun {
+    fn drop(&mut self) {
+        while let Some(s) = self.staged.pop() {
+            drop(s);
         }
     }
 }
@@ -343,6 +395,8 @@ fn outline(img: &mut image::RgbImage, cfg: &Config, gt: &[i64]) {
     }
 }
 
+/// Writes batch item `b` of `pred` into `out` atomically (see [`Staging`]): the pictures,
+/// `prediction.safetensors`, `prediction.json`, and the extras asked for.
 pub fn write_prediction(
     cfg: &Config,
     pred: &Prediction,
@@ -351,6 +405,19 @@ pub fn write_prediction(
     meta: serde_json::Value,
     extras: Extras<'_>,
 ) -> Result<(Vec<PathBuf>, Summary)> {
+    let (st, summary) = stage_prediction(cfg, pred, b, out, meta, extras)?;
+    Ok((st.commit()?, summary))
+}
+
+/// [`write_prediction`]'s files, staged but not yet moved into `out` (see [`StagedRun`]).
+pub fn stage_prediction(
+    cfg: &Config,
+    pred: &Prediction,
+    b: usize,
+    out: &Path,
+    meta: serde_json::Value,
+    extras: Extras<'_>,
+) -> Result<(Staging, Summary)> {
     let cameras = extras.cameras;
     let (_, t, nx, ny) = pred.instance.dims4()?;
     let inst: Vec<i64> = pred.instance.get(b)?.flatten_all()?.to_vec1()?;
@@ -468,7 +535,7 @@ pub fn write_prediction(
     let text =
         serde_json::to_string_pretty(&summary).map_err(|e| Error::Internal(e.to_string()))?;
     std::fs::write(&p, text).map_err(|e| Error::io(&p, e))?;
-    Ok((st.commit()?, summary))
+    Ok((st, summary))
 }
 
 /// One sample's prediction as plain arrays, laid out (frames, x, y) row-major with frame 0 = t-1,

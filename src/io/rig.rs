@@ -19,7 +19,7 @@
 //! inverse(pose(t+1)) * pose(t), as the nuScenes pipeline computes it.
 
 use crate::config::Config;
-use crate::engine::Inputs;
+use crate::engine::{FrameInput, Inputs};
 use crate::error::{Error, Result};
 use crate::io::images::{self, ResizeCrop};
 use crate::io::nuscenes::{egomotion, pose_matrix, quat_to_rot, EgoPose};
@@ -92,54 +92,19 @@ impl Rig {
                 format!("{} frames, the model needs {s}", self.frames.len()),
             ));
         }
-        let frames = &self.frames[self.frames.len() - s..];
-        let names = &cfg.image.names;
-        let cams: Vec<&RigCamera> = names
-            .iter()
-            .map(|n| {
-                self.cameras.iter().find(|c| &c.name == n).ok_or_else(|| {
-                    Error::input(format!("camera {n}"), "missing from the rig's cameras")
-                })
-            })
-            .collect::<Result<_>>()?;
+        let first = self.frames.len() - s;
         let (h, w) = cfg.image.final_dim;
-        let n = names.len();
+        let n = cfg.n_cameras();
         let mut image = Vec::with_capacity(s * n * 3 * h * w);
         let mut intr: Vec<f32> = Vec::new();
         let mut extr: Vec<f32> = Vec::new();
         let mut ego = Vec::new();
-        for (t, fr) in frames.iter().enumerate() {
-            for cam in &cams {
-                let rel = fr.images.get(&cam.name).ok_or_else(|| {
-                    Error::input(
-                        format!("camera {} of frame {t}", cam.name),
-                        "no image given",
-                    )
-                })?;
-                let p = dir.join(rel);
-                let img = images::load_rgb(&p)?;
-                let rc = ResizeCrop::for_frame(cfg, img.width, img.height)?;
-                let (k, e) = cam.matrices()?;
-                crate::model::lift_splat::check_intrinsics(&k).map_err(|msg| {
-                    Error::Calibration {
-                        item: format!("intrinsics of camera {}", cam.name),
-                        msg,
-                    }
-                })?;
-                intr.extend(images::update_intrinsics(&k, &rc).iter().flatten());
-                extr.extend(e.iter().flatten());
-                image.extend(images::preprocess(&img, &rc)?);
-            }
-            let pose = |p: &Pose| EgoPose {
-                token: String::new(),
-                translation: p.translation,
-                rotation: p.rotation,
-            };
-            let m = match frames.get(t + 1) {
-                Some(next) => egomotion(&pose(&fr.ego_pose), &pose(&next.ego_pose))?,
-                None => [0.0; 6],
-            };
-            ego.extend(m);
+        for t in first..self.frames.len() {
+            let (im, k, e) = self.frame_data(cfg, dir, t)?;
+            image.extend(im);
+            intr.extend(k);
+            extr.extend(e);
+            ego.extend(self.egomotion_to_next(t)?);
         }
         let dev = Device::Cpu;
         Ok(Inputs {
@@ -149,7 +114,87 @@ impl Rig {
             future_egomotion: Tensor::from_vec(ego, (1, s, 6), &dev)?,
         })
     }
+
+    /// Frame `t` (0 = the oldest) as a streaming frame: its images, calibration, and the ego
+    /// motion from frame t-1 (the batch inputs' `future_egomotion` of t-1; None for frame 0).
+    pub fn frame_input(&self, cfg: &Config, dir: &Path, t: usize) -> Result<FrameInput> {
+        let (image, intr, extr) = self.frame_data(cfg, dir, t)?;
+        let (h, w) = cfg.image.final_dim;
+        let n = cfg.n_cameras();
+        let dev = Device::Cpu;
+        Ok(FrameInput {
+            image: Tensor::from_vec(image, (n, 3, h, w), &dev)?,
+            intrinsics: Tensor::from_vec(intr, (n, 3, 3), &dev)?,
+            extrinsics: Tensor::from_vec(extr, (n, 4, 4), &dev)?,
+            egomotion_from_previous: match t {
+                0 => None,
+                _ => Some(self.egomotion_to_next(t - 1)?),
+            },
+        })
+    }
+
+    /// Ego motion from frame t to frame t+1 (zeros for the last frame), as the nuScenes
+    /// pipeline computes it.
+    pub fn egomotion_to_next(&self, t: usize) -> Result<[f32; 6]> {
+        let pose = |p: &Pose| EgoPose {
+            token: String::new(),
+            translation: p.translation,
+            rotation: p.rotation,
+        };
+        let fr = self
+            .frames
+            .get(t)
+            .ok_or_else(|| Error::input(format!("rig frame {t}"), "out of range"))?;
+        match self.frames.get(t + 1) {
+            Some(next) => egomotion(&pose(&fr.ego_pose), &pose(&next.ego_pose)),
+            None => Ok([0.0; 6]),
+        }
+    }
+
+    /// Frame `t`'s six preprocessed images (channel-major) in the config's camera order, and
+    /// their updated intrinsics and camera-to-ego matrices (flat).
+    fn frame_data(&self, cfg: &Config, dir: &Path, t: usize) -> Result<FrameData> {
+        let fr = self
+            .frames
+            .get(t)
+            .ok_or_else(|| Error::input(format!("rig frame {t}"), "out of range"))?;
+        let (h, w) = cfg.image.final_dim;
+        let n = cfg.n_cameras();
+        let mut image = Vec::with_capacity(n * 3 * h * w);
+        let mut intr: Vec<f32> = Vec::with_capacity(n * 9);
+        let mut extr: Vec<f32> = Vec::with_capacity(n * 16);
+        for name in &cfg.image.names {
+            let cam = self
+                .cameras
+                .iter()
+                .find(|c| &c.name == name)
+                .ok_or_else(|| {
+                    Error::input(format!("camera {name}"), "missing from the rig's cameras")
+                })?;
+            let rel = fr.images.get(&cam.name).ok_or_else(|| {
+                Error::input(
+                    format!("camera {} of frame {t}", cam.name),
+                    "no image given",
+                )
+            })?;
+            let p = dir.join(rel);
+            let img = images::load_rgb(&p)?;
+            let rc = ResizeCrop::for_frame(cfg, img.width, img.height)?;
+            let (k, e) = cam.matrices()?;
+            crate::model::lift_splat::check_intrinsics(&k).map_err(|msg| Error::Calibration {
+                item: format!("intrinsics of camera {}", cam.name),
+                msg,
+            })?;
+            intr.extend(images::update_intrinsics(&k, &rc).iter().flatten());
+            extr.extend(e.iter().flatten());
+            image.extend(images::preprocess(&img, &rc)?);
+        }
+        Ok((image, intr, extr))
+    }
 }
+
+/// One frame's images, intrinsics and extrinsics, flat.
+type FrameData = (Vec<f32>, Vec<f32>, Vec<f32>);
 
 impl Rig {
     /// Writes the rig as raw frames for programs without an image decoder (the C/C++ examples):

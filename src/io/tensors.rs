@@ -129,7 +129,7 @@ fn tensor_bytes(t: &Tensor) -> Result<(safetensors::Dtype, Vec<u8>)> {
 }
 
 /// Writes bytes to `path` via a temporary file in the same directory and a rename, so no
-/// partial file is ever left under the final name.
+/// partial file is ever left under the final name; missing parent folders are created.
 pub fn write_atomic(path: &Path, data: &[u8]) -> Result<()> {
     let dir = path
         .parent()
@@ -140,6 +140,7 @@ pub fn write_atomic(path: &Path, data: &[u8]) -> Result<()> {
         .map(|s| s.to_string_lossy().to_string())
         .unwrap_or_default();
     let tmp = dir.join(format!(".{fname}.tmp{}", std::process::id()));
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     std::fs::write(&tmp, data).map_err(|e| Error::io(&tmp, e))?;
     std::fs::rename(&tmp, path).map_err(|e| {
         let _ = std::fs::remove_file(&tmp);

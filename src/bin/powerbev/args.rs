@@ -193,21 +193,29 @@ pub struct PredictArgs {
     /// Config when the weights carry none: a JSON file, `long` or `short`.
     #[arg(long)]
     pub config: Option<String>,
+    /// Output folder (one subfolder per sample or frame when there are several); written only
+    /// when the whole run succeeded.
     #[arg(long)]
     pub out: PathBuf,
     /// nuScenes dataroot (with VERSION/ tables and samples/).
     #[arg(long)]
     pub nuscenes: Option<PathBuf>,
+    /// nuScenes version folder under the dataroot.
     #[arg(long, default_value = "v1.0-mini")]
     pub version: String,
+    /// nuScenes sample token to predict (the window of samples ending there).
     #[arg(long)]
     pub sample: Option<String>,
-    /// Every valid sample of a scene.
+    /// Every valid sample of a scene, streamed: each sample's images encoded once.
     #[arg(long)]
     pub scene: Option<String>,
     /// A rig file (six frames per timestep + calibration; see README).
     #[arg(long)]
     pub rig: Option<PathBuf>,
+    /// With --rig: a prediction at every frame from the third on (streamed; `frame<t>/` each),
+    /// instead of one at the last frame.
+    #[arg(long, requires = "rig")]
+    pub every_frame: bool,
     /// Preprocessed tensors (image, intrinsics, extrinsics, future_egomotion).
     #[arg(long)]
     pub tensors: Option<PathBuf>,
@@ -226,6 +234,7 @@ pub struct PredictArgs {
     /// Association: at most this many centres (upstream 100).
     #[arg(long)]
     pub max_centres: Option<usize>,
+    /// No progress lines on stderr.
     #[arg(long)]
     pub quiet: bool,
     /// Print a machine-readable summary on stdout.

@@ -35,7 +35,16 @@ fn main() -> ExitCode {
                 Some(err) if !err.is_user_error() => 3,
                 _ => 2,
             };
-            eprintln!("error: {e:#}");
+            // The chain of causes, each once (the library's messages already end with their
+            // source's).
+            let mut msg = e.to_string();
+            for cause in e.chain().skip(1) {
+                let c = cause.to_string();
+                if !msg.ends_with(&c) {
+                    msg = format!("{msg}: {c}");
+                }
+            }
+            eprintln!("error: {msg}");
             ExitCode::from(code)
         }
     }
@@ -125,6 +134,7 @@ fn run(cli: Cli) -> Result<u8> {
                 sample: None,
                 scene: Some("scene-0001".into()),
                 rig: None,
+                every_frame: false,
                 tensors: None,
                 save_inputs: false,
                 with_cameras: true,
@@ -376,6 +386,7 @@ fn cmd_predict(a: PredictArgs, device: &Device, opts: &powerbev::EngineOptions) 
             sample: a.sample.clone(),
             scene: a.scene.clone(),
         },
+        (None, Some(r), None) if a.every_frame => jobs::Source::RigFrames(r.clone()),
         (None, Some(r), None) => jobs::Source::Rig(r.clone()),
         (None, None, Some(t)) => jobs::Source::Tensors(t.clone()),
         _ => {
@@ -407,32 +418,27 @@ fn cmd_predict(a: PredictArgs, device: &Device, opts: &powerbev::EngineOptions) 
         post.max_centres = m;
     }
     engine.set_post_params(post);
-    let todo = jobs::jobs(&cfg, &source, &a.out)?;
+    let plan = jobs::plan(&cfg, &source, &a.out)?;
     let opts = jobs::WriteOptions {
         save_inputs: a.save_inputs,
         with_cameras: a.with_cameras,
     };
-    let n = todo.len();
-    let mut summaries = Vec::new();
-    for (i, job) in todo.iter().enumerate() {
-        let pred = engine.predict(&job.inputs)?;
-        for w in jobs::write(&cfg, job, &pred, opts)? {
-            if !a.quiet && !a.json {
-                eprintln!(
-                    "[{}/{n}] {}: {} instances, forward {:.0} ms, post {:.1} ms -> {}",
-                    i + 1,
-                    w.meta,
-                    w.instances,
-                    pred.times.total_ms - pred.times.postprocess_ms,
-                    pred.times.postprocess_ms,
-                    w.files
-                        .first()
-                        .map_or(String::new(), |p| p.display().to_string())
-                );
-            }
-            summaries.push(w);
+    let verbose = !a.quiet && !a.json;
+    let summaries = jobs::run(&engine, &plan, opts, &mut |i, n, w| {
+        if verbose {
+            let t = &w.timings_ms;
+            eprintln!(
+                "[{i}/{n}] {}: {} instances, forward {:.0} ms, post {:.1} ms -> {}",
+                w.meta,
+                w.instances,
+                t.total_ms - t.postprocess_ms,
+                t.postprocess_ms,
+                w.files
+                    .first()
+                    .map_or(String::new(), |p| p.display().to_string())
+            );
         }
-    }
+    })?;
     if a.json {
         println!("{}", serde_json::to_string(&summaries)?);
     }
