@@ -43,6 +43,9 @@ typedef struct {
    * Original resolution (the engine resizes and crops as upstream).
    */
   uint32_t width;
+  /**
+   * Original rows.
+   */
   uint32_t height;
   /**
    * Bytes per row, >= 3 * width.
@@ -66,6 +69,9 @@ typedef struct {
    * In the order powerbev_engine_camera_name(e, i) gives.
    */
   const PowerbevCamera *cameras;
+  /**
+   * Entries in `cameras` (the engine's camera count).
+   */
   uint32_t n_cameras;
   /**
    * Row-major 4x4 ego pose of this timestep (f64: world coordinates are large).
@@ -100,6 +106,10 @@ int powerbev_engine_open(const char *weights_path, const char *device, uint32_t 
  */
 int powerbev_engine_open_with(const char *weights_path, const char *device, uint32_t threads, const char *precision, PowerbevEngine **out);
 
+/**
+ * Frees an engine from powerbev_engine_open (NULL: nothing). Free its streams and
+ * predictions first.
+ */
 void powerbev_engine_free(PowerbevEngine *e);
 
 /**
@@ -141,8 +151,15 @@ const char *powerbev_engine_bf16_kernel(const PowerbevEngine *e);
  */
 void powerbev_engine_grid(const PowerbevEngine *e, uint32_t *frames, uint32_t *x, uint32_t *y);
 
+/**
+ * A new, empty stream of `e` in `*out` (one per rig; predictions start at its third frame).
+ * Returns 0, or 2 on a NULL argument.
+ */
 int powerbev_stream_new(const PowerbevEngine *e, PowerbevStream **out);
 
+/**
+ * Frees a stream from powerbev_stream_new (NULL: nothing).
+ */
 void powerbev_stream_free(PowerbevStream *s);
 
 /**
@@ -172,6 +189,9 @@ uint32_t powerbev_prediction_n_instances(const PowerbevPrediction *p);
  */
 int powerbev_prediction_trajectory(const PowerbevPrediction *p, uint32_t i, int32_t *id, float *xy);
 
+/**
+ * Frees a prediction from powerbev_stream_push (NULL: nothing); its arrays go with it.
+ */
 void powerbev_prediction_free(PowerbevPrediction *p);
 
 #ifdef __cplusplus

@@ -7,7 +7,7 @@
 //! Ownership: every object made by a `_new`/`_open`/`_push` call is freed by its `_free` (NULL
 //! is a no-op). Threads: an engine may be shared by any number of threads; a stream is used by
 //! one thread at a time; a prediction is immutable.
-
+#![warn(missing_docs)]
 #![allow(clippy::missing_safety_doc)]
 
 use crate::engine::StreamState;
@@ -41,6 +41,7 @@ pub struct PowerbevCamera {
     pub rgb: *const u8,
     /// Original resolution (the engine resizes and crops as upstream).
     pub width: u32,
+    /// Original rows.
     pub height: u32,
     /// Bytes per row, >= 3 * width.
     pub stride: u32,
@@ -55,6 +56,7 @@ pub struct PowerbevCamera {
 pub struct PowerbevFrame {
     /// In the order powerbev_engine_camera_name(e, i) gives.
     pub cameras: *const PowerbevCamera,
+    /// Entries in `cameras` (the engine's camera count).
     pub n_cameras: u32,
     /// Row-major 4x4 ego pose of this timestep (f64: world coordinates are large).
     pub ego_to_world: [f64; 16],
@@ -204,6 +206,8 @@ pub unsafe extern "C" fn powerbev_engine_open_with(
     })
 }
 
+/// Frees an engine from powerbev_engine_open (NULL: nothing). Free its streams and
+/// predictions first.
 #[no_mangle]
 pub unsafe extern "C" fn powerbev_engine_free(e: *mut PowerbevEngine) {
     if !e.is_null() {
@@ -306,6 +310,8 @@ pub unsafe extern "C" fn powerbev_engine_grid(
     }));
 }
 
+/// A new, empty stream of `e` in `*out` (one per rig; predictions start at its third frame).
+/// Returns 0, or 2 on a NULL argument.
 #[no_mangle]
 pub unsafe extern "C" fn powerbev_stream_new(
     e: *const PowerbevEngine,
@@ -322,6 +328,7 @@ pub unsafe extern "C" fn powerbev_stream_new(
     })
 }
 
+/// Frees a stream from powerbev_stream_new (NULL: nothing).
 #[no_mangle]
 pub unsafe extern "C" fn powerbev_stream_free(s: *mut PowerbevStream) {
     if !s.is_null() {
@@ -467,6 +474,7 @@ pub unsafe extern "C" fn powerbev_prediction_trajectory(
     })
 }
 
+/// Frees a prediction from powerbev_stream_push (NULL: nothing); its arrays go with it.
 #[no_mangle]
 pub unsafe extern "C" fn powerbev_prediction_free(p: *mut PowerbevPrediction) {
     if !p.is_null() {

@@ -1,17 +1,22 @@
 //! Typed configuration with the upstream keys (`LIFT.X_BOUND`, `MODEL.ENCODER.NAME`, ...) and
 //! defaults. Reads the upstream configuration as JSON; unknown keys are ignored, a value of the
 //! wrong type is an error naming the key.
+#![warn(missing_docs)]
 
 use crate::error::{Error, Result};
 use serde_json::{json, Value};
 
+/// The image backbone (`MODEL.ENCODER.NAME`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum EncoderName {
+    /// `efficientnet-b0`.
     B0,
+    /// `efficientnet-b4` (the published model).
     B4,
 }
 
 impl EncoderName {
+    /// From its upstream name (`efficientnet-b0`, `efficientnet-b4`).
     pub fn parse(s: &str) -> Result<Self> {
         match s {
             "efficientnet-b0" => Ok(EncoderName::B0),
@@ -22,6 +27,7 @@ impl EncoderName {
             )),
         }
     }
+    /// The upstream name.
     pub fn as_str(&self) -> &'static str {
         match self {
             EncoderName::B0 => "efficientnet-b0",
@@ -30,49 +36,77 @@ impl EncoderName {
     }
 }
 
+/// `IMAGE.*`: the network's input images and the preprocessing that makes them.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ImageConfig {
     /// (height, width) of the network input.
     pub final_dim: (usize, usize),
+    /// `IMAGE.RESIZE_SCALE`: factor from the original images to the resized ones.
     pub resize_scale: f64,
+    /// `IMAGE.TOP_CROP`: rows cut from the top of the resized image.
     pub top_crop: usize,
+    /// `IMAGE.ORIGINAL_HEIGHT`: the cameras' image height the config was made for.
     pub original_height: usize,
+    /// `IMAGE.ORIGINAL_WIDTH`: the cameras' image width the config was made for.
     pub original_width: usize,
+    /// `IMAGE.NAMES`: the cameras, in the network's order.
     pub names: Vec<String>,
 }
 
+/// `LIFT.*`: the BEV grid and the depth bins.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LiftConfig {
     /// [start, end, resolution] in metres: forward, sides, height; depth bins.
     pub x_bound: [f64; 3],
+    /// `LIFT.Y_BOUND`: [start, end, resolution] sideways (metres).
     pub y_bound: [f64; 3],
+    /// `LIFT.Z_BOUND`: [start, end, resolution] in height (metres).
     pub z_bound: [f64; 3],
+    /// `LIFT.D_BOUND`: [start, end, step] of the depth bins (metres).
     pub d_bound: [f64; 3],
 }
 
+/// `MODEL.ENCODER.*`: the lift network.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EncoderConfig {
+    /// `MODEL.ENCODER.NAME`.
     pub name: EncoderName,
+    /// `MODEL.ENCODER.DOWNSAMPLE`: stride of the encoder's feature map (8 or 16).
     pub downsample: usize,
+    /// `MODEL.ENCODER.OUT_CHANNELS`: context channels per frustum point.
     pub out_channels: usize,
+    /// `MODEL.ENCODER.USE_DEPTH_DISTRIBUTION`: the head also gives depth logits, softmaxed per
+    /// cell (true, the published model); false: context channels only.
     pub use_depth_distribution: bool,
 }
 
+/// `MODEL.STCONV.*`: the prediction U-Nets.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StconvConfig {
+    /// `MODEL.STCONV.LATENT_DIM`: channels of the U-Nets' last decoder stage (the heads' input).
     pub latent_dim: usize,
+    /// `MODEL.STCONV.NUM_FEATURES`: channels per U-Net scale.
     pub num_features: Vec<usize>,
+    /// `MODEL.STCONV.NUM_BLOCKS`: residual blocks per scale.
     pub num_blocks: usize,
+    /// `MODEL.STCONV.INPUT_EGOPOSE`: the 6 ego-motion channels appended to the BEV input.
     pub input_egopose: bool,
 }
 
+/// The model's configuration, with the upstream keys (`Config::from_json` reads them).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Config {
+    /// `TIME_RECEPTIVE_FIELD`: input frames (3: t-2, t-1, t=0).
     pub time_receptive_field: usize,
+    /// `N_FUTURE_FRAMES`: predicted future frames (outputs hold these + 2: t-1 and t=0).
     pub n_future_frames: usize,
+    /// `IMAGE.*`.
     pub image: ImageConfig,
+    /// `LIFT.*`.
     pub lift: LiftConfig,
+    /// `MODEL.ENCODER.*`.
     pub encoder: EncoderConfig,
+    /// `MODEL.STCONV.*`.
     pub stconv: StconvConfig,
     /// `SEMANTIC_SEG.WEIGHTS`: its length is the number of segmentation classes.
     pub semantic_seg_weights: Vec<f64>,
@@ -143,6 +177,7 @@ impl Config {
         c
     }
 
+    /// A published preset: `long` (100 m at 0.5 m) or `short` (30 m at 0.15 m).
     pub fn preset(name: &str) -> Result<Self> {
         match name {
             "long" => Ok(Config::long()),
@@ -162,6 +197,7 @@ impl Config {
         Config::from_json(&v)
     }
 
+    /// Reads an upstream configuration already parsed as JSON (see `from_json_str`).
     pub fn from_json(v: &Value) -> Result<Self> {
         if !v.is_object() {
             return Err(Error::config("<root>", "expected a JSON object"));
@@ -319,6 +355,7 @@ impl Config {
         self.n_future_frames + 2
     }
 
+    /// Segmentation classes (2: background, vehicle).
     pub fn n_classes(&self) -> usize {
         self.semantic_seg_weights.len()
     }
@@ -334,6 +371,7 @@ impl Config {
         (h / self.encoder.downsample, w / self.encoder.downsample)
     }
 
+    /// Cameras per timestep.
     pub fn n_cameras(&self) -> usize {
         self.image.names.len()
     }

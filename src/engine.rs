@@ -1,5 +1,6 @@
 //! The embeddable engine: load once, then `predict` (batch) or `push_frame` (streaming).
 //! `Engine` is `Send + Sync`; every failure is an [`Error`], never a panic.
+#![warn(missing_docs)]
 
 use crate::config::Config;
 use crate::error::{Error, Result};
@@ -35,16 +36,23 @@ pub struct Prediction {
     pub instance_flow: Tensor,
     /// (B, T, X, Y) temporally consistent instance ids (frame 0 all zeros).
     pub instance: Tensor,
+    /// Where the time went.
     pub times: Timings,
 }
 
+/// Wall-clock times of one prediction, in milliseconds.
 #[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct Timings {
+    /// Per stage of the network (encoder, lift + splat, warp, STconv + heads).
     pub stages: StageTimes,
+    /// The association (post-processing).
     pub postprocess_ms: f64,
+    /// The whole call.
     pub total_ms: f64,
 }
 
+/// A loaded model, ready to predict: `Send + Sync`, shared by any number of threads (keep one
+/// [`StreamState`] per vehicle). Every failure is an [`Error`]; nothing panics or prints.
 pub struct Engine {
     model: PowerBev,
     cfg: Config,
@@ -71,15 +79,19 @@ impl Engine {
         Engine::from_store_with(store, cfg, options)
     }
 
+    /// Loads safetensors held in memory (the config from their metadata, unless `cfg` is given).
     pub fn from_bytes(bytes: &[u8], cfg: Option<Config>, device: &Device) -> Result<Engine> {
         let store = WeightStore::from_safetensors_bytes(bytes, "<bytes>", device)?;
         Engine::from_store(store, cfg)
     }
 
+    /// An engine over already loaded weights, with the default options.
     pub fn from_store(store: WeightStore, cfg: Option<Config>) -> Result<Engine> {
         Engine::from_store_with(store, cfg, &EngineOptions::default())
     }
 
+    /// An engine over already loaded weights: `cfg` overrides the config the weights carry;
+    /// `options` sets threads, FP mode and precision.
     pub fn from_store_with(
         store: WeightStore,
         cfg: Option<Config>,
@@ -143,6 +155,7 @@ impl Engine {
         }
     }
 
+    /// The worker pool the engine computes on.
     pub fn runtime(&self) -> &Arc<Runtime> {
         &self.runtime
     }
@@ -154,6 +167,7 @@ impl Engine {
         self.runtime.install(f)
     }
 
+    /// The model's configuration.
     pub fn config(&self) -> &Config {
         &self.cfg
     }
@@ -176,14 +190,17 @@ impl Engine {
         &self.model
     }
 
+    /// Where the network runs.
     pub fn device(&self) -> &Device {
         &self.device
     }
 
+    /// The association's parameters (upstream's defaults unless set).
     pub fn post_params(&self) -> &PostParams {
         &self.post
     }
 
+    /// Sets the association's parameters for later predictions.
     pub fn set_post_params(&mut self, p: PostParams) {
         self.post = p;
     }
@@ -381,6 +398,7 @@ pub struct StreamState {
 }
 
 impl StreamState {
+    /// An empty stream (the first two frames fill it; predictions start at the third).
     pub fn new() -> Self {
         Self::default()
     }
@@ -388,9 +406,12 @@ impl StreamState {
     pub fn len(&self) -> usize {
         self.bev.len()
     }
+    /// True before the first frame.
     pub fn is_empty(&self) -> bool {
         self.bev.is_empty()
     }
+    /// Forgets every frame (a new drive, or a jump in time): the next prediction needs a full
+    /// receptive field again.
     pub fn reset(&mut self) {
         *self = Self::default();
     }

@@ -4,6 +4,7 @@
 //! `refine_instance_poly` (gaps filled, sub-metre motion frozen), `_get_poly_region_in_image`
 //! (the devkit's `Box` moved into the present frame's flat lidar-ego pose, rounded to cells),
 //! `get_label` (OpenCV `fillPoly`, reproduced in [`fill_poly`]) and `get_flow_label`.
+#![warn(missing_docs)]
 
 use crate::config::Config;
 use crate::error::{Error, Result};
@@ -11,15 +12,22 @@ use crate::io::nuscenes::{quat_yaw, NuScenes};
 use serde::Deserialize;
 use std::collections::{HashMap, HashSet};
 
+/// A row of `sample_annotation.json` (the fields the labels use).
 #[derive(Debug, Clone, Deserialize)]
 pub struct SampleAnnotation {
+    /// Its token.
     pub token: String,
+    /// The sample it annotates.
     pub sample_token: String,
+    /// The object instance it is a view of.
     pub instance_token: String,
+    /// Visibility bin (`1` = 0-40 % visible ... `4` = 80-100 %).
     pub visibility_token: String,
+    /// Box centre, world frame (metres).
     pub translation: [f64; 3],
     /// (width, length, height)
     pub size: [f64; 3],
+    /// Box rotation, quaternion [w, x, y, z].
     pub rotation: [f64; 4],
 }
 
@@ -42,6 +50,7 @@ pub struct Annotations {
 }
 
 impl Annotations {
+    /// Reads `instance`, `category`, `visibility` and `sample_annotation` of the dataset.
     pub fn load(nusc: &NuScenes) -> Result<Annotations> {
         let dir = nusc.dataroot.join(&nusc.version);
         let table = |name: &str| -> Result<Vec<u8>> {
@@ -103,10 +112,15 @@ impl Annotations {
 /// each (T, X, Y) row-major.
 #[derive(Debug, Clone)]
 pub struct Labels {
+    /// T.
     pub frames: usize,
+    /// Cells forward.
     pub x: usize,
+    /// Cells sideways.
     pub y: usize,
+    /// (T, X, Y): 1 on vehicle cells, else 0.
     pub segmentation: Vec<i64>,
+    /// (T, X, Y): instance ids, consistent over time (0: background).
     pub instance: Vec<i64>,
     /// (T, 2, X, Y): channel 0 the column, 1 the row displacement; 255 where ignored.
     pub flow: Vec<f32>,
@@ -115,7 +129,10 @@ pub struct Labels {
 /// Dataset options upstream reads from its config (`DATASET.*`), with upstream's defaults.
 #[derive(Debug, Clone, Copy)]
 pub struct LabelOptions {
+    /// `DATASET.FILTER_INVISIBLE_VEHICLES`: leave out vehicles of visibility bin 1 (0-40 %)
+    /// not seen in an earlier frame of the window (upstream: true).
     pub filter_invisible_vehicles: bool,
+    /// The flow's value where there is no instance (upstream 255).
     pub ignore_index: f32,
 }
 

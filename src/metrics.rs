@@ -1,5 +1,6 @@
 //! The paper's metrics, as upstream computes them: IoU per class (`IntersectionOverUnion`) and
 //! the temporally consistent panoptic metric (`PanopticMetric`: VPQ = `pq[vehicle]`).
+#![warn(missing_docs)]
 
 use std::collections::{BTreeMap, HashMap};
 
@@ -16,6 +17,7 @@ pub struct IouMetric {
 }
 
 impl IouMetric {
+    /// An empty accumulator over `n_classes` classes.
     pub fn new(n_classes: usize) -> Self {
         IouMetric {
             n_classes,
@@ -56,10 +58,12 @@ impl IouMetric {
         }
     }
 
+    /// Classes it scores.
     pub fn n_classes(&self) -> usize {
         self.n_classes
     }
 
+    /// Per class IoU, tp / (tp + fp + fn), as upstream's `IntersectionOverUnion.compute`.
     pub fn compute(&self) -> Vec<f64> {
         (0..self.n_classes)
             .map(|c| {
@@ -93,15 +97,21 @@ pub struct PanopticMetric {
     terms: Vec<(usize, f32)>,
 }
 
+/// Upstream's panoptic scores, per class (index 1 = vehicle: VPQ is `pq[1]`).
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct PanopticScores {
+    /// Panoptic quality: the matched instances' IoU sum over the denominator (SQ x RQ).
     pub pq: Vec<f64>,
+    /// Segmentation quality: the matched instances' IoU sum over their count.
     pub sq: Vec<f64>,
+    /// Recognition quality: tp over the denominator.
     pub rq: Vec<f64>,
+    /// tp + fp / 2 + fn / 2, the sums' denominator.
     pub denominator: Vec<f64>,
 }
 
 impl PanopticMetric {
+    /// An empty accumulator over `n_classes` classes (vehicle class 1).
     pub fn new(n_classes: usize) -> Self {
         PanopticMetric {
             n_classes,
@@ -129,6 +139,7 @@ impl PanopticMetric {
         }
     }
 
+    /// Classes it scores.
     pub fn n_classes(&self) -> usize {
         self.n_classes
     }
@@ -231,6 +242,7 @@ impl PanopticMetric {
         }
     }
 
+    /// The scores of everything accumulated so far, as upstream's `PanopticMetric.compute`.
     pub fn compute(&self) -> PanopticScores {
         let n = self.n_classes;
         let den: Vec<f32> = (0..n)

@@ -10,19 +10,24 @@
 //!
 //! Even NMS kernels (upstream crashes on them, e.g. `X_BOUND[1]` = 20) are replaced by the next
 //! odd size, so the max-pool stays centred.
+#![warn(missing_docs)]
 
 use crate::config::Config;
 use crate::error::{Error, Result};
 use candle_core::{DType, Tensor};
 use rayon::prelude::*;
 
+/// The association's parameters (upstream's `predict_instance_segmentation` defaults by
+/// [`PostParams::for_config`]).
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct PostParams {
     /// Centre candidates need a vehicle probability above this.
     pub threshold: f32,
     /// Max-pool window of the centre NMS (odd; an even value is raised to the next odd one).
     pub nms_kernel: usize,
+    /// At most this many centres (upstream 100).
     pub max_centres: usize,
+    /// The segmentation class that is a vehicle (1).
     pub vehicle_id: usize,
 }
 
@@ -43,6 +48,7 @@ impl PostParams {
         }
     }
 
+    /// Upstream's defaults for `cfg`'s grid.
     pub fn for_config(cfg: &Config) -> Self {
         Self::for_extent(cfg.spatial_extent().0)
     }
@@ -327,6 +333,7 @@ pub fn predict_instance_tensor(seg: &Tensor, flow: &Tensor, p: &PostParams) -> R
 /// One instance's path: mean cell (col, row) per frame, None where absent, and in metres.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Trajectory {
+    /// The instance id (as in the `instance` tensor).
     pub id: i64,
     /// Per frame: (col, row) mean cell position.
     pub cells: Vec<Option<[f64; 2]>>,

@@ -7,6 +7,7 @@
 //! never touched: every engine call runs inside [`Runtime::install`] on the engine's own pool, so
 //! the caller's floating-point mode is the same before and after (a library must not change it
 //! behind the host's back). Results differ from IEEE-with-subnormals only by values below 1.2e-38.
+#![warn(missing_docs)]
 
 //!
 //! The workers also carry the products' [`Precision`] (f32, or bf16 on AMX tiles): a
@@ -51,14 +52,18 @@ impl Default for EngineOptions {
 }
 
 impl EngineOptions {
+    /// Worker threads (0: all cores; `RAYON_NUM_THREADS` is honoured then).
     pub fn threads(mut self, n: usize) -> Self {
         self.threads = n;
         self
     }
+    /// Whether the workers flush subnormal floats to zero (the default; off only to measure what
+    /// it buys).
     pub fn flush_denormals(mut self, on: bool) -> Self {
         self.flush_denormals = on;
         self
     }
+    /// The precision of the matrix products (see [`Precision`]).
     pub fn precision(mut self, precision: Precision) -> Self {
         self.precision = precision;
         self
@@ -81,6 +86,7 @@ impl std::fmt::Debug for Runtime {
 }
 
 impl Runtime {
+    /// Starts the worker threads with `options`' FP mode and precision.
     pub fn new(options: &EngineOptions) -> Result<Runtime> {
         let (flush, precision) = (options.flush_denormals, options.precision);
         let pool = rayon::ThreadPoolBuilder::new()
@@ -100,10 +106,12 @@ impl Runtime {
         })
     }
 
+    /// The options it was started with.
     pub fn options(&self) -> &EngineOptions {
         &self.options
     }
 
+    /// Worker threads running.
     pub fn threads(&self) -> usize {
         self.pool.current_num_threads()
     }
@@ -122,8 +130,10 @@ pub mod mxcsr {
     pub const DAZ: u32 = 1 << 6;
     /// Flush-to-zero (bit 15): subnormal results are written as zero.
     pub const FTZ: u32 = 1 << 15;
+    /// Both bits: subnormals neither read nor written.
     pub const FLUSH: u32 = DAZ | FTZ;
 
+    /// The register's value (0 off x86-64).
     #[cfg(target_arch = "x86_64")]
     pub fn get() -> u32 {
         let mut v: u32 = 0;

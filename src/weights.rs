@@ -4,6 +4,7 @@
 //! Loading is strict: the network asks for every tensor it needs through [`Vb::get`]; missing
 //! tensors, wrong shapes, non-float dtypes and unexpected network tensors are all collected and
 //! reported together by [`WeightStore::finish`], never a silent partial load.
+#![warn(missing_docs)]
 
 use crate::error::{Error, Result};
 use candle_core::{DType, Device, Tensor};
@@ -40,7 +41,9 @@ enum Mode {
 /// probabilities far below f32's normal range (the subnormal case benchmarks must cover).
 #[derive(Debug, Clone, Copy)]
 pub struct PeakyDepth {
+    /// Depth bins (the depth logits' channel count).
     pub bins: usize,
+    /// Factor the random depth logits are multiplied by.
     pub logit_scale: f32,
 }
 
@@ -61,11 +64,16 @@ const PEAKY_LOGIT_SCALE: f32 = 300.0;
 /// One tensor the network expects: its upstream name and shape (always float32 here).
 #[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct TensorSpec {
+    /// The upstream state_dict name (`encoder.backbone._conv_stem.weight`, ...).
     pub name: String,
+    /// Its shape.
     pub shape: Vec<usize>,
+    /// `F32`.
     pub dtype: String,
 }
 
+/// The network's weights by upstream name, on a device, with the config they carry (if any);
+/// loading checks every tensor the network requests against them (see [`Vb::get`]).
 pub struct WeightStore {
     tensors: HashMap<String, Tensor>,
     /// Tensors whose dtype cannot serve as a float weight, with their dtype.
@@ -132,6 +140,8 @@ impl WeightStore {
         }
     }
 
+    /// Weights from safetensors bytes (upstream names, with or without the `model.` prefix; f32,
+    /// f16 or bf16); `source` names them in errors.
     pub fn from_safetensors_bytes(bytes: &[u8], source: &str, device: &Device) -> Result<Self> {
         let st = safetensors::SafeTensors::deserialize(bytes)
             .map_err(|e| Error::format(source, format!("not a valid safetensors file: {e}")))?;
@@ -183,6 +193,8 @@ impl WeightStore {
         Ok(store)
     }
 
+    /// Weights from a PyTorch Lightning checkpoint (the pickle read without Python; the config
+    /// from its `hyper_parameters`).
     pub fn from_ckpt(path: &Path, device: &Device) -> Result<Self> {
         let source = path.display().to_string();
         let fmt = |e: candle_core::Error| {
@@ -243,14 +255,17 @@ impl WeightStore {
         Ok(store)
     }
 
+    /// Where the weights came from.
     pub fn source(&self) -> &str {
         &self.source
     }
 
+    /// Where the tensors live.
     pub fn device(&self) -> &Device {
         &self.device
     }
 
+    /// The root path, from which the network's modules request their weights.
     pub fn root(&self) -> Vb<'_> {
         Vb {
             store: self,
@@ -382,6 +397,7 @@ pub struct Vb<'a> {
 }
 
 impl<'a> Vb<'a> {
+    /// The path one module further: `vb.pp("backbone")`.
     pub fn pp(&self, s: impl std::fmt::Display) -> Vb<'a> {
         let prefix = if self.prefix.is_empty() {
             s.to_string()
@@ -394,6 +410,8 @@ impl<'a> Vb<'a> {
         }
     }
 
+    /// The tensor `name` under this path, checked against `shape` (a mismatch or a missing tensor
+    /// is reported with every other one when loading ends).
     pub fn get(&self, shape: &[usize], name: &str) -> Result<Tensor> {
         let full = if self.prefix.is_empty() {
             name.to_string()
@@ -403,6 +421,7 @@ impl<'a> Vb<'a> {
         self.store.get(&full, shape)
     }
 
+    /// Where the tensors live.
     pub fn device(&self) -> &Device {
         &self.store.device
     }

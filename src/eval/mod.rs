@@ -4,6 +4,7 @@
 //! with upstream's metrics against labels built from the annotations ([`crate::labels`]):
 //! `IntersectionOverUnion(2)` on `argmax(segmentation)[:, 1:]` and `PanopticMetric(2)` on the
 //! instances `[:, 1:]`, as upstream's trainer does.
+#![warn(missing_docs)]
 
 use crate::engine::{Engine, Prediction, StreamState};
 use crate::error::{Error, Result};
@@ -17,22 +18,33 @@ use state::check_resumable;
 pub use state::{merge, sha256_hex, Identity, Shard, State, WindowScore, STATE_FORMAT};
 use std::time::Instant;
 
+/// Upstream's evaluation metrics, per class (index 1 = vehicle).
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Metrics {
+    /// `IntersectionOverUnion` on `argmax(segmentation)`.
     pub iou: Vec<f64>,
+    /// Panoptic quality (VPQ = `pq[1]`).
     pub pq: Vec<f64>,
+    /// Segmentation quality.
     pub sq: Vec<f64>,
+    /// Recognition quality.
     pub rq: Vec<f64>,
+    /// The panoptic sums' denominator (tp + fp / 2 + fn / 2).
     pub denominator: Vec<f64>,
 }
 
+/// What `evaluate` prints.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Report {
+    /// Windows evaluated.
     pub samples: usize,
+    /// The split's metrics over them.
     pub metrics: Metrics,
     /// The present sample of each evaluated window, in evaluation order.
     pub sample_tokens: Vec<String>,
+    /// Wall-clock time of the evaluation (summed over resumed runs).
     pub seconds: f64,
+    /// Windows per second.
     pub samples_per_s: f64,
 }
 
@@ -132,7 +144,9 @@ pub fn score_window(
 
 /// How one `evaluate` call runs.
 pub struct Run<'a> {
+    /// The weights, config, version, split and precision the state belongs to.
     pub identity: Identity,
+    /// Which shard of the split this run evaluates.
     pub shard: Shard,
     /// Each window's outputs to `save/<sample token>/` (the `predict` format).
     pub save: Option<&'a Path>,
@@ -291,17 +305,25 @@ impl Report {
 
 /// One `powerbev evaluate --nuscenes` run: which scenes, which shard, where its state goes.
 pub struct SplitRun<'a> {
+    /// The nuScenes dataroot.
     pub root: &'a Path,
+    /// The version folder.
     pub version: &'a str,
     /// A split's name, or None with `scenes` naming the scenes.
     pub split: Option<&'a str>,
+    /// The scenes, where `split` is None.
     pub scenes: &'a [String],
+    /// The weights file (hashed into the state's identity).
     pub weights: &'a Path,
+    /// Which shard to run.
     pub shard: Shard,
     /// The state file (`{shard}` already expanded).
     pub state: Option<&'a Path>,
+    /// Keep the windows a previous state holds and skip its finished scenes.
     pub skip_existing: bool,
+    /// Each window's outputs to `save/<sample token>/`.
     pub save: Option<&'a Path>,
+    /// Each window's frames encoded afresh (the naive cost) instead of streaming the scene.
     pub per_window: bool,
 }
 

@@ -1,6 +1,7 @@
 //! Sharded evaluation: which scenes a process takes ([`Shard`]), what its numbers are of
 //! ([`Identity`]), its per-window accumulators ([`State`], written atomically, resumable), and
 //! the merge of shard states into one run's report ([`merge`]).
+#![warn(missing_docs)]
 
 use super::Report;
 use crate::config::Config;
@@ -13,7 +14,9 @@ use std::path::Path;
 /// mix of scene lengths and the assignment depends only on the dataset.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct Shard {
+    /// This shard, 0-based.
     pub index: usize,
+    /// Shards in all.
     pub count: usize,
 }
 
@@ -34,6 +37,7 @@ impl Shard {
         Shard::new(index, count).ok_or_else(bad)
     }
 
+    /// Shard `index` of `count`, or None unless 0 <= index < count.
     pub fn new(index: usize, count: usize) -> Option<Shard> {
         (count > 0 && index < count).then_some(Shard { index, count })
     }
@@ -108,6 +112,7 @@ pub struct Identity {
     pub weights_sha256: String,
     /// SHA-256 of the effective configuration (its JSON form).
     pub config_sha256: String,
+    /// The nuScenes version (`v1.0-trainval`, ...).
     pub version: String,
     /// The split's name, or `scenes:<names>` for an explicit scene list.
     pub split: String,
@@ -122,6 +127,8 @@ fn f32_name() -> String {
 }
 
 impl Identity {
+    /// The identity of a run: the hashes of its weights file (read here) and config, and the
+    /// rest as given.
     pub fn new(
         weights: &Path,
         cfg: &Config,
@@ -139,6 +146,7 @@ impl Identity {
     }
 }
 
+/// The lowercase hex SHA-256 of `bytes`.
 pub fn sha256_hex(bytes: &[u8]) -> String {
     use sha2::Digest;
     sha2::Sha256::digest(bytes)
@@ -152,34 +160,45 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 pub struct WindowScore {
     /// Position among all the split's windows (upstream's dataset order).
     pub index: usize,
+    /// Its present sample's token.
     pub sample: String,
+    /// Its IoU accumulator.
     pub iou: IouMetric,
+    /// Its panoptic accumulator (with the addends the merge replays).
     pub panoptic: PanopticMetric,
 }
 
+/// The state file's format tag.
 pub const STATE_FORMAT: &str = "powerbev-eval-state/1";
 
 /// A (shard's) evaluation state: the upstream metrics' accumulators per window, so states of
 /// disjoint shards fold into exactly one run's numbers ([`merge`]).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct State {
+    /// [`STATE_FORMAT`].
     pub format: String,
+    /// What the windows were evaluated with.
     #[serde(flatten)]
     pub identity: Identity,
+    /// The shard.
     pub shard: Shard,
-    /// Windows in the whole split, and in this shard.
+    /// Windows in the whole split.
     pub split_windows: usize,
+    /// Windows in this shard.
     pub shard_windows: usize,
     /// Seconds spent evaluating (summed over resumed runs).
     pub seconds: f64,
+    /// The windows evaluated so far, in evaluation order.
     pub windows: Vec<WindowScore>,
 }
 
 impl State {
+    /// Whether every window of the shard is in.
     pub fn complete(&self) -> bool {
         self.windows.len() == self.shard_windows
     }
 
+    /// Reads a state file (an error names it).
     pub fn read(path: &Path) -> Result<State> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
         let s: State = serde_json::from_str(&text)
@@ -193,6 +212,7 @@ impl State {
         Ok(s)
     }
 
+    /// Writes the state atomically.
     pub fn write(&self, path: &Path) -> Result<()> {
         let text = serde_json::to_string(self).map_err(|e| Error::Internal(e.to_string()))?;
         crate::io::tensors::write_atomic(path, text.as_bytes())

@@ -1,19 +1,25 @@
 //! Image preprocessing exactly as the upstream data pipeline: PIL bilinear resize (antialiased:
 //! the filter support widens when downscaling; 8-bit fixed-point, rounded after each pass), crop,
 //! ToTensor, ImageNet normalisation; and the matching intrinsics update.
+#![warn(missing_docs)]
 
 use crate::config::Config;
 use crate::error::{Error, Result};
 use std::path::Path;
 
+/// ImageNet channel means (RGB), subtracted after scaling to [0, 1].
 pub const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+/// ImageNet channel standard deviations (RGB).
 pub const STD: [f32; 3] = [0.229, 0.224, 0.225];
 
 /// An 8-bit RGB image, row-major, interleaved.
 #[derive(Debug, Clone)]
 pub struct Rgb8 {
+    /// Pixels per row.
     pub width: usize,
+    /// Rows.
     pub height: usize,
+    /// `height * width * 3` bytes.
     pub data: Vec<u8>,
 }
 
@@ -48,9 +54,11 @@ pub fn load_rgb(path: &Path) -> Result<Rgb8> {
 /// Upstream `get_resizing_and_cropping_parameters` for an image of the given size.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ResizeCrop {
+    /// (width, height) after the resize.
     pub resize: (usize, usize),
     /// (left, top, right, bottom), as PIL's crop box.
     pub crop: (usize, usize, usize, usize),
+    /// The resize factor (the intrinsics' scale).
     pub scale: f64,
 }
 
@@ -170,13 +178,18 @@ pub fn resize_bilinear(img: &Rgb8, out_w: usize, out_h: usize) -> Rgb8 {
 /// apart (a camera driver's buffer, read in place).
 #[derive(Debug, Clone, Copy)]
 pub struct RgbView<'a> {
+    /// The pixels (at least `stride * (height - 1) + 3 * width` bytes).
     pub data: &'a [u8],
+    /// Pixels per row.
     pub width: usize,
+    /// Rows.
     pub height: usize,
+    /// Bytes from one row's start to the next.
     pub stride: usize,
 }
 
 impl Rgb8 {
+    /// The image as a view (rows packed: stride `3 * width`).
     pub fn view(&self) -> RgbView<'_> {
         RgbView {
             data: &self.data,

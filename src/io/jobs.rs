@@ -2,6 +2,7 @@
 //! [`plan`]: independent [`Job`]s, one forward pass each, or a [`Sequence`] pushed frame by
 //! frame through the streaming path), and the outputs written atomically ([`run`]: every
 //! output folder staged, then all moved into place once the last one is written).
+#![warn(missing_docs)]
 
 use crate::config::Config;
 use crate::engine::{Engine, FrameInput, Inputs, Prediction, StreamState, Timings};
@@ -20,9 +21,13 @@ use std::path::{Path, PathBuf};
 pub enum Source {
     /// One sample (`sample`) or every sample of a scene with enough previous frames (`scene`).
     NuScenes {
+        /// The dataroot (with `version/` tables and `samples/`).
         root: PathBuf,
+        /// The version folder (`v1.0-mini`, `v1.0-trainval`).
         version: String,
+        /// A sample token: one prediction, the window ending there.
         sample: Option<String>,
+        /// A scene name: every sample with enough previous frames, streamed.
         scene: Option<String>,
     },
     /// A rig file (`io::rig`): one prediction, at its last frame.
@@ -36,10 +41,13 @@ pub enum Source {
 
 /// One forward pass to run and where its outputs go.
 pub struct Job {
+    /// The output folder.
     pub out: PathBuf,
+    /// The network inputs (batch 1 unless a tensor file holds more).
     pub inputs: Inputs,
     /// What the outputs are of (`prediction.json`'s `meta`).
     pub meta: serde_json::Value,
+    /// The sample's labels, on an annotated nuScenes sample with its future frames.
     pub ground_truth: Option<Labels>,
 }
 
@@ -289,6 +297,7 @@ impl Sequence {
         self.outputs.len()
     }
 
+    /// True for a sequence without frames.
     pub fn is_empty(&self) -> bool {
         self.outputs.is_empty()
     }
@@ -422,12 +431,18 @@ pub struct WriteOptions {
 /// One written output folder.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Written {
+    /// The folder.
     pub out: PathBuf,
+    /// Its files (the pictures first).
     #[serde(skip)]
     pub files: Vec<PathBuf>,
+    /// Instances at t=0.
     pub instances: usize,
+    /// What the prediction is of (`prediction.json`'s `meta`).
     pub meta: serde_json::Value,
+    /// The prediction's timings.
     pub timings_ms: Timings,
+    /// `prediction.json`'s contents.
     #[serde(skip)]
     pub summary: Summary,
 }

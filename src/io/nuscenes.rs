@@ -7,6 +7,7 @@
 //!   combined with the camera's own ego pose (camera timestamp) and its calibrated sensor pose.
 //! - `future_egomotion[t]` = inverse(pose(t+1)) * pose(t) from the full lidar-top ego poses, as
 //!   a 6-DoF vector; zeros (identity) where there is no next sample in the scene.
+#![warn(missing_docs)]
 
 use crate::config::Config;
 use crate::engine::Inputs;
@@ -17,51 +18,79 @@ use serde::Deserialize;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
+/// A row of `sample.json` (the fields the engine reads).
 #[derive(Debug, Clone, Deserialize)]
 pub struct Sample {
+    /// The sample's token.
     pub token: String,
+    /// Microseconds.
     pub timestamp: i64,
+    /// The scene it belongs to.
     pub scene_token: String,
 }
 
+/// A row of `sample_data.json`.
 #[derive(Debug, Clone, Deserialize)]
 pub struct SampleData {
+    /// Its token.
     pub token: String,
+    /// The sample it belongs to.
     pub sample_token: String,
+    /// The ego pose at its timestamp.
     pub ego_pose_token: String,
+    /// The sensor's calibration.
     pub calibrated_sensor_token: String,
+    /// Microseconds.
     pub timestamp: i64,
+    /// Whether it is a sample's key frame (the ones the engine reads).
     #[serde(default)]
     pub is_key_frame: bool,
+    /// Its file, relative to the dataroot.
     pub filename: String,
 }
 
+/// A row of `calibrated_sensor.json`.
 #[derive(Debug, Clone, Deserialize)]
 pub struct CalibratedSensor {
+    /// Its token.
     pub token: String,
+    /// The sensor.
     pub sensor_token: String,
+    /// Sensor-to-ego translation (metres).
     pub translation: [f64; 3],
+    /// Sensor-to-ego rotation, quaternion [w, x, y, z].
     pub rotation: [f64; 4],
+    /// 3x3 intrinsics (cameras only; empty otherwise).
     #[serde(default)]
     pub camera_intrinsic: Vec<Vec<f64>>,
 }
 
+/// A row of `sensor.json`.
 #[derive(Debug, Clone, Deserialize)]
 pub struct Sensor {
+    /// Its token.
     pub token: String,
+    /// The channel (`CAM_FRONT`, `LIDAR_TOP`, ...).
     pub channel: String,
 }
 
+/// A row of `ego_pose.json`: ego-to-world.
 #[derive(Debug, Clone, Deserialize)]
 pub struct EgoPose {
+    /// Its token.
     pub token: String,
+    /// Metres.
     pub translation: [f64; 3],
+    /// Quaternion [w, x, y, z].
     pub rotation: [f64; 4],
 }
 
+/// A row of `scene.json`.
 #[derive(Debug, Clone, Deserialize)]
 pub struct Scene {
+    /// Its token.
     pub token: String,
+    /// Its name (`scene-0061`, ...).
     pub name: String,
 }
 
@@ -70,7 +99,9 @@ type FrameData = (Vec<f32>, Vec<f32>, Vec<f32>, Vec<PathBuf>);
 
 /// The tables of one nuScenes version, indexed by token.
 pub struct NuScenes {
+    /// The dataset's root folder.
     pub dataroot: PathBuf,
+    /// The version folder (`v1.0-mini`, ...).
     pub version: String,
     /// Samples sorted by (scene, timestamp): upstream's `ixes`.
     pub samples: Vec<Sample>,
@@ -80,6 +111,7 @@ pub struct NuScenes {
     calibrated: HashMap<String, CalibratedSensor>,
     sensors: HashMap<String, Sensor>,
     poses: HashMap<String, EgoPose>,
+    /// The scenes in the table's order.
     pub scenes: Vec<Scene>,
 }
 
@@ -125,8 +157,10 @@ pub fn quat_yaw(q: [f64; 4]) -> f64 {
     (2.0 * (w * z - x * y)).atan2(1.0 - 2.0 * (y * y + z * z))
 }
 
+/// A 4x4 homogeneous transform.
 pub type M4 = nalgebra::Matrix4<f64>;
 
+/// The transform of rotation `rot` then translation `t`.
 pub fn pose_matrix(rot: [[f64; 3]; 3], t: [f64; 3]) -> M4 {
     let mut m = M4::identity();
     for i in 0..3 {
@@ -194,6 +228,7 @@ pub fn egomotion_between(m0: &M4, m1: &M4) -> [f32; 6] {
 }
 
 impl NuScenes {
+    /// Reads the tables of `dataroot/version/` (an error names the missing or malformed table).
     pub fn open(dataroot: &Path, version: &str) -> Result<Self> {
         let dir = dataroot.join(version);
         if !dir.is_dir() {
@@ -457,6 +492,7 @@ impl NuScenes {
         })
     }
 
+    /// The channel of a calibrated sensor (`CAM_FRONT`, ...).
     pub fn sensor_channel(&self, calibrated_sensor: &str) -> Option<&str> {
         self.calibrated
             .get(calibrated_sensor)

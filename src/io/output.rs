@@ -1,5 +1,6 @@
 //! Outputs of `powerbev predict`: the BEV picture(s), prediction.json, prediction.safetensors.
 //! Everything is written into a staging folder and moved into place only when complete.
+#![warn(missing_docs)]
 
 use crate::config::Config;
 use crate::engine::{Prediction, Timings};
@@ -28,6 +29,7 @@ const BACKGROUND: [u8; 3] = [24, 24, 28];
 const EGO: [u8; 3] = [240, 240, 240];
 const GT_OUTLINE: [u8; 3] = [255, 214, 0];
 
+/// The palette colour of instance `id` (id 0, the background, is not drawn).
 pub fn colour(id: i64) -> [u8; 3] {
     PALETTE[(id.unsigned_abs() as usize + PALETTE.len() - 1) % PALETTE.len()]
 }
@@ -159,6 +161,7 @@ pub struct Staging {
 }
 
 impl Staging {
+    /// A staging folder in `out` (created, with its parents, if missing).
     pub fn new(out: &Path) -> Result<Self> {
         let created: Vec<PathBuf> = out
             .ancestors()
@@ -184,11 +187,13 @@ impl Staging {
         self.files.iter().map(|f| self.out.join(f)).collect()
     }
 
+    /// Where to write the file `name` (it lands in `out/name` on commit).
     pub fn path(&mut self, name: &str) -> PathBuf {
         self.files.push(name.to_string());
         self.dir.join(name)
     }
 
+    /// Moves the staged files into `out`; their final paths.
     pub fn commit(mut self) -> Result<Vec<PathBuf>> {
         let mut out = Vec::new();
         for f in &self.files {
@@ -225,6 +230,7 @@ pub struct StagedRun {
 }
 
 impl StagedRun {
+    /// Adds a staged folder.
     pub fn push(&mut self, s: Staging) {
         self.staged.push(s);
     }
@@ -307,38 +313,56 @@ pub struct Extras<'a> {
 /// `prediction.json`.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Summary {
+    /// What the prediction is of (source, sample token or file, frame).
     pub meta: serde_json::Value,
+    /// The config's essentials.
     pub config: SummaryConfig,
+    /// The instances present at t=0.
     pub instances: Vec<InstanceSummary>,
     /// On an annotated sample: its own scores (else null).
     pub ground_truth: Option<GroundTruth>,
+    /// The prediction's timings.
     pub timings_ms: Timings,
 }
 
+/// The config's essentials, in `prediction.json`.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct SummaryConfig {
+    /// `efficientnet-b0` or `efficientnet-b4`.
     pub encoder: String,
+    /// The network's image size [height, width].
     pub image: [usize; 2],
+    /// BEV cells [X, Y].
     pub bev_grid: [usize; 2],
+    /// `LIFT.X_BOUND`.
     pub x_bound: [f64; 3],
+    /// `LIFT.Y_BOUND`.
     pub y_bound: [f64; 3],
+    /// Input and output frames.
     pub frames: Frames,
 }
 
+/// Input and output frames, and what the first two output frames are.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Frames {
+    /// Input frames.
     pub input: usize,
+    /// Output frames (t-1, t=0, the future).
     pub output: usize,
+    /// `t-1`.
     pub index_0: &'static str,
+    /// `t=0`.
     pub index_1: &'static str,
 }
 
 /// One instance present at t=0.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct InstanceSummary {
+    /// Its id in the `instance` tensor.
     pub id: i64,
     /// Cells at t=0.
     pub cells: usize,
+    /// Cells per output frame.
     pub cells_per_frame: Vec<usize>,
     /// Per frame: mean cell `[col, row]`.
     pub centroid_cells: Vec<Option<[f64; 2]>>,
@@ -348,12 +372,18 @@ pub struct InstanceSummary {
     pub trajectory_m: Vec<[f64; 2]>,
 }
 
+/// An annotated sample's ground truth, in `prediction.json`.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct GroundTruth {
+    /// Ground-truth instances at t=0.
     pub instances_t0: usize,
+    /// Where the ground truth shows in the pictures.
     pub outline: &'static str,
+    /// The sample's own metrics (its window alone).
     pub metrics: crate::eval::Metrics,
+    /// `pq[1]`.
     pub vpq: Option<f64>,
+    /// `iou[1]`.
     pub vehicle_iou: Option<f64>,
 }
 
@@ -542,9 +572,13 @@ pub fn stage_prediction(
 /// 1 = t=0, then the future: what the C ABI and the Python module hand out.
 #[derive(Debug, Clone)]
 pub struct InstanceBev {
+    /// Output frames.
     pub frames: usize,
+    /// BEV cells forward.
     pub x: usize,
+    /// BEV cells sideways.
     pub y: usize,
+    /// Instance ids (0: background), (frames, x, y) row-major.
     pub instance: Vec<i32>,
     /// Softmax probability of the vehicle class.
     pub vehicle_probability: Vec<f32>,

@@ -3,6 +3,7 @@
 //! and nuScenes readers do (PIL-exact resize, crop, normalisation, intrinsics update), so a
 //! stream fed raw frames predicts what `powerbev predict --rig` predicts on the same pixels.
 //! The C ABI and the Python module are thin layers over this.
+#![warn(missing_docs)]
 
 use crate::config::Config;
 use crate::engine::FrameInput;
@@ -11,8 +12,9 @@ use crate::io::images::{self, ResizeCrop, RgbView};
 use crate::io::nuscenes::{egomotion_between, M4};
 use candle_core::{Device, Tensor};
 
-/// A row-major 3x3 (intrinsics) and 4x4 (camera-to-ego) matrix.
+/// A row-major 3x3 matrix (intrinsics).
 pub type Mat3 = [[f32; 3]; 3];
+/// A row-major 4x4 matrix (camera-to-ego).
 pub type Mat4 = [[f32; 4]; 4];
 
 /// One camera's image of one timestep.
@@ -20,7 +22,9 @@ pub type Mat4 = [[f32; 4]; 4];
 pub struct RawCamera<'a> {
     /// Interleaved RGB rows, `stride` bytes apart (at least `3 * width` used per row).
     pub rgb: &'a [u8],
+    /// Pixels per row.
     pub width: usize,
+    /// Rows.
     pub height: usize,
     /// Bytes per row (>= 3 * width).
     pub stride: usize,
@@ -33,7 +37,10 @@ pub struct RawCamera<'a> {
 /// One timestep: the cameras in the config's order, and the ego-to-world pose.
 #[derive(Debug, Clone, Copy)]
 pub struct RawFrame<'a> {
+    /// One per camera of the config, in its order (`Config::image.names`).
     pub cameras: &'a [RawCamera<'a>],
+    /// The ego pose at this timestep, ego-to-world, row-major (the ego motion between frames
+    /// comes from consecutive poses).
     pub ego_to_world: [[f64; 4]; 4],
 }
 

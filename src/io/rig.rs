@@ -17,6 +17,7 @@
 //! ```
 //! Relative image paths are resolved against the rig file's folder. Ego motion between frames is
 //! inverse(pose(t+1)) * pose(t), as the nuScenes pipeline computes it.
+#![warn(missing_docs)]
 
 use crate::config::Config;
 use crate::engine::{FrameInput, Inputs};
@@ -29,29 +30,43 @@ use serde::Deserialize;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
+/// One camera of the rig.
 #[derive(Debug, Clone, Deserialize)]
 pub struct RigCamera {
+    /// Its name in the config (`CAM_FRONT_LEFT`, ...).
     pub name: String,
+    /// Row-major 3x3 intrinsics at the original image resolution.
     pub intrinsics: [[f64; 3]; 3],
+    /// Camera-to-ego translation (metres; ego x forward, y left, z up).
     pub translation: [f64; 3],
+    /// Camera-to-ego rotation as a quaternion [w, x, y, z] (camera x right, y down, z forward).
     pub rotation: [f64; 4],
 }
 
+/// A pose: translation and quaternion [w, x, y, z].
 #[derive(Debug, Clone, Deserialize)]
 pub struct Pose {
+    /// Metres.
     pub translation: [f64; 3],
+    /// Quaternion [w, x, y, z].
     pub rotation: [f64; 4],
 }
 
+/// One timestep of the rig.
 #[derive(Debug, Clone, Deserialize)]
 pub struct RigFrame {
+    /// Image path per camera name, relative to the rig file's folder (or absolute).
     pub images: HashMap<String, String>,
+    /// The ego pose, ego-to-world.
     pub ego_pose: Pose,
 }
 
+/// A rig file (see the module's documentation for its JSON form).
 #[derive(Debug, Clone, Deserialize)]
 pub struct Rig {
+    /// One entry per camera of the config, any order.
     pub cameras: Vec<RigCamera>,
+    /// Timesteps, oldest first.
     pub frames: Vec<RigFrame>,
 }
 
@@ -75,6 +90,7 @@ impl Pose {
 }
 
 impl Rig {
+    /// Reads a rig file; also returns its folder, against which the image paths resolve.
     pub fn read(path: &Path) -> Result<(Rig, PathBuf)> {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
         let rig: Rig = serde_json::from_slice(&bytes)

@@ -1,4 +1,5 @@
 //! Reading and writing named tensors (safetensors), with clear errors naming file and tensor.
+#![warn(missing_docs)]
 
 use crate::error::{Error, Result};
 use candle_core::{DType, Device, Tensor};
@@ -7,17 +8,22 @@ use std::path::Path;
 
 /// A safetensors file: its tensors and string metadata.
 pub struct TensorFile {
+    /// Where it was read from (for error messages).
     pub path: String,
+    /// By name, on the CPU.
     pub tensors: HashMap<String, Tensor>,
+    /// The header's `__metadata__`.
     pub metadata: HashMap<String, String>,
 }
 
 impl TensorFile {
+    /// Reads a file (an error names it).
     pub fn read(path: &Path) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
         Self::from_bytes(&bytes, &path.display().to_string())
     }
 
+    /// Parses a file held in memory; `name` stands for it in errors.
     pub fn from_bytes(bytes: &[u8], name: &str) -> Result<Self> {
         let st = safetensors::SafeTensors::deserialize(bytes)
             .map_err(|e| Error::format(name, format!("not a valid safetensors file: {e}")))?;
@@ -51,12 +57,14 @@ impl TensorFile {
         })
     }
 
+    /// The tensor `name`, or an error naming it and the file.
     pub fn get(&self, name: &str) -> Result<&Tensor> {
         self.tensors
             .get(name)
             .ok_or_else(|| Error::input(format!("{}: tensor {name}", self.path), "missing"))
     }
 
+    /// Whether the file holds `name`.
     pub fn has(&self, name: &str) -> bool {
         self.tensors.contains_key(name)
     }
@@ -73,6 +81,7 @@ impl TensorFile {
         }
     }
 
+    /// A metadata value.
     pub fn meta(&self, key: &str) -> Option<&str> {
         self.metadata.get(key).map(|s| s.as_str())
     }
