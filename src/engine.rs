@@ -420,6 +420,7 @@ impl StreamState {
 impl Engine {
     /// Streaming: encodes only the new frame's images, keeps the previous frames' BEV features,
     /// and predicts once the receptive field is full. Identical to `predict` on the same frames.
+    /// Push frames at the model's training spacing, 0.5 s apart (nuScenes key frames).
     pub fn push_frame(
         &self,
         state: &mut StreamState,
