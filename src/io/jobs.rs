@@ -309,6 +309,12 @@ impl Sequence {
 
     /// Frame `i`, read and preprocessed.
     pub fn frame(&self, cfg: &Config, i: usize) -> Result<FrameInput> {
+        if i >= self.len() {
+            return Err(Error::input(
+                format!("frame {i}"),
+                format!("the sequence has {} frames", self.len()),
+            ));
+        }
         match &self.frames {
             Frames::NuScenes { nusc, samples, .. } => {
                 nusc.frame_input(cfg, &nusc.samples[samples[i]].token)

@@ -169,7 +169,11 @@ impl Staging {
             .map(Path::to_path_buf)
             .collect();
         std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
-        let dir = out.join(format!(".powerbev-partial-{}", std::process::id()));
+        // Unique per staging, so two stagings of one folder (threads of one process, or
+        // processes) never share a staging folder.
+        static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let dir = out.join(format!(".powerbev-partial-{}-{n}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let st = Staging {
             out: out.to_path_buf(),
@@ -628,5 +632,67 @@ impl InstanceBev {
             vehicle_probability: prob,
             trajectories,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tmp(tag: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("powerbev-staging-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        d
+    }
+
+    fn names(dir: &Path) -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+            .collect();
+        v.sort();
+        v
+    }
+
+    #[test]
+    fn two_stagings_of_one_folder_both_commit() {
+        let d = tmp("two");
+        let (mut a, mut b) = (Staging::new(&d).unwrap(), Staging::new(&d).unwrap());
+        std::fs::write(a.path("a.txt"), b"a").unwrap();
+        std::fs::write(b.path("b.txt"), b"b").unwrap();
+        assert_eq!(b.commit().unwrap(), [d.join("b.txt")]);
+        assert_eq!(a.commit().unwrap(), [d.join("a.txt")]);
+        assert_eq!(names(&d), ["a.txt", "b.txt"]);
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn a_dropped_run_removes_what_it_created_and_nothing_else() {
+        let d = tmp("drop");
+        std::fs::create_dir_all(d.join("kept")).unwrap();
+        std::fs::write(d.join("kept/own.txt"), b"x").unwrap();
+        let mut run = StagedRun::default();
+        for sub in ["kept", "new/deeper/x", "new/y"] {
+            let mut s = Staging::new(&d.join(sub)).unwrap();
+            std::fs::write(s.path("f.txt"), b"f").unwrap();
+            run.push(s);
+        }
+        drop(run);
+        assert_eq!(names(&d), ["kept"]);
+        assert_eq!(names(&d.join("kept")), ["own.txt"]);
+        // Committed, every folder holds its file.
+        let mut run = StagedRun::default();
+        for sub in ["kept", "new/y"] {
+            let mut s = Staging::new(&d.join(sub)).unwrap();
+            std::fs::write(s.path("f.txt"), b"f").unwrap();
+            run.push(s);
+        }
+        let files = run.commit().unwrap();
+        assert_eq!(
+            files,
+            [vec![d.join("kept/f.txt")], vec![d.join("new/y/f.txt")]]
+        );
+        assert_eq!(names(&d.join("new/y")), ["f.txt"]);
+        std::fs::remove_dir_all(&d).unwrap();
     }
 }
