@@ -7,7 +7,6 @@
 //! Ownership: every object made by a `_new`/`_open`/`_push` call is freed by its `_free` (NULL
 //! is a no-op). Threads: an engine may be shared by any number of threads; a stream is used by
 //! one thread at a time; a prediction is immutable.
-#![warn(missing_docs)]
 #![allow(clippy::missing_safety_doc)]
 
 use crate::engine::StreamState;

@@ -1,7 +1,6 @@
 //! Typed configuration with the upstream keys (`LIFT.X_BOUND`, `MODEL.ENCODER.NAME`, ...) and
 //! defaults. Reads the upstream configuration as JSON; unknown keys are ignored, a value of the
 //! wrong type is an error naming the key.
-#![warn(missing_docs)]
 
 use crate::error::{Error, Result};
 use serde_json::{json, Value};

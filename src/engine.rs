@@ -1,6 +1,5 @@
 //! The embeddable engine: load once, then `predict` (batch) or `push_frame` (streaming).
 //! `Engine` is `Send + Sync`; every failure is an [`Error`], never a panic.
-#![warn(missing_docs)]
 
 use crate::config::Config;
 use crate::error::{Error, Result};

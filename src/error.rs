@@ -1,6 +1,5 @@
 //! The library's one error type. Every message names the item at fault (file, tensor, camera,
 //! key) and what was expected.
-#![warn(missing_docs)]
 
 use std::path::PathBuf;
 

@@ -4,7 +4,6 @@
 //! `refine_instance_poly` (gaps filled, sub-metre motion frozen), `_get_poly_region_in_image`
 //! (the devkit's `Box` moved into the present frame's flat lidar-ego pose, rounded to cells),
 //! `get_label` (OpenCV `fillPoly`, reproduced in [`fill_poly`]) and `get_flow_label`.
-#![warn(missing_docs)]
 
 use crate::config::Config;
 use crate::error::{Error, Result};

@@ -4,6 +4,7 @@
 //! [`model::warp`] (ego-motion warp), [`model::stconv`] (prediction), [`postprocess`]
 //! (association). [`engine::Engine`] ties them together.
 #![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used))]
+#![warn(missing_docs)]
 
 pub mod capi;
 pub mod config;

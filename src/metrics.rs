@@ -1,6 +1,5 @@
 //! The paper's metrics, as upstream computes them: IoU per class (`IntersectionOverUnion`) and
 //! the temporally consistent panoptic metric (`PanopticMetric`: VPQ = `pq[vehicle]`).
-#![warn(missing_docs)]
 
 use std::collections::{BTreeMap, HashMap};
 

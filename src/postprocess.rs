@@ -10,7 +10,6 @@
 //!
 //! Even NMS kernels (upstream crashes on them, e.g. `X_BOUND[1]` = 20) are replaced by the next
 //! odd size, so the max-pool stays centred.
-#![warn(missing_docs)]
 
 use crate::config::Config;
 use crate::error::{Error, Result};

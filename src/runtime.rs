@@ -7,7 +7,6 @@
 //! never touched: every engine call runs inside [`Runtime::install`] on the engine's own pool, so
 //! the caller's floating-point mode is the same before and after (a library must not change it
 //! behind the host's back). Results differ from IEEE-with-subnormals only by values below 1.2e-38.
-#![warn(missing_docs)]
 
 //!
 //! The workers also carry the products' [`Precision`] (f32, or bf16 on AMX tiles): a

@@ -4,7 +4,6 @@
 //! Loading is strict: the network asks for every tensor it needs through [`Vb::get`]; missing
 //! tensors, wrong shapes, non-float dtypes and unexpected network tensors are all collected and
 //! reported together by [`WeightStore::finish`], never a silent partial load.
-#![warn(missing_docs)]
 
 use crate::error::{Error, Result};
 use candle_core::{DType, Device, Tensor};

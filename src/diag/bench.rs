@@ -84,8 +84,11 @@ pub fn synthetic_inputs(cfg: &crate::Config, batch: usize, seed: u64) -> Result<
 /// Median, fastest and slowest of a set of runs, in ms.
 #[derive(Debug, Clone, Copy, Default, serde::Serialize)]
 pub struct Spread {
+    /// The median run.
     pub median: f64,
+    /// The fastest.
     pub min: f64,
+    /// The slowest.
     pub max: f64,
 }
 
@@ -101,9 +104,13 @@ fn stats(v: &mut [f64]) -> Spread {
 /// Median ms per stage.
 #[derive(Debug, Clone, Copy, Default, serde::Serialize)]
 pub struct Stages {
+    /// Encoder and depth softmax (18 images in a forward, 6 in a streaming step).
     pub encoder: f64,
+    /// Lift (frustum geometry) and splat into the BEV grid.
     pub lift_splat: f64,
+    /// The ego-motion warp of the past frames.
     pub warp: f64,
+    /// The two U-Nets and their heads.
     pub stconv_and_heads: f64,
     /// Streaming step only.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -117,8 +124,11 @@ pub struct Report {
     /// [`Engine::warm_up`]) what the first call pays, the weights' first-use forms included.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub first_forward_ms: Option<f64>,
+    /// The forward pass (3 frames, 18 images).
     pub forward_ms: Spread,
+    /// The forward's stages.
     pub stages_ms: Stages,
+    /// The association (median).
     pub postprocess_ms: f64,
     /// Median streaming step: 6 new images encoded, prediction, association.
     pub streaming_frame_ms: f64,
@@ -126,14 +136,18 @@ pub struct Report {
     pub streaming_raw_frame_ms: f64,
     /// The stages of the median streaming step.
     pub streaming_stages_ms: Stages,
+    /// Peak resident memory of the process (Linux).
     pub peak_rss_mb: Option<f64>,
+    /// Worker threads.
     pub threads: usize,
+    /// Whether subnormal floats were flushed.
     pub flush_denormals: bool,
     /// The products' precision as run (bf16 asked for on a CPU without AMX reads f32).
     pub precision: String,
     /// The bf16 kernel that ran (`Engine::bf16_kernel`), absent at f32.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub bf16_kernel: Option<String>,
+    /// Runs timed per measurement.
     pub runs: usize,
 }
 

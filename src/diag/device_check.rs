@@ -10,11 +10,16 @@ use crate::ops::splat::{splat, SplatIndex};
 use candle_core::{Device, Tensor};
 use std::sync::Arc;
 
+/// One kernel's check on the device against the CPU.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct OpCheck {
+    /// The op and shape checked.
     pub op: String,
+    /// Largest absolute difference.
     pub max_abs: f32,
+    /// Relative L2 against the CPU's result.
     pub rel_l2: f64,
+    /// Within the op's tolerance.
     pub pass: bool,
 }
 
@@ -54,6 +59,7 @@ fn conv_pair(c: &Conv, dev: &Device) -> Result<Conv> {
     Ok(d)
 }
 
+/// Checks every custom kernel on `dev` against the CPU (small random inputs).
 pub fn run(dev: &Device) -> Result<Vec<OpCheck>> {
     let mut out = Vec::new();
     let plain = |w: Tensor, b: Tensor, stride, pad, groups, transpose, act| {

@@ -31,11 +31,15 @@ pub fn rnd_tensor(shape: &[usize], seed: u64) -> crate::Result<Tensor> {
 /// value), largest absolute difference, largest reference magnitude.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct Stat {
+    /// Relative L2: ||ours - reference|| / ||reference||.
     pub rel_l2: f64,
+    /// Largest absolute difference.
     pub max_abs: f64,
+    /// Largest reference magnitude.
     pub max_ref: f64,
 }
 
+/// [`Stat`] of `ours` against `reference` (same length).
 pub fn stat(ours: &[f32], reference: &[f32]) -> Stat {
     let (mut num, mut den, mut max_abs, mut max_ref) = (0f64, 0f64, 0f64, 0f64);
     for (&x, &y) in ours.iter().zip(reference) {

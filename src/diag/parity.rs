@@ -14,6 +14,7 @@ use std::time::Instant;
 
 /// Tolerances (relative L2) of the core issue.
 pub const GEOMETRY_TOL: f64 = 1e-5;
+/// Intermediates and outputs (relative L2).
 pub const TENSOR_TOL: f64 = 1e-4;
 /// With bf16 products (`--precision bf16`): the network outputs' (segmentation, flow) rel_l2
 /// bound against upstream's f32; the intermediates are reported only. bf16 keeps 8 bits of
@@ -29,6 +30,7 @@ pub const F16_OUTPUT_TOL: f64 = 0.02;
 
 pub use super::Stat;
 
+/// [`Stat`] of `ours` against `reference` (an error when their shapes differ).
 pub fn compare(ours: &Tensor, reference: &Tensor) -> Result<Stat> {
     if ours.dims() != reference.dims() {
         return Err(Error::input(
@@ -45,12 +47,16 @@ pub fn compare(ours: &Tensor, reference: &Tensor) -> Result<Stat> {
     Ok(super::stat(&a, &b))
 }
 
+/// Cells whose instance ids agree.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct InstanceMatch {
+    /// The fraction of cells with the reference's id.
     pub match_fraction: f64,
+    /// Cells with another id.
     pub mismatched_cells: usize,
 }
 
+/// Cell-by-cell agreement of two instance maps (ids compared as they are).
 pub fn compare_instance(ours: &[i64], reference: &[i64]) -> InstanceMatch {
     let mism = ours.iter().zip(reference).filter(|(a, b)| a != b).count()
         + ours.len().abs_diff(reference.len());
@@ -64,12 +70,17 @@ pub fn compare_instance(ours: &[i64], reference: &[i64]) -> InstanceMatch {
 /// What kind of case a file holds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum CaseKind {
+    /// Inputs, intermediates and outputs of upstream's network with the case's weights.
     Network,
+    /// Upstream's association on given network outputs.
     Post,
+    /// Upstream's metrics on given prediction and ground-truth instances.
     Metrics,
+    /// Upstream's image preprocessing of a JPEG.
     Preprocess,
 }
 
+/// The kind of the case `f` holds (by its tensors' names).
 pub fn case_kind(f: &TensorFile) -> Result<CaseKind> {
     if f.has("pred_instance_0") {
         Ok(CaseKind::Metrics)
@@ -100,10 +111,13 @@ pub fn default_weights(case: &std::path::Path) -> std::path::PathBuf {
 /// Trajectory agreement of a post-processing case.
 #[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct TrajectoryMatch {
+    /// Largest centroid difference (cells).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub max_abs: Option<f64>,
+    /// Whether the trajectories' ids equal the reference's.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub ids_match: Option<bool>,
+    /// Trajectories compared.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub count: Option<usize>,
 }
@@ -111,6 +125,7 @@ pub struct TrajectoryMatch {
 /// A network case: every tensor the case holds, compared.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct NetworkReport {
+    /// Per tensor of the case: ours against upstream's.
     pub tensors: BTreeMap<String, Stat>,
     /// Association fed the reference network outputs (must be identical).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -118,8 +133,11 @@ pub struct NetworkReport {
     /// Association on our own outputs (reported only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub instance_end_to_end: Option<InstanceMatch>,
+    /// The engine's forward on the case's inputs.
     pub forward_ms: f64,
+    /// Its stages.
     pub stages_ms: crate::model::powerbev::StageTimes,
+    /// Upstream's forward time, where the case recorded it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub upstream_forward_ms: Option<f64>,
     /// The products' precision as run; bf16 and f16 are judged on the outputs
@@ -128,34 +146,51 @@ pub struct NetworkReport {
     /// The bf16 kernel that ran (`Engine::bf16_kernel`), absent at f32.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub bf16_kernel: Option<String>,
+    /// Whether every tensor is within its tolerance and the association on upstream's outputs is identical.
     pub pass: bool,
 }
 
+/// A post-processing case: the association on upstream's network outputs.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct PostReport {
+    /// Instance ids against upstream's.
     pub instance: InstanceMatch,
+    /// Trajectories against upstream's.
     pub trajectories: TrajectoryMatch,
+    /// The NMS kernel used.
     pub nms_kernel: usize,
+    /// The association's time.
     pub postprocess_ms: f64,
+    /// Instances identical, and trajectories (where the case has them) the same ids within 1e-4 cells.
     pub pass: bool,
 }
 
+/// A metrics case: the metrics on the case's instances.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct MetricsReport {
+    /// The metrics computed.
     pub metrics: crate::eval::Metrics,
+    /// Within 1e-6 of the values upstream computed (its `expected` metadata).
     pub pass: bool,
 }
 
+/// Our preprocessing against upstream's (PIL's resize, crop, normalisation).
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct PreprocessStats {
+    /// Largest pixel difference.
     pub max_abs: f64,
+    /// Mean pixel difference.
     pub mean_abs: f64,
+    /// Largest difference of the updated intrinsics.
     pub intrinsics_max_abs: f64,
 }
 
+/// A preprocessing case.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct PreprocessReport {
+    /// The differences.
     pub preprocess: PreprocessStats,
+    /// Pixels within 0.02 (mean 0.002) and intrinsics within 1e-4.
     pub pass: bool,
 }
 
@@ -163,13 +198,18 @@ pub struct PreprocessReport {
 #[derive(Debug, Clone, serde::Serialize)]
 #[serde(untagged)]
 pub enum Report {
+    /// A network case's.
     Network(NetworkReport),
+    /// A post-processing case's.
     Post(PostReport),
+    /// A metrics case's.
     Metrics(MetricsReport),
+    /// A preprocessing case's.
     Preprocess(PreprocessReport),
 }
 
 impl Report {
+    /// Whether the case passed.
     pub fn pass(&self) -> bool {
         match self {
             Report::Network(r) => r.pass,
@@ -207,6 +247,7 @@ pub fn run_case(
     }
 }
 
+/// A network case's inputs (`image`, `intrinsics`, `extrinsics`, `future_egomotion`).
 pub fn case_inputs(f: &TensorFile) -> Result<Inputs> {
     Ok(Inputs {
         image: f.f32("image")?,
@@ -321,6 +362,8 @@ pub fn post_params_for_case(f: &TensorFile) -> Result<PostParams> {
     Ok(PostParams::for_extent(x))
 }
 
+/// Runs a post-processing case: upstream's NMS parameters for its extent, the association,
+/// agreement with upstream's instances and trajectories.
 pub fn post_case(f: &TensorFile) -> Result<PostReport> {
     let p = post_params_for_case(f)?;
     let seg = f.f32("segmentation")?;
@@ -383,6 +426,7 @@ pub fn post_case(f: &TensorFile) -> Result<PostReport> {
     })
 }
 
+/// Runs a metrics case: IoU and PQ over its prediction and ground-truth instance pairs.
 pub fn metrics_case(f: &TensorFile) -> Result<MetricsReport> {
     // Batches `pred_instance_0..` / `gt_instance_0..` in order, or one unsuffixed pair.
     let mut names: Vec<(String, String)> = (0..)

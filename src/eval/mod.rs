@@ -4,7 +4,6 @@
 //! with upstream's metrics against labels built from the annotations ([`crate::labels`]):
 //! `IntersectionOverUnion(2)` on `argmax(segmentation)[:, 1:]` and `PanopticMetric(2)` on the
 //! instances `[:, 1:]`, as upstream's trainer does.
-#![warn(missing_docs)]
 
 use crate::engine::{Engine, Prediction, StreamState};
 use crate::error::{Error, Result};

@@ -1,7 +1,6 @@
 //! Sharded evaluation: which scenes a process takes ([`Shard`]), what its numbers are of
 //! ([`Identity`]), its per-window accumulators ([`State`], written atomically, resumable), and
 //! the merge of shard states into one run's report ([`merge`]).
-#![warn(missing_docs)]
 
 use super::Report;
 use crate::config::Config;

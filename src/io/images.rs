@@ -1,7 +1,6 @@
 //! Image preprocessing exactly as the upstream data pipeline: PIL bilinear resize (antialiased:
 //! the filter support widens when downscaling; 8-bit fixed-point, rounded after each pass), crop,
 //! ToTensor, ImageNet normalisation; and the matching intrinsics update.
-#![warn(missing_docs)]
 
 use crate::config::Config;
 use crate::error::{Error, Result};

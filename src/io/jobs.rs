@@ -2,7 +2,6 @@
 //! [`plan`]: independent [`Job`]s, one forward pass each, or a [`Sequence`] pushed frame by
 //! frame through the streaming path), and the outputs written atomically ([`run`]: every
 //! output folder staged, then all moved into place once the last one is written).
-#![warn(missing_docs)]
 
 use crate::config::Config;
 use crate::engine::{Engine, FrameInput, Inputs, Prediction, StreamState, Timings};

@@ -7,7 +7,6 @@
 //!   combined with the camera's own ego pose (camera timestamp) and its calibrated sensor pose.
 //! - `future_egomotion[t]` = inverse(pose(t+1)) * pose(t) from the full lidar-top ego poses, as
 //!   a 6-DoF vector; zeros (identity) where there is no next sample in the scene.
-#![warn(missing_docs)]
 
 use crate::config::Config;
 use crate::engine::Inputs;

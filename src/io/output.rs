@@ -1,6 +1,5 @@
 //! Outputs of `powerbev predict`: the BEV picture(s), prediction.json, prediction.safetensors.
 //! Everything is written into a staging folder and moved into place only when complete.
-#![warn(missing_docs)]
 
 use crate::config::Config;
 use crate::engine::{Prediction, Timings};

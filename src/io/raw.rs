@@ -3,7 +3,6 @@
 //! and nuScenes readers do (PIL-exact resize, crop, normalisation, intrinsics update), so a
 //! stream fed raw frames predicts what `powerbev predict --rig` predicts on the same pixels.
 //! The C ABI and the Python module are thin layers over this.
-#![warn(missing_docs)]
 
 use crate::config::Config;
 use crate::engine::FrameInput;

@@ -17,7 +17,6 @@
 //! ```
 //! Relative image paths are resolved against the rig file's folder. Ego motion between frames is
 //! inverse(pose(t+1)) * pose(t), as the nuScenes pipeline computes it.
-#![warn(missing_docs)]
 
 use crate::config::Config;
 use crate::engine::{FrameInput, Inputs};

@@ -1,5 +1,4 @@
 //! Reading and writing named tensors (safetensors), with clear errors naming file and tensor.
-#![warn(missing_docs)]
 
 use crate::error::{Error, Result};
 use candle_core::{DType, Device, Tensor};

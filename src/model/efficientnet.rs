@@ -57,10 +57,15 @@ fn same_pad(size: usize, k: usize, s: usize) -> Pad {
 /// One MBConv block's static description.
 #[derive(Debug, Clone, Copy)]
 pub struct BlockArgs {
+    /// Depthwise kernel size.
     pub kernel: usize,
+    /// Depthwise stride.
     pub stride: usize,
+    /// Expansion ratio (1: no expansion conv).
     pub expand: usize,
+    /// Input channels.
     pub input_filters: usize,
+    /// Output channels.
     pub output_filters: usize,
     /// Nominal input size at this block (for the static padding).
     pub image_size: usize,
@@ -205,6 +210,8 @@ impl MbConv {
     }
 }
 
+/// The truncated EfficientNet backbone (`encoder.backbone`): the stem and the MBConv blocks up
+/// to the last one the encoder reads.
 pub struct EfficientNet {
     stem: Conv,
     blocks: Vec<MbConv>,

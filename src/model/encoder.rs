@@ -59,6 +59,7 @@ pub struct Lifted {
 }
 
 impl Encoder {
+    /// The encoder of `cfg` from `encoder.*` (backbone, upsampling concat, depth layer).
     pub fn load(vb: &Vb, cfg: &Config) -> Result<Self> {
         let name = cfg.encoder.name;
         let ds = cfg.encoder.downsample;

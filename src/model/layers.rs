@@ -14,11 +14,15 @@ pub use crate::ops::conv::{Act, Pad};
 /// activation; `k1()` no padding, `k3()` padding 1 on every side.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ConvSpec {
+    /// Stride (both axes).
     pub stride: usize,
+    /// Padding [top, bottom, left, right].
     pub pad: Pad,
+    /// Groups (the channel count for a depthwise conv).
     pub groups: usize,
     /// Transposed (weights (in, out, kh, kw); output_padding 1, as upstream's upsampling).
     pub transpose: bool,
+    /// The activation applied after bias (and batch norm).
     pub act: Act,
 }
 
@@ -42,18 +46,22 @@ impl ConvSpec {
         }
     }
 
+    /// With this stride.
     pub fn stride(self, stride: usize) -> Self {
         ConvSpec { stride, ..self }
     }
 
+    /// With this padding.
     pub fn pad(self, pad: Pad) -> Self {
         ConvSpec { pad, ..self }
     }
 
+    /// With this many groups.
     pub fn groups(self, groups: usize) -> Self {
         ConvSpec { groups, ..self }
     }
 
+    /// A transposed conv.
     pub fn transposed(self) -> Self {
         ConvSpec {
             transpose: true,
@@ -61,20 +69,29 @@ impl ConvSpec {
         }
     }
 
+    /// With this activation.
     pub fn act(self, act: Act) -> Self {
         ConvSpec { act, ..self }
     }
 }
 
+/// A conv layer: weights, optional bias (batch norm folded in), geometry and activation; runs
+/// on the engine's conv op ([`crate::ops::conv`]), CPU or CUDA.
 #[derive(Debug, Clone)]
 pub struct Conv {
     /// (out, in/groups, kh, kw), or (in, out, kh, kw) when `transpose`.
     pub weight: Tensor,
+    /// (out), folded batch norm's shift included.
     pub bias: Option<Tensor>,
+    /// Stride.
     pub stride: usize,
+    /// Padding [top, bottom, left, right].
     pub pad: Pad,
+    /// Groups.
     pub groups: usize,
+    /// Transposed.
     pub transpose: bool,
+    /// Activation.
     pub act: Act,
     /// Transformed weights (Winograd, AMX-packed), made on first use (the weights never change).
     pub cache: Arc<WeightCache>,
@@ -110,6 +127,7 @@ pub fn fold_bn(w: &Tensor, bn: &Vb, eps: f64, transpose: bool) -> Result<(Tensor
 }
 
 impl Conv {
+    /// A conv of these weights (no batch norm).
     pub fn new(weight: Tensor, bias: Option<Tensor>, spec: ConvSpec) -> Conv {
         Conv {
             weight,
@@ -129,6 +147,7 @@ impl Conv {
         Ok(Conv::new(weight, Some(bias), spec))
     }
 
+    /// Its geometry and activation.
     pub fn spec(&self) -> ConvSpec {
         ConvSpec {
             stride: self.stride,
@@ -139,6 +158,7 @@ impl Conv {
         }
     }
 
+    /// Output channels.
     pub fn out_channels(&self) -> Result<usize> {
         Ok(self.weight.dim(if self.transpose { 1 } else { 0 })?)
     }
@@ -164,6 +184,8 @@ impl Conv {
         }
     }
 
+    /// The conv of `x` (N, C, H, W): the conv op's algorithm for this shape and CPU, bias,
+    /// activation.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if self.is_depthwise(x)? {
             return Ok(depthwise::depthwise_conv2d_fused(

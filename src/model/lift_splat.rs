@@ -147,6 +147,7 @@ pub fn outer_product(l: &Lifted) -> Result<Tensor> {
     Ok(x.permute((0, 2, 3, 4, 1))?.contiguous()?)
 }
 
+/// The frustum points `g` of `m` images as a (m, D, H, W, 3) tensor (the parity tap).
 pub fn geometry_tensor(g: Vec<f32>, m: usize, cfg: &Config, dev: &Device) -> Result<Tensor> {
     let (h, w) = cfg.feature_dim();
     Ok(Tensor::from_vec(g, (m, cfg.depth_bins(), h, w, 3), dev)?)

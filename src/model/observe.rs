@@ -7,11 +7,16 @@ use crate::error::Result;
 use candle_core::{Device, Tensor};
 use std::time::Instant;
 
+/// The forward pass's stages, as [`Observer`]s see them.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Stage {
+    /// The image encoder (lift: backbone, depth and context).
     Encoder,
+    /// Frustum geometry and the splat into the BEV grid.
     Splat,
+    /// The ego-motion warp of the past frames.
     Warp,
+    /// The two U-Nets and their heads.
     Stconv,
 }
 
@@ -24,13 +29,18 @@ pub enum Tap<'a> {
     EncoderFeatures(&'a Tensor),
     /// All frames' BEV features before the warp (B, S, C, X, Y).
     BevFeatures(&'a Tensor),
+    /// The BEV features after the warp (B, S, C, X, Y), without the ego-motion channels.
     BevWarped(&'a Tensor),
 }
 
+/// What a forward pass reports to: stage boundaries and, when wanted, intermediate tensors.
+/// Every method defaults to doing nothing.
 pub trait Observer {
+    /// A stage begins (on `dev`).
     fn enter(&mut self, _stage: Stage, _dev: &Device) -> Result<()> {
         Ok(())
     }
+    /// A stage ends.
     fn leave(&mut self, _stage: Stage, _dev: &Device) -> Result<()> {
         Ok(())
     }
@@ -38,6 +48,7 @@ pub trait Observer {
     fn wants_taps(&self) -> bool {
         false
     }
+    /// An intermediate tensor (only when [`Observer::wants_taps`]).
     fn tap(&mut self, _tap: Tap<'_>) -> Result<()> {
         Ok(())
     }
@@ -50,9 +61,13 @@ impl Observer for Quiet {}
 /// Milliseconds per stage, summed over the frames of a call.
 #[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct StageTimes {
+    /// Encoder (all frames).
     pub encoder_ms: f64,
+    /// Geometry and splat.
     pub splat_ms: f64,
+    /// Warp.
     pub warp_ms: f64,
+    /// STconv and heads.
     pub stconv_ms: f64,
     #[serde(skip)]
     started: Option<Instant>,
@@ -84,9 +99,13 @@ impl Observer for StageTimes {
 /// Intermediates kept for parity checks.
 #[derive(Default)]
 pub struct Intermediates {
+    /// [`Tap::Geometry`] per timestep.
     pub geometry: Vec<Tensor>,
+    /// [`Tap::EncoderFeatures`] per timestep.
     pub encoder_features: Vec<Tensor>,
+    /// [`Tap::BevFeatures`].
     pub bev_features: Option<Tensor>,
+    /// [`Tap::BevWarped`].
     pub bev_warped: Option<Tensor>,
 }
 

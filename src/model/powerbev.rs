@@ -14,7 +14,10 @@ use candle_core::Tensor;
 pub use crate::model::observe::{Intermediates, Observer, StageTimes};
 use crate::model::observe::{Stage, Tap};
 
+/// The whole network (`model.*` of an upstream checkpoint): encoder, splat, warp, the two
+/// STconv branches and their heads.
 pub struct PowerBev {
+    /// The configuration it was built for.
     pub cfg: Config,
     encoder: Encoder,
     stconv: MultiBranchSTconv,
@@ -30,6 +33,7 @@ pub struct Calib {
 }
 
 impl PowerBev {
+    /// Builds the network of `cfg`, requesting every weight from `vb` (upstream names).
     pub fn load(vb: &Vb, cfg: &Config) -> Result<Self> {
         cfg.validate()?;
         let encoder = Encoder::load(&vb.pp("encoder"), cfg)?;

@@ -107,6 +107,8 @@ fn unfold(x: &Tensor, t: usize) -> Result<Tensor> {
     Ok(x.reshape((b, t, tc / t, h, w))?)
 }
 
+/// One STconv U-Net branch (`stconv.segmentation_branch` / `flow_branch`): encoder, predictor
+/// and decoder of residual blocks, time folded into channels.
 pub struct STconv {
     encoder: Vec<Vec<Residual>>,
     predictor: Vec<Vec<Residual>>,
@@ -321,6 +323,8 @@ fn stack_blocks(a: &Residual, b: &Residual) -> Result<Option<(Residual, usize)>>
 }
 
 impl MultiBranchSTconv {
+    /// Both branches and their heads from `stconv.*`; `in_channels` per input frame (BEV
+    /// features plus the ego-motion channels).
     pub fn load(vb: &Vb, cfg: &Config, in_channels: usize) -> Result<Self> {
         let l = cfg.stconv.latent_dim;
         // In upstream's module order (the weight schema lists tensors as they are requested).

@@ -36,6 +36,7 @@ fn mul3(a: &[[f32; 3]; 3], b: &[[f32; 3]; 3]) -> [[f32; 3]; 3] {
     o
 }
 
+/// The 4x4 product `a b` in f32, each entry summed left to right.
 pub fn mul4(a: &M4, b: &M4) -> M4 {
     let mut o = [[0f32; 4]; 4];
     for i in 0..4 {

@@ -29,6 +29,7 @@ pub fn to_bf16(x: f32) -> u16 {
     ((b + 0x7fff + ((b >> 16) & 1)) >> 16) as u16
 }
 
+/// The f32 value of bf16 bits `h` (exact).
 pub fn from_bf16(h: u16) -> f32 {
     f32::from_bits((h as u32) << 16)
 }
@@ -96,12 +97,16 @@ pub const PORTABLE_ENV: &str = "POWERBEV_BF16_PORTABLE";
 /// kernel. Same packed operands in every case.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Kernel {
+    /// AMX tiles (`tdpbf16ps`).
     Amx,
+    /// AVX512-BF16 (`vdpbf16ps`) on vector registers.
     Avx512Bf16,
+    /// Plain Rust, any CPU (for tests and accuracy figures).
     Portable,
 }
 
 impl Kernel {
+    /// Its name in reports (`amx`, `avx512bf16`, `portable`).
     pub fn name(self) -> &'static str {
         match self {
             Kernel::Amx => "amx",
@@ -187,6 +192,7 @@ impl PackedA {
 }
 
 impl PackedA {
+    /// (rows, depth) of the packed matrix.
     pub fn dims(&self) -> (usize, usize) {
         (self.m, self.k)
     }
@@ -434,7 +440,9 @@ unsafe fn store_block(
 /// tile store, each in another channel plane) and back.
 #[derive(Clone, Copy)]
 pub struct TileEpilogue<'a> {
+    /// Per output channel.
     pub bias: Option<&'a [f32]>,
+    /// The activation (piecewise linear only).
     pub act: crate::ops::conv::Act,
     /// The residual, laid out as the destination (channel i at `+ i * ldc`).
     pub residual: Option<*const f32>,
@@ -882,6 +890,7 @@ unsafe fn tail_rows<T: Fn(usize, usize, &mut [f32])>(
 /// kx < stride load aligned tiles (a tile row straddling two lines loads ~6x slower; storing
 /// shifted copies for the other taps cost more in conversion than it saved).
 pub struct PairPlanes {
+    /// Padded rows.
     pub hp: usize,
     /// Pixels per stored row: `stride` phases of `half` pixels each.
     pub wp: usize,
@@ -889,7 +898,9 @@ pub struct PairPlanes {
     /// c / stride, so a stride-2 conv's tap reads contiguous pixels too (stride 1: the row as
     /// it is).
     pub half: usize,
+    /// The conv's stride.
     pub stride: usize,
+    /// Channel pairs (ceil(channels / 2)).
     pub pairs: usize,
     /// The storage (handed back to `pair_planes` for reuse) and where the planes start in it.
     pub data: Vec<u16>,

@@ -71,17 +71,25 @@ pub fn launch_dims(total: usize) -> (u32, u32) {
 pub struct ColMajorGemm {
     /// cuBLAS's `transb`: our A is stored (k x m) row-major and read transposed.
     pub trans_b: bool,
-    /// cuBLAS's m, n, k.
+    /// cuBLAS's m (rows of its column-major C: our n).
     pub m: usize,
+    /// cuBLAS's n (our m).
     pub n: usize,
+    /// cuBLAS's k (ours).
     pub k: usize,
+    /// Leading dimension of cuBLAS's A (our B).
     pub lda: usize,
+    /// Leading dimension of cuBLAS's B (our A).
     pub ldb: usize,
+    /// Leading dimension of C.
     pub ldc: usize,
-    /// Element strides between batch items of cuBLAS's A (our B), B (our A) and C.
+    /// Element stride between batch items of cuBLAS's A (our B).
     pub stride_a: usize,
+    /// Of cuBLAS's B (our A).
     pub stride_b: usize,
+    /// Of C.
     pub stride_c: usize,
+    /// Batch items.
     pub batch: usize,
 }
 

@@ -10,11 +10,17 @@ use std::sync::Arc;
 /// -1 when it is outside the grid. Laid out (samples, cameras, D, h, w).
 #[derive(Debug, Clone)]
 pub struct SplatIndex {
+    /// The cell of every frustum point (-1: outside the grid).
     pub cells: Arc<Vec<i32>>,
+    /// Samples (batch items).
     pub samples: usize,
+    /// Cameras per sample.
     pub cameras: usize,
+    /// Depth bins.
     pub depth: usize,
+    /// Feature-map pixels per camera (h * w).
     pub pixels: usize,
+    /// The BEV grid (X, Y).
     pub grid: (usize, usize),
     /// On a GPU: the same index inverted (per BEV cell, the frustum points in it), uploaded
     /// once per rig. See [`SplatIndex::on_device`].
@@ -25,7 +31,9 @@ pub struct SplatIndex {
 /// `points` (flat (sample, camera, depth, pixel) indices, ascending within a cell).
 #[derive(Debug)]
 pub struct DeviceCsr {
+    /// Where each cell's points start in `points` (the last entry: their count).
     pub offsets: Tensor,
+    /// The points, cell after cell.
     pub points: Tensor,
 }
 

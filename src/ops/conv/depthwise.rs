@@ -18,6 +18,7 @@ struct Depthwise {
     pooled: Option<std::sync::Mutex<Vec<f32>>>,
 }
 
+/// Depthwise conv of `x` (N, C, H, W) by `w` (C, 1, kh, kw), no bias, no activation.
 pub fn depthwise_conv2d(
     x: &Tensor,
     w: &Tensor,

@@ -33,9 +33,13 @@ thread_local! {
 
 /// The depthwise half: stride, padding, folded batch-norm bias, activation.
 pub struct DwSpec<'a> {
+    /// Stride.
     pub stride: usize,
+    /// Padding (top, bottom, left, right).
     pub pad: Pad,
+    /// Per channel (the folded batch norm's shift).
     pub bias: Option<&'a Tensor>,
+    /// The activation after the bias.
     pub act: Act,
 }
 

@@ -15,7 +15,8 @@ use std::sync::Arc;
 #[cfg(feature = "cuda")]
 mod cuda;
 pub mod depthwise;
-pub mod device_plan;
+#[cfg(any(test, feature = "cuda"))]
+pub(crate) mod device_plan;
 mod direct;
 pub mod epilogue;
 pub mod expand_dw;
@@ -32,11 +33,16 @@ use epilogue::Epilogue;
 pub use epilogue::{act_code, apply_act};
 pub use winograd::Tile;
 
+/// The activation after a conv's bias, applied in its epilogue.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Act {
+    /// None.
     None,
+    /// max(x, 0).
     Relu,
+    /// x for x >= 0, else slope x.
     LeakyRelu(f32),
+    /// x sigmoid(x).
     Swish,
 }
 
@@ -46,17 +52,26 @@ pub type Pad = [usize; 4];
 /// Forward, or transposed with weights (in, out, kh, kw) and PyTorch's `output_padding`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Kind {
+    /// An ordinary conv.
     Forward,
-    Transposed { output_padding: usize },
+    /// A transposed conv (PyTorch's `ConvTranspose2d`).
+    Transposed {
+        /// Extra output rows and columns at the bottom and right (PyTorch's).
+        output_padding: usize,
+    },
 }
 
 /// A convolution: what it computes, not how (see [`ConvAlgo`]). Built with
 /// `ConvOp::new(stride, pad)` and the `with_*`-style setters below.
 #[derive(Clone, Debug)]
 pub struct ConvOp {
+    /// Stride (both axes).
     pub stride: usize,
+    /// Padding (top, bottom, left, right).
     pub pad: Pad,
+    /// Forward or transposed.
     pub kind: Kind,
+    /// The activation after the bias.
     pub act: Act,
     /// Per output channel, on the op's device (the CPU kernels read a host copy).
     pub bias: Option<Tensor>,
@@ -88,6 +103,7 @@ pub enum Precision {
 }
 
 impl Precision {
+    /// Its name (`f32`, `bf16`, `f16`), as the CLI and the reports spell it.
     pub fn name(self) -> &'static str {
         match self {
             Precision::F32 => "f32",
@@ -126,6 +142,7 @@ impl std::str::FromStr for Precision {
 }
 
 impl ConvOp {
+    /// A forward conv of this stride and padding, no bias, no activation, fast paths on, f32.
     pub fn new(stride: usize, pad: Pad) -> Self {
         ConvOp {
             stride,
@@ -140,36 +157,43 @@ impl ConvOp {
         }
     }
 
+    /// Transposed, with PyTorch's `output_padding`.
     pub fn transposed(mut self, output_padding: usize) -> Self {
         self.kind = Kind::Transposed { output_padding };
         self
     }
 
+    /// With this activation.
     pub fn act(mut self, act: Act) -> Self {
         self.act = act;
         self
     }
 
+    /// With this bias.
     pub fn bias(mut self, bias: Option<Tensor>) -> Self {
         self.bias = bias;
         self
     }
 
+    /// With a per-image input scale (1x1 only).
     pub fn in_scale(mut self, scale: Option<Tensor>) -> Self {
         self.in_scale = scale;
         self
     }
 
+    /// With or without the fast paths.
     pub fn fast_paths(mut self, on: bool) -> Self {
         self.fast_paths = on;
         self
     }
 
+    /// With this precision.
     pub fn precision(mut self, precision: Precision) -> Self {
         self.precision = precision;
         self
     }
 
+    /// Keeping its weights' fast forms in `cache`.
     pub fn cache(mut self, cache: Option<Arc<WeightCache>>) -> Self {
         self.cache = cache;
         self
@@ -224,16 +248,27 @@ impl std::fmt::Debug for WeightCache {
 /// One conv's shapes: input (n, cin, h, w), kernel (cout, kh, kw), output (oh, ow).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Geometry {
+    /// Images.
     pub n: usize,
+    /// Input channels.
     pub cin: usize,
+    /// Input rows.
     pub h: usize,
+    /// Input columns.
     pub w: usize,
+    /// Output channels.
     pub cout: usize,
+    /// Kernel rows.
     pub kh: usize,
+    /// Kernel columns.
     pub kw: usize,
+    /// Stride.
     pub stride: usize,
+    /// Padding (top, bottom, left, right).
     pub pad: Pad,
+    /// Output rows.
     pub oh: usize,
+    /// Output columns.
     pub ow: usize,
 }
 
@@ -282,6 +317,7 @@ impl Geometry {
         self.kh == 1 && self.kw == 1 && self.stride == 1 && self.pad == [0; 4]
     }
 
+    /// (n, cout, oh, ow).
     pub fn out_dims(&self) -> (usize, usize, usize, usize) {
         (self.n, self.cout, self.oh, self.ow)
     }
@@ -316,6 +352,7 @@ pub enum ConvAlgo {
     Im2col,
     /// `Pointwise` and `Im2col` with bf16 products on AMX tiles (`Precision::Bf16`).
     PointwiseAmx,
+    /// (The k x k half of the above.)
     Im2colAmx,
     /// k x k of stride 1 or 2 with bf16 products on AMX, the tiles read in place from the
     /// input in channel-pair planes (implicit GEMM: no unfolding).
@@ -324,7 +361,9 @@ pub enum ConvAlgo {
     TransposedAmx,
     /// The upsampling by Winograd F(7x7, 2x2) (the AVX2 product path).
     TransposedWinograd,
+    /// k x k stride 1 by Winograd with this output tile.
     Winograd(Tile),
+    /// A transposed conv as its four output phases (upsampling by 2).
     Transposed,
     /// Stride 1 with few channels (the heads), directly on AVX-512 or AVX2 (`direct`).
     Direct,

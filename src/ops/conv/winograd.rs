@@ -16,11 +16,15 @@ use super::gemm::{matmul_into, View};
 use super::pointwise;
 use crate::ops::OutPtr;
 
-/// Winograd tile sizes: F(2x2, 3x3) and F(4x4, 3x3).
+/// Winograd tile sizes for 3x3 convs: F(m x m, 3x3) computes an m x m output tile from an
+/// (m + 2) x (m + 2) input patch with (m + 2)^2 products per channel pair instead of 9 m^2.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Tile {
+    /// F(2x2, 3x3): 16 products for 4 outputs (kept as a tested kernel).
     F2,
+    /// F(4x4, 3x3): 36 for 16.
     F4,
+    /// F(6x6, 3x3): 64 for 36 (coarser rounding; large maps on the AVX2 product path).
     F6,
 }
 
