@@ -822,3 +822,59 @@ fn a_failing_scene_leaves_no_output() {
         .collect();
     assert_eq!(left, ["mine.txt"]);
 }
+
+/// `bench --json` on a small case: every figure present and positive, and the machine named
+/// (the CPU model and its vector extensions, as /proc/cpuinfo lists them).
+#[test]
+fn bench_reports_its_figures_and_the_machine() {
+    let o = bin()
+        .args([
+            "bench",
+            "--runs",
+            "1",
+            "--warmup",
+            "0",
+            "--json",
+            "--weights",
+        ])
+        .arg(case("small_b0.weights.safetensors"))
+        .arg("--case")
+        .arg(case("small_b0.case.safetensors"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    for k in [
+        "streaming_frame_ms",
+        "streaming_raw_frame_ms",
+        "postprocess_ms",
+    ] {
+        assert!(r[k].as_f64().unwrap() > 0.0, "{k}: {r}");
+    }
+    assert!(r["forward_ms"]["median"].as_f64().unwrap() > 0.0, "{r}");
+    assert_eq!(r["precision"], "f32");
+    assert_eq!(r["runs"], 1);
+    let Ok(info) = std::fs::read_to_string("/proc/cpuinfo") else {
+        return;
+    };
+    let model = info
+        .lines()
+        .find(|l| l.starts_with("model name"))
+        .and_then(|l| l.split_once(':'))
+        .map(|(_, m)| m.trim().to_string());
+    assert_eq!(r["cpu"].as_str().map(String::from), model, "{r}");
+    let flags: Vec<&str> = info
+        .lines()
+        .find(|l| l.starts_with("flags"))
+        .map(|l| l.split_whitespace().collect())
+        .unwrap_or_default();
+    let simd: Vec<&str> = r["simd"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap())
+        .collect();
+    for f in ["avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16"] {
+        assert_eq!(simd.contains(&f), flags.contains(&f), "{f}: {simd:?}");
+    }
+}

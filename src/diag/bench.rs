@@ -140,6 +140,12 @@ pub struct Report {
     pub peak_rss_mb: Option<f64>,
     /// Worker threads.
     pub threads: usize,
+    /// The CPU (`/proc/cpuinfo`'s model name; None where unknown): the project's machines come
+    /// in more than one kind, and figures compare only within one.
+    pub cpu: Option<String>,
+    /// The vector extensions the kernels could use on it (`avx2`, `fma`, `avx512f`,
+    /// `avx512_bf16`, `amx_bf16`).
+    pub simd: Vec<&'static str>,
     /// Whether subnormal floats were flushed.
     pub flush_denormals: bool,
     /// The products' precision as run (bf16 asked for on a CPU without AMX reads f32).
@@ -192,6 +198,38 @@ pub fn median_ms(mut f: impl FnMut()) -> f64 {
             })
             .collect(),
     )
+}
+
+/// The CPU's model name (Linux `/proc/cpuinfo`), if known.
+pub fn cpu_model() -> Option<String> {
+    let s = std::fs::read_to_string("/proc/cpuinfo").ok()?;
+    let line = s.lines().find(|l| l.starts_with("model name"))?;
+    Some(line.split_once(':')?.1.trim().to_string())
+}
+
+/// The vector extensions this CPU has, of those the kernels use.
+pub fn simd_features() -> Vec<&'static str> {
+    let mut v = Vec::new();
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        for (name, on) in [
+            ("avx2", has!("avx2")),
+            ("fma", has!("fma")),
+            ("avx512f", has!("avx512f")),
+            ("avx512_bf16", has!("avx512bf16")),
+            // CPUID leaf 7 EDX bit 22 (the detection macro's AMX names are unstable).
+            (
+                "amx_bf16",
+                core::arch::x86_64::__cpuid_count(7, 0).edx >> 22 & 1 == 1,
+            ),
+        ] {
+            if on {
+                v.push(name);
+            }
+        }
+    }
+    v
 }
 
 /// Peak resident set size of this process in MB (Linux), if known.
@@ -310,6 +348,8 @@ fn run_here(engine: &Engine, inputs: &Inputs, runs: usize, warmup: usize) -> Res
         },
         peak_rss_mb: peak_rss_mb(),
         threads: engine.runtime().threads(),
+        cpu: cpu_model(),
+        simd: simd_features(),
         flush_denormals: engine.runtime().options().flush_denormals,
         precision: engine.precision().name().into(),
         bf16_kernel: engine.bf16_kernel().map(String::from),

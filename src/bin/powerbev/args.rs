@@ -45,8 +45,10 @@ pub enum Cmd {
     /// trainer build them: segmentation, instance (int64) and flow (float32) over frames t-1,
     /// t=0 and the future.
     Labels {
+        /// nuScenes dataroot (with VERSION/ tables and samples/).
         #[arg(long)]
         nuscenes: PathBuf,
+        /// nuScenes version folder under the dataroot.
         #[arg(long, default_value = "v1.0-mini")]
         version: String,
         /// The present frame of the window.
@@ -58,16 +60,20 @@ pub enum Cmd {
         /// A JSON config file, `long` or `short`.
         #[arg(long)]
         config: Option<String>,
+        /// The labels' safetensors file.
         #[arg(long)]
         out: PathBuf,
     },
     /// Compare the engine with an upstream golden case.
     Parity {
+        /// A case file (`*.case.safetensors`: network, post-processing, metrics or
+        /// preprocessing).
         #[arg(long)]
         case: PathBuf,
         /// Weights (.safetensors or .ckpt); default: the case's sibling `<name>.weights.safetensors`.
         #[arg(long)]
         weights: Option<PathBuf>,
+        /// The report as one JSON line.
         #[arg(long)]
         json: bool,
     },
@@ -79,8 +85,10 @@ pub enum Cmd {
         /// A JSON config file, `long` or `short`.
         #[arg(long)]
         config: String,
+        /// The safetensors file to write.
         #[arg(long)]
         out: PathBuf,
+        /// Seed of the random weights (the same seed, the same weights).
         #[arg(long, default_value_t = 7)]
         seed: u64,
         /// A peaky depth head, as a trained one has (its softmax underflows to subnormals).
@@ -95,6 +103,7 @@ pub enum Cmd {
         /// Or: evaluate --weights on a nuScenes split (labels from the annotations).
         #[arg(long)]
         nuscenes: Option<PathBuf>,
+        /// nuScenes version folder under the dataroot.
         #[arg(long, default_value = "v1.0-mini")]
         version: String,
         /// mini_val, mini_train, val, train, test.
@@ -103,6 +112,7 @@ pub enum Cmd {
         /// Or: these scenes (by name; repeatable).
         #[arg(long)]
         scene: Vec<String>,
+        /// Weights (.safetensors or Lightning .ckpt) to evaluate.
         #[arg(long)]
         weights: Option<PathBuf>,
         /// Write each window's outputs to DIR/<sample token>/ (the predict format).
@@ -133,11 +143,13 @@ pub enum Cmd {
         /// cost: every sample's images encoded three times), for comparison.
         #[arg(long)]
         per_window: bool,
+        /// The report as one JSON line.
         #[arg(long)]
         json: bool,
     },
     /// Time the forward pass, its stages, post-processing and streaming.
     Bench {
+        /// Weights (.safetensors or Lightning .ckpt); or --random-weights.
         #[arg(long)]
         weights: Option<PathBuf>,
         /// Deterministic random weights of a preset (no checkpoint needed).
@@ -147,39 +159,48 @@ pub enum Cmd {
         /// underflows to subnormal floats: the case that must not run slower).
         #[arg(long)]
         peaky_depth: bool,
+        /// The config of --random-weights: `long` or `short`.
         #[arg(long, default_value = "long")]
         preset: String,
         /// Inputs from a network case (default: synthetic inputs of the config's size).
         #[arg(long)]
         case: Option<PathBuf>,
+        /// Timed runs per measurement (medians reported).
         #[arg(long, default_value_t = 5)]
         runs: usize,
+        /// Untimed runs first.
         #[arg(long, default_value_t = 1)]
         warmup: usize,
+        /// The report as one JSON line.
         #[arg(long)]
         json: bool,
     },
     /// Check every custom kernel on the chosen --device against independent CPU results
     /// (small random inputs); exit 1 when one is off.
     DeviceCheck {
+        /// The checks as one JSON line.
         #[arg(long)]
         json: bool,
     },
     /// Write a rig's frames as raw RGB (binary PPM) + calibration text, for programs without an
     /// image decoder (the C/C++ examples): the exact pixels and matrices `predict --rig` uses.
     ExportRaw {
+        /// The rig file.
         #[arg(long)]
         rig: PathBuf,
+        /// The folder to write (`frames.txt` and one PPM per camera and frame).
         #[arg(long)]
         out: PathBuf,
     },
     /// Print the list of tensors the engine expects (name, shape, dtype) as JSON.
     Schema {
+        /// The config: `long` or `short`.
         #[arg(long, default_value = "long")]
         preset: String,
         /// Encoder override: efficientnet-b0 or efficientnet-b4.
         #[arg(long)]
         encoder: Option<String>,
+        /// Write the JSON here instead of stdout.
         #[arg(long)]
         out: Option<PathBuf>,
     },
