@@ -771,6 +771,35 @@ fn every_frame_of_a_rig_predicts_what_the_rig_cut_there_predicts() {
             "frame {t}: motion to the next frame"
         );
     }
+    // The library's one-forward-per-window jobs of the same source: the same folders, and
+    // inputs equal to the streamed windows' saved ones, the present frame's motion included.
+    let cfg = powerbev::Config::from_json_str(
+        &std::fs::read_to_string(fx.join("tiny_config.json")).unwrap(),
+    )
+    .unwrap();
+    let jobs = powerbev::io::jobs::jobs(
+        &cfg,
+        &powerbev::io::jobs::Source::RigFrames(full.clone()),
+        &every,
+    )
+    .unwrap();
+    assert_eq!(jobs.len(), 3);
+    for (job, t) in jobs.iter().zip(2..) {
+        assert_eq!(job.out, every.join(format!("frame{t}")));
+        let saved = TensorFile::read(&job.out.join("inputs.safetensors")).unwrap();
+        let x = &job.inputs;
+        for (name, ours) in [
+            ("image", &x.image),
+            ("intrinsics", &x.intrinsics),
+            ("extrinsics", &x.extrinsics),
+            ("future_egomotion", &x.future_egomotion),
+        ] {
+            let v = |t: &candle_core::Tensor| -> Vec<f32> {
+                t.flatten_all().unwrap().to_vec1().unwrap()
+            };
+            assert!(v(ours) == v(&saved.f32(name).unwrap()), "frame {t}: {name}");
+        }
+    }
 }
 
 /// A scene whose last sample has a broken image fails with exit 2 naming the file, and leaves

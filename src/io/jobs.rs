@@ -90,8 +90,8 @@ pub fn plan(cfg: &Config, source: &Source, out: &Path) -> Result<Plan> {
     }
 }
 
-/// The jobs of `source` as independent forward passes, writing under `out` (per sample token
-/// when a scene has several; a rig's frames as one job at its last frame).
+/// The jobs of `source` as independent forward passes, one per window, writing under `out` as
+/// [`plan`] does (per sample token, or per rig frame, when there are several).
 pub fn jobs(cfg: &Config, source: &Source, out: &Path) -> Result<Vec<Job>> {
     match source {
         Source::NuScenes {
@@ -100,7 +100,7 @@ pub fn jobs(cfg: &Config, source: &Source, out: &Path) -> Result<Vec<Job>> {
             sample,
             scene,
         } => nuscenes_jobs(cfg, root, version, sample.as_deref(), scene.as_deref(), out),
-        Source::Rig(r) | Source::RigFrames(r) => {
+        Source::Rig(r) => {
             let (rig, dir) = Rig::read(r)?;
             Ok(vec![Job {
                 out: out.to_path_buf(),
@@ -108,6 +108,27 @@ pub fn jobs(cfg: &Config, source: &Source, out: &Path) -> Result<Vec<Job>> {
                 meta: serde_json::json!({"source": "rig", "file": r}),
                 ground_truth: None,
             }])
+        }
+        // One forward per window (the naive cost; `plan` streams them), laid out as
+        // `Sequence::rig` lays them out.
+        Source::RigFrames(r) => {
+            let seq = Sequence::rig(cfg, r, out)?;
+            let Frames::Rig { rig, dir } = &seq.frames else {
+                return Err(Error::Internal("a rig sequence without a rig".into()));
+            };
+            seq.outputs
+                .iter()
+                .enumerate()
+                .filter_map(|(t, o)| o.as_ref().map(|o| (t, o)))
+                .map(|(t, (out, meta))| {
+                    Ok(Job {
+                        out: out.clone(),
+                        inputs: rig.inputs_ending_at(cfg, dir, t)?,
+                        meta: meta.clone(),
+                        ground_truth: None,
+                    })
+                })
+                .collect()
         }
         Source::Tensors(t) => Ok(vec![Job {
             out: out.to_path_buf(),

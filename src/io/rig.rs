@@ -100,21 +100,29 @@ impl Rig {
 
     /// Network inputs (batch 1) from the last S frames of the rig.
     pub fn inputs(&self, cfg: &Config, dir: &Path) -> Result<Inputs> {
+        self.inputs_ending_at(cfg, dir, self.frames.len().saturating_sub(1))
+    }
+
+    /// Network inputs (batch 1) from the S frames ending at frame `last` (0 = the oldest).
+    pub fn inputs_ending_at(&self, cfg: &Config, dir: &Path, last: usize) -> Result<Inputs> {
         let s = cfg.time_receptive_field;
-        if self.frames.len() < s {
+        if last >= self.frames.len() || last + 1 < s {
             return Err(Error::input(
                 "rig frames",
-                format!("{} frames, the model needs {s}", self.frames.len()),
+                format!(
+                    "{} frames, the model needs {s} ending at frame {last}",
+                    self.frames.len()
+                ),
             ));
         }
-        let first = self.frames.len() - s;
+        let first = last + 1 - s;
         let (h, w) = cfg.image.final_dim;
         let n = cfg.n_cameras();
         let mut image = Vec::with_capacity(s * n * 3 * h * w);
         let mut intr: Vec<f32> = Vec::new();
         let mut extr: Vec<f32> = Vec::new();
         let mut ego = Vec::new();
-        for t in first..self.frames.len() {
+        for t in first..=last {
             let (im, k, e) = self.frame_data(cfg, dir, t)?;
             image.extend(im);
             intr.extend(k);
