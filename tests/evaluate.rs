@@ -393,7 +393,7 @@ fn predict_on_an_annotated_sample_scores_it() {
 }
 
 /// The naive per-window path (each window's three frames encoded afresh) scores the same
-/// windows the same as the streaming path.
+/// windows exactly as the streaming path.
 #[test]
 fn per_window_evaluation_agrees_with_streaming() {
     let dir = tmpdir("per-window");
@@ -401,14 +401,10 @@ fn per_window_evaluation_agrees_with_streaming() {
     let w = json(&evaluate(&["--per-window"], &[], &dir));
     assert_eq!(s["sample_tokens"], w["sample_tokens"]);
     for k in ["iou", "pq", "sq", "rq", "denominator"] {
+        // Streaming predicts what one forward per window predicts, bit for bit: the same
+        // metrics, exactly.
         let a: Vec<f64> = serde_json::from_value(s["metrics"][k].clone()).unwrap();
         let b: Vec<f64> = serde_json::from_value(w["metrics"][k].clone()).unwrap();
-        assert_eq!(a.len(), b.len());
-        for (x, y) in a.iter().zip(&b) {
-            assert!(
-                (x - y).abs() <= 1e-3 * y.abs().max(1.0),
-                "{k}: {a:?} vs {b:?}"
-            );
-        }
+        assert_eq!(a, b, "{k}");
     }
 }
