@@ -323,6 +323,14 @@ fn bad_weights_and_configs_exit_2() {
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.contains("missing.safetensors"), "{err}");
     assert_eq!(err.matches("No such file").count(), 1, "{err}");
+    // Writing into folders that do not exist yet creates them.
+    let nested = d.join("new/sub/w.safetensors");
+    let st = bin()
+        .args(["init-weights", "--config", "short", "--out"])
+        .arg(&nested)
+        .status()
+        .unwrap();
+    assert!(st.success() && nested.exists());
     let junk = d.join("junk.safetensors");
     std::fs::write(&junk, b"\x10\x00\x00\x00\x00\x00\x00\x00{not json}").unwrap();
     expect_bad(
