@@ -168,6 +168,59 @@ fn a_rejected_raw_frame_names_the_camera_and_leaves_the_stream_as_it_was() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("camera 4 (CAM_BACK) rgb"), "{err}");
+    // Sizes whose byte extent wraps around the address range: an error before any pixel is
+    // read (a wrapped length would let the reader outrun the 1800-byte buffer).
+    for (width, height, stride) in [(30, 3, usize::MAX / 2 + 1), (30, 20, usize::MAX / 8)] {
+        cams[2] = RawCamera {
+            width,
+            height,
+            stride,
+            ..cam(good)
+        };
+        let err = e
+            .push_raw(
+                &mut st,
+                &RawFrame {
+                    cameras: &cams,
+                    ego_to_world: pose,
+                },
+            )
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("camera 2 (CAM_FRONT_RIGHT)") && err.contains("overflows"),
+            "{width}x{height} at {stride}: {err}"
+        );
+    }
+    for (width, height, stride) in [(usize::MAX / 3 + 1, 2, usize::MAX), (30, 3, usize::MAX)] {
+        let err = powerbev::io::raw::buffer_len("image", width, height, stride).unwrap_err();
+        assert!(err.to_string().contains("overflows"), "{err}");
+    }
+    // A real buffer of an absurd width: refused by name, not an allocation of its resize.
+    let wide = vec![0u8; 3 * 40_000];
+    cams[2] = RawCamera {
+        rgb: &wide,
+        width: 40_000,
+        height: 1,
+        stride: 3 * 40_000,
+        ..cam(good)
+    };
+    let err = e
+        .push_raw(
+            &mut st,
+            &RawFrame {
+                cameras: &cams,
+                ego_to_world: pose,
+            },
+        )
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("camera 2 (CAM_FRONT_RIGHT)") && err.contains("above 32768"),
+        "{err}"
+    );
+    assert!(st.is_empty());
+    cams[2] = cam(good);
     cams[4] = cam(good);
     e.push_raw(
         &mut st,

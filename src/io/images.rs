@@ -50,6 +50,11 @@ pub fn load_rgb(path: &Path) -> Result<Rgb8> {
     })
 }
 
+/// The largest camera image side (pixels) the readers take: far above any camera's, and low
+/// enough that the resize's buffers for it can be allocated (an absurd size from a corrupt
+/// header or a wrong stride field is an error, not an out-of-memory abort).
+pub const MAX_IMAGE_SIDE: usize = 1 << 15;
+
 /// Upstream `get_resizing_and_cropping_parameters` for an image of the given size.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ResizeCrop {
@@ -65,6 +70,12 @@ impl ResizeCrop {
     /// From the config and the real frame size (the upstream uses ORIGINAL_WIDTH/HEIGHT; any
     /// input resolution works by scaling the actual frame).
     pub fn for_frame(cfg: &Config, width: usize, height: usize) -> Result<Self> {
+        if width.max(height) > MAX_IMAGE_SIDE {
+            return Err(Error::input(
+                "image",
+                format!("{width}x{height}: a side above {MAX_IMAGE_SIDE} pixels"),
+            ));
+        }
         let s = cfg.image.resize_scale;
         let rw = (width as f64 * s) as usize;
         let rh = (height as f64 * s) as usize;

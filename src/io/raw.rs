@@ -51,18 +51,29 @@ fn camera_item(cfg: &Config, i: usize) -> String {
 }
 
 /// The bytes an image of `height` rows `stride` apart occupies (the last row only `3 * width`),
-/// or an error naming `item` when the stride is below a row of pixels.
+/// or an error naming `item` when the stride is below a row of pixels or the extent does not fit
+/// in memory's address range (no wrapped length can let a reader outrun the buffer).
 pub fn buffer_len(item: &str, width: usize, height: usize, stride: usize) -> Result<usize> {
-    if stride < 3 * width {
+    let too_large = || {
+        Error::input(
+            format!("{item} width/height/stride"),
+            format!("{width}x{height} at stride {stride} overflows the address range"),
+        )
+    };
+    let row = width.checked_mul(3).ok_or_else(too_large)?;
+    if stride < row {
         return Err(Error::input(
             format!("{item} stride"),
-            format!("{stride} bytes per row, below 3 * width = {}", 3 * width),
+            format!("{stride} bytes per row, below 3 * width = {row}"),
         ));
     }
-    Ok(match height {
-        0 => 0,
-        h => stride * (h - 1) + 3 * width,
-    })
+    match height {
+        0 => Ok(0),
+        h => stride
+            .checked_mul(h - 1)
+            .and_then(|b| b.checked_add(row))
+            .ok_or_else(too_large),
+    }
 }
 
 /// Checks a raw frame without touching its pixels beyond the declared extent, naming the camera
@@ -85,6 +96,17 @@ pub fn validate(cfg: &Config, f: &RawFrame) -> Result<()> {
             return Err(Error::input(
                 format!("{item} width/height"),
                 format!("empty image {}x{}", c.width, c.height),
+            ));
+        }
+        if c.width.max(c.height) > images::MAX_IMAGE_SIDE {
+            return Err(Error::input(
+                format!("{item} width/height"),
+                format!(
+                    "{}x{}: a side above {} pixels",
+                    c.width,
+                    c.height,
+                    images::MAX_IMAGE_SIDE
+                ),
             ));
         }
         let need = buffer_len(&item, c.width, c.height, c.stride)?;
