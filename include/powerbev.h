@@ -40,11 +40,11 @@ typedef struct {
    */
   const uint8_t *rgb;
   /**
-   * Original resolution (the engine resizes and crops as upstream).
+   * Original resolution (the engine resizes and crops as upstream); at most 32768.
    */
   uint32_t width;
   /**
-   * Original rows.
+   * Original rows; at most 32768.
    */
   uint32_t height;
   /**

@@ -38,9 +38,9 @@ pub struct PowerbevPrediction {
 pub struct PowerbevCamera {
     /// 8-bit RGB, interleaved, row-major, as camera drivers deliver.
     pub rgb: *const u8,
-    /// Original resolution (the engine resizes and crops as upstream).
+    /// Original resolution (the engine resizes and crops as upstream); at most 32768.
     pub width: u32,
-    /// Original rows.
+    /// Original rows; at most 32768.
     pub height: u32,
     /// Bytes per row, >= 3 * width.
     pub stride: u32,

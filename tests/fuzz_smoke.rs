@@ -1,6 +1,6 @@
 //! Bounded mutation fuzzing of every parser a user's bytes reach (safetensors and .ckpt weights,
-//! config JSON, rig JSON, nuScenes tables): thousands of corrupted inputs, each must give an
-//! `Err` or `Ok`, never a panic. The coverage-guided targets live in fuzz/ (cargo fuzz).
+//! config JSON, rig JSON, nuScenes tables) and of the raw-frame path (`io::raw`): thousands of
+//! corrupted inputs, each must give an `Err` or `Ok`, never a panic. The coverage-guided targets live in fuzz/ (cargo fuzz).
 
 mod common;
 use candle_core::Device;
@@ -194,4 +194,135 @@ fn nuscenes_tables_never_panic() {
             }
         });
     }
+}
+
+/// Raw camera frames as a C or Python caller hands them over (`io::raw::frame_input`, under
+/// `Engine::push_raw`): half the frames sound (random sizes from 8 to 127 pixels, strides at or
+/// above a row), the others with one camera's size, stride, buffer, intrinsics or pose made
+/// absurd (empty to 2^63 sides, strides below a row or wrapping the address range, short
+/// buffers, singular, non-rigid or NaN matrices), or a camera missing. Each frame must give an
+/// error naming what is wrong, or the network's input shapes; never a panic.
+#[test]
+fn raw_frames_never_panic() {
+    use powerbev::io::raw::{frame_input, RawCamera, RawFrame};
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let cfg = powerbev::Config::from_json_str(
+        &std::fs::read_to_string(root.join("fixtures/tiny_config.json")).unwrap(),
+    )
+    .unwrap();
+    let n = cfg.n_cameras();
+    let (fh, fw) = cfg.image.final_dim;
+    let mut r = Rng(0x9E37_79B9_7F4A_7C15);
+    let sides = [
+        0usize,
+        1,
+        2,
+        3,
+        7,
+        1600,
+        32768,
+        32769,
+        1 << 31,
+        usize::MAX / 3 + 1,
+    ];
+    let floats = [0.0f32, -1.0, 1e-30, 1e30, f32::NAN, f32::INFINITY, 0.5];
+    let (mut oks, mut errs) = (0, 0);
+    for case in 0..2000 {
+        // (camera, fault): fault 0 none, 1 size, 2 stride, 3 short buffer, 4 intrinsics,
+        // 5 cam_to_ego, 6 ego_to_world, 7 a camera missing.
+        let (bad, fault) = match r.below(2) {
+            0 => (n, 0),
+            _ => (r.below(n), 1 + r.below(7)),
+        };
+        let mut bufs = Vec::new();
+        let mut dims = Vec::new();
+        for c in 0..n {
+            let (mut w, mut h) = (8 + r.below(120), 8 + r.below(120));
+            if c == bad && fault == 1 {
+                match r.below(2) {
+                    0 => w = sides[r.below(sides.len())],
+                    _ => h = sides[r.below(sides.len())],
+                }
+            }
+            let row = w.saturating_mul(3);
+            let mut stride = row + r.below(2) * r.below(17);
+            if c == bad && fault == 2 {
+                stride = match r.below(2) {
+                    0 => row.saturating_sub(1 + r.below(3)),
+                    _ => usize::MAX / (1 + r.below(4)) + r.below(2),
+                };
+            }
+            let need = match h {
+                0 => Some(0),
+                h => stride.checked_mul(h - 1).and_then(|b| b.checked_add(row)),
+            };
+            // A buffer of the declared extent when it is small enough to hold, else a short one.
+            let mut len = match need {
+                Some(l) if l <= 1 << 22 => l,
+                _ => r.below(4096),
+            };
+            if c == bad && fault == 3 {
+                len = len.saturating_sub(1 + r.below(len.max(1)));
+            }
+            bufs.push((0..len).map(|i| (i * 31 + case) as u8).collect::<Vec<u8>>());
+            dims.push((w, h, stride));
+        }
+        let mut cams: Vec<RawCamera> = bufs
+            .iter()
+            .zip(&dims)
+            .map(|(b, &(width, height, stride))| RawCamera {
+                rgb: b,
+                width,
+                height,
+                stride,
+                intrinsics: [[20.0, 0.0, 15.0], [0.0, 20.0, 10.0], [0.0, 0.0, 1.0]],
+                cam_to_ego: [
+                    [0.0, 0.0, 1.0, 1.5],
+                    [-1.0, 0.0, 0.0, 0.0],
+                    [0.0, -1.0, 0.0, 1.6],
+                    [0.0, 0.0, 0.0, 1.0],
+                ],
+            })
+            .collect();
+        let mut world = [[0f64; 4]; 4];
+        for (i, row) in world.iter_mut().enumerate() {
+            row[i] = 1.0;
+        }
+        let v = floats[r.below(floats.len())];
+        let (i, j) = (r.below(4), r.below(4));
+        match fault {
+            4 => cams[bad].intrinsics[i % 3][j % 3] = v,
+            5 => cams[bad].cam_to_ego[i][j] = v,
+            6 => world[i][j] = f64::from(v),
+            7 => {
+                cams.remove(bad);
+            }
+            _ => {}
+        }
+        let frame = RawFrame {
+            cameras: &cams,
+            ego_to_world: world,
+        };
+        let previous = (r.below(2) == 0).then_some(world);
+        let got = catch_unwind(AssertUnwindSafe(|| {
+            frame_input(&cfg, &frame, previous.as_ref())
+        }));
+        match got {
+            Err(_) => panic!("panic on raw frame {case} (fault {fault} at {bad}): {dims:?}"),
+            Ok(Ok(fi)) => {
+                assert_eq!(fi.image.dims(), &[n, 3, fh, fw], "frame {case}");
+                oks += 1;
+            }
+            Ok(Err(e)) => {
+                let msg = e.to_string();
+                assert!(
+                    msg.contains("camera") || msg.contains("ego_to_world"),
+                    "frame {case}: the error names no camera or field: {msg}"
+                );
+                errs += 1;
+            }
+        }
+    }
+    // Both outcomes exercised, so the generator reaches past validation.
+    assert!(oks > 500 && errs > 500, "{oks} accepted, {errs} refused");
 }
