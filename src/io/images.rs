@@ -414,6 +414,20 @@ mod tests {
     }
 
     #[test]
+    fn frame_sizes_up_to_the_largest_side_resize_and_beyond_it_are_refused() {
+        let cfg = Config::long();
+        let rc = ResizeCrop::for_frame(&cfg, MAX_IMAGE_SIDE, 900).unwrap();
+        assert_eq!(
+            rc.resize.0,
+            (MAX_IMAGE_SIDE as f64 * cfg.image.resize_scale) as usize
+        );
+        for (w, h) in [(MAX_IMAGE_SIDE + 1, 900), (1600, MAX_IMAGE_SIDE + 1)] {
+            let err = ResizeCrop::for_frame(&cfg, w, h).unwrap_err().to_string();
+            assert!(err.contains("above 32768"), "{w}x{h}: {err}");
+        }
+    }
+
+    #[test]
     fn preprocessing_only_the_crop_gives_the_plain_bits() {
         // (source w, h, resized w, h, crop l, t, r, b): downscales by 0.3 and odd factors,
         // upscales, crops reaching past the resized image on every side it can, a crop that
