@@ -25,6 +25,13 @@ fn check_case(case_file: &str, weights: &str, expect: &[&str]) {
         };
         assert!(rel <= tol, "{case_file} {name}: rel_l2 {rel} > {tol}");
     }
+    if expect.contains(&"geometry") {
+        // The frustum and the camera transforms in upstream's float32 order (torch.linspace's
+        // fused `end - step * k`, the correctly rounded intrinsics inverse): every coordinate
+        // bit for bit, since a point an ulp across a BEV cell boundary moves to the next cell.
+        let max_abs = report["tensors"]["geometry"]["max_abs"].as_f64().unwrap();
+        assert_eq!(max_abs, 0.0, "{case_file}: geometry not bit-exact");
+    }
     assert_eq!(
         report["instance"]["mismatched_cells"], 0,
         "{case_file}: instance differs"

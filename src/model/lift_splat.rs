@@ -16,7 +16,10 @@ pub fn frustum(cfg: &Config) -> Vec<[f32; 3]> {
     let [d0, _, ds] = cfg.lift.d_bound;
     let d = cfg.depth_bins();
     let lin = |n: usize, end: f32| -> Vec<f32> {
-        // torch.linspace(0, end, n) in float32 (symmetric evaluation).
+        // torch.linspace(0, end, n) in float32 as its CPU kernel computes it: from the start
+        // below halfway, from the end above, `end - step * k` fused into one rounding (the
+        // compiled kernel's multiply-add; two roundings put a third of a 60-wide row's upper
+        // half an ulp off, and so frustum points across BEV cell boundaries).
         if n == 1 {
             return vec![0.0];
         }
@@ -26,7 +29,7 @@ pub fn frustum(cfg: &Config) -> Vec<[f32; 3]> {
                 if i < n / 2 {
                     step * i as f32
                 } else {
-                    end - step * (n - 1 - i) as f32
+                    (-step).mul_add((n - 1 - i) as f32, end)
                 }
             })
             .collect()
@@ -78,6 +81,14 @@ pub fn geometry(
 }
 
 /// Inverse of a 3x3 matrix, in f64 then rounded to f32; None when singular or non-finite.
+///
+/// Upstream's `torch.inverse` in float32 is LAPACK's, whose rounding depends on the build and the
+/// CPU: on the shared golden cases it is this correctly rounded inverse, bit for bit (with the
+/// frustum as `frustum` computes it, every coordinate of their geometry is reproduced); torch
+/// with MKL on an AMD EPYC computes the reference LAPACK's order instead (-cx * (1/fx), two
+/// roundings), an ulp apart in about one element in nine. A frustum point within an ulp of a
+/// BEV cell boundary then lands in the neighbouring cell (docs/performance.md, nineteenth
+/// session: one such point at full size).
 fn invert3(k: &[[f32; 3]; 3]) -> Option<[[f32; 3]; 3]> {
     let m = nalgebra::Matrix3::from_fn(|i, j| k[i][j] as f64);
     if !m.iter().all(|v| v.is_finite()) {
