@@ -25,6 +25,23 @@ fn check_case(case_file: &str, weights: &str, expect: &[&str]) {
         };
         assert!(rel <= tol, "{case_file} {name}: rel_l2 {rel} > {tol}");
     }
+    if expect.contains(&"bev_features") {
+        // Each stage after the lift on upstream's own input: the splat against the exact sum of
+        // upstream's own features, the warp, the STconv + heads.
+        let st = &report["stages"];
+        for stage in ["splat", "warp", "segmentation", "instance_flow"] {
+            let rel = st[stage]["rel_l2"]
+                .as_f64()
+                .unwrap_or_else(|| panic!("{case_file}: stage {stage} not compared"));
+            assert!(rel <= TENSOR_TOL, "{case_file} stage {stage}: rel_l2 {rel}");
+        }
+        // Upstream's float32 cumulative sum is not exact, so the exact sum differs from it.
+        let up = st["upstream_splat_error"].as_f64().unwrap();
+        assert!(
+            up > 0.0 && up < TENSOR_TOL,
+            "{case_file}: upstream splat error {up}"
+        );
+    }
     if expect.contains(&"geometry") {
         // The frustum and the camera transforms in upstream's float32 order (torch.linspace's
         // fused `end - step * k`, the correctly rounded intrinsics inverse): every coordinate
@@ -64,6 +81,35 @@ fn small_b4_batch2_every_stage() {
         "small_b4.weights.safetensors",
         &ALL,
     );
+}
+
+#[test]
+fn a_stage_off_fails_end_to_end_and_on_upstreams_own_input() {
+    // A planted 1e-3 error in upstream's warped frames or segmentation must fail the case: the
+    // stage route (each stage on upstream's own input) cannot hide a wrong stage.
+    let f = TensorFile::read(&case("small_b0.case.safetensors")).unwrap();
+    let cfg = Config::from_json_str(f.meta("config").unwrap()).unwrap();
+    let engine = Engine::from_file(
+        &case("small_b0.weights.safetensors"),
+        Some(cfg),
+        &Device::Cpu,
+    )
+    .unwrap();
+    for name in ["bev_warped", "segmentation"] {
+        let mut tensors = f.tensors.clone();
+        let off = tensors[name].affine(1.001, 0.0).unwrap();
+        tensors.insert(name.to_string(), off);
+        let g = TensorFile {
+            path: f.path.clone(),
+            tensors,
+            metadata: f.metadata.clone(),
+        };
+        let r = parity::network_case(&engine, &g).unwrap();
+        assert!(r.tensors[name].rel_l2 > TENSOR_TOL, "{name}");
+        let stages = r.stages.as_ref().expect("stages compared");
+        assert!(!stages.pass(), "{name} off by 1e-3: stages passed");
+        assert!(!r.pass, "{name} off by 1e-3: the case passed");
+    }
 }
 
 #[test]

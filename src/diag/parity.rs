@@ -146,8 +146,151 @@ pub struct NetworkReport {
     /// The bf16 kernel that ran (`Engine::bf16_kernel`), absent at f32.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub bf16_kernel: Option<String>,
-    /// Whether every tensor is within its tolerance and the association on upstream's outputs is identical.
+    /// Each stage after the lift run on upstream's own input for it (f32 cases holding the
+    /// intermediates).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub stages: Option<StageParity>,
+    /// Whether geometry and encoder features are within tolerance, the later tensors too (end
+    /// to end) or else every later stage on upstream's own input ([`StageParity::pass`]), and
+    /// the association on upstream's outputs identical.
     pub pass: bool,
+}
+
+/// The stages after the lift, each fed upstream's own input for it, so that upstream's own
+/// rounding in one stage does not count against the next: the splat against the exact (f64)
+/// sum of upstream's encoder features into upstream's cells (upstream sums by a float32
+/// cumulative sum over all of a sample's points, whose rounding grows with the running total:
+/// `upstream_splat_error`), the warp of upstream's BEV features, the STconv + heads on
+/// upstream's warped frames.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct StageParity {
+    /// Upstream's BEV features against the exact sum of its own features (its own error).
+    pub upstream_splat_error: f64,
+    /// Our BEV features against that exact sum.
+    pub splat: Stat,
+    /// Our warp of upstream's BEV features against upstream's warped frames.
+    pub warp: Stat,
+    /// Our segmentation from upstream's warped frames against upstream's.
+    pub segmentation: Stat,
+    /// Our flow from upstream's warped frames against upstream's.
+    pub instance_flow: Stat,
+}
+
+impl StageParity {
+    /// Every stage within [`TENSOR_TOL`].
+    pub fn pass(&self) -> bool {
+        [
+            &self.splat,
+            &self.warp,
+            &self.segmentation,
+            &self.instance_flow,
+        ]
+        .iter()
+        .all(|s| s.rel_l2 <= TENSOR_TOL)
+    }
+}
+
+/// The exact (f64) sum of upstream's lifted features (B*S, N, D, h, w, C) into the cells its
+/// geometry (B*S, N, D, h, w, 3) gives, as upstream's splat would with exact arithmetic:
+/// (B*S, C, X, Y), rounded to f32 once.
+fn exact_splat(cfg: &crate::Config, features: &Tensor, geometry: &Tensor) -> Result<Tensor> {
+    let d = features.dims().to_vec();
+    if d.len() != 6 || geometry.dims()[..5] != d[..5] {
+        return Err(Error::input(
+            "encoder_features",
+            format!("shape {d:?} against geometry {:?}", geometry.dims()),
+        ));
+    }
+    let (samples, cameras, c) = (d[0], d[1], d[5]);
+    let geo: Vec<f32> = geometry.flatten_all()?.to_vec1()?;
+    let feat: Vec<f32> = features.flatten_all()?.to_vec1()?;
+    let index = crate::model::lift_splat::splat_index(cfg, &geo, samples, cameras);
+    let (gx, gy) = index.grid;
+    let cells = gx * gy;
+    let per_sample = index.cells.len() / samples.max(1);
+    let mut acc = vec![0f64; samples * c * cells];
+    for (i, &k) in index.cells.iter().enumerate() {
+        if k < 0 {
+            continue;
+        }
+        let base = (i / per_sample) * c * cells + k as usize;
+        for (ch, &v) in feat[i * c..(i + 1) * c].iter().enumerate() {
+            acc[base + ch * cells] += v as f64;
+        }
+    }
+    let out: Vec<f32> = acc.iter().map(|&v| v as f32).collect();
+    Ok(Tensor::from_vec(
+        out,
+        (samples, c, gx, gy),
+        &candle_core::Device::Cpu,
+    )?)
+}
+
+/// [`StageParity`] for a case holding upstream's intermediates (None otherwise).
+fn stage_parity(
+    engine: &Engine,
+    f: &TensorFile,
+    ours_bev: Option<&Tensor>,
+) -> Result<Option<StageParity>> {
+    let names = [
+        "encoder_features",
+        "geometry",
+        "bev_features",
+        "bev_warped",
+        "segmentation",
+        "instance_flow",
+        "future_egomotion",
+    ];
+    let Some(ours_bev) = ours_bev else {
+        return Ok(None);
+    };
+    if !names.iter().all(|n| f.has(n)) {
+        return Ok(None);
+    }
+    let cfg = engine.config();
+    let up_bev = f.f32("bev_features")?;
+    let exact = exact_splat(cfg, &f.f32("encoder_features")?, &f.f32("geometry")?)?
+        .reshape(up_bev.dims())?;
+    let upstream_splat_error = compare(&up_bev, &exact)?.rel_l2;
+    let splat = compare(&ours_bev.to_device(&candle_core::Device::Cpu)?, &exact)?;
+    let dev = engine.device();
+    let egomotion = f.f32("future_egomotion")?;
+    let s = up_bev.dim(1)?;
+    let ego_s = egomotion.narrow(1, 0, s)?;
+    let rows = crate::model::powerbev::egomotion_rows(&ego_s)?;
+    let egopose = cfg.stconv.input_egopose;
+    let extent = cfg.spatial_extent();
+    let c = up_bev.dim(2)?;
+    let warped_ours = engine.run(|| {
+        crate::model::warp::stconv_input(
+            &up_bev.to_device(dev)?,
+            &ego_s.to_device(dev)?,
+            &rows,
+            extent,
+            false,
+        )
+    })?;
+    let warp = compare(
+        &warped_ours
+            .narrow(2, 0, c)?
+            .to_device(&candle_core::Device::Cpu)?,
+        &f.f32("bev_warped")?,
+    )?;
+    let up_warped = f.f32("bev_warped")?;
+    let x = if egopose {
+        crate::model::warp::append_egopose(&up_warped, &ego_s)?
+    } else {
+        up_warped
+    };
+    let (seg, flow) = engine.run(|| engine.model().stconv_only(&x.to_device(dev)?))?;
+    let cpu = candle_core::Device::Cpu;
+    Ok(Some(StageParity {
+        upstream_splat_error,
+        splat,
+        warp,
+        segmentation: compare(&seg.to_device(&cpu)?, &f.f32("segmentation")?)?,
+        instance_flow: compare(&flow.to_device(&cpu)?, &f.f32("instance_flow")?)?,
+    }))
 }
 
 /// A post-processing case: the association on upstream's network outputs.
@@ -283,6 +426,7 @@ pub fn network_case(engine: &Engine, f: &TensorFile) -> Result<NetworkReport> {
     let mut ours: BTreeMap<&str, Tensor> = BTreeMap::new();
     ours.insert("geometry", regroup(&keep.geometry)?);
     ours.insert("encoder_features", regroup(&keep.encoder_features)?);
+    let ours_bev = keep.bev_features.clone();
     if let Some(t) = keep.bev_features.take() {
         ours.insert("bev_features", t);
     }
@@ -292,7 +436,7 @@ pub fn network_case(engine: &Engine, f: &TensorFile) -> Result<NetworkReport> {
     ours.insert("segmentation", seg.clone());
     ours.insert("instance_flow", flow.clone());
     let mut tensors = BTreeMap::new();
-    let mut pass = true;
+    let (mut pass, mut later_pass) = (true, true);
     let precision = engine.precision();
     let reduced = match precision {
         crate::runtime::Precision::F32 => None,
@@ -310,9 +454,20 @@ pub fn network_case(engine: &Engine, f: &TensorFile) -> Result<NetworkReport> {
             (_, Some(_)) => None,
             (_, None) => Some(TENSOR_TOL),
         };
-        pass &= tol.is_none_or(|tol| st.rel_l2 <= tol);
+        let ok = tol.is_none_or(|tol| st.rel_l2 <= tol);
+        match *name {
+            "geometry" | "encoder_features" => pass &= ok,
+            _ => later_pass &= ok,
+        }
         tensors.insert(name.to_string(), st);
     }
+    // f32: each later stage on upstream's own input too; at full size upstream's own splat
+    // rounding (its float32 cumulative sum) can exceed the tolerance end to end.
+    let stages = match reduced {
+        None => stage_parity(engine, f, ours_bev.as_ref())?,
+        Some(_) => None,
+    };
+    pass &= later_pass || stages.as_ref().is_some_and(StageParity::pass);
     let (mut instance, mut instance_end_to_end) = (None, None);
     if f.has("instance") {
         // The association itself, fed the reference network outputs: must be identical.
@@ -345,6 +500,7 @@ pub fn network_case(engine: &Engine, f: &TensorFile) -> Result<NetworkReport> {
         forward_ms,
         stages_ms: times,
         upstream_forward_ms,
+        stages,
         pass,
     })
 }
@@ -548,4 +704,53 @@ pub fn preprocess_case(f: &TensorFile, case_path: &std::path::Path) -> Result<Pr
         },
         pass,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exact_splat_sums_each_cell_in_f64_and_drops_points_outside() {
+        // The fixture's tiny config: a 40 x 40 grid of 2.5 m cells from -50 m. Five points of
+        // one camera: three in cell (0, 0), one in (1, 2), one beyond the grid; two channels.
+        let cfg = crate::Config::from_json_str(
+            &std::fs::read_to_string(
+                std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/tiny_config.json"),
+            )
+            .unwrap(),
+        )
+        .unwrap();
+        let geo = [
+            [-48.75f32, -48.75, 0.0],
+            [-46.25, -43.75, 0.0],
+            [-49.0, -48.0, 1.0],
+            [60.0, 0.0, 0.0],
+            [-47.6, -47.6, -3.0],
+        ];
+        let feat = [
+            [16_777_216f32, 1.0],
+            [2.0, 3.0],
+            [1.0, -1.0],
+            [5.0, 5.0],
+            [1.0, 0.5],
+        ];
+        let dev = candle_core::Device::Cpu;
+        let g = Tensor::from_vec(geo.concat(), (1, 1, 1, 1, 5, 3), &dev).unwrap();
+        let x = Tensor::from_vec(feat.concat(), (1, 1, 1, 1, 5, 2), &dev).unwrap();
+        let out: Vec<f32> = exact_splat(&cfg, &x, &g)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(out.len(), 2 * 40 * 40);
+        let at = |ch: usize, ix: usize, iy: usize| out[ch * 1600 + ix * 40 + iy];
+        // 2^24 + 1 + 1 is a float32, but summed in float32 it stays 2^24.
+        assert_eq!(at(0, 0, 0), 16_777_218.0);
+        assert_eq!(at(1, 0, 0), 0.5);
+        assert_eq!((at(0, 1, 2), at(1, 1, 2)), (2.0, 3.0));
+        let total: f32 = out.iter().map(|v| v.abs()).sum();
+        assert_eq!(total, 16_777_218.0 + 0.5 + 5.0);
+    }
 }
