@@ -170,3 +170,27 @@ pub fn check_intrinsics(k: &[[f32; 3]; 3]) -> std::result::Result<(), String> {
         .map(|_| ())
         .ok_or_else(|| "singular or non-finite intrinsic matrix".to_string())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frustum_columns_round_each_linspace_value_once() {
+        // torch.linspace(0, w - 1, n) as its CPU kernel rounds it: step * i below halfway,
+        // end - step * k above, each rounded once (checked against torch for n = 2 .. 129).
+        let cfg = Config::long();
+        let (_, dw) = cfg.feature_dim();
+        let end = (cfg.image.final_dim.1 - 1) as f32;
+        let step = end / (dw - 1) as f32;
+        let fr = frustum(&cfg);
+        for (i, p) in fr.iter().take(dw).enumerate() {
+            let want = if i < dw / 2 {
+                (step as f64 * i as f64) as f32
+            } else {
+                (end as f64 - step as f64 * (dw - 1 - i) as f64) as f32
+            };
+            assert_eq!(p[0], want, "column {i}");
+        }
+    }
+}

@@ -183,8 +183,9 @@ extern "C" __global__ void pb_splat(const float* __restrict__ depth, const float
 __device__ __forceinline__ float base_coord(int i, int n) {
     if (n <= 1) return 0.0f;
     const float step = 2.0f / (float)(n - 1);
-    const float v = i < n / 2 ? __fadd_rn(-1.0f, __fmul_rn(step, (float)i))
-                              : __fsub_rn(1.0f, __fmul_rn(step, (float)(n - 1 - i)));
+    // Each half's start + step * i as one fused multiply-add, as torch.linspace's CPU kernel.
+    const float v = i < n / 2 ? __fmaf_rn(step, (float)i, -1.0f)
+                              : __fmaf_rn(-step, (float)(n - 1 - i), 1.0f);
     return __fdiv_rn(__fmul_rn(v, (float)(n - 1)), (float)n);
 }
 

@@ -28,6 +28,7 @@ extern "C" void pb_host_set_thread(unsigned block, unsigned thread, unsigned blo
 static inline float __fadd_rn(float a, float b) { return a + b; }
 static inline float __fsub_rn(float a, float b) { return a - b; }
 static inline float __fmul_rn(float a, float b) { return a * b; }
+static inline float __fmaf_rn(float a, float b, float c) { return fmaf(a, b, c); }
 static inline float __fdiv_rn(float a, float b) { return a / b; }
 static inline uint32_t __float_as_uint(float f) {
     uint32_t u;
