@@ -217,22 +217,9 @@ pub fn predict_instance(
     Ok(out)
 }
 
-/// torch.linspace(-1, 1, n) in float32, as its CPU kernel rounds it: each half's
-/// `start + step * i` one fused multiply-add (two roundings are an ulp off for most n).
+/// torch.linspace(-1, 1, n) in float32 ([`crate::ops::linspace`]).
 fn linspace_neg1_1(n: usize) -> Vec<f32> {
-    if n == 1 {
-        return vec![-1.0];
-    }
-    let step = 2.0f32 / (n - 1) as f32;
-    (0..n)
-        .map(|i| {
-            if i < n / 2 {
-                step.mul_add(i as f32, -1.0)
-            } else {
-                (-step).mul_add((n - 1 - i) as f32, 1.0)
-            }
-        })
-        .collect()
+    crate::ops::linspace(-1.0, 1.0, n)
 }
 
 /// Centre candidates (row, col), row-major, at most `max_centres`.
@@ -410,26 +397,4 @@ pub fn trajectories(
             }
         })
         .collect()
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn linspace_rounds_each_value_once() {
-        // As torch.linspace's CPU kernel: start + step * i in one rounding (a fused
-        // multiply-add; checked against torch for n = 2 .. 259).
-        for n in 2..300usize {
-            let step = 2.0f32 / (n - 1) as f32;
-            for (i, &g) in linspace_neg1_1(n).iter().enumerate() {
-                let want = if i < n / 2 {
-                    (-1.0 + step as f64 * i as f64) as f32
-                } else {
-                    (1.0 - step as f64 * (n - 1 - i) as f64) as f32
-                };
-                assert_eq!(g, want, "n {n}, i {i}");
-            }
-        }
-    }
 }

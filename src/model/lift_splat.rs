@@ -15,25 +15,10 @@ pub fn frustum(cfg: &Config) -> Vec<[f32; 3]> {
     let (dh, dw) = cfg.feature_dim();
     let [d0, _, ds] = cfg.lift.d_bound;
     let d = cfg.depth_bins();
-    let lin = |n: usize, end: f32| -> Vec<f32> {
-        // torch.linspace(0, end, n) in float32 as its CPU kernel computes it: from the start
-        // below halfway, from the end above, `end - step * k` fused into one rounding (the
-        // compiled kernel's multiply-add; two roundings put a third of a 60-wide row's upper
-        // half an ulp off, and so frustum points across BEV cell boundaries).
-        if n == 1 {
-            return vec![0.0];
-        }
-        let step = end / (n - 1) as f32;
-        (0..n)
-            .map(|i| {
-                if i < n / 2 {
-                    step * i as f32
-                } else {
-                    (-step).mul_add((n - 1 - i) as f32, end)
-                }
-            })
-            .collect()
-    };
+    // torch.linspace(0, end, n) as its CPU kernel rounds it: two roundings of end - step * k
+    // put a third of a 60-wide row's upper half an ulp off, and so frustum points across BEV
+    // cell boundaries.
+    let lin = |n: usize, end: f32| crate::ops::linspace(0.0, end, n);
     let xs = lin(dw, (w - 1) as f32);
     let ys = lin(dh, (h - 1) as f32);
     let mut out = Vec::with_capacity(d * dh * dw);

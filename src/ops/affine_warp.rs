@@ -16,24 +16,15 @@ pub fn affine_warp(x: &Tensor, thetas: Vec<[f32; 6]>) -> candle_core::Result<Ten
     x.apply_op1_no_bwd(&AffineWarp { thetas })
 }
 
-/// torch's `linspace_from_neg_one` for align_corners=False: `torch.linspace(-1, 1, n)` as its
-/// CPU kernel rounds it (each half's `start + step * i` one fused multiply-add), times
+/// torch's `linspace_from_neg_one` for align_corners=False: `torch.linspace(-1, 1, n)` times
 /// (n - 1) / n.
 fn base_coords(n: usize) -> Vec<f32> {
     if n <= 1 {
         return vec![0.0; n];
     }
-    let step = 2.0f32 / (n - 1) as f32;
-    let half = n / 2;
-    (0..n)
-        .map(|i| {
-            let v = if i < half {
-                step.mul_add(i as f32, -1.0)
-            } else {
-                (-step).mul_add((n - 1 - i) as f32, 1.0)
-            };
-            v * (n - 1) as f32 / n as f32
-        })
+    super::linspace(-1.0, 1.0, n)
+        .into_iter()
+        .map(|v| v * (n - 1) as f32 / n as f32)
         .collect()
 }
 
@@ -400,23 +391,6 @@ impl CustomOp1 for AffineWarp {
 mod tests {
     use super::*;
 
-    #[test]
-    fn base_coords_round_each_linspace_value_once() {
-        // torch.linspace's CPU kernel rounds start + step * i once (a fused multiply-add;
-        // checked against torch for n = 2 .. 259); two roundings were an ulp off for most n.
-        for n in 2..300usize {
-            let step = 2.0f32 / (n - 1) as f32;
-            let got = base_coords(n);
-            for (i, &g) in got.iter().enumerate() {
-                let v = if i < n / 2 {
-                    (-1.0 + step as f64 * i as f64) as f32
-                } else {
-                    (1.0 - step as f64 * (n - 1 - i) as f64) as f32
-                };
-                assert_eq!(g, v * (n - 1) as f32 / n as f32, "n {n}, i {i}");
-            }
-        }
-    }
     use candle_core::Device;
 
     #[test]

@@ -92,6 +92,27 @@ pub fn exp_f32(x: f32) -> f32 {
     f32::from_bits((ni.wrapping_add(127) as u32) << 23) * p
 }
 
+/// `torch.linspace(start, end, n)` in float32 as its CPU kernel computes it: from the start
+/// below halfway, from the end above, each value `start + step * i` in one rounding (the
+/// compiled kernel's fused multiply-add; two roundings are an ulp off for most n, checked
+/// against torch for n = 2 .. 259). The frustum, the warp's affine grid and the association's
+/// sampling grid are built on it, so their points are upstream's bit for bit.
+pub(crate) fn linspace(start: f32, end: f32, n: usize) -> Vec<f32> {
+    if n <= 1 {
+        return vec![start; n];
+    }
+    let step = (end - start) / (n - 1) as f32;
+    (0..n)
+        .map(|i| {
+            if i < n / 2 {
+                step.mul_add(i as f32, start)
+            } else {
+                (-step).mul_add((n - 1 - i) as f32, end)
+            }
+        })
+        .collect()
+}
+
 /// The contiguous f32 slice behind a CPU storage, or an error naming the op.
 pub(crate) fn f32_slice<'a>(
     op: &str,
