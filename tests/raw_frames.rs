@@ -137,16 +137,19 @@ fn a_rejected_raw_frame_names_the_camera_and_leaves_the_stream_as_it_was() {
     cams[4].intrinsics[0][0] = f32::NAN;
     let pose = rig.frames[0].ego_pose.matrix().unwrap();
     let mut st = StreamState::new();
-    let err = e
-        .push_raw(
-            &mut st,
+    // The error a frame of these cameras is refused with.
+    let refused = |st: &mut StreamState, cams: &[RawCamera]| -> String {
+        e.push_raw(
+            st,
             &RawFrame {
-                cameras: &cams,
+                cameras: cams,
                 ego_to_world: pose,
             },
         )
         .unwrap_err()
-        .to_string();
+        .to_string()
+    };
+    let err = refused(&mut st, &cams);
     assert!(
         err.contains("CAM_BACK") && err.contains("intrinsics"),
         "{err}"
@@ -157,16 +160,7 @@ fn a_rejected_raw_frame_names_the_camera_and_leaves_the_stream_as_it_was() {
         rgb: short,
         ..cam(good)
     };
-    let err = e
-        .push_raw(
-            &mut st,
-            &RawFrame {
-                cameras: &cams,
-                ego_to_world: pose,
-            },
-        )
-        .unwrap_err()
-        .to_string();
+    let err = refused(&mut st, &cams);
     assert!(err.contains("camera 4 (CAM_BACK) rgb"), "{err}");
     // Sizes whose byte extent wraps around the address range: an error before any pixel is
     // read (a wrapped length would let the reader outrun the 1800-byte buffer).
@@ -177,16 +171,7 @@ fn a_rejected_raw_frame_names_the_camera_and_leaves_the_stream_as_it_was() {
             stride,
             ..cam(good)
         };
-        let err = e
-            .push_raw(
-                &mut st,
-                &RawFrame {
-                    cameras: &cams,
-                    ego_to_world: pose,
-                },
-            )
-            .unwrap_err()
-            .to_string();
+        let err = refused(&mut st, &cams);
         assert!(
             err.contains("camera 2 (CAM_FRONT_RIGHT)") && err.contains("overflows"),
             "{width}x{height} at {stride}: {err}"
@@ -205,16 +190,7 @@ fn a_rejected_raw_frame_names_the_camera_and_leaves_the_stream_as_it_was() {
         stride: 3 * 40_000,
         ..cam(good)
     };
-    let err = e
-        .push_raw(
-            &mut st,
-            &RawFrame {
-                cameras: &cams,
-                ego_to_world: pose,
-            },
-        )
-        .unwrap_err()
-        .to_string();
+    let err = refused(&mut st, &cams);
     assert!(
         err.contains("camera 2 (CAM_FRONT_RIGHT)") && err.contains("above 32768"),
         "{err}"
