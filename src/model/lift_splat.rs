@@ -72,8 +72,8 @@ pub fn geometry(
 /// frustum as `frustum` computes it, every coordinate of their geometry is reproduced); torch
 /// with MKL on an AMD EPYC computes the reference LAPACK's order instead (-cx * (1/fx), two
 /// roundings), an ulp apart in about one element in nine. A frustum point within an ulp of a
-/// BEV cell boundary then lands in the neighbouring cell (docs/performance.md, nineteenth
-/// session: one such point at full size).
+/// BEV cell boundary then lands in the neighbouring cell (README, "Parity check": one such
+/// point at full size).
 fn invert3(k: &[[f32; 3]; 3]) -> Option<[[f32; 3]; 3]> {
     let m = nalgebra::Matrix3::from_fn(|i, j| k[i][j] as f64);
     if !m.iter().all(|v| v.is_finite()) {
