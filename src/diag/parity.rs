@@ -270,13 +270,13 @@ fn stage_parity(
             false,
         )
     })?;
+    let up_warped = f.f32("bev_warped")?;
     let warp = compare(
         &warped_ours
             .narrow(2, 0, c)?
             .to_device(&candle_core::Device::Cpu)?,
-        &f.f32("bev_warped")?,
+        &up_warped,
     )?;
-    let up_warped = f.f32("bev_warped")?;
     let x = if egopose {
         crate::model::warp::append_egopose(&up_warped, &ego_s)?
     } else {

@@ -55,6 +55,17 @@ pub fn load_rgb(path: &Path) -> Result<Rgb8> {
 /// header or a wrong stride field is an error, not an out-of-memory abort).
 pub const MAX_IMAGE_SIDE: usize = 1 << 15;
 
+/// An error naming `item` when a side of a `width` x `height` image is above [`MAX_IMAGE_SIDE`].
+pub fn check_sides(item: &str, width: usize, height: usize) -> Result<()> {
+    if width.max(height) > MAX_IMAGE_SIDE {
+        return Err(Error::input(
+            item,
+            format!("{width}x{height}: a side above {MAX_IMAGE_SIDE} pixels"),
+        ));
+    }
+    Ok(())
+}
+
 /// Upstream `get_resizing_and_cropping_parameters` for an image of the given size.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ResizeCrop {
@@ -70,12 +81,7 @@ impl ResizeCrop {
     /// From the config and the real frame size (the upstream uses ORIGINAL_WIDTH/HEIGHT; any
     /// input resolution works by scaling the actual frame).
     pub fn for_frame(cfg: &Config, width: usize, height: usize) -> Result<Self> {
-        if width.max(height) > MAX_IMAGE_SIDE {
-            return Err(Error::input(
-                "image",
-                format!("{width}x{height}: a side above {MAX_IMAGE_SIDE} pixels"),
-            ));
-        }
+        check_sides("image", width, height)?;
         let s = cfg.image.resize_scale;
         let rw = (width as f64 * s) as usize;
         let rh = (height as f64 * s) as usize;

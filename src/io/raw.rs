@@ -98,17 +98,7 @@ pub fn validate(cfg: &Config, f: &RawFrame) -> Result<()> {
                 format!("empty image {}x{}", c.width, c.height),
             ));
         }
-        if c.width.max(c.height) > images::MAX_IMAGE_SIDE {
-            return Err(Error::input(
-                format!("{item} width/height"),
-                format!(
-                    "{}x{}: a side above {} pixels",
-                    c.width,
-                    c.height,
-                    images::MAX_IMAGE_SIDE
-                ),
-            ));
-        }
+        images::check_sides(&format!("{item} width/height"), c.width, c.height)?;
         let need = buffer_len(&item, c.width, c.height, c.stride)?;
         if c.rgb.len() < need {
             return Err(Error::input(
